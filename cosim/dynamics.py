@@ -1,0 +1,181 @@
+"""Kinematic bicycle model: the one dynamics module of the project.
+
+The simulator's AV plant, the predictor's forward sampler and decoder, and every controller's rollouts
+call :func:`step`. It works unchanged on numpy arrays and on torch tensors (differentiable), batched over
+any leading dimensions.
+
+Frame: ENU, metres, centre of the vehicle (midpoint of the wheelbase). State vector, as in the paper
+(§III-B): ``S = [x, y, vx, vy, h]`` with position ``x, y`` [m], velocity ``vx, vy`` [m/s] and heading
+``h`` [rad, counter-clockwise from east]. The velocity is the signed speed ``v`` along the body axis:
+``vx = v cos h``, ``vy = v sin h``; ``v < 0`` is reversing. Action ``a = [throttle, steer]``: longitudinal
+acceleration [m/s²] and front wheel angle δ [rad].
+
+Equations (explicit Euler, step ``dt``; ``l_r = L/2`` is the distance from the centre to the rear axle,
+``L`` the wheelbase)::
+
+    β     = arctan(l_r / L · tan δ)            slip angle at the centre
+    x'    = x + v cos(h + β) dt
+    y'    = y + v sin(h + β) dt
+    h'    = h + v sin(β) / l_r · dt
+    v'    = clip(v + throttle · dt, -v_rev, v_max)
+    S'    = [x', y', v' cos h', v' sin h', wrap(h')] + ε,   ε ~ N(0, diag(σ²))
+
+This is the standard model of the paper's reference [17]. The paper's eq. 9–13 writes the steering
+angle δ where the heading h belongs; docs/dynamics.md gives the mapping and the reason.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+STATE_DIM = 5
+"""Length of the state vector ``[x, y, vx, vy, h]``."""
+ACTION_DIM = 2
+"""Length of the action vector ``[throttle, steer]``."""
+X, Y, VX, VY, H = range(STATE_DIM)
+THROTTLE, STEER = range(ACTION_DIM)
+
+
+@dataclass(frozen=True)
+class VehicleParams:
+    """Physical parameters and action bounds of one vehicle."""
+
+    length: float = 4.5
+    """Body length [m] (footprint for collisions and SUMO's front-bumper offset)."""
+    width: float = 1.8
+    """Body width [m]."""
+    wheelbase: float = 2.7
+    """Distance between the axles ``L`` [m]; the centre sits at ``L/2``."""
+    max_accel: float = 5.0
+    """Throttle bound: acceleration within ``[-max_accel, max_accel]`` [m/s²]."""
+    max_steer: float = math.pi / 4
+    """Steering bound: front wheel angle within ``[-max_steer, max_steer]`` [rad]."""
+    max_speed: float = 15.0
+    """Forward speed bound ``v_max`` [m/s]."""
+    max_reverse_speed: float = 5.0
+    """Reverse speed bound ``v_rev`` [m/s] (speed never below ``-v_rev``)."""
+
+    def __post_init__(self) -> None:
+        for name in ("length", "width", "wheelbase", "max_accel", "max_steer", "max_speed"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"VehicleParams.{name} must be a positive finite number, got {value!r}")
+        if not (math.isfinite(self.max_reverse_speed) and self.max_reverse_speed >= 0):
+            raise ValueError(f"VehicleParams.max_reverse_speed must be >= 0, got {self.max_reverse_speed!r}")
+        if self.max_steer >= math.pi / 2:
+            raise ValueError(f"VehicleParams.max_steer must be below pi/2 rad, got {self.max_steer!r}")
+
+    @property
+    def action_low(self) -> np.ndarray:
+        """Lower action bounds ``[throttle, steer]``."""
+        return np.array([-self.max_accel, -self.max_steer])
+
+    @property
+    def action_high(self) -> np.ndarray:
+        """Upper action bounds ``[throttle, steer]``."""
+        return np.array([self.max_accel, self.max_steer])
+
+
+def _xp(a: Any) -> Any:
+    """Array namespace of ``a``: torch for tensors, numpy otherwise (torch is never imported here)."""
+    if type(a).__module__.startswith("torch"):
+        import torch
+
+        return torch
+    return np
+
+
+def wrap_angle(h: Any) -> Any:
+    """Wrap angles [rad] into ``[-pi, pi)``; numpy or torch."""
+    return (h + math.pi) % (2 * math.pi) - math.pi
+
+
+def speed(state: Any) -> Any:
+    """Signed speed along the body axis [m/s]: ``v = vx cos h + vy sin h``."""
+    xp = _xp(state)
+    h = state[..., H]
+    return state[..., VX] * xp.cos(h) + state[..., VY] * xp.sin(h)
+
+
+def clip_action(action: Any, p: VehicleParams) -> Any:
+    """Clip ``[throttle, steer]`` to the vehicle's physical bounds."""
+    xp = _xp(action)
+    thr = xp.clip(action[..., THROTTLE], -p.max_accel, p.max_accel)
+    ste = xp.clip(action[..., STEER], -p.max_steer, p.max_steer)
+    return xp.stack([thr, ste], -1)
+
+
+def make_state(x: Any, y: Any, v: Any, h: Any) -> Any:
+    """Build ``[x, y, vx, vy, h]`` from position [m], signed speed [m/s] and heading [rad]."""
+    xp = _xp(h)
+    if xp is np:
+        x, y, v, h = np.broadcast_arrays(*(np.asarray(c, dtype=float) for c in (x, y, v, h)))
+    return xp.stack([x, y, v * xp.cos(h), v * xp.sin(h), h], -1)
+
+
+def step(state: Any, action: Any, p: VehicleParams, dt: float, noise: Any = None) -> Any:
+    """Advance the bicycle model one step of ``dt`` [s].
+
+    Args:
+        state: ``[..., 5]`` states ``[x, y, vx, vy, h]``.
+        action: ``[..., 2]`` actions ``[throttle, steer]``; clipped to the bounds of ``p``.
+        p: vehicle parameters.
+        dt: time step [s].
+        noise: optional ``[..., 5]`` additive state noise ε (already scaled), e.g. ``sigma * randn``.
+
+    Returns:
+        The next states, same shape and type as ``state``.
+    """
+    xp = _xp(state)
+    x, y, h = state[..., X], state[..., Y], state[..., H]
+    v = speed(state)
+    thr = xp.clip(action[..., THROTTLE], -p.max_accel, p.max_accel)
+    delta = xp.clip(action[..., STEER], -p.max_steer, p.max_steer)
+    lr = p.wheelbase / 2
+    beta = xp.arctan(0.5 * xp.tan(delta))
+    x2 = x + v * xp.cos(h + beta) * dt
+    y2 = y + v * xp.sin(h + beta) * dt
+    h2 = h + v * xp.sin(beta) / lr * dt
+    v2 = xp.clip(v + thr * dt, -p.max_reverse_speed, p.max_speed)
+    out = xp.stack([x2, y2, v2 * xp.cos(h2), v2 * xp.sin(h2), wrap_angle(h2)], -1)
+    if noise is not None:
+        out = out + noise
+    return out
+
+
+def rollout(state: Any, actions: Any, p: VehicleParams, dt: float) -> Any:
+    """Roll ``actions`` ``[..., T, 2]`` forward from ``state`` ``[..., 5]``; returns ``[..., T, 5]``."""
+    xp = _xp(state)
+    out = []
+    s = state
+    for t in range(actions.shape[-2]):
+        s = step(s, actions[..., t, :], p, dt)
+        out.append(s)
+    return xp.stack(out, -2)
+
+
+def turning_radius(steer: float, p: VehicleParams) -> float:
+    """Radius [m] of the circle the centre drives at constant steering ``steer`` [rad] (``inf`` at 0)."""
+    beta = math.atan(0.5 * math.tan(steer))
+    if beta == 0:
+        return math.inf
+    return (p.wheelbase / 2) / abs(math.sin(beta))
+
+
+def braking_action(state: Any, p: VehicleParams, dt: float) -> np.ndarray:
+    """Fallback action that brings the vehicle to a stop as fast as the throttle bound allows."""
+    v = float(speed(np.asarray(state, dtype=float)))
+    return np.array([float(np.clip(-v / dt, -p.max_accel, p.max_accel)), 0.0])
+
+
+def footprint(state: Any, p: VehicleParams) -> np.ndarray:
+    """Corners ``[4, 2]`` [m] of the vehicle's rectangle for one state, counter-clockwise."""
+    x, y, h = float(state[X]), float(state[Y]), float(state[H])
+    c, s = math.cos(h), math.sin(h)
+    hl, hw = p.length / 2, p.width / 2
+    local = ((hl, -hw), (hl, hw), (-hl, hw), (-hl, -hw))
+    return np.array([(x + c * a - s * b, y + s * a + c * b) for a, b in local])

@@ -1,0 +1,133 @@
+"""Shapely geometry of lots and road segments, shared by the simulator and the controllers.
+
+Frame: SUMO network coordinates = ENU, metres (netconvert runs with ``--offset.disable-normalization``
+so these numbers are the ``.net.xml`` coordinates). Headings [rad] counter-clockwise from east.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from shapely.geometry import Polygon, box
+from shapely.geometry.base import BaseGeometry
+
+
+@dataclass(frozen=True)
+class Pose:
+    """A planar pose: position [m] and heading [rad]."""
+
+    x: float
+    y: float
+    h: float
+
+
+@dataclass(frozen=True)
+class Spot:
+    """A parking space.
+
+    ``h`` is the heading of a car parked front-in (from the aisle into the space); a car parked
+    back-in faces ``h + pi``. Both count as parked: the goal is the spot's axis either way.
+    """
+
+    id: str
+    x: float
+    """Centre x [m]."""
+    y: float
+    """Centre y [m]."""
+    h: float
+    """Axis heading [rad], aisle → space."""
+    width: float = 3.0
+    """Across the axis [m]."""
+    depth: float = 5.5
+    """Along the axis [m]."""
+
+    @property
+    def pose(self) -> Pose:
+        """The front-in parked pose."""
+        return Pose(self.x, self.y, self.h)
+
+    def polygon(self) -> Polygon:
+        """The space's rectangle."""
+        c, s = math.cos(self.h), math.sin(self.h)
+        hd, hw = self.depth / 2, self.width / 2
+        pts = [(self.x + c * a - s * b, self.y + s * a + c * b) for a, b in ((hd, -hw), (hd, hw), (-hd, hw), (-hd, -hw))]
+        return Polygon(pts)
+
+
+@dataclass(frozen=True)
+class Lot:
+    """A walled parking lot: the drivable area and its spaces."""
+
+    name: str
+    boundary: Polygon
+    """Drivable area; leaving it means hitting the wall [m]."""
+    spots: tuple[Spot, ...]
+    aisle_y: float
+    """y of the aisle's centre line [m] (the SUMO edge runs along it)."""
+    aisle_width: float
+    """Width of the aisle between the two rows [m]."""
+
+    def spot(self, spot_id: str) -> Spot:
+        """The spot called ``spot_id``; ``KeyError`` naming the known ids otherwise."""
+        for s in self.spots:
+            if s.id == spot_id:
+                return s
+        raise KeyError(f"lot {self.name!r} has no spot {spot_id!r}; spots: {[s.id for s in self.spots]}")
+
+
+@dataclass(frozen=True)
+class Segment:
+    """One piece of road treated as a parking lot whose "spot" is the exit.
+
+    The exit is the segment's far edge; ``exit_pose`` is its midpoint with the road's heading there.
+    """
+
+    id: str
+    index: int
+    polygon: Polygon
+    """Drivable area of the segment [m]."""
+    entry: Pose
+    exit_pose: Pose
+    exit_width: float
+    """Width of the exit edge [m]."""
+    s_start: float = 0.0
+    """Arc length along the road's reference line where the segment starts [m]."""
+    s_end: float = 0.0
+    """Arc length where it ends [m]."""
+    extra: dict = field(default_factory=dict, compare=False)
+
+
+def parking_lot(
+    name: str,
+    spots_per_row: int,
+    spot_width: float = 3.0,
+    spot_depth: float = 5.5,
+    aisle_width: float = 8.0,
+    end_margin: float = 6.0,
+) -> Lot:
+    """A lot with two rows of perpendicular spaces facing one aisle (the paper's Fig. 7).
+
+    Lower-left corner at (0, 0). Bottom row ids ``B0..``, top row ``T0..``, left to right.
+    """
+    width = 2 * end_margin + spots_per_row * spot_width
+    height = 2 * spot_depth + aisle_width
+    spots = []
+    for row, y, h in (("B", spot_depth / 2, -math.pi / 2), ("T", height - spot_depth / 2, math.pi / 2)):
+        for i in range(spots_per_row):
+            x = end_margin + (i + 0.5) * spot_width
+            spots.append(Spot(f"{row}{i}", x, y, h, spot_width, spot_depth))
+    return Lot(name, box(0.0, 0.0, width, height), tuple(spots), spot_depth + aisle_width / 2, aisle_width)
+
+
+def vehicle_polygon(x: float, y: float, h: float, length: float, width: float) -> Polygon:
+    """Footprint rectangle of a vehicle centred at (x, y) with heading h."""
+    c, s = math.cos(h), math.sin(h)
+    hl, hw = length / 2, width / 2
+    return Polygon([(x + c * a - s * b, y + s * a + c * b) for a, b in ((hl, -hw), (hl, hw), (-hl, hw), (-hl, -hw))])
+
+
+def boundary_coords(poly: BaseGeometry) -> np.ndarray:
+    """Exterior ring of a polygon as ``[n, 2]`` (closing point dropped), for the bus."""
+    return np.asarray(poly.exterior.coords, dtype=float)[:-1]
