@@ -1,0 +1,89 @@
+"""The controller interface: one observation in, one action out.
+
+A controller runs in its own process (:mod:`controllers.process`) and never touches SUMO. It sees the
+AV's state, its goal, the drivable area and the other vehicles, all in the ENU centre frame.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from cosim.bus import Observation
+from cosim.dynamics import VehicleParams
+
+
+@dataclass(frozen=True)
+class Action:
+    """A command: throttle [m/s²] and front wheel angle [rad]."""
+
+    throttle: float
+    steer: float
+
+
+class Controller(ABC):
+    """Decides one AV's action each step. Implementations must be deterministic given their seed."""
+
+    name: str = ""
+
+    def reset(self, obs: Observation) -> None:  # noqa: B027 - optional hook, empty by default
+        """Called with the first observation of a run (or after a restart); override to initialise."""
+
+    @abstractmethod
+    def act(self, obs: Observation) -> Action:
+        """The action for step ``obs.step``."""
+
+
+def params_of(obs: Observation) -> VehicleParams:
+    """The AV's :class:`VehicleParams` from an observation."""
+    v = obs.vehicle
+    return VehicleParams(v.length, v.width, v.wheelbase, v.max_accel, v.max_steer, v.max_speed, v.max_reverse_speed)
+
+
+def others_array(obs: Observation) -> np.ndarray:
+    """Other vehicles as ``[n, 7]``: x, y, vx, vy, h, length, width."""
+    if not obs.others:
+        return np.zeros((0, 7))
+    return np.array([(o.x, o.y, o.vx, o.vy, o.h, o.length, o.width) for o in obs.others], dtype=float)
+
+
+ControllerFactory = Callable[[int], Controller]
+_REGISTRY: dict[str, tuple[str, ControllerFactory]] = {}
+
+
+def register(name: str, summary: str) -> Callable[[ControllerFactory], ControllerFactory]:
+    """Register a controller factory ``f(seed) -> Controller`` under ``name``."""
+
+    def deco(factory: ControllerFactory) -> ControllerFactory:
+        _REGISTRY[name] = (summary, factory)
+        return factory
+
+    return deco
+
+
+def available() -> dict[str, str]:
+    """Controller names with their one-line summaries."""
+    _load_builtins()
+    return {k: v[0] for k, v in sorted(_REGISTRY.items())}
+
+
+def make_controller(name: str, seed: int) -> Controller:
+    """Instantiate the controller called ``name``; ``KeyError`` naming the known ones otherwise."""
+    _load_builtins()
+    if name not in _REGISTRY:
+        raise KeyError(f"unknown controller {name!r}; known: {sorted(_REGISTRY)}")
+    return _REGISTRY[name][1](seed)
+
+
+def _load_builtins() -> None:
+    import importlib
+
+    for mod in ("controllers.reference", "controllers.aif", "controllers.mpc"):
+        try:
+            importlib.import_module(mod)
+        except ModuleNotFoundError as e:
+            if e.name != mod:  # a real missing dependency inside an existing module
+                raise

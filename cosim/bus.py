@@ -1,0 +1,245 @@
+"""The bus: typed, versioned messages and the zenoh session both sides share.
+
+Messages are msgspec structs encoded as msgpack. Every message carries the schema version, the run id,
+the step index and the simulation time. Key expressions are per run and per AV::
+
+    cosim/<run>/av/<av>/obs     simulator → controller   Observation for step k
+    cosim/<run>/av/<av>/cmd     controller → simulator   Command for step k
+    cosim/<run>/ctl/<av>        liveliness token of the controller that drives <av>
+    cosim/<run>/sim             liveliness token of the simulator (controllers stop when it goes away)
+
+Zenoh defaults to peer mode with multicast scouting off: the simulator listens on a loopback TCP port and
+controllers connect to it. ``--connect``, ``--listen`` and ``--config`` take any zenoh endpoint or config
+file (router, TLS, access control) for runs across machines.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import socket
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import msgspec
+
+from cosim.errors import BadMessage, UserError
+
+SCHEMA_VERSION = 1
+"""Bumped on every incompatible change of a message struct."""
+
+
+class Vehicle(msgspec.Struct, array_like=True, frozen=True):
+    """Another vehicle as the AV observes it; centre frame (ENU, metres, radians)."""
+
+    id: str
+    kind: str
+    """``human``, ``parked`` or ``av``."""
+    x: float
+    y: float
+    vx: float
+    vy: float
+    h: float
+    length: float
+    width: float
+
+
+class VehicleSpec(msgspec.Struct, array_like=True, frozen=True):
+    """The AV's physical parameters (``cosim.dynamics.VehicleParams`` on the wire)."""
+
+    length: float
+    width: float
+    wheelbase: float
+    max_accel: float
+    max_steer: float
+    max_speed: float
+    max_reverse_speed: float
+
+
+class Observation(msgspec.Struct, frozen=True, tag="obs"):
+    """What one AV observes at the start of step ``step`` (sim time ``t``)."""
+
+    version: int
+    run: str
+    step: int
+    t: float
+    """Simulation time [s]."""
+    dt: float
+    """Step length [s]: the command is applied for this long."""
+    av: str
+    ego: tuple[float, float, float, float, float]
+    """``[x, y, vx, vy, h]`` of the AV, centre frame."""
+    goal: tuple[float, float, float]
+    """Goal pose ``(x, y, h)``: the assigned spot, or the current segment's exit."""
+    goal_kind: str
+    """``spot``: park there, heading either way along the axis (front-in or back-in), speed ≈ 0.
+    ``exit``: a segment's exit, drive through it along ``h``."""
+    boundary: tuple[tuple[float, float], ...]
+    """Drivable area (lot walls or segment) as polygon vertices [m]."""
+    others: tuple[Vehicle, ...]
+    vehicle: VehicleSpec
+    segment: int = 0
+    """Index of the road segment the AV is in (0 in a lot)."""
+
+
+class Command(msgspec.Struct, frozen=True, tag="cmd"):
+    """A controller's action for one AV and one step."""
+
+    version: int
+    run: str
+    step: int
+    t: float
+    av: str
+    throttle: float
+    """Longitudinal acceleration [m/s²]."""
+    steer: float
+    """Front wheel angle [rad]."""
+    compute_ms: float = 0.0
+    """Time the controller spent deciding [ms]."""
+    token: str = ""
+    """Authority token handed to the controller at start (empty when not enforced)."""
+
+
+Message = Observation | Command
+_encoder = msgspec.msgpack.Encoder()
+_decoders = {
+    Observation: msgspec.msgpack.Decoder(Observation),
+    Command: msgspec.msgpack.Decoder(Command),
+}
+
+
+def encode(msg: Message) -> bytes:
+    """Serialise a message to msgpack bytes."""
+    return _encoder.encode(msg)
+
+
+def _finite(values: Any) -> bool:
+    return all(math.isfinite(v) for v in values)
+
+
+def decode(data: bytes, kind: type[Observation] | type[Command]) -> Any:
+    """Decode and validate a message of type ``kind``.
+
+    Raises:
+        BadMessage: with ``reason`` one of ``malformed``, ``version``, ``non_finite``, ``bad_step``.
+    """
+    try:
+        msg = _decoders[kind].decode(data)
+    except (msgspec.DecodeError, msgspec.ValidationError) as e:
+        raise BadMessage("malformed", str(e)) from None
+    if msg.version != SCHEMA_VERSION:
+        raise BadMessage("version", f"schema {msg.version}, expected {SCHEMA_VERSION}")
+    if msg.step < 0:
+        raise BadMessage("bad_step", f"step {msg.step}")
+    if isinstance(msg, Command):
+        ok = _finite((msg.t, msg.throttle, msg.steer, msg.compute_ms))
+    else:
+        ok = (
+            _finite((msg.t, msg.dt, *msg.ego, *msg.goal))
+            and _finite(c for p in msg.boundary for c in p)
+            and _finite(c for o in msg.others for c in (o.x, o.y, o.vx, o.vy, o.h, o.length, o.width))
+        )
+    if not ok:
+        raise BadMessage("non_finite", "NaN or inf in a numeric field")
+    return msg
+
+
+# --- key expressions -------------------------------------------------------------------------------
+
+
+def key_obs(run: str, av: str) -> str:
+    """Key of the observations of ``av``."""
+    return f"cosim/{run}/av/{av}/obs"
+
+
+def key_cmd(run: str, av: str) -> str:
+    """Key of the commands for ``av``."""
+    return f"cosim/{run}/av/{av}/cmd"
+
+
+def key_alive(run: str, av: str) -> str:
+    """Liveliness token key of the controller of ``av``."""
+    return f"cosim/{run}/ctl/{av}"
+
+
+def key_sim(run: str) -> str:
+    """Liveliness token key of the simulator of ``run``: controllers exit when it goes away."""
+    return f"cosim/{run}/sim"
+
+
+def av_from_key(key: str) -> str:
+    """The AV id in ``cosim/<run>/av/<av>/...`` or ``cosim/<run>/ctl/<av>``."""
+    parts = str(key).split("/")
+    return parts[3] if len(parts) > 3 and parts[2] == "av" else parts[-1]
+
+
+# --- zenoh session ---------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    """How to open the zenoh session (the same flags for every process)."""
+
+    connect: tuple[str, ...] = ()
+    """Endpoints to connect to, e.g. ``tcp/10.0.0.5:7447``."""
+    listen: tuple[str, ...] = ()
+    """Endpoints to listen on."""
+    config_file: Path | None = None
+    """A zenoh JSON5 config file (TLS, access control, router mode); flags above override its endpoints."""
+
+
+def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add ``--connect``, ``--listen`` and ``--config`` (zenoh-python's example flags)."""
+    g = parser.add_argument_group("bus (zenoh)")
+    g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="zenoh endpoint to connect to")
+    g.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", help="zenoh endpoint to listen on")
+    g.add_argument("--config", dest="zenoh_config", type=Path, metavar="FILE", help="zenoh config file (JSON5)")
+
+
+def bus_config_from_args(ns: argparse.Namespace) -> BusConfig:
+    """The :class:`BusConfig` of parsed bus flags."""
+    return BusConfig(tuple(ns.connect), tuple(ns.listen), ns.zenoh_config)
+
+
+def zenoh_config(cfg: BusConfig) -> Any:
+    """Build a ``zenoh.Config``: peer mode, multicast scouting off, unless the config file says otherwise."""
+    import zenoh
+
+    if cfg.config_file is not None:
+        try:
+            conf = zenoh.Config.from_file(str(cfg.config_file))
+        except Exception as e:  # zenoh raises its own ZError for unreadable/invalid files
+            raise UserError(f"{cfg.config_file}: not a valid zenoh config file ({e})") from None
+    else:
+        conf = zenoh.Config()
+        conf.insert_json5("mode", '"peer"')
+        conf.insert_json5("scouting/multicast/enabled", "false")
+    try:
+        if cfg.listen:
+            conf.insert_json5("listen/endpoints", json.dumps(list(cfg.listen)))
+        if cfg.connect:
+            conf.insert_json5("connect/endpoints", json.dumps(list(cfg.connect)))
+    except Exception as e:
+        raise UserError(f"--listen/--connect: invalid zenoh endpoint in {cfg.listen + cfg.connect} ({e})") from None
+    return conf
+
+
+def open_session(cfg: BusConfig) -> Any:
+    """Open a zenoh session (use as a context manager: ``with open_session(cfg) as s``)."""
+    import zenoh
+
+    try:
+        return zenoh.open(zenoh_config(cfg))
+    except UserError:
+        raise
+    except Exception as e:
+        raise UserError(f"cannot open the zenoh session with {cfg}: {e}") from None
+
+
+def free_tcp_port(host: str = "127.0.0.1") -> int:
+    """A TCP port that is free right now on ``host`` (for the simulator's default listen endpoint)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
