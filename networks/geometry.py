@@ -49,11 +49,11 @@ class Spot:
         return Pose(self.x, self.y, self.h)
 
     def polygon(self) -> Polygon:
-        """The space's rectangle."""
+        """Return the space's rectangle."""
         c, s = math.cos(self.h), math.sin(self.h)
         hd, hw = self.depth / 2, self.width / 2
-        pts = [(self.x + c * a - s * b, self.y + s * a + c * b) for a, b in ((hd, -hw), (hd, hw), (-hd, hw), (-hd, -hw))]
-        return Polygon(pts)
+        corners = ((hd, -hw), (hd, hw), (-hd, hw), (-hd, -hw))
+        return Polygon([(self.x + c * a - s * b, self.y + s * a + c * b) for a, b in corners])
 
 
 @dataclass(frozen=True)
@@ -70,7 +70,7 @@ class Lot:
     """Width of the aisle between the two rows [m]."""
 
     def spot(self, spot_id: str) -> Spot:
-        """The spot called ``spot_id``; ``KeyError`` naming the known ids otherwise."""
+        """Return the spot called ``spot_id``; ``KeyError`` naming the known ids otherwise."""
         for s in self.spots:
             if s.id == spot_id:
                 return s
@@ -107,7 +107,7 @@ def parking_lot(
     aisle_width: float = 8.0,
     end_margin: float = 6.0,
 ) -> Lot:
-    """A lot with two rows of perpendicular spaces facing one aisle (the paper's Fig. 7).
+    """Make a lot with two rows of perpendicular spaces facing one aisle (the paper's Fig. 7).
 
     Lower-left corner at (0, 0). Bottom row ids ``B0..``, top row ``T0..``, left to right.
     """
@@ -125,7 +125,8 @@ def vehicle_polygon(x: float, y: float, h: float, length: float, width: float) -
     """Footprint rectangle of a vehicle centred at (x, y) with heading h."""
     c, s = math.cos(h), math.sin(h)
     hl, hw = length / 2, width / 2
-    return Polygon([(x + c * a - s * b, y + s * a + c * b) for a, b in ((hl, -hw), (hl, hw), (-hl, hw), (-hl, -hw))])
+    corners = ((hl, -hw), (hl, hw), (-hl, hw), (-hl, -hw))
+    return Polygon([(x + c * a - s * b, y + s * a + c * b) for a, b in corners])
 
 
 def boundary_coords(poly: BaseGeometry) -> np.ndarray:

@@ -1,0 +1,185 @@
+"""Human traffic for a network: flows and parked cars, written as a SUMO route file."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from xml.sax.saxutils import quoteattr
+
+import numpy as np
+
+from networks.network import Network
+from networks.vtypes import (
+    AV_COLOR,
+    AV_PARAMS,
+    AV_TYPE_ID,
+    HUMAN_TYPES,
+    PARKED_PREFIX,
+    SUBLANE_ATTRS,
+    HumanType,
+)
+
+__all__ = ["AV_ROUTE_ID", "HUMAN_TYPES", "Flow", "Parked", "write_routes"]
+
+AV_ROUTE_ID = "av_route"
+"""``<route id>`` over ``Network.av_route``."""
+PARKED_MIN_GAP = 0.1
+"""minGap of the parked types [m]: they are inserted on the aisle side by side before they park."""
+PARKED_UNTIL = 1e9
+"""End of a parked car's stop [s]: it stays for the whole run."""
+
+
+@dataclass(frozen=True)
+class Flow:
+    """A human traffic flow."""
+
+    type: str
+    """A key of :data:`HUMAN_TYPES`: ``car``, ``truck``, ``motorcycle`` or ``bicycle``."""
+    route: str
+    """A key of ``Network.flows_from_to``."""
+    vehs_per_hour: float
+    """Insertion rate [1/h]."""
+    begin: float = 0.0
+    """First insertion [s] (plus a seeded phase within one period)."""
+    end: float = 3600.0
+    """No insertion after this [s]."""
+
+
+@dataclass(frozen=True)
+class Parked:
+    """A human vehicle standing in a spot for the whole run (an obstacle)."""
+
+    spot: str
+    """Spot id of the network's lot."""
+    type: str = "car"
+    """A key of :data:`HUMAN_TYPES` that fits the spot."""
+
+
+def _vtype(type_id: str, t: HumanType, min_gap: float | None = None, color: str | None = None) -> str:
+    attrs = {
+        "id": type_id,
+        "vClass": t.vclass,
+        "length": f"{t.length:g}",
+        "width": f"{t.width:g}",
+        "minGap": f"{t.min_gap if min_gap is None else min_gap:g}",
+        "maxSpeed": f"{t.max_speed:g}",
+        "accel": f"{t.accel:g}",
+        "decel": f"{t.decel:g}",
+        "maxSpeedLat": f"{t.max_speed_lat:g}",
+        "minGapLat": f"{t.min_gap_lat:g}",
+        "guiShape": t.gui_shape,
+        "color": color or t.color,
+        **SUBLANE_ATTRS,
+    }
+    return "    <vType " + " ".join(f"{k}={quoteattr(v)}" for k, v in attrs.items()) + "/>"
+
+
+def _validate(network: Network, flows: Sequence[Flow], parked: Sequence[Parked]) -> None:
+    for f in flows:
+        if f.type not in HUMAN_TYPES:
+            raise ValueError(f"flow type {f.type!r} unknown; types: {sorted(HUMAN_TYPES)}")
+        if f.route not in network.flows_from_to:
+            raise ValueError(
+                f"flow route {f.route!r} unknown on {network.name!r}; routes: {sorted(network.flows_from_to)}"
+            )
+        if not (f.vehs_per_hour > 0 and np.isfinite(f.vehs_per_hour)):
+            raise ValueError(f"flow vehs_per_hour must be positive, got {f.vehs_per_hour!r}")
+        if not (0 <= f.begin < f.end):
+            raise ValueError(f"flow needs 0 <= begin < end, got begin={f.begin!r} end={f.end!r}")
+    if parked and network.lot is None:
+        raise ValueError(f"network {network.name!r} has no parking spots; parked cars need a lot")
+    seen = set()
+    for p in parked:
+        if p.type not in HUMAN_TYPES:
+            raise ValueError(f"parked type {p.type!r} unknown; types: {sorted(HUMAN_TYPES)}")
+        spot = network.lot.spot(p.spot)  # KeyError naming the spots
+        if p.spot in seen:
+            raise ValueError(f"spot {p.spot!r} holds two parked vehicles")
+        seen.add(p.spot)
+        t = HUMAN_TYPES[p.type]
+        if t.length > spot.depth or t.width > spot.width:
+            raise ValueError(f"a {p.type} ({t.length} x {t.width} m) does not fit spot {p.spot!r}")
+
+
+def _insertion_waves(network: Network, parked: Sequence[Parked]) -> list[Parked]:
+    """Order parked cars that lets SUMO insert as many as possible per step.
+
+    A parked car is first inserted on the aisle at its parking area's ``end_pos`` and enters its space one
+    step later; SUMO stops trying an edge's insertions at the first vehicle that does not fit (no
+    ``--eager-insert``), so cars whose aisle footprints do not overlap go first, wave by wave.
+    """
+    pa = {s.id: s for s in network.source.parking}
+    items = sorted(parked, key=lambda p: -pa[network.parking_area(p.spot)].end_pos)
+    order: list[Parked] = []
+    while items:
+        free_until = float("inf")
+        rest = []
+        for p in items:
+            end = pa[network.parking_area(p.spot)].end_pos
+            if end <= free_until:
+                order.append(p)
+                free_until = end - HUMAN_TYPES[p.type].length - PARKED_MIN_GAP
+            else:
+                rest.append(p)
+        items = rest
+    return order
+
+
+def write_routes(
+    path: Path, network: Network, flows: Sequence[Flow], parked: Sequence[Parked], seed: int
+) -> Path:
+    """Write a SUMO route file for ``network``: vTypes, the AV route, flows and parked cars.
+
+    Types: one per human type (sublane-free, see :data:`networks.vtypes.SUBLANE_ATTRS`), ``parked_<type>``
+    for parked ones, and ``av``. Flows insert at ``vehsPerHour`` from their route's origin edge to its
+    destination edge with a random lateral position; ``seed`` draws each flow's phase within its first
+    period so equal-rate flows do not all insert at the same instants (SUMO's own randomness, e.g.
+    ``departPosLat="random"``, follows its ``--seed``). Parked cars depart at 0 at their spot's parking
+    area and stand in it from the first steps.
+    """
+    _validate(network, flows, parked)
+    rng = np.random.default_rng(seed)
+    lines = [f"<!-- networks.demand.write_routes: {network.name}, seed {seed} -->", "<routes>"]
+    for type_id, t in HUMAN_TYPES.items():
+        lines.append(_vtype(type_id, t))
+    for type_id in sorted({p.type for p in parked}):
+        lines.append(_vtype(PARKED_PREFIX + type_id, HUMAN_TYPES[type_id], PARKED_MIN_GAP, "160,160,160"))
+    lines.append(
+        f'    <vType id="{AV_TYPE_ID}" vClass="passenger" length="{AV_PARAMS.length:g}"'
+        f' width="{AV_PARAMS.width:g}" guiShape="passenger" color="{AV_COLOR}" latAlignment="arbitrary"/>'
+    )
+    lines.append(f'    <route id="{AV_ROUTE_ID}" edges="{" ".join(network.av_route)}"/>')
+    departures = []
+    for i, f in enumerate(flows):
+        o, d = network.flows_from_to[f.route]
+        period = 3600.0 / f.vehs_per_hour
+        begin = f.begin + float(rng.uniform(0.0, min(period, f.end - f.begin)))
+        departures.append(
+            (
+                begin,
+                f'    <flow id="flow{i}_{f.type}_{f.route}" type="{f.type}" from="{o}" to="{d}"'
+                f' begin="{begin:.2f}" end="{f.end:.2f}" vehsPerHour="{f.vehs_per_hour:g}"'
+                ' departLane="best" departPosLat="random" departSpeed="max"/>',
+            )
+        )
+    areas = {s.id: s for s in network.source.parking}
+    for p in _insertion_waves(network, parked):
+        area = areas[network.parking_area(p.spot)]
+        edge = area.lane.rsplit("_", 1)[0]
+        departures.append(
+            (
+                0.0,
+                f'    <vehicle id="parked_{p.spot}" type="{PARKED_PREFIX}{p.type}" depart="0"'
+                f' departPos="stop">\n        <route edges="{edge}"/>\n'
+                f'        <stop parkingArea="{network.parking_area(p.spot)}" until="{PARKED_UNTIL:g}"/>\n'
+                "    </vehicle>",
+            )
+        )
+    # SUMO wants departures sorted; sorted() is stable, so the parked cars keep their wave order.
+    lines += [text for _, text in sorted(departures, key=lambda d: d[0])]
+    lines.append("</routes>")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("\n".join(lines) + "\n")
+    return path
