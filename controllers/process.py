@@ -78,7 +78,9 @@ def main(cfg: ControllerProcessConfig) -> int:
         try:
             while not sim_gone.is_set():
                 if not sim_seen.is_set() and time.monotonic() - t_start > cfg.wait_s:
-                    print(f"cosim controller: no simulator for run {cfg.run!r} after {cfg.wait_s:.0f} s", file=sys.stderr)
+                    print(
+                        f"cosim controller: no simulator for run {cfg.run!r} after {cfg.wait_s:.0f} s", file=sys.stderr
+                    )
                     return 1
                 busy = False
                 for av in cfg.avs:
@@ -99,7 +101,9 @@ def main(cfg: ControllerProcessConfig) -> int:
                     try:
                         a = ctrl.act(obs)
                     except Exception as e:  # the simulator falls back for this step; keep serving
-                        print(f"cosim controller: {cfg.controller} failed on {av} step {obs.step}: {e!r}", file=sys.stderr)
+                        print(
+                            f"cosim controller: {cfg.controller} failed on {av} step {obs.step}: {e!r}", file=sys.stderr
+                        )
                         last[av] = obs.step
                         continue
                     ms = (time.perf_counter() - t0) * 1e3

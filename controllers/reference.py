@@ -75,11 +75,15 @@ class ReferenceController(Controller):
         dist_t = max(math.hypot(tx - x, ty - y), 1e-6)
         steer = math.atan2(2.0 * p.wheelbase * math.sin(alpha), max(ld, min(dist_t, ld * 2)))
         if abs(alpha) > math.pi / 2:
-            v_des = min(v_des, 1.5)  # target behind: turn slowly around
+            # target behind: pure pursuit's sin(alpha) vanishes there; turn around at full lock, slowly
+            steer = math.copysign(p.max_steer, alpha)
+            v_des = min(v_des, 1.5)
 
         v_des = min(v_des, self._obstacle_speed_cap(ego, obs, p.width))
         throttle = SPEED_GAIN * (v_des - v)
-        return Action(float(np.clip(throttle, -p.max_accel, p.max_accel)), float(np.clip(steer, -p.max_steer, p.max_steer)))
+        return Action(
+            float(np.clip(throttle, -p.max_accel, p.max_accel)), float(np.clip(steer, -p.max_steer, p.max_steer))
+        )
 
     @staticmethod
     def _obstacle_speed_cap(ego: np.ndarray, obs: Observation, width: float) -> float:

@@ -199,7 +199,7 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def bus_config_from_args(ns: argparse.Namespace) -> BusConfig:
-    """The :class:`BusConfig` of parsed bus flags."""
+    """Build the :class:`BusConfig` of parsed bus flags."""
     return BusConfig(tuple(ns.connect), tuple(ns.listen), ns.zenoh_config)
 
 
@@ -227,7 +227,7 @@ def zenoh_config(cfg: BusConfig) -> Any:
 
 
 def open_session(cfg: BusConfig) -> Any:
-    """Open a zenoh session (use as a context manager: ``with open_session(cfg) as s``)."""
+    """Open a zenoh session; it is a context manager."""
     import zenoh
 
     try:

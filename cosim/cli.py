@@ -1,0 +1,123 @@
+"""The ``cosim`` command: it only parses arguments and calls each subsystem's ``main(config) -> int``.
+
+User mistakes (:class:`~cosim.errors.UserError`) print one line naming what is wrong and exit with 2,
+without a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from cosim.bus import add_bus_arguments, bus_config_from_args
+from cosim.errors import FatalError, UserError
+
+
+def _scenarios(args: argparse.Namespace) -> int:
+    from cosim.scenario import builtin_scenarios, load
+
+    for name, path in builtin_scenarios().items():
+        s = load(path)
+        print(f"{name:22s} {s.description}")
+    return 0
+
+
+def _run(args: argparse.Namespace) -> int:
+    from cosim.orchestrator import RunConfig, main
+
+    if args.deadline_ms <= 0:
+        raise UserError(f"--deadline-ms {args.deadline_ms}: expected a positive number of milliseconds")
+    if args.steps is not None and args.steps <= 0:
+        raise UserError(f"--steps {args.steps}: expected a positive number of steps")
+    _check_controller(args.controller)
+    out = args.out or Path("runs") / f"{Path(args.scenario).stem}-{args.controller}-s{args.seed}"
+    return main(
+        RunConfig(
+            args.scenario,
+            Path(out),
+            args.controller,
+            args.seed,
+            args.steps,
+            args.external,
+            args.gui,
+            args.deadline_ms,
+            bus_config_from_args(args),
+            run_id=args.run_id,
+        )
+    )
+
+
+def _controller(args: argparse.Namespace) -> int:
+    from controllers.process import ControllerProcessConfig, main
+
+    _check_controller(args.controller)
+    return main(
+        ControllerProcessConfig(
+            args.run, tuple(args.av), args.controller, args.seed, bus_config_from_args(args), args.token, args.wait_s
+        )
+    )
+
+
+def _check_controller(name: str) -> None:
+    from controllers.base import available
+
+    known = available()
+    if name not in known:
+        raise UserError(f"--controller {name!r}: expected one of {', '.join(known)}")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``cosim``."""
+    p = argparse.ArgumentParser(prog="cosim", description="SUMO ⇄ zenoh ⇄ controller co-simulation")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("scenarios", help="list the built-in scenarios")
+    s.set_defaults(func=_scenarios)
+
+    r = sub.add_parser("run", help="run a scenario end to end")
+    r.add_argument("scenario", help="built-in scenario name (cosim scenarios) or a TOML file")
+    r.add_argument("--controller", default="reference", help="controller of every AV (default: reference)")
+    r.add_argument("--seed", type=int, default=None, help="overrides the scenario's seed")
+    r.add_argument("--out", type=Path, default=None, help="run folder (default runs/SCENARIO-CONTROLLER-sSEED)")
+    r.add_argument("--steps", type=int, default=None, help="overrides the scenario's time limit [steps]")
+    r.add_argument("--external", action="store_true", help="print the controller commands and wait for them")
+    r.add_argument("--gui", action="store_true", help="TraCI + sumo-gui instead of in-process libsumo")
+    r.add_argument("--deadline-ms", type=float, default=250.0, help="per-step command deadline [ms] (default 250)")
+    r.add_argument("--run-id", default=None, help="bus run id (default: random)")
+    add_bus_arguments(r)
+    r.set_defaults(func=_run)
+
+    c = sub.add_parser("controller", help="start one controller process")
+    c.add_argument("--run", required=True, help="run id printed by cosim run")
+    c.add_argument("--av", action="append", required=True, help="AV id to drive (repeat for several)")
+    c.add_argument("--controller", default="reference", help="controller name")
+    c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--token", default="", help="authority token handed out by the simulator")
+    c.add_argument("--wait-s", type=float, default=120.0, help="give up if no simulator appears [s]")
+    add_bus_arguments(c)
+    c.set_defaults(func=_controller)
+
+    try:
+        from controllers.predictor.cli import add_predictor_commands
+    except ImportError:
+        pass
+    else:
+        pr = sub.add_parser("predictor", help="collect data, train and evaluate the motion predictor")
+        add_predictor_commands(pr.add_subparsers(dest="predictor_command", required=True))
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``cosim``; returns the exit code."""
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args))
+    except UserError as e:
+        print(f"cosim: error: {e}", file=sys.stderr)
+        return 2
+    except FatalError as e:
+        print(f"cosim: fatal: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        return 130

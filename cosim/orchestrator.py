@@ -1,0 +1,683 @@
+"""The orchestrator: owns the lockstep loop, the AV plants and the id maps.
+
+One step ``k`` of :meth:`Run.tick` reads as three blocks:
+
+1. **sumo → bus**: read every vehicle, build each AV's observation, publish obs_k.
+2. **bus → plant**: wait for cmd_k of every AV whose controller is alive, up to the deadline; a late or
+   missing command gets the fallback (brake to stop), logged as an event; commands for any other step
+   are dropped and counted.
+3. **plant → sumo**: advance each AV's bicycle model with its action, place it in SUMO with
+   ``moveToXY(keepRoute=2)`` plus its speed (so human drivers react), step SUMO, record.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import secrets
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+import networks
+from cosim import bus as busmod
+from cosim import dynamics
+from cosim.bus import SCHEMA_VERSION, BusConfig, Command, Observation, Vehicle, VehicleSpec
+from cosim.errors import BadMessage, FatalError, UserError
+from cosim.recorder import Recorder, fmt, plot_trajectories
+from cosim.scenario import Scenario
+from cosim.scenario import load as load_scenario
+from cosim.sumo import Sumo, SumoVehicle
+from cosim.sumo import start as start_sumo
+from networks.geometry import vehicle_polygon
+
+GOAL_POSITION_TOL = 0.75
+"""Parked: centre within this distance of the spot centre [m]."""
+GOAL_HEADING_TOL = math.radians(15.0)
+"""Parked: heading within this angle of the spot axis, either way [rad]."""
+GOAL_SPEED_TOL = 0.5
+"""Parked: speed at most this [m/s]."""
+REACH = 60.0
+"""Other vehicles farther than this from an AV are left out of its observation [m]."""
+WARMUP_STEPS = 2
+"""SUMO steps before step 0: the AVs are inserted, then placed at their start poses."""
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Options of one ``cosim run``."""
+
+    scenario: str
+    """Built-in scenario name or path of a TOML file."""
+    out: Path
+    """Run folder."""
+    controller: str = "reference"
+    """Controller every AV gets (``cosim run --help`` lists them)."""
+    seed: int | None = None
+    """Overrides the scenario's seed."""
+    steps: int | None = None
+    """Overrides the scenario's time limit [steps]."""
+    external: bool = False
+    """Don't spawn controllers: print their commands and wait for them."""
+    gui: bool = False
+    """TraCI + sumo-gui instead of libsumo."""
+    deadline_ms: float = 250.0
+    """How long to wait for a step's commands after publishing its observations [ms]."""
+    bus: BusConfig = field(default_factory=BusConfig)
+    connect_timeout_s: float = 120.0
+    """How long to wait for all controllers to announce themselves [s] (``--external``: 10x)."""
+    run_id: str | None = None
+    """Bus run id; random when None (it never influences the trajectories)."""
+
+
+@dataclass
+class AV:
+    """One AV: its plant state and its bookkeeping."""
+
+    id: str
+    goal_name: str
+    state: np.ndarray
+    params: dynamics.VehicleParams
+    segment: int = 0
+    reached: bool = False
+    time_to_goal: float | None = None
+    collisions: int = 0
+    min_clearance: float = math.inf
+    fallback_steps: int = 0
+    contacts: set = field(default_factory=set)
+    decision_ms: list = field(default_factory=list)
+    pid: int | None = None
+    last_action: np.ndarray = field(default_factory=lambda: np.zeros(2))
+
+
+def _pct(values: list[float], q: float) -> float | None:
+    return round(float(np.percentile(values, q)), 4) if values else None
+
+
+class Run:
+    """One co-simulation run; build with :meth:`setup`, drive with :meth:`loop`."""
+
+    def __init__(self, cfg: RunConfig, scen: Scenario) -> None:
+        self.cfg = cfg
+        self.scen = scen
+        self.seed = scen.seed if cfg.seed is None else cfg.seed
+        self.dt = scen.step_length
+        self.steps = cfg.steps if cfg.steps is not None else scen.steps
+        self.rng = np.random.default_rng(self.seed)
+        self.run_id = cfg.run_id or f"{scen.name}-{secrets.token_hex(4)}"
+        self.net = networks.get(scen.network)
+        self.noise = np.asarray(scen.process_noise, dtype=float)
+        self.avs: dict[str, AV] = {}
+        self.humans_seen: set[str] = set()
+        self.parked_ids: set[str] = set()
+        self.step_ms: list[float] = []
+        self.rtt_ms: list[float] = []
+        self.dropped = 0
+        self.rejected: dict[str, int] = {}
+        self.sumo_collisions = 0
+        self.alive: set[str] = set()
+        self.k = 0
+        self.procs: list[subprocess.Popen] = []
+        self._validate()
+
+    # --- setup -------------------------------------------------------------------------------------
+    def _validate(self) -> None:
+        src = self.scen.source
+        lot = self.net.lot
+        if self.net.kind == "lot":
+            assert lot is not None
+            spot_ids = {s.id for s in lot.spots}
+            used: dict[str, str] = {}
+            for i, a in enumerate(self.scen.avs):
+                if a.goal not in spot_ids:
+                    raise UserError(
+                        f"{src}: field 'av[{i}].goal' = {a.goal!r}: expected a spot of "
+                        f"{self.net.name}: {', '.join(sorted(spot_ids))}"
+                    )
+                used.setdefault(a.goal, f"av[{i}].goal")
+            for i, p in enumerate(self.scen.parked):
+                if p.spot not in spot_ids or p.spot in used:
+                    raise UserError(
+                        f"{src}: field 'parked[{i}].spot' = {p.spot!r}: expected a free spot of "
+                        f"{self.net.name} (not {', '.join(sorted(used)) or 'any goal'})"
+                    )
+                used[p.spot] = f"parked[{i}]"
+        else:
+            for i, a in enumerate(self.scen.avs):
+                if a.goal != "exit":
+                    raise UserError(
+                        f"{src}: field 'av[{i}].goal' = {a.goal!r}: expected \"exit\" on road {self.net.name}"
+                    )
+            for i, f in enumerate(self.scen.flows):
+                if f.route not in self.net.flows_from_to:
+                    raise UserError(
+                        f"{src}: field 'flow[{i}].route' = {f.route!r}: expected one of "
+                        f"{', '.join(self.net.flows_from_to)}"
+                    )
+
+    def _goal(self, av: AV) -> tuple[tuple[float, float, float], str]:
+        if self.net.kind == "lot":
+            s = self.net.lot.spot(av.goal_name)
+            return (s.x, s.y, s.h), "spot"
+        seg = self.net.segments[min(av.segment, len(self.net.segments) - 1)]
+        e = seg.exit_pose
+        return (e.x, e.y, e.h), "exit"
+
+    def _boundary(self, av: AV) -> Any:
+        if self.net.kind == "lot":
+            return self.net.boundary
+        return self.net.segments[min(av.segment, len(self.net.segments) - 1)].polygon
+
+    def _sample_starts(self, parked_polys: list) -> dict[str, np.ndarray]:
+        """Start states: given poses, or random inside the lot (paper Fig. 8), or the road's entry."""
+        p = self.scen.vehicle
+        placed = list(parked_polys)
+        starts: dict[str, np.ndarray] = {}
+        for i, a in enumerate(self.scen.avs):
+            if a.start is not None:
+                st = dynamics.make_state(a.start.x, a.start.y, a.start.speed, a.start.h)
+            elif self.net.kind == "lot":
+                lot = self.net.lot
+                minx, _, maxx, _ = lot.boundary.bounds
+                for _ in range(10_000):
+                    x = self.rng.uniform(minx + 3.0, maxx - 3.0)
+                    y = self.rng.uniform(
+                        lot.aisle_y - lot.aisle_width / 2 + 1.2, lot.aisle_y + lot.aisle_width / 2 - 1.2
+                    )
+                    h = self.rng.uniform(-math.pi, math.pi)
+                    poly = vehicle_polygon(x, y, h, p.length, p.width)
+                    if lot.boundary.buffer(-0.5).contains(poly) and all(poly.distance(q) > 1.5 for q in placed):
+                        break
+                else:
+                    raise UserError(f"{self.scen.source}: cannot place av[{i}] at random without overlap")
+                st = dynamics.make_state(x, y, self.rng.uniform(0.0, 1.5), h)
+            else:
+                e = self.net.segments[0].entry
+                d = 5.0 + 20.0 * i
+                st = dynamics.make_state(e.x + d * math.cos(e.h), e.y + d * math.sin(e.h), 5.0, e.h)
+            placed.append(vehicle_polygon(st[0], st[1], st[4], p.length, p.width))
+            starts[a.id] = np.asarray(st, dtype=float)
+        return starts
+
+    def resolved_config(self) -> dict:
+        """Everything needed to rerun this run."""
+        return {
+            "run_id": self.run_id,
+            "scenario": asdict(self.scen),
+            "controller": self.cfg.controller,
+            "seed": self.seed,
+            "steps": self.steps,
+            "deadline_ms": self.cfg.deadline_ms,
+            "external": self.cfg.external,
+            "gui": self.cfg.gui,
+            "bus": asdict(self.cfg.bus),
+            "schema_version": SCHEMA_VERSION,
+        }
+
+    # --- the loop ----------------------------------------------------------------------------------
+    def observation(self, av: AV, world: list[SumoVehicle], world_xy: np.ndarray) -> Observation:
+        """Build what ``av`` sees (sumo → bus)."""
+        goal, kind = self._goal(av)
+        others: list[Vehicle] = []
+        if len(world):
+            near = np.flatnonzero(np.hypot(world_xy[:, 0] - av.state[0], world_xy[:, 1] - av.state[1]) < REACH)
+            for j in near:
+                w = world[j]
+                k = "parked" if w.id in self.parked_ids else "human"
+                others.append(
+                    Vehicle(w.id, k, w.x, w.y, w.speed * math.cos(w.h), w.speed * math.sin(w.h), w.h, w.length, w.width)
+                )
+        for o in self.avs.values():
+            if o.id != av.id:
+                s = o.state
+                others.append(Vehicle(o.id, "av", *map(float, s), o.params.length, o.params.width))
+        bnd = tuple((float(x), float(y)) for x, y in list(self._boundary(av).exterior.coords)[:-1])
+        p = av.params
+        return Observation(
+            SCHEMA_VERSION,
+            self.run_id,
+            self.k,
+            self.sim.time(),
+            self.dt,
+            av.id,
+            tuple(map(float, av.state)),
+            goal,
+            kind,
+            bnd,
+            tuple(others),
+            VehicleSpec(p.length, p.width, p.wheelbase, p.max_accel, p.max_steer, p.max_speed, p.max_reverse_speed),
+            av.segment,
+        )
+
+    def _reject(self, reason: str) -> None:
+        self.rejected[reason] = self.rejected.get(reason, 0) + 1
+
+    def collect(self, waiting: set[str], t_pub: float) -> dict[str, Command]:
+        """Wait for cmd_k of each AV in ``waiting`` until the deadline (bus → plant)."""
+        got: dict[str, Command] = {}
+        deadline = t_pub + self.cfg.deadline_ms / 1e3
+        spin_until = t_pub + 0.002
+        while True:
+            sample = self.cmd_sub.try_recv()
+            if sample is None:
+                now = time.perf_counter()
+                if len(got) >= len(waiting) or now > deadline:
+                    return got
+                if now > spin_until:
+                    time.sleep(0.0001)
+                continue
+            try:
+                cmd = busmod.decode(sample.payload.to_bytes(), Command)
+            except BadMessage as e:
+                self._reject(e.reason)
+                continue
+            key_av = busmod.av_from_key(sample.key_expr)
+            if cmd.run != self.run_id or cmd.av != key_av or cmd.av not in self.avs:
+                self._reject("wrong_run_or_av")
+                continue
+            if cmd.step != self.k:
+                self.dropped += 1
+                continue
+            if cmd.av in got:
+                self._reject("duplicate")
+                continue
+            p = self.avs[cmd.av].params
+            if abs(cmd.throttle) > p.max_accel * (1 + 1e-9) or abs(cmd.steer) > p.max_steer * (1 + 1e-9):
+                self._reject("out_of_range")
+                continue
+            got[cmd.av] = cmd
+            self.rtt_ms.append((time.perf_counter() - t_pub) * 1e3)
+            if len(got) >= len(waiting):
+                return got
+
+    def tick(self) -> None:
+        """One lockstep step."""
+        t0 = time.perf_counter()
+        # sumo → bus
+        world = [w for w in self.sim.vehicles() if w.id not in self.avs]
+        world_xy = np.array([(w.x, w.y) for w in world]) if world else np.zeros((0, 2))
+        for w in world:
+            if w.id not in self.parked_ids:
+                self.humans_seen.add(w.id)
+        active = [av for av in self.avs.values() if not av.reached]
+        t_pub = time.perf_counter()
+        for av in active:
+            self.obs_pub[av.id].put(busmod.encode(self.observation(av, world, world_xy)))
+        # bus → plant
+        waiting = {av.id for av in active if av.id in self.alive}
+        cmds = self.collect(waiting, t_pub) if waiting else {}
+        # plant → sumo
+        t_now = self.sim.time()
+        for av in self.avs.values():
+            cmd = cmds.get(av.id)
+            if av.reached:
+                action = dynamics.braking_action(av.state, av.params, self.dt)
+            elif cmd is None:
+                action = dynamics.braking_action(av.state, av.params, self.dt)
+                av.fallback_steps += 1
+                reason = "no_controller" if av.id not in self.alive else "deadline"
+                self.rec.event("fallback", self.k, t_now, av=av.id, reason=reason)
+            else:
+                action = np.array([cmd.throttle, cmd.steer])
+                av.decision_ms.append(cmd.compute_ms)
+            noise = self.rng.normal(0.0, self.noise) if self.noise.any() else None
+            av.state = dynamics.step(av.state, action, av.params, self.dt, noise)
+            av.last_action = action
+            self.sim.place(av.id, *av.state[[0, 1, 4]], float(dynamics.speed(av.state)), av.params.length)
+        self.sim.step()
+        self.k += 1
+        self._after_step(world)
+        self.step_ms.append((time.perf_counter() - t0) * 1e3)
+
+    def _after_step(self, world_before: list[SumoVehicle]) -> None:
+        t = self.sim.time()
+        world = [w for w in self.sim.vehicles() if w.id not in self.avs]
+        rows = []
+        for av in self.avs.values():
+            s = av.state
+            rows.append((self.k, fmt(t), av.id, "av", *map(fmt, s), fmt(float(dynamics.speed(s)))))
+        for w in world:
+            kind = "parked" if w.id in self.parked_ids else "human"
+            c, sn = math.cos(w.h), math.sin(w.h)
+            rows.append(
+                (
+                    self.k,
+                    fmt(t),
+                    w.id,
+                    kind,
+                    fmt(w.x),
+                    fmt(w.y),
+                    fmt(w.speed * c),
+                    fmt(w.speed * sn),
+                    fmt(w.h),
+                    fmt(w.speed),
+                )
+            )
+        self.rec.step(rows)
+        self._collisions_and_goals(world, t)
+
+    def _collisions_and_goals(self, world: list[SumoVehicle], t: float) -> None:
+        polys = {w.id: (w, None) for w in world}
+        av_polys = {
+            a.id: vehicle_polygon(a.state[0], a.state[1], a.state[4], a.params.length, a.params.width)
+            for a in self.avs.values()
+        }
+        for av in self.avs.values():
+            fp = av_polys[av.id]
+            contacts = set()
+            near = [
+                (w.id, vehicle_polygon(w.x, w.y, w.h, w.length, w.width))
+                for w, _ in polys.values()
+                if abs(w.x - av.state[0]) < 15 and abs(w.y - av.state[1]) < 15
+            ]
+            near += [(o, pp) for o, pp in av_polys.items() if o != av.id]
+            for oid, poly in near:
+                d = fp.distance(poly)
+                av.min_clearance = min(av.min_clearance, d)
+                if d <= 0.0:
+                    contacts.add(oid)
+            if not self.net.boundary.contains(fp):
+                contacts.add("boundary")
+            for c in sorted(contacts - av.contacts):
+                av.collisions += 1
+                self.rec.event("collision", self.k, t, av=av.id, other=c)
+            av.contacts = contacts
+            if not av.reached:
+                self._check_goal(av, t)
+        for c in self.sim.collisions():
+            if c.collider in self.avs or c.victim in self.avs:
+                self.sumo_collisions += 1
+                self.rec.event("sumo_collision", self.k, t, collider=c.collider, victim=c.victim, type=c.kind)
+
+    def _goal_errors(self, av: AV) -> tuple[float, float]:
+        (gx, gy, gh), kind = self._goal(av)
+        pos = math.hypot(av.state[0] - gx, av.state[1] - gy)
+        dh = abs(dynamics.wrap_angle(av.state[4] - gh))
+        if kind == "spot":
+            dh = min(dh, math.pi - dh)
+        return pos, dh
+
+    def _check_goal(self, av: AV, t: float) -> None:
+        if self.net.kind == "lot":
+            pos, dh = self._goal_errors(av)
+            v = abs(float(dynamics.speed(av.state)))
+            if pos <= GOAL_POSITION_TOL and dh <= GOAL_HEADING_TOL and v <= GOAL_SPEED_TOL:
+                av.reached, av.time_to_goal = True, round(self.k * self.dt, 6)
+                self.rec.event(
+                    "goal_reached",
+                    self.k,
+                    t,
+                    av=av.id,
+                    position_error_m=round(pos, 4),
+                    heading_error_deg=round(math.degrees(dh), 3),
+                )
+            return
+        segs = self.net.segments
+        while av.segment < len(segs):
+            e = segs[av.segment].exit_pose
+            ahead = (av.state[0] - e.x) * math.cos(e.h) + (av.state[1] - e.y) * math.sin(e.h)
+            if ahead <= 0:
+                break
+            self.rec.event("segment_completed", self.k, t, av=av.id, segment=av.segment)
+            av.segment += 1
+        if av.segment >= len(segs):
+            av.reached, av.time_to_goal = True, round(self.k * self.dt, 6)
+            self.rec.event("goal_reached", self.k, t, av=av.id)
+
+    def summary(self, interrupted: bool, wall: float, error: str | None = None) -> dict:
+        """The summary.json contract."""
+        avs = []
+        for av in self.avs.values():
+            pos, dh = self._goal_errors(av)
+            avs.append(
+                {
+                    "id": av.id,
+                    "goal": av.goal_name,
+                    "reached": av.reached,
+                    "time_to_goal_s": av.time_to_goal,
+                    "collisions": av.collisions,
+                    "min_clearance_m": None if math.isinf(av.min_clearance) else round(av.min_clearance, 4),
+                    "fallback_steps": av.fallback_steps,
+                    "controller_pid": av.pid,
+                    "position_error_m": round(pos, 4),
+                    "heading_error_deg": round(math.degrees(dh), 3),
+                    "decision_ms": {"p50": _pct(av.decision_ms, 50), "p99": _pct(av.decision_ms, 99)},
+                }
+            )
+        out = {
+            "scenario": self.scen.name,
+            "controller": self.cfg.controller,
+            "seed": self.seed,
+            "steps": self.k,
+            "sim_time_s": round(self.k * self.dt, 6),
+            "wall_time_s": round(wall, 3),
+            "interrupted": interrupted,
+            "humans": len(self.humans_seen),
+            "collisions": sum(a.collisions for a in self.avs.values()),
+            "sumo_collisions": self.sumo_collisions,
+            "fallback_steps": sum(a.fallback_steps for a in self.avs.values()),
+            "dropped_commands": self.dropped,
+            "rejected_messages": dict(sorted(self.rejected.items())),
+            "step_ms": {"p50": _pct(self.step_ms, 50), "p99": _pct(self.step_ms, 99)},
+            "bus_rtt_ms": {"p50": _pct(self.rtt_ms, 50), "p99": _pct(self.rtt_ms, 99)},
+            "avs": avs,
+            "run_id": self.run_id,
+        }
+        if error:
+            out["error"] = error
+        return out
+
+    # --- processes ---------------------------------------------------------------------------------
+    def controller_argv(self, av: str, endpoint: list[str]) -> list[str]:
+        """The command that starts the controller of ``av``."""
+        i = [a.id for a in self.scen.avs].index(av)
+        argv = [
+            "cosim",
+            "controller",
+            "--run",
+            self.run_id,
+            "--av",
+            av,
+            "--controller",
+            self.cfg.controller,
+            "--seed",
+            str(self.seed * 1000 + i),
+        ]
+        for e in endpoint:
+            argv += ["--connect", e]
+        if self.cfg.bus.config_file:
+            argv += ["--config", str(self.cfg.bus.config_file)]
+        return argv
+
+
+def run(cfg: RunConfig) -> dict:
+    """Run one scenario end to end; returns the summary (also written to ``cfg.out``)."""
+    scen = load_scenario(cfg.scenario, networks.names())
+    r = Run(cfg, scen)
+    out = Path(cfg.out)
+    built = r.net.build()
+    from networks.demand import Flow, Parked, write_routes
+
+    out.mkdir(parents=True, exist_ok=True)
+    routes = write_routes(
+        out / "routes.rou.xml",
+        r.net,
+        [Flow(f.type, f.route, f.vehs_per_hour, f.begin, f.end) for f in scen.flows],
+        [Parked(p.spot, p.type) for p in scen.parked],
+        r.seed,
+    )
+    argv = [
+        *built.sumo_args(),
+        "-r",
+        str(routes),
+        "--step-length",
+        str(r.dt),
+        "--seed",
+        str(r.seed),
+        "--collision.action",
+        "warn",
+        "--collision.mingap-factor",
+        "0",
+        "--no-step-log",
+        "true",
+        "--no-warnings",
+        "true",
+        "--duration-log.disable",
+        "true",
+    ]
+    # the bus: the simulator listens on loopback unless told otherwise, controllers connect to it
+    listen = list(cfg.bus.listen) or (
+        [] if cfg.bus.connect or cfg.bus.config_file else [f"tcp/127.0.0.1:{busmod.free_tcp_port()}"]
+    )
+    bus_cfg = BusConfig(cfg.bus.connect, tuple(listen), cfg.bus.config_file)
+    ctl_endpoints = list(cfg.bus.connect) or [e for e in listen if not e.endswith(":0")]
+    t_wall = time.perf_counter()
+    interrupted, error = False, None
+    with Recorder(out) as rec:
+        r.rec = rec
+        rec.config(r.resolved_config())
+        import zenoh
+
+        with start_sumo(argv, cfg.gui) as sim, busmod.open_session(bus_cfg) as session:
+            r.sim = sim
+            sim_token = session.liveliness().declare_token(busmod.key_sim(r.run_id))
+
+            def on_alive(sample: zenoh.Sample) -> None:
+                av = busmod.av_from_key(sample.key_expr)
+                if sample.kind == zenoh.SampleKind.DELETE:
+                    r.alive.discard(av)
+                    rec.event("controller_lost", r.k, float(r.k * r.dt), av=av)
+                else:
+                    r.alive.add(av)
+
+            alive_sub = session.liveliness().declare_subscriber(f"cosim/{r.run_id}/ctl/*", on_alive, history=True)
+            r.cmd_sub = session.declare_subscriber(f"cosim/{r.run_id}/av/*/cmd", zenoh.handlers.RingChannel(4096))
+            r.obs_pub = {a.id: session.declare_publisher(busmod.key_obs(r.run_id, a.id)) for a in scen.avs}
+            try:
+                _prepare_world(r, sim)
+                _start_controllers(r, out, ctl_endpoints)
+                rec.event("start", 0, sim.time(), run_id=r.run_id, avs=list(r.avs))
+                while r.k < r.steps and not all(a.reached for a in r.avs.values()):
+                    r.tick()
+                    for p in r.procs:
+                        if p.poll() is not None and not getattr(p, "_reported", False):
+                            p._reported = True  # type: ignore[attr-defined]
+                            rec.event("controller_exit", r.k, sim.time(), pid=p.pid, returncode=p.returncode)
+            except KeyboardInterrupt:
+                interrupted = True
+                rec.event("interrupted", r.k, float(r.k * r.dt))
+            except FatalError as e:
+                interrupted, error = True, str(e)
+                rec.event("fatal", r.k, float(r.k * r.dt), error=error)
+            finally:
+                summary = r.summary(interrupted, time.perf_counter() - t_wall, error)
+                rec.summary(summary)
+                sim_token.undeclare()
+                alive_sub.undeclare()
+                _stop_controllers(r.procs)
+        try:
+            plot_trajectories(
+                out, r.net.boundary, list(r.net.lot.spots) if r.net.lot else [], list(r.net.segments), list(r.avs)
+            )
+        except Exception as e:  # a plot must never cost the run its data
+            print(f"cosim: could not draw trajectories.png: {e}", file=sys.stderr)
+    if error:
+        raise FatalError(f"{error} (finished steps and summary kept in {out})")
+    return summary
+
+
+def _prepare_world(r: Run, sim: Sumo) -> None:
+    """Insert the AVs, let parked cars settle, put the AVs at their start poses."""
+    sim.step()  # parked cars and early flows depart
+    r.parked_ids = {f"parked_{p.spot}" for p in r.scen.parked}
+    parked_polys = [r.net.lot.spot(p.spot).polygon() for p in r.scen.parked] if r.net.lot else []
+    starts = r._sample_starts(parked_polys)
+    for i, a in enumerate(r.scen.avs):
+        sim.add_vehicle(a.id, "av_route", "av", depart_pos=5.0 + 5.5 * i)
+        r.avs[a.id] = AV(a.id, a.goal, starts[a.id], r.scen.vehicle)
+    for _ in range(WARMUP_STEPS):
+        sim.step()
+        for av in r.avs.values():
+            if av.id in sim.ids():
+                sim.place(
+                    av.id, av.state[0], av.state[1], av.state[4], float(dynamics.speed(av.state)), av.params.length
+                )
+    missing = [a for a in r.avs if a not in sim.ids()]
+    if missing:
+        raise FatalError(f"SUMO could not insert the AVs {missing} on route av_route")
+
+
+def _start_controllers(r: Run, out: Path, endpoints: list[str]) -> None:
+    """Spawn one controller process per AV (or print their commands) and wait until all are alive."""
+    avs = list(r.avs)
+    if r.cfg.external:
+        print(f"cosim: waiting for {len(avs)} controller(s) of run {r.run_id}; start them with:", flush=True)
+        for av in avs:
+            print("  " + " ".join(r.controller_argv(av, endpoints)), flush=True)
+    else:
+        for av in avs:
+            argv = [sys.executable, "-m", "cosim", *r.controller_argv(av, endpoints)[1:]]
+            log = open(out / f"controller-{av}.log", "w", encoding="utf-8")
+            p = subprocess.Popen(
+                argv,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                stdin=subprocess.DEVNULL,
+                env={**os.environ, "PYTHONUNBUFFERED": "1"},
+            )
+            log.close()
+            r.procs.append(p)
+            r.avs[av].pid = p.pid
+    timeout = r.cfg.connect_timeout_s * (10 if r.cfg.external else 1)
+    t0 = time.monotonic()
+    while not all(av in r.alive for av in avs):
+        dead = [p for p in r.procs if p.poll() is not None]
+        if dead:
+            raise FatalError(
+                f"controller process {dead[0].pid} exited with {dead[0].returncode} before it was "
+                f"ready; see {out}/controller-*.log"
+            )
+        if time.monotonic() - t0 > timeout:
+            raise FatalError(f"controllers not ready after {timeout:.0f} s: missing {sorted(set(avs) - r.alive)}")
+        time.sleep(0.01)
+
+
+def _stop_controllers(procs: list[subprocess.Popen]) -> None:
+    """Controllers exit when the simulator's token goes; terminate the ones that linger."""
+    deadline = time.monotonic() + 5.0
+    for p in procs:
+        try:
+            p.wait(timeout=max(0.1, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            p.terminate()
+            try:
+                p.wait(timeout=2.0)
+            except subprocess.TimeoutExpired:
+                p.kill()
+
+
+def main(cfg: RunConfig) -> int:
+    """``cosim run``: returns the exit code; prints where the results are."""
+
+    def on_term(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt
+
+    old = signal.signal(signal.SIGTERM, on_term)
+    try:
+        s = run(cfg)
+    finally:
+        signal.signal(signal.SIGTERM, old)
+    reached = sum(a["reached"] for a in s["avs"])
+    print(
+        f"cosim: {s['scenario']} with {s['controller']}: {s['steps']} steps, {reached}/{len(s['avs'])} AVs at "
+        f"their goal, {s['collisions']} collisions, {s['fallback_steps']} fallback steps, "
+        f"step p50 {s['step_ms']['p50']} ms{' (interrupted)' if s['interrupted'] else ''}"
+    )
+    print(f"cosim: results in {Path(cfg.out).resolve()}")
+    return 130 if s["interrupted"] else 0

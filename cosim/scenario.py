@@ -1,0 +1,301 @@
+"""Scenario files (TOML): network, AVs and their goals, parked cars, human demand, seed, step length.
+
+Built-in names (``cosim scenarios``) resolve to the files shipped in ``networks/scenarios/``; any other
+argument is a path. Every mistake is reported as :class:`UserError` naming the file, the field, the
+value and what was expected.
+
+Example::
+
+    name = "parking-6x4"
+    description = "Fig. 7a/8a: 6 spots, 4 cars; 2 AVs drive to their spots, 2 stay parked"
+    network = "parking-6x4"
+    seed = 1
+    step_length = 0.1    # [s]
+    steps = 600          # time limit, in steps
+
+    [[av]]
+    id = "av0"
+    goal = "B1"          # a spot id, or "exit" on a road (drive every segment to the end)
+    start = "random"     # or { x = 5.0, y = 9.5, h = 0.0, speed = 1.0 }
+
+    [[parked]]
+    spot = "B0"
+
+    [[flow]]
+    type = "car"         # car | truck | motorcycle | bicycle
+    route = "east"
+    vehs_per_hour = 600
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from cosim.dynamics import VehicleParams
+from cosim.errors import UserError
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+SCENARIO_DIR = Path(__file__).resolve().parent.parent / "networks" / "scenarios"
+"""Where the built-in scenario files live."""
+HUMAN_TYPES = ("car", "truck", "motorcycle", "bicycle")
+
+
+@dataclass(frozen=True)
+class StartPose:
+    """A fixed start: centre position [m], heading [rad], signed speed [m/s]."""
+
+    x: float
+    y: float
+    h: float
+    speed: float = 0.0
+
+
+@dataclass(frozen=True)
+class AVSpec:
+    """One AV of a scenario."""
+
+    id: str
+    goal: str
+    """A spot id of the lot, or ``exit`` (a road: every segment to the end)."""
+    start: StartPose | None = None
+    """None: random inside the lot (paper Fig. 8), or the road's entry."""
+
+
+@dataclass(frozen=True)
+class FlowSpec:
+    """A flow of human vehicles."""
+
+    type: str
+    route: str
+    vehs_per_hour: float
+    begin: float = 0.0
+    end: float = 3600.0
+
+
+@dataclass(frozen=True)
+class ParkedSpec:
+    """A human car parked in a spot for the whole run."""
+
+    spot: str
+    type: str = "car"
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A resolved, validated scenario."""
+
+    name: str
+    description: str
+    network: str
+    seed: int
+    step_length: float
+    """SUMO step and control period [s]."""
+    steps: int
+    """Time limit in steps."""
+    avs: tuple[AVSpec, ...]
+    parked: tuple[ParkedSpec, ...] = ()
+    flows: tuple[FlowSpec, ...] = ()
+    vehicle: VehicleParams = field(default_factory=VehicleParams)
+    """The AVs' physical parameters."""
+    process_noise: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)
+    """Std of the plant's additive state noise on ``[x, y, vx, vy, h]`` ("slippery" runs); 0 = none."""
+    source: str = ""
+    """The file it was read from."""
+
+
+def builtin_scenarios() -> dict[str, Path]:
+    """Built-in scenario names → files."""
+    return {p.stem: p for p in sorted(SCENARIO_DIR.glob("*.toml"))}
+
+
+def resolve(name_or_path: str) -> Path:
+    """The file of a built-in scenario name, or the given path if it exists."""
+    builtins = builtin_scenarios()
+    if name_or_path in builtins:
+        return builtins[name_or_path]
+    p = Path(name_or_path)
+    if p.is_file():
+        return p
+    raise UserError(
+        f"{name_or_path}: no such scenario file, and not a built-in scenario (built-ins: {', '.join(builtins)})"
+    )
+
+
+class _Reader:
+    """Typed field access that names file, field, value and expectation on error."""
+
+    def __init__(self, source: str) -> None:
+        self.source = source
+
+    def fail(self, fld: str, value: Any, expected: str) -> UserError:
+        return UserError(f"{self.source}: field '{fld}' = {value!r}: expected {expected}")
+
+    def get(self, d: dict, key: str, kind: type | tuple, where: str, default: Any = ..., expected: str = "") -> Any:
+        fld = f"{where}{key}"
+        if key not in d:
+            if default is ...:
+                raise UserError(f"{self.source}: missing field '{fld}' ({expected or _name(kind)})")
+            return default
+        v = d[key]
+        if kind is float and isinstance(v, int) and not isinstance(v, bool):
+            v = float(v)
+        if isinstance(v, bool) and kind is not bool or not isinstance(v, kind):
+            raise self.fail(fld, v, expected or _name(kind))
+        if isinstance(v, float) and not math.isfinite(v):
+            raise self.fail(fld, v, expected or "a finite number")
+        return v
+
+    def positive(self, d: dict, key: str, kind: type, where: str, default: Any = ...) -> Any:
+        v = self.get(d, key, kind, where, default, expected=f"a positive {_name(kind)}")
+        if v <= 0:
+            raise self.fail(f"{where}{key}", v, f"a positive {_name(kind)}")
+        return v
+
+    def unknown(self, d: dict, allowed: set[str], where: str) -> None:
+        extra = sorted(set(d) - allowed)
+        if extra:
+            raise UserError(f"{self.source}: unknown field '{where}{extra[0]}' (allowed: {', '.join(sorted(allowed))})")
+
+
+def _name(kind: type | tuple) -> str:
+    names = {
+        int: "an integer",
+        float: "a number",
+        str: "a string",
+        bool: "true or false",
+        dict: "a table",
+        list: "a list",
+    }
+    if isinstance(kind, tuple):
+        return " or ".join(names.get(k, k.__name__) for k in kind)
+    return names.get(kind, kind.__name__)
+
+
+def load(name_or_path: str | Path, network_names: list[str] | None = None) -> Scenario:
+    """Read and validate a scenario file (or built-in name)."""
+    path = resolve(str(name_or_path))
+    src = str(path)
+    try:
+        raw = tomllib.loads(path.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as e:
+        raise UserError(f"{src}: not valid TOML: {e}") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise UserError(f"{src}: cannot read: {e}") from None
+    return parse(raw, src, network_names)
+
+
+def parse(raw: dict, source: str, network_names: list[str] | None = None) -> Scenario:
+    """Validate a parsed TOML document."""
+    r = _Reader(source)
+    r.unknown(
+        raw,
+        {
+            "name",
+            "description",
+            "network",
+            "seed",
+            "step_length",
+            "steps",
+            "av",
+            "parked",
+            "flow",
+            "vehicle",
+            "process_noise",
+        },
+        "",
+    )
+    network = r.get(raw, "network", str, "")
+    if network_names is not None and network not in network_names:
+        raise r.fail("network", network, f"one of {', '.join(network_names)}")
+    seed = r.get(raw, "seed", int, "", 0)
+    if seed < 0:
+        raise r.fail("seed", seed, "an integer >= 0")
+    step_length = r.positive(raw, "step_length", float, "", 0.1)
+    if step_length > 1.0:
+        raise r.fail("step_length", step_length, "a step length in (0, 1] seconds")
+    steps = r.positive(raw, "steps", int, "", 600)
+
+    avs_raw = r.get(raw, "av", list, "", expected="a list of [[av]] tables")
+    if not avs_raw:
+        raise r.fail("av", avs_raw, "at least one [[av]] table")
+    avs, seen = [], set()
+    for i, a in enumerate(avs_raw):
+        where = f"av[{i}]."
+        if not isinstance(a, dict):
+            raise r.fail(f"av[{i}]", a, "a table")
+        r.unknown(a, {"id", "goal", "start"}, where)
+        vid = r.get(a, "id", str, where)
+        if not vid or "/" in vid or "*" in vid or vid in seen:
+            raise r.fail(f"{where}id", vid, "a unique, non-empty id without '/' or '*'")
+        seen.add(vid)
+        goal = r.get(a, "goal", str, where)
+        start = r.get(a, "start", (str, dict), where, "random")
+        if isinstance(start, str):
+            if start != "random":
+                raise r.fail(f"{where}start", start, '"random" or a table {x, y, h, speed}')
+            pose = None
+        else:
+            r.unknown(start, {"x", "y", "h", "speed"}, f"{where}start.")
+            pose = StartPose(
+                *(r.get(start, k, float, f"{where}start.") for k in ("x", "y", "h")),
+                r.get(start, "speed", float, f"{where}start.", 0.0),
+            )
+        avs.append(AVSpec(vid, goal, pose))
+
+    parked = []
+    for i, p in enumerate(r.get(raw, "parked", list, "", [])):
+        where = f"parked[{i}]."
+        if not isinstance(p, dict):
+            raise r.fail(f"parked[{i}]", p, "a table")
+        r.unknown(p, {"spot", "type"}, where)
+        parked.append(ParkedSpec(r.get(p, "spot", str, where), r.get(p, "type", str, where, "car")))
+    flows = []
+    for i, f in enumerate(r.get(raw, "flow", list, "", [])):
+        where = f"flow[{i}]."
+        if not isinstance(f, dict):
+            raise r.fail(f"flow[{i}]", f, "a table")
+        r.unknown(f, {"type", "route", "vehs_per_hour", "begin", "end"}, where)
+        t = r.get(f, "type", str, where)
+        if t not in HUMAN_TYPES:
+            raise r.fail(f"{where}type", t, f"one of {', '.join(HUMAN_TYPES)}")
+        flows.append(
+            FlowSpec(
+                t,
+                r.get(f, "route", str, where),
+                r.positive(f, "vehs_per_hour", float, where),
+                r.get(f, "begin", float, where, 0.0),
+                r.get(f, "end", float, where, 3600.0),
+            )
+        )
+
+    veh_raw = r.get(raw, "vehicle", dict, "", {})
+    r.unknown(veh_raw, set(VehicleParams.__dataclass_fields__), "vehicle.")
+    try:
+        vehicle = VehicleParams(**{k: r.get(veh_raw, k, float, "vehicle.") for k in veh_raw})
+    except ValueError as e:
+        raise UserError(f"{source}: [vehicle]: {e}") from None
+    noise = r.get(raw, "process_noise", list, "", [0.0] * 5)
+    if len(noise) != 5 or not all(isinstance(v, int | float) and not isinstance(v, bool) and v >= 0 for v in noise):
+        raise r.fail("process_noise", noise, "5 non-negative numbers (std of x, y, vx, vy, h)")
+    return Scenario(
+        name=r.get(raw, "name", str, "", Path(source).stem),
+        description=r.get(raw, "description", str, "", ""),
+        network=network,
+        seed=seed,
+        step_length=step_length,
+        steps=steps,
+        avs=tuple(avs),
+        parked=tuple(parked),
+        flows=tuple(flows),
+        vehicle=vehicle,
+        process_noise=tuple(float(v) for v in noise),
+        source=source,
+    )

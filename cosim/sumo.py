@@ -1,0 +1,186 @@
+"""The one SUMO adapter: libsumo in-process by default, TraCI + sumo-gui with ``gui=True``.
+
+This is the only module that imports libsumo or traci, and it does so inside :func:`start`: nothing
+happens at import time. Results leave this module as :class:`SumoVehicle` records in the ENU centre
+frame (:mod:`cosim.frames`).
+"""
+
+from __future__ import annotations
+
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from cosim.errors import FatalError
+from cosim.frames import centre_to_sumo, sumo_to_centre
+
+# TraCI variable ids (traci/constants.py); libsumo uses the same numbers.
+_VAR_SPEED = 0x40
+_VAR_POSITION = 0x42
+_VAR_ANGLE = 0x43
+_VAR_TYPE = 0x4F
+_VAR_ACCELERATION = 0x72
+_SUB_VARS = (_VAR_POSITION, _VAR_ANGLE, _VAR_SPEED, _VAR_TYPE, _VAR_ACCELERATION)
+
+
+@dataclass(frozen=True)
+class SumoVehicle:
+    """One vehicle as SUMO reports it, converted to the ENU centre frame."""
+
+    id: str
+    type: str
+    x: float
+    y: float
+    h: float
+    speed: float
+    """[m/s], along the heading."""
+    accel: float
+    """[m/s²]; negative is braking."""
+    length: float
+    width: float
+
+
+@dataclass(frozen=True)
+class SumoCollision:
+    """A collision SUMO detected in the last step."""
+
+    collider: str
+    victim: str
+    kind: str
+
+
+def sumo_binary(gui: bool = False) -> str:
+    """Path of the ``sumo`` (or ``sumo-gui``) binary from the eclipse-sumo wheel, else from PATH."""
+    name = "sumo-gui" if gui else "sumo"
+    try:
+        import sumo as sumo_pkg
+
+        p = Path(sumo_pkg.SUMO_HOME) / "bin" / name
+        if p.exists():
+            return str(p)
+    except ImportError:
+        pass
+    found = shutil.which(name)
+    if found is None:
+        raise FatalError(f"cannot find the {name} binary: install eclipse-sumo (pip) or put {name} on PATH")
+    return found
+
+
+def netconvert_binary() -> str:
+    """Path of ``netconvert`` from the eclipse-sumo wheel, else from PATH."""
+    try:
+        import sumo as sumo_pkg
+
+        p = Path(sumo_pkg.SUMO_HOME) / "bin" / "netconvert"
+        if p.exists():
+            return str(p)
+    except ImportError:
+        pass
+    found = shutil.which("netconvert")
+    if found is None:
+        raise FatalError("cannot find netconvert: install eclipse-sumo (pip) or put netconvert on PATH")
+    return found
+
+
+class Sumo:
+    """A started SUMO: step it, read vehicles, place the AVs. Use as a context manager."""
+
+    def __init__(self, mod: Any, gui: bool) -> None:
+        self._m = mod
+        self.gui = gui
+        self._type_dims: dict[str, tuple[float, float]] = {}
+        self._closed = False
+
+    # --- lifecycle ---------------------------------------------------------------------------------
+    def close(self) -> None:
+        """Stop SUMO (idempotent)."""
+        if not self._closed:
+            self._closed = True
+            try:
+                self._m.close()
+            except Exception:  # already gone (crashed or closed by the GUI)
+                pass
+
+    def __enter__(self) -> Sumo:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # --- sumo → us ---------------------------------------------------------------------------------
+    def step(self) -> None:
+        """Advance one step; a SUMO failure becomes :class:`FatalError`."""
+        try:
+            self._m.simulationStep()
+            for vid in self._m.simulation.getDepartedIDList():
+                self._m.vehicle.subscribe(vid, _SUB_VARS)
+        except Exception as e:
+            raise FatalError(f"SUMO failed while stepping: {e}") from e
+
+    def time(self) -> float:
+        """Simulation time [s]."""
+        return float(self._m.simulation.getTime())
+
+    def vehicles(self) -> list[SumoVehicle]:
+        """Every vehicle in the network after the last step."""
+        out = []
+        for vid, r in self._m.vehicle.getAllSubscriptionResults().items():
+            if _VAR_POSITION not in r:
+                continue
+            vtype = r[_VAR_TYPE]
+            length, width = self._dims(vtype)
+            (xf, yf), angle = r[_VAR_POSITION], r[_VAR_ANGLE]
+            x, y, h = sumo_to_centre(xf, yf, angle, length)
+            out.append(SumoVehicle(vid, vtype, x, y, h, r[_VAR_SPEED], r[_VAR_ACCELERATION], length, width))
+        return out
+
+    def collisions(self) -> list[SumoCollision]:
+        """Collisions SUMO detected during the last step."""
+        return [SumoCollision(c.collider, c.victim, c.type) for c in self._m.simulation.getCollisions()]
+
+    def _dims(self, vtype: str) -> tuple[float, float]:
+        if vtype not in self._type_dims:
+            vt = self._m.vehicletype
+            self._type_dims[vtype] = (float(vt.getLength(vtype)), float(vt.getWidth(vtype)))
+        return self._type_dims[vtype]
+
+    # --- us → sumo ---------------------------------------------------------------------------------
+    def add_vehicle(self, vid: str, route: str, vtype: str, depart_pos: float = 0.0) -> None:
+        """Insert a vehicle now on ``route`` (AVs: they are then placed with :meth:`place`)."""
+        self._m.vehicle.add(vid, route, typeID=vtype, depart="now", departPos=str(depart_pos), departSpeed="0")
+        self._m.vehicle.setSpeedMode(vid, 0)
+        self._m.vehicle.setLaneChangeMode(vid, 0)
+
+    def place(self, vid: str, x: float, y: float, h: float, speed: float, length: float) -> None:
+        """Put a vehicle at an ENU centre pose for the next step; humans react to ``speed``."""
+        xf, yf, angle = centre_to_sumo(x, y, h, length)
+        self._m.vehicle.moveToXY(vid, "", -1, xf, yf, angle, keepRoute=2)
+        self._m.vehicle.setPreviousSpeed(vid, max(0.0, speed))
+
+    def ids(self) -> set[str]:
+        """Ids of the vehicles currently in the network."""
+        return set(self._m.vehicle.getIDList())
+
+
+def start(argv: list[str], gui: bool = False) -> Sumo:
+    """Start SUMO with ``argv`` (options only, no binary): libsumo, or TraCI + sumo-gui when ``gui``.
+
+    Raises:
+        FatalError: SUMO could not start; the message carries SUMO's own reason.
+    """
+    binary = sumo_binary(gui)
+    try:
+        if gui:
+            import traci as mod
+
+            mod.start([binary, "--start", "--quit-on-end", *argv])
+        else:
+            import libsumo as mod
+
+            mod.start([binary, *argv])
+    except ImportError as e:
+        raise FatalError(f"cannot import {'traci' if gui else 'libsumo'}: {e}; pip install libsumo traci") from e
+    except Exception as e:
+        raise FatalError(f"SUMO did not start with {' '.join(argv)}: {e}") from e
+    return Sumo(mod, gui)
