@@ -1,0 +1,139 @@
+"""Expected free energy of candidate action sequences (paper eq. 32–34).
+
+For a candidate ``a_0..a_{T-1}`` the predicted states are Gaussian, ``Q(S_τ) = N(μ_τ, diag σ²_τ)``
+(eq. 27): means from the bicycle model, variances from the learned state noise Σ propagated along the
+trajectory. Per step (eq. 33) and summed over the horizon (eq. 34)::
+
+    G = Σ_τ [ risk_τ + λ_amb · ambiguity_τ ] + λ_prior · Σ_q -log p(a_q | S_q; φ)
+    risk_τ      = E_Q[-log C_β(S_τ)] ≈ -β R(μ_τ; clearances shrunk by κ σ_pos,τ)
+    ambiguity_τ = H[Q(S_τ)] = ½ Σ_d log(2πe σ²_τ,d)
+
+The last term is eq. 33's first term, −E_Q[log P(o, s' | s, a)] with the generative model's action
+factor p(a | S; φ) (the predictor), evaluated at the states where the predictor was queried. Note
+that KL[Q ‖ C_β] + H[Q] = E_Q[−log C_β]: the exact KL's −H would cancel the ambiguity; docs/controllers.md
+explains why risk is the cross-entropy and ambiguity the entropy, each with its own weight.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from controllers.reward import PreferenceConfig, Scene, surprise
+from cosim.dynamics import speed
+
+_LOG_2PI_E = math.log(2 * math.pi * math.e)
+
+
+@dataclass(frozen=True)
+class EFEConfig:
+    """Weights of the EFE terms and the precision of the policy posterior."""
+
+    ambiguity: float = 0.05
+    """λ_amb: weight of the ambiguity (entropy of the predicted states) [-]."""
+    prior: float = 0.05
+    """λ_prior: weight of the action prior −log p(a | S; φ) from the predictor [-]."""
+    gamma: float = 1.0
+    """γ: precision of the policy posterior q(π) = softmax(−γ G) [-]."""
+
+    def __post_init__(self) -> None:
+        for name in ("ambiguity", "prior", "gamma"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"EFEConfig.{name} must be >= 0, got {getattr(self, name)!r}")
+
+
+def propagate_variance(states: np.ndarray, noise_var: np.ndarray, dt: float, wheelbase: float,
+                       steer: np.ndarray) -> np.ndarray:
+    """Diagonal variances ``[..., T, 5]`` of the predicted states (linearised, closed form).
+
+    Each step adds the state noise Σ; speed noise turns into heading noise (yaw rate ∝ v) and into
+    position noise, heading noise turns into lateral position and velocity noise (∝ v). Cross terms
+    are dropped (a diagonal Gaussian), which keeps the propagation to a few cumulative sums.
+
+    Args:
+        states: ``[..., T, 5]`` predicted means S_1..S_T.
+        noise_var: ``[5]`` state noise variances σ²_ε.
+        dt: step [s].
+        wheelbase: ``L`` [m] (the centre sits at ``L/2``).
+        steer: ``[..., T]`` steering of each step [rad].
+    """
+    T = states.shape[-2]
+    tau = np.arange(1, T + 1, dtype=float)
+    var_v = tau * 0.5 * (noise_var[2] + noise_var[3])  # [T]
+    var_v_prev = var_v - 0.5 * (noise_var[2] + noise_var[3])
+    sin_b = np.sin(np.arctan(0.5 * np.tan(steer)))
+    var_h = tau * noise_var[4] + np.cumsum((dt * sin_b / (wheelbase / 2)) ** 2 * var_v_prev, -1)
+    var_h_prev = var_h - noise_var[4]
+    v = speed(states)
+    h = states[..., 4]
+    c2, s2 = np.cos(h) ** 2, np.sin(h) ** 2
+    lat = (v * dt) ** 2 * var_h_prev
+    var_x = tau * noise_var[0] + np.cumsum(dt**2 * var_v_prev * c2 + lat * s2, -1)
+    var_y = tau * noise_var[1] + np.cumsum(dt**2 * var_v_prev * s2 + lat * c2, -1)
+    var_vx = var_v * c2 + v**2 * var_h * s2
+    var_vy = var_v * s2 + v**2 * var_h * c2
+    return np.stack([var_x, var_y, var_vx + 1e-12, var_vy + 1e-12, var_h], -1)
+
+
+def ambiguity(var: np.ndarray) -> np.ndarray:
+    """Entropy [nat] of diagonal Gaussians with variances ``[..., 5]``: ``½ Σ_d log(2πe σ²_d)``."""
+    return 0.5 * np.sum(_LOG_2PI_E + np.log(var), -1)
+
+
+def risk(states: np.ndarray, actions: np.ndarray, prev_action: np.ndarray, scene: Scene, pref: PreferenceConfig,
+         var: np.ndarray | None = None) -> np.ndarray:
+    """Expected surprise under the preference, ``E_Q[−log C_β(S_τ)]`` ``[..., T]`` (eq. 29, 33)."""
+    pos_std = 0.0 if var is None else np.sqrt(0.5 * (var[..., 0] + var[..., 1]))
+    return surprise(states, actions, prev_action, scene, pref, pos_std)
+
+
+def action_nll(actions: np.ndarray, mean: np.ndarray, std: np.ndarray) -> np.ndarray:
+    """−log N(a; mean, diag std²) summed over the action dimensions ``[...]``."""
+    z = (actions - mean) / std
+    return np.sum(0.5 * z**2 + np.log(std) + 0.5 * math.log(2 * math.pi), -1)
+
+
+@dataclass(frozen=True)
+class EFEResult:
+    """G of every candidate and its terms (each summed over the horizon)."""
+
+    G: np.ndarray
+    """Expected free energy ``[B]``."""
+    risk: np.ndarray
+    """Σ_τ risk_τ ``[B]``."""
+    ambiguity: np.ndarray
+    """Σ_τ ambiguity_τ ``[B]``."""
+    prior: np.ndarray
+    """Σ_q −log p(a_q | S_q; φ) ``[B]``."""
+
+
+def expected_free_energy(states: np.ndarray, actions: np.ndarray, prev_action: np.ndarray, scene: Scene,
+                         pref: PreferenceConfig, cfg: EFEConfig, noise_var: np.ndarray,
+                         prior_nll: np.ndarray | None = None, steer_gain: float = 1.0) -> EFEResult:
+    """G (eq. 34) of ``B`` candidates.
+
+    Args:
+        states: ``[B, T, 5]`` predicted means.
+        actions: ``[B, T, 2]`` the candidates' actions.
+        prev_action: ``[2]`` the action applied last step.
+        scene: the decision's scene.
+        pref: preference weights.
+        cfg: EFE weights.
+        noise_var: ``[5]`` state noise variances of the generative model.
+        prior_nll: ``[B]`` summed −log p(a | S; φ), or ``None`` (no predictor: MPC).
+        steer_gain: the generative model's steering gain (VFE-refined), for the variance propagation.
+    """
+    var = propagate_variance(states, noise_var, scene.dt, scene.params.wheelbase, actions[..., 1] * steer_gain)
+    r = risk(states, actions, prev_action, scene, pref, var).sum(-1)
+    amb = ambiguity(var).sum(-1)
+    pri = np.zeros(len(states)) if prior_nll is None else prior_nll
+    return EFEResult(r + cfg.ambiguity * amb + cfg.prior * pri, r, amb, pri)
+
+
+def policy_posterior(G: np.ndarray, gamma: float) -> np.ndarray:
+    """q(π) = softmax(−γ G) over candidates."""
+    z = -gamma * (G - G.min())
+    w = np.exp(z)
+    return w / w.sum()

@@ -1,0 +1,103 @@
+"""Sampling MPC baseline (MPPI) with the true bicycle model and the AIF controller's reward.
+
+No learned model: ``samples`` action sequences, temporally correlated Gaussian perturbations of the
+previous (shifted) plan, are rolled out through :func:`cosim.dynamics.rollout` with the AV's own
+parameters; the cost of a sequence is ``Σ_τ −log C_β(S_τ)`` (controllers.reward, the same preference
+as the AIF controller); the plan becomes the softmax(−cost / temperature)-weighted mean of the samples
+(MPPI), refined ``iterations`` times; the first action is applied (receding horizon).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from controllers.base import Action, Controller, params_of, register
+from controllers.reward import PreferenceConfig, Scene, in_spot, surprise
+from cosim.bus import Observation
+from cosim.dynamics import braking_action, rollout
+
+
+@dataclass(frozen=True)
+class MPCConfig:
+    """MPPI settings."""
+
+    horizon: int = 20
+    """Planning horizon T [steps]."""
+    samples: int = 256
+    """Sampled action sequences per iteration."""
+    iterations: int = 2
+    """MPPI refinement iterations per decision."""
+    noise_std: tuple[float, float] = (2.0, 0.35)
+    """Std of the perturbations (throttle [m/s²], steer [rad])."""
+    noise_corr: float = 0.8
+    """Correlation of successive perturbations (AR(1) coefficient) [-]; smooth samples explore further."""
+    temperature: float = 2.0
+    """MPPI temperature: weights ∝ exp(−(cost − min) / temperature) [-]."""
+    hold_when_parked: bool = True
+    """Once in the spot (issue 4's test) brake and stay there instead of replanning."""
+    pref: PreferenceConfig = field(default_factory=PreferenceConfig)
+    """Preference C_β (shared with the AIF controller)."""
+
+
+class MPPIController(Controller):
+    """Model-predictive path integral control on the true bicycle model."""
+
+    name = "mpc"
+
+    def __init__(self, seed: int = 0, config: MPCConfig | None = None) -> None:
+        self.cfg = config or MPCConfig()
+        self.rng = np.random.default_rng(seed)
+        self.plan: np.ndarray | None = None
+        self.prev_action = np.zeros(2)
+
+    def reset(self, obs: Observation) -> None:
+        """Forget the plan."""
+        self.plan = np.zeros((self.cfg.horizon, 2))
+        self.prev_action = np.zeros(2)
+
+    def act(self, obs: Observation) -> Action:
+        """One MPPI decision."""
+        cfg = self.cfg
+        ego = np.asarray(obs.ego, dtype=float)
+        if not np.all(np.isfinite(ego)):
+            raise ValueError(f"non-finite ego state {obs.ego}")
+        p = params_of(obs)
+        if self.plan is None:
+            self.reset(obs)
+        if cfg.hold_when_parked and obs.goal_kind == "spot" and in_spot(ego, np.asarray(obs.goal)):
+            a = braking_action(ego, p, obs.dt)
+            self.prev_action = a
+            return Action(float(a[0]), float(a[1]))
+        scene = Scene.from_observation(obs, cfg.pref.max_others)
+        low, high = p.action_low, p.action_high
+        std = np.asarray(cfg.noise_std)
+        plan = self.plan
+        T, N = cfg.horizon, cfg.samples
+        s0 = np.broadcast_to(ego, (N, 5))
+        for _ in range(cfg.iterations):
+            w = self.rng.standard_normal((N, T, 2))
+            eps = np.empty_like(w)
+            eps[:, 0] = w[:, 0]
+            c = cfg.noise_corr
+            for t in range(1, T):
+                eps[:, t] = c * eps[:, t - 1] + np.sqrt(1 - c * c) * w[:, t]
+            eps *= std
+            eps[0] = 0.0  # the current plan itself
+            acts = np.clip(plan + eps, low, high)
+            acts[1] = braking_action(ego, p, obs.dt)  # and a hard stop, held
+            states = rollout(s0, acts, p, obs.dt)
+            cost = surprise(states, acts, self.prev_action, scene, cfg.pref).sum(-1)
+            wts = np.exp(-(cost - cost.min()) / cfg.temperature)
+            wts /= wts.sum()
+            plan = np.einsum("n,ntk->tk", wts, acts)
+        a = np.clip(plan[0], low, high)
+        self.plan = np.concatenate([plan[1:], plan[-1:]], 0)
+        self.prev_action = a
+        return Action(float(a[0]), float(a[1]))
+
+
+@register("mpc", "sampling MPC (MPPI) on the true bicycle model with the AIF reward")
+def _make(seed: int) -> Controller:
+    return MPPIController(seed)

@@ -1,0 +1,270 @@
+"""Preference over states, C_β (paper eq. 29–31), shared by the AIF and MPC controllers.
+
+``-log C_β(S) = -β R(S) + c`` with the reward of eq. 30 made bounded and physical::
+
+    R(S_τ, a_τ) = - λ_goal    · d_goal(S_τ)                       distance to the goal [m]
+                  - λ_heading · e_h(S_τ) · w(d)                   heading error to the spot axis (either way)
+                  - λ_speed   · |v_τ| · w(d)                      come to rest in a spot
+                  - λ_safety  · Σ_o φ(c_o(S_τ) - κ σ_pos)         clearance to other vehicles
+                  - λ_safety  · φ(c_b(S_τ) - κ σ_pos)             clearance to the boundary
+                  - λ_collide · [min clearance < 0]               overlap or leaving the area
+                  - λ_smooth  · ‖(a_τ - a_{τ-1}) / a_range‖²       action smoothness
+
+with ``w(d) = exp(-d / r_heading)`` (heading and speed only matter near the goal), and the hinge
+``φ(c) = max(0, 1 - c / margin)²`` (zero beyond ``margin``, 1 at contact). Clearances ``c`` are
+separating-axis gaps between the rectangles (exact overlap test, conservative distance), and the
+signed distance of the ego's rectangle to the boundary polygon. The paper's
+``+λ_safety Σ‖S' - S^v‖`` rewards being far from everyone without bound; a hinge keeps the safety term
+local. docs/controllers.md lists every choice.
+
+Everything is vectorised in numpy over ``[B, T]`` candidate rollouts; no shapely in the hot path.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from controllers.base import others_array, params_of
+from cosim.bus import Observation
+from cosim.dynamics import VehicleParams, speed, wrap_angle
+
+
+@dataclass(frozen=True)
+class PreferenceConfig:
+    """Weights of the reward R (eq. 30) and the inverse temperature β (eq. 29)."""
+
+    beta: float = 1.0
+    """Inverse temperature β of C_β ∝ exp(β R) [-]."""
+    goal: float = 1.0
+    """λ_goal: weight of the distance to the goal position [1/m]."""
+    heading: float = 3.0
+    """λ_heading: weight of the heading error (|sin Δh| for spots, (1 - cos Δh)/2 for exits) [-]."""
+    speed: float = 1.0
+    """λ_speed: weight of the speed near a spot (park at rest) [s/m]."""
+    heading_radius: float = 3.0
+    """r_heading: heading and speed terms fade in as exp(-d / r_heading) near the goal [m]."""
+    safety: float = 6.0
+    """λ_safety: weight of the clearance hinge φ, per obstacle [-]."""
+    margin: float = 0.6
+    """Clearance below which the safety hinge starts [m]."""
+    boundary_margin: float = 0.35
+    """Clearance to the boundary below which its hinge starts [m] (spots touch the wall)."""
+    collide: float = 60.0
+    """λ_collide: penalty of a state that overlaps a vehicle or leaves the area [-]."""
+    smooth: float = 0.2
+    """λ_smooth: weight of the squared action change, actions scaled by their half-range [-]."""
+    kappa: float = 1.0
+    """κ: clearances shrink by κ predicted position std (chance-constraint style) [-]."""
+    max_others: int = 8
+    """Only the nearest this many other vehicles count (bounded cost per decision)."""
+
+    def __post_init__(self) -> None:
+        for name in ("beta", "heading_radius", "margin", "boundary_margin"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"PreferenceConfig.{name} must be > 0, got {getattr(self, name)!r}")
+        for name in ("goal", "heading", "speed", "safety", "collide", "smooth", "kappa"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"PreferenceConfig.{name} must be >= 0, got {getattr(self, name)!r}")
+
+
+# Sample points of a unit rectangle (corners, then centre) in (along, across) half-extent units.
+_RECT_POINTS = np.array([(1.0, -1.0), (1.0, 1.0), (-1.0, 1.0), (-1.0, -1.0), (0.0, 0.0)])
+
+
+@dataclass(frozen=True)
+class Scene:
+    """What the reward needs from one observation, as arrays (built once per decision)."""
+
+    goal: np.ndarray
+    """Goal pose ``[x, y, h]``."""
+    spot: bool
+    """``True`` for a parking spot (axis either way, stop there), ``False`` for a segment exit."""
+    params: VehicleParams
+    """The AV's parameters (footprint, action bounds)."""
+    dt: float
+    """Step length [s]."""
+    others: np.ndarray
+    """Other vehicles ``[n, 7]``: x, y, vx, vy, h, length, width (the nearest ``max_others``)."""
+    edges_a: np.ndarray
+    """Boundary edge start points ``[m, 2]``, counter-clockwise."""
+    edges_b: np.ndarray
+    """Boundary edge end points ``[m, 2]``."""
+    convex: bool
+    """Whether the boundary polygon is convex (then a signed distance is a min over edge lines)."""
+
+    @classmethod
+    def from_observation(cls, obs: Observation, max_others: int = 8) -> Scene:
+        """Build the scene of ``obs``: goal, neighbours (nearest first), boundary edges."""
+        p = params_of(obs)
+        others = others_array(obs)
+        if len(others):
+            d = np.hypot(others[:, 0] - obs.ego[0], others[:, 1] - obs.ego[1])
+            others = others[np.argsort(d)[:max_others]]
+        a, b, convex = boundary_edges(np.asarray(obs.boundary, dtype=float).reshape(-1, 2))
+        return cls(np.asarray(obs.goal, dtype=float), obs.goal_kind == "spot", p, float(obs.dt), others, a, b, convex)
+
+
+def boundary_edges(verts: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
+    """Edges of a polygon, oriented counter-clockwise, and whether it is convex."""
+    if len(verts) < 3:
+        return np.zeros((0, 2)), np.zeros((0, 2)), True
+    if len(verts) > 3 and np.allclose(verts[0], verts[-1]):
+        verts = verts[:-1]
+    x, y = verts[:, 0], verts[:, 1]
+    area2 = float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
+    if area2 < 0:
+        verts = verts[::-1]
+    a, b = verts, np.roll(verts, -1, axis=0)
+    e = b - a
+    cross = e[:, 0] * np.roll(e[:, 1], -1) - e[:, 1] * np.roll(e[:, 0], -1)
+    return a, b, bool(np.all(cross >= -1e-9))
+
+
+def _box_signed_distance(px: np.ndarray, py: np.ndarray, hl: np.ndarray, hw: np.ndarray) -> np.ndarray:
+    """Signed distance of points (box frame) to an axis-aligned box of half extents ``hl, hw``."""
+    qx = np.abs(px) - hl
+    qy = np.abs(py) - hw
+    outside = np.hypot(np.maximum(qx, 0.0), np.maximum(qy, 0.0))
+    inside = np.minimum(np.maximum(qx, qy), 0.0)
+    return outside + inside
+
+
+def vehicle_clearance(states: np.ndarray, scene: Scene) -> np.ndarray:
+    """Separation [m] of the ego's rectangle from each other vehicle: ``[..., T, n]`` (< 0: overlap).
+
+    ``states`` is ``[..., T, 5]``; step τ (1-based) is compared with the others extrapolated at constant
+    velocity to time ``τ dt``. The separation is the separating-axis gap: the largest gap between the
+    two rectangles' projections on their four edge normals. It is exact for overlap (negative: the
+    smallest push that separates them) and for side-by-side cars, and a lower bound of the Euclidean
+    distance when the nearest features are two corners (conservative).
+    """
+    n = len(scene.others)
+    lead = states.shape[:-1]
+    if n == 0:
+        return np.full((*lead, 0), np.inf)
+    T = states.shape[-2]
+    o = scene.others
+    tau = (np.arange(1, T + 1) * scene.dt)[:, None]  # [T, 1]
+    dx = (o[:, 0] + o[:, 2] * tau) - states[..., 0, None]  # [..., T, n] other centre minus ego centre
+    dy = (o[:, 1] + o[:, 3] * tau) - states[..., 1, None]
+    p = scene.params
+    hl, hw = p.length / 2, p.width / 2
+    ohl, ohw = o[:, 5] / 2, o[:, 6] / 2
+    eh = states[..., 4, None]
+    ec, es = np.cos(eh), np.sin(eh)
+    oc, os_ = np.cos(o[:, 4]), np.sin(o[:, 4])
+    c = np.abs(ec * oc + es * os_)  # |cos| and |sin| of the relative heading
+    s = np.abs(es * oc - ec * os_)
+    g1 = np.abs(ec * dx + es * dy) - hl - ohl * c - ohw * s  # on the ego's axes
+    g2 = np.abs(ec * dy - es * dx) - hw - ohl * s - ohw * c
+    g3 = np.abs(oc * dx + os_ * dy) - ohl - hl * c - hw * s  # on the other's axes
+    g4 = np.abs(oc * dy - os_ * dx) - ohw - hl * s - hw * c
+    return np.maximum(np.maximum(g1, g2), np.maximum(g3, g4))
+
+
+def boundary_clearance(states: np.ndarray, scene: Scene) -> np.ndarray:
+    """Signed distance [m] of the ego's rectangle to the boundary: ``[..., T]`` (< 0: partly outside).
+
+    Convex boundary: the smallest distance of the rectangle's support to each edge line (exact).
+    Otherwise: the corners' distances to the nearest edge, signed by a crossing-number inside test.
+    """
+    lead = states.shape[:-1]
+    if len(scene.edges_a) == 0:
+        return np.full(lead, np.inf)
+    p = scene.params
+    hl, hw = p.length / 2, p.width / 2
+    ex, ey, eh = states[..., 0, None], states[..., 1, None], states[..., 4, None]
+    ec, es = np.cos(eh), np.sin(eh)
+    a, b = scene.edges_a, scene.edges_b
+    e = b - a
+    elen = np.hypot(e[:, 0], e[:, 1])
+    nx, ny = -e[:, 1] / elen, e[:, 0] / elen  # inward normal of a counter-clockwise polygon
+    if scene.convex:
+        centre = nx * (ex - a[:, 0]) + ny * (ey - a[:, 1])  # [..., T, m]
+        support = hl * np.abs(nx * ec + ny * es) + hw * np.abs(ny * ec - nx * es)
+        return (centre - support).min(-1)
+    ax, ay = _RECT_POINTS[:4, 0] * hl, _RECT_POINTS[:4, 1] * hw
+    px = (ex + ec * ax - es * ay)[..., None]  # [..., T, 4, 1]
+    py = (ey + es * ax + ec * ay)[..., None]
+    t = np.clip(((px - a[:, 0]) * e[:, 0] + (py - a[:, 1]) * e[:, 1]) / elen**2, 0.0, 1.0)
+    dist = np.hypot(px - a[:, 0] - t * e[:, 0], py - a[:, 1] - t * e[:, 1]).min(-1)
+    y0, y1 = a[:, 1], b[:, 1]
+    straddle = (y0 > py) != (y1 > py)
+    xcross = a[:, 0] + (py - y0) * e[:, 0] / np.where(e[:, 1] == 0, 1e-12, e[:, 1])
+    inside = (np.sum(straddle & (px < xcross), -1) % 2) == 1
+    return np.where(inside, dist, -dist).min(-1)
+
+
+def goal_terms(states: np.ndarray, scene: Scene) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Distance to the goal [m], heading error in [0, 1], and speed [m/s]; each ``[..., T]``."""
+    gx, gy, gh = scene.goal
+    d = np.hypot(states[..., 0] - gx, states[..., 1] - gy)
+    dh = wrap_angle(states[..., 4] - gh)
+    e_h = np.abs(np.sin(dh)) if scene.spot else 0.5 * (1.0 - np.cos(dh))
+    return d, e_h, np.abs(speed(states))
+
+
+def reward(
+    states: np.ndarray,
+    actions: np.ndarray,
+    prev_action: np.ndarray,
+    scene: Scene,
+    cfg: PreferenceConfig,
+    pos_std: np.ndarray | float = 0.0,
+) -> np.ndarray:
+    """Reward R (eq. 30) of every step of every rollout: ``[..., T]``.
+
+    Args:
+        states: ``[..., T, 5]`` predicted states S_1..S_T (means).
+        actions: ``[..., T, 2]`` the actions a_0..a_{T-1} that led to them.
+        prev_action: ``[2]`` the action applied at the previous step (a_{-1}).
+        scene: the decision's :class:`Scene`.
+        cfg: weights.
+        pos_std: predicted position std ``[..., T]`` [m]; clearances shrink by ``kappa * pos_std``.
+    """
+    d, e_h, v = goal_terms(states, scene)
+    near = np.exp(-d / cfg.heading_radius)
+    r = -cfg.goal * d - cfg.heading * e_h * near
+    if scene.spot:
+        r = r - cfg.speed * v * near
+    shrink = cfg.kappa * np.asarray(pos_std)
+    c_v = vehicle_clearance(states, scene) - (shrink[..., None] if np.ndim(shrink) else shrink)
+    c_b = boundary_clearance(states, scene) - shrink
+    if c_v.shape[-1]:
+        r = r - cfg.safety * (np.maximum(0.0, 1.0 - c_v / cfg.margin) ** 2).sum(-1)
+        worst = np.minimum(c_v.min(-1), c_b)
+    else:
+        worst = c_b
+    r = r - cfg.safety * np.maximum(0.0, 1.0 - c_b / cfg.boundary_margin) ** 2
+    r = r - cfg.collide * (worst < 0)
+    p = scene.params
+    half = np.array([p.max_accel, p.max_steer])
+    prev = np.broadcast_to(np.asarray(prev_action, dtype=float), actions[..., :1, :].shape)
+    da = np.diff(np.concatenate([prev, actions], -2), axis=-2) / half
+    r = r - cfg.smooth * (da**2).sum(-1)
+    return r
+
+
+def surprise(
+    states: np.ndarray,
+    actions: np.ndarray,
+    prev_action: np.ndarray,
+    scene: Scene,
+    cfg: PreferenceConfig,
+    pos_std: np.ndarray | float = 0.0,
+) -> np.ndarray:
+    """``-log C_β(S_τ)`` up to the constant c(β) (eq. 29): ``-β R``, ``[..., T]``."""
+    return -cfg.beta * reward(states, actions, prev_action, scene, cfg, pos_std)
+
+
+def in_spot(state: np.ndarray, goal: np.ndarray, pos_tol: float = 0.75, heading_tol_deg: float = 15.0,
+            speed_tol: float = 0.5) -> bool:
+    """Issue 4's success test: centre within ``pos_tol`` [m], axis within ``heading_tol_deg``, at rest."""
+    s = np.asarray(state, dtype=float)
+    d = math.hypot(s[0] - goal[0], s[1] - goal[1])
+    dh = abs(float(wrap_angle(s[4] - goal[2])))
+    e = min(dh, math.pi - dh)
+    return d <= pos_tol and math.degrees(e) <= heading_tol_deg and abs(float(speed(s))) <= speed_tol
