@@ -1,0 +1,48 @@
+import subprocess
+import sys
+import time
+
+import pytest
+import zenoh
+
+from cosim import bus
+
+
+@pytest.fixture
+def endpoint():
+    """A free loopback TCP endpoint."""
+    return f"tcp/127.0.0.1:{bus.free_tcp_port()}"
+
+
+@pytest.fixture
+def sim_session(endpoint):
+    """A zenoh peer listening on loopback, multicast scouting off (the simulator's side)."""
+    with bus.open_session(bus.BusConfig(listen=(endpoint,))) as s:
+        yield s
+
+
+def spawn_controller(run, avs, endpoint, controller="reference", extra=()):
+    argv = [sys.executable, "-m", "cosim", "controller", "--run", run, "--controller", controller,
+            "--connect", endpoint, "--wait-s", "60", *extra]
+    for av in avs:
+        argv += ["--av", av]
+    return subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def wait_alive(session, run, avs, timeout=60.0):
+    """Block until every AV's liveliness token is visible (readiness, not sleep)."""
+    seen = set()
+    sub = session.liveliness().declare_subscriber(f"cosim/{run}/ctl/*", history=True)
+    t0 = time.monotonic()
+    try:
+        while not set(avs) <= seen:
+            s = sub.try_recv()
+            if s is None:
+                if time.monotonic() - t0 > timeout:
+                    raise TimeoutError(f"controllers not alive: {set(avs) - seen}")
+                time.sleep(0.005)
+                continue
+            if s.kind == zenoh.SampleKind.PUT:
+                seen.add(bus.av_from_key(s.key_expr))
+    finally:
+        sub.undeclare()
