@@ -103,7 +103,7 @@ def _validate(network: Network, flows: Sequence[Flow], parked: Sequence[Parked])
 
 
 def _insertion_waves(network: Network, parked: Sequence[Parked]) -> list[Parked]:
-    """Order parked cars that lets SUMO insert as many as possible per step.
+    """Order parked cars so that SUMO inserts as many as possible per step.
 
     A parked car is first inserted on the aisle at its parking area's ``end_pos`` and enters its space one
     step later; SUMO stops trying an edge's insertions at the first vehicle that does not fit (no
@@ -147,7 +147,8 @@ def write_routes(
         lines.append(_vtype(PARKED_PREFIX + type_id, HUMAN_TYPES[type_id], PARKED_MIN_GAP, "160,160,160"))
     lines.append(
         f'    <vType id="{AV_TYPE_ID}" vClass="passenger" length="{AV_PARAMS.length:g}"'
-        f' width="{AV_PARAMS.width:g}" guiShape="passenger" color="{AV_COLOR}" latAlignment="arbitrary"/>'
+        f' width="{AV_PARAMS.width:g}" guiShape="passenger" color="{AV_COLOR}" latAlignment="arbitrary"'
+        ' minGap="0.5"/>'
     )
     lines.append(f'    <route id="{AV_ROUTE_ID}" edges="{" ".join(network.av_route)}"/>')
     departures = []

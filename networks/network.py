@@ -213,6 +213,11 @@ class Network:
                 raise RuntimeError(msg)
             (tmp / "netconvert.log").write_text(res.stdout + res.stderr)
             (tmp / "BUILT").write_text(" ".join(cmd) + "\n")
+            if out.exists() and not (out / "BUILT").exists():
+                # Left over by a build that died before it finished: move it aside, then drop it.
+                stale = Path(tempfile.mkdtemp(prefix=f".stale-{self.name}-", dir=root))
+                out.rename(stale / "old")
+                shutil.rmtree(stale, ignore_errors=True)
             try:
                 tmp.rename(out)
             except OSError:

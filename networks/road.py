@@ -11,7 +11,7 @@ from networks.network import NetSource, Network, PlainEdge, PlainNode
 
 ROAD_SPEED = 13.89
 """Speed limit [m/s] (50 km/h)."""
-LATERAL_RESOLUTION = 0.8
+LATERAL_RESOLUTION = 0.75
 """Default SUMO ``--lateral-resolution`` [m] for roads (docs/networks.md has the measurement)."""
 
 
