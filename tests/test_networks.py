@@ -260,7 +260,7 @@ def test_road_inserts_every_type_laterally_free(cache, tmp_path):
                 lat[t].append(libsumo.vehicle.getLateralLanePosition(v))
                 x, y, _ = centre(v)
                 assert net.boundary.buffer(0.5).contains(_point_xy(x, y)), (v, x, y)
-                assert (y > 0) == (libsumo.vehicle.getRoadID(v) in west_edges)  # keeps its direction's half
+                assert (y > 0) == (libsumo.vehicle.getRoute(v)[0] in west_edges)  # keeps its half
     finally:
         libsumo.close()
     assert seen_types == set(rates)
