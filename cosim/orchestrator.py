@@ -382,14 +382,14 @@ class Run:
                 av.min_clearance = min(av.min_clearance, d)
                 if d <= 0.0:
                     contacts.add(oid)
-            if not self.net.boundary.contains(fp):
+            if not av.reached:
+                self._check_goal(av, t)
+            if not av.reached and not self.net.boundary.contains(fp):  # a road's AV leaves it at the end
                 contacts.add("boundary")
             for c in sorted(contacts - av.contacts):
                 av.collisions += 1
                 self.rec.event("collision", self.k, t, av=av.id, other=c)
             av.contacts = contacts
-            if not av.reached:
-                self._check_goal(av, t)
         for c in self.sim.collisions():
             if c.collider in self.avs or c.victim in self.avs:
                 self.sumo_collisions += 1

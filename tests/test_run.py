@@ -1,0 +1,144 @@
+"""End-to-end runs: real libsumo, real zenoh, controllers in real separate processes."""
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+import networks
+
+SUMMARY_KEYS = {"scenario", "controller", "seed", "steps", "sim_time_s", "wall_time_s", "interrupted", "humans",
+                "collisions", "fallback_steps", "dropped_commands", "step_ms", "bus_rtt_ms", "avs"}
+AV_KEYS = {"id", "goal", "reached", "time_to_goal_s", "collisions", "min_clearance_m", "fallback_steps",
+           "controller_pid"}
+
+
+def cosim(*args, timeout=300):
+    r = subprocess.run([sys.executable, "-m", "cosim", *args], capture_output=True, text=True, timeout=timeout)
+    assert r.returncode == 0, r.stderr
+    return r
+
+
+def run_scenario(tmp_path, name, *extra, steps=300, seed=1):
+    out = tmp_path / f"{name}-{seed}"
+    cosim("run", name, "--seed", str(seed), "--steps", str(steps), "--out", str(out), "--deadline-ms", "3000", *extra)
+    return out, json.loads((out / "summary.json").read_text())
+
+
+def rows(out):
+    with open(out / "trajectories.csv", newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def check_common(out, s, n_avs):
+    assert SUMMARY_KEYS <= set(s)
+    assert not s["interrupted"]
+    assert len(s["avs"]) == n_avs and all(AV_KEYS <= set(a) for a in s["avs"])
+    pids = {a["controller_pid"] for a in s["avs"]}
+    assert None not in pids and os.getpid() not in pids and len(pids) == n_avs  # one process per AV
+    assert s["fallback_steps"] == 0 and s["dropped_commands"] == 0
+    assert s["bus_rtt_ms"]["p50"] > 0 and s["step_ms"]["p99"] >= s["step_ms"]["p50"]
+    assert (out / "trajectories.png").stat().st_size > 10_000
+    config = json.loads((out / "config.json").read_text())
+    assert config["seed"] == s["seed"]
+    events = [json.loads(line) for line in (out / "events.jsonl").read_text().splitlines()]
+    assert events[0]["event"] == "start"
+    return events
+
+
+def test_parking_6x4_two_avs_in_separate_processes(tmp_path):
+    out, s = run_scenario(tmp_path, "parking-6x4")
+    check_common(out, s, 2)
+    assert s["humans"] == 0
+    assert 0 < s["steps"] <= 300
+    r = rows(out)
+    assert {x["id"] for x in r} == {"av0", "av1", "parked_B0", "parked_T1"}
+    # every step recorded once per vehicle, steps 1..N
+    assert sorted({int(x["step"]) for x in r}) == list(range(1, s["steps"] + 1))
+    lot = networks.get("parking-6x4").lot
+    for x in r:
+        if x["kind"] == "parked":  # parked cars sit in their spots the whole run
+            spot = lot.spot(x["id"].removeprefix("parked_"))
+            assert abs(float(x["x"]) - spot.x) < 0.5 and abs(float(x["y"]) - spot.y) < 0.5
+    # the AVs really moved
+    av0 = [x for x in r if x["id"] == "av0"]
+    assert abs(float(av0[-1]["x"]) - float(av0[0]["x"])) + abs(float(av0[-1]["y"]) - float(av0[0]["y"])) > 1.0
+
+
+def test_parking_10x6_three_avs(tmp_path):
+    out, s = run_scenario(tmp_path, "parking-10x6", steps=200)
+    check_common(out, s, 3)
+    assert {a["goal"] for a in s["avs"]} == {"B1", "T3", "B4"}
+
+
+def test_unmarked_road_mixed_traffic(tmp_path):
+    out, s = run_scenario(tmp_path, "unmarked-road", steps=400)
+    events = check_common(out, s, 1)
+    assert s["humans"] >= 5
+    types = {x["id"].split("_")[1] for x in rows(out) if x["kind"] == "human"}
+    assert {"car", "truck", "motorcycle"} & types and len(types) >= 2
+    assert any(e["event"] == "segment_completed" for e in events)  # the AV drives segment by segment
+    av = [x for x in rows(out) if x["id"] == "av0"]
+    assert float(av[-1]["x"]) - float(av[0]["x"]) > 100
+
+
+def test_same_seed_same_trajectories(tmp_path):
+    a, _ = run_scenario(tmp_path / "a", "parking-6x4", steps=150, seed=4)
+    b, _ = run_scenario(tmp_path / "b", "parking-6x4", steps=150, seed=4)
+    c, _ = run_scenario(tmp_path / "c", "parking-6x4", steps=150, seed=5)
+    ta, tb, tc = ((p / "trajectories.csv").read_bytes() for p in (a, b, c))
+    assert ta == tb
+    assert ta != tc
+
+
+def test_external_controllers_started_by_hand(tmp_path):
+    out = tmp_path / "ext"
+    sim = subprocess.Popen([sys.executable, "-m", "cosim", "run", "parking-6x4", "--external", "--steps", "50",
+                            "--out", str(out), "--deadline-ms", "3000"], stdout=subprocess.PIPE, text=True)
+    ctls = []
+    try:
+        lines = []
+        while len(lines) < 2:
+            line = sim.stdout.readline()
+            assert line, "cosim run ended before printing the controller commands"
+            if line.startswith("  cosim controller"):
+                lines.append(line.split()[1:])
+        ctls = [subprocess.Popen([sys.executable, "-m", "cosim", *argv]) for argv in lines]
+        assert sim.wait(timeout=120) == 0
+    finally:
+        sim.kill()
+        for c in ctls:
+            c.wait(timeout=30)
+    s = json.loads((out / "summary.json").read_text())
+    assert s["steps"] == 50 and s["fallback_steps"] == 0
+    assert all(c.returncode == 0 for c in ctls)  # they stop by themselves when the simulator leaves
+
+
+def test_ctrl_c_keeps_finished_steps(tmp_path):
+    out = tmp_path / "int"
+    sim = subprocess.Popen([sys.executable, "-m", "cosim", "run", "unmarked-road", "--steps", "100000",
+                            "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    traj = out / "trajectories.csv"
+    t0 = time.monotonic()
+    while not (traj.exists() and traj.stat().st_size > 20_000):
+        assert time.monotonic() - t0 < 120 and sim.poll() is None
+        time.sleep(0.05)
+    sim.send_signal(signal.SIGINT)
+    sim.wait(timeout=60)
+    s = json.loads((out / "summary.json").read_text())
+    assert s["interrupted"] is True
+    steps = {int(x["step"]) for x in rows(out)}
+    assert s["steps"] >= max(steps) and steps == set(range(1, max(steps) + 1))
+    assert "interrupted" in (out / "events.jsonl").read_text()
+
+
+@pytest.mark.parametrize("bad", ["--deadline-ms=0", "--steps=-3"])
+def test_bad_flags_exit_2(tmp_path, bad):
+    r = subprocess.run([sys.executable, "-m", "cosim", "run", "parking-6x4", bad, "--out", str(tmp_path / "x")],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "Traceback" not in r.stderr
