@@ -126,9 +126,7 @@ def _insertion_waves(network: Network, parked: Sequence[Parked]) -> list[Parked]
     return order
 
 
-def write_routes(
-    path: Path, network: Network, flows: Sequence[Flow], parked: Sequence[Parked], seed: int
-) -> Path:
+def write_routes(path: Path, network: Network, flows: Sequence[Flow], parked: Sequence[Parked], seed: int) -> Path:
     """Write a SUMO route file for ``network``: vTypes, the AV route, flows and parked cars.
 
     Types: one per human type (sublane-free, see :data:`networks.vtypes.SUBLANE_ATTRS`), ``parked_<type>``
