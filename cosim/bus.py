@@ -137,7 +137,7 @@ def decode(data: bytes, kind: type[Observation] | type[Command]) -> Any:
         ok = _finite((msg.t, msg.throttle, msg.steer, msg.compute_ms))
     else:
         ok = (
-            _finite((msg.t, msg.dt, *msg.ego, *msg.goal))
+            _finite((msg.t, msg.dt, *msg.ego, *msg.goal, *msgspec.structs.astuple(msg.vehicle)))
             and _finite(c for p in msg.boundary for c in p)
             and _finite(c for o in msg.others for c in (o.x, o.y, o.vx, o.vy, o.h, o.length, o.width))
         )
