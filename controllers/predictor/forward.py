@@ -66,7 +66,7 @@ class SamplerConfig:
         LotSpec("parking-10x6", 5, 6, 3),
     )
     """Lots the episodes cycle through (the paper's two scenarios, §IV-A)."""
-    episodes: int = 2000
+    episodes: int = 4000
     """Episodes to run (each episode: one lot, random spots, several moving cars)."""
     horizon: int = 100
     """Maximum steps per drive; ``T - 1`` of eq. 5 (a drive that has not collided by then is cut)."""

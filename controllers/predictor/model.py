@@ -240,11 +240,11 @@ class MotionPredictor(nn.Module):
         if c.lambda_action_nll:
             total = total + c.lambda_action_nll * tobit
         parts = {
-            "loss": float(total.detach()),
-            "nll": float(nll.mean()),
-            "mse": float(mse),
-            "r_a": float(r_a),
-            "action_nll": float(tobit),
+            "loss": total.item(),
+            "nll": nll.mean().item(),
+            "mse": mse.item(),
+            "r_a": r_a.item(),
+            "action_nll": tobit.item(),
         }
         return total, parts
 
