@@ -136,7 +136,11 @@ class _Reader:
         self.source = source
 
     def fail(self, fld: str, value: Any, expected: str) -> UserError:
-        return UserError(f"{self.source}: field '{fld}' = {value!r}: expected {expected}")
+        try:
+            shown = repr(value)
+        except ValueError:  # an int beyond Python's 4300-digit str limit
+            shown = f"<an integer of {value.bit_length()} bits>"
+        return UserError(f"{self.source}: field '{fld}' = {shown[:200]}: expected {expected}")
 
     def get(self, d: dict, key: str, kind: type | tuple, where: str, default: Any = ..., expected: str = "") -> Any:
         fld = f"{where}{key}"
@@ -146,6 +150,8 @@ class _Reader:
             return default
         v = d[key]
         if kind is float and isinstance(v, int) and not isinstance(v, bool):
+            if abs(v) > sys.float_info.max:
+                raise self.fail(fld, v, expected or "a finite number")
             v = float(v)
         if isinstance(v, bool) and kind is not bool or not isinstance(v, kind):
             raise self.fail(fld, v, expected or _name(kind))
@@ -185,8 +191,9 @@ def load(name_or_path: str | Path, network_names: list[str] | None = None) -> Sc
     src = str(path)
     try:
         raw = tomllib.loads(path.read_text(encoding="utf-8"))
-    except tomllib.TOMLDecodeError as e:
-        raise UserError(f"{src}: not valid TOML: {e}") from None
+    except (tomllib.TOMLDecodeError, RecursionError, ValueError) as e:
+        # RecursionError: arrays/tables nested too deeply; ValueError: an integer beyond 4300 digits
+        raise UserError(f"{src}: not valid TOML: {str(e) or type(e).__name__}") from None
     except (OSError, UnicodeDecodeError) as e:
         raise UserError(f"{src}: cannot read: {e}") from None
     return parse(raw, src, network_names)
@@ -283,7 +290,9 @@ def parse(raw: dict, source: str, network_names: list[str] | None = None) -> Sce
     except ValueError as e:
         raise UserError(f"{source}: [vehicle]: {e}") from None
     noise = r.get(raw, "process_noise", list, "", [0.0] * 5)
-    if len(noise) != 5 or not all(isinstance(v, int | float) and not isinstance(v, bool) and v >= 0 for v in noise):
+    if len(noise) != 5 or not all(
+        isinstance(v, int | float) and not isinstance(v, bool) and 0 <= v <= sys.float_info.max for v in noise
+    ):
         raise r.fail("process_noise", noise, "5 non-negative numbers (std of x, y, vx, vy, h)")
     return Scenario(
         name=r.get(raw, "name", str, "", Path(source).stem),
