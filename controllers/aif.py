@@ -7,7 +7,8 @@ Each decision:
 2. **Candidates** (eq. 27): ``n_prior`` action sequences sampled from the predictor's action
    distribution ``p(a | S; φ)``, re-queried along each rollout every ``requery`` steps (the MLP runs
    ``⌈T / requery⌉`` times per decision, batched over all candidates), plus ``n_local`` perturbations of
-   the previous plan (receding horizon warm start), the plan itself and a hard stop.
+   the previous plan (receding horizon warm start), the plan itself, a hard stop, and six held
+   full-lock/straight creeping manoeuvres (so that multi-point turns can start).
 3. **Rollouts** through the bicycle model (:func:`cosim.dynamics.step`, the AV's parameters, the
    VFE-refined action gains), state noise Σ propagated as diagonal variances.
 4. **EFE** (eq. 32–34, :mod:`controllers.efe`): ``G = Σ_τ risk + λ_amb ambiguity + λ_prior (−log p(a|S;φ))``.
@@ -25,7 +26,7 @@ import numpy as np
 
 from controllers.base import Action, Controller, params_of, register
 from controllers.efe import EFEConfig, EFEResult, action_nll, expected_free_energy, policy_posterior
-from controllers.reward import PreferenceConfig, Scene, in_spot
+from controllers.reward import HOLD_TOL, PreferenceConfig, Scene, in_spot
 from controllers.vfe import VFEConfig, VFEMonitor
 from cosim.bus import Observation
 from cosim.dynamics import braking_action, step
@@ -49,7 +50,7 @@ class AIFConfig:
     """AR(1) correlation of successive perturbations [-]."""
     prior_scale: float = 1.0
     """Scale of the predictor's std when sampling candidates (1: the predictor's own) [-]."""
-    selection: Literal["argmin", "sample", "average"] = "average"
+    selection: Literal["argmin", "sample", "average"] = "argmin"
     """argmin G, a sample of q(π), or the q(π)-weighted mean sequence."""
     hold_when_parked: bool = True
     """Once in the spot (issue 4's test) brake and stay: Algorithm 1 line 13 runs *until* parked."""
@@ -138,7 +139,7 @@ class AIFController(Controller):
         if self.prev_ego is not None:
             self.vfe.observe(self.prev_ego, self.prev_action, ego, goal, p, obs.dt, obs.step)
         self.prev_ego = ego
-        if cfg.hold_when_parked and obs.goal_kind == "spot" and in_spot(ego, goal):
+        if cfg.hold_when_parked and obs.goal_kind == "spot" and in_spot(ego, goal, *HOLD_TOL):
             a = braking_action(ego, p, obs.dt)
             self.prev_action = a
             return Action(float(a[0]), float(a[1]))
@@ -146,15 +147,17 @@ class AIFController(Controller):
         scene = Scene.from_observation(obs, cfg.pref.max_others)
         low, high = p.action_low, p.action_high
         T, K, L = cfg.horizon, cfg.n_prior, cfg.n_local
-        B = K + L + 2
+        prims = _primitives(p)
+        B = K + L + 2 + len(prims)
         acts = np.empty((B, T, 2))
+        acts[K + 2 + L:] = prims[:, None, :]
         # local candidates: the plan (row K), a hard stop (row K+1), perturbations of the plan
         w = self.rng.standard_normal((L, T, 2))
         for t in range(1, T):
             w[:, t] = cfg.local_corr * w[:, t - 1] + np.sqrt(1 - cfg.local_corr**2) * w[:, t]
         acts[K] = self.plan
         acts[K + 1] = braking_action(ego, p, obs.dt)
-        acts[K + 2:] = np.clip(self.plan + w * np.asarray(cfg.local_std), low, high)
+        acts[K + 2:K + 2 + L] = np.clip(self.plan + w * np.asarray(cfg.local_std), low, high)
         # prior candidates: sampled from p(a | S; φ) block by block, during the rollout
         n_blocks = -(-T // cfg.requery)
         xi = self.rng.standard_normal((n_blocks, K, 2)) * cfg.prior_scale
@@ -184,6 +187,15 @@ class AIFController(Controller):
         self.plan = np.concatenate([seq[1:], seq[-1:]], 0)
         self.prev_action = a
         return Action(float(a[0]), float(a[1]))
+
+
+def _primitives(p: Any) -> np.ndarray:
+    """Held manoeuvres ``[6, 2]``: creep forward/backward at full lock either way or straight.
+
+    Cheap candidates that let the planner start a multi-point turn its samples rarely find.
+    """
+    thr = 0.3 * p.max_accel
+    return np.array([(s * thr, k * p.max_steer) for s in (1.0, -1.0) for k in (-1.0, 0.0, 1.0)])
 
 
 def default_predictor() -> Any:

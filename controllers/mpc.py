@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from controllers.base import Action, Controller, params_of, register
-from controllers.reward import PreferenceConfig, Scene, in_spot, surprise
+from controllers.reward import HOLD_TOL, PreferenceConfig, Scene, in_spot, surprise
 from cosim.bus import Observation
 from cosim.dynamics import braking_action, rollout
 
@@ -66,7 +66,7 @@ class MPPIController(Controller):
         p = params_of(obs)
         if self.plan is None:
             self.reset(obs)
-        if cfg.hold_when_parked and obs.goal_kind == "spot" and in_spot(ego, np.asarray(obs.goal)):
+        if cfg.hold_when_parked and obs.goal_kind == "spot" and in_spot(ego, np.asarray(obs.goal), *HOLD_TOL):
             a = braking_action(ego, p, obs.dt)
             self.prev_action = a
             return Action(float(a[0]), float(a[1]))

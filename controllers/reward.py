@@ -2,15 +2,16 @@
 
 ``-log C_β(S) = -β R(S) + c`` with the reward of eq. 30 made bounded and physical::
 
-    R(S_τ, a_τ) = - λ_goal    · d_goal(S_τ)                       distance to the goal [m]
-                  - λ_heading · e_h(S_τ) · w(d)                   heading error to the spot axis (either way)
-                  - λ_speed   · |v_τ| · w(d)                      come to rest in a spot
+    R(S_τ, a_τ) = - λ_goal    · d_goal(S_τ)                       funnel distance to the goal [m]
+                  - λ_heading · e_h(S_τ) · exp(-d / r_heading)    heading error to the spot axis (either way)
+                  - λ_speed   · |v_τ| · exp(-d / r_speed)         come to rest in a spot
                   - λ_safety  · Σ_o φ(c_o(S_τ) - κ σ_pos)         clearance to other vehicles
                   - λ_safety  · φ(c_b(S_τ) - κ σ_pos)             clearance to the boundary
                   - λ_collide · [min clearance < 0]               overlap or leaving the area
                   - λ_smooth  · ‖(a_τ - a_{τ-1}) / a_range‖²       action smoothness
 
-with ``w(d) = exp(-d / r_heading)`` (heading and speed only matter near the goal), and the hinge
+with ``d = sqrt(u² + (k w)²)`` in the spot's frame (a funnel along the spot's axis), heading and speed
+terms that only matter near the goal, and the hinge
 ``φ(c) = max(0, 1 - c / margin)²`` (zero beyond ``margin``, 1 at contact). Clearances ``c`` are
 separating-axis gaps between the rectangles (exact overlap test, conservative distance), and the
 signed distance of the ego's rectangle to the boundary polygon. The paper's
@@ -40,12 +41,17 @@ class PreferenceConfig:
     """Inverse temperature β of C_β ∝ exp(β R) [-]."""
     goal: float = 1.0
     """λ_goal: weight of the distance to the goal position [1/m]."""
-    heading: float = 3.0
+    heading: float = 6.0
     """λ_heading: weight of the heading error (|sin Δh| for spots, (1 - cos Δh)/2 for exits) [-]."""
     speed: float = 1.0
     """λ_speed: weight of the speed near a spot (park at rest) [s/m]."""
-    heading_radius: float = 3.0
-    """r_heading: heading and speed terms fade in as exp(-d / r_heading) near the goal [m]."""
+    heading_radius: float = 5.0
+    """r_heading: the heading term fades in as exp(-d / r_heading) near the goal [m]."""
+    speed_radius: float = 1.5
+    """r_speed: the speed term fades in as exp(-d / r_speed) near a spot [m]."""
+    lateral: float = 2.0
+    """k: a spot's distance is ``sqrt(u² + (k w)²)`` in the spot frame (u along the axis, w across), a
+    funnel that makes the AV line up with the spot before it drives in [-]."""
     safety: float = 6.0
     """λ_safety: weight of the clearance hinge φ, per obstacle [-]."""
     margin: float = 0.6
@@ -62,7 +68,7 @@ class PreferenceConfig:
     """Only the nearest this many other vehicles count (bounded cost per decision)."""
 
     def __post_init__(self) -> None:
-        for name in ("beta", "heading_radius", "margin", "boundary_margin"):
+        for name in ("beta", "heading_radius", "speed_radius", "lateral", "margin", "boundary_margin"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"PreferenceConfig.{name} must be > 0, got {getattr(self, name)!r}")
         for name in ("goal", "heading", "speed", "safety", "collide", "smooth", "kappa"):
@@ -198,10 +204,19 @@ def boundary_clearance(states: np.ndarray, scene: Scene) -> np.ndarray:
     return np.where(inside, dist, -dist).min(-1)
 
 
-def goal_terms(states: np.ndarray, scene: Scene) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Distance to the goal [m], heading error in [0, 1], and speed [m/s]; each ``[..., T]``."""
+def goal_terms(states: np.ndarray, scene: Scene, lateral: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Funnel distance to the goal [m], heading error in [0, 1], and speed [m/s]; each ``[..., T]``.
+
+    For a spot, ``d = sqrt(u² + (k w)²)`` with ``(u, w)`` the position in the spot's frame; for an exit
+    the Euclidean distance (k = 1).
+    """
     gx, gy, gh = scene.goal
-    d = np.hypot(states[..., 0] - gx, states[..., 1] - gy)
+    dx, dy = states[..., 0] - gx, states[..., 1] - gy
+    if scene.spot:
+        c, s = np.cos(gh), np.sin(gh)
+        d = np.hypot(c * dx + s * dy, lateral * (c * dy - s * dx))
+    else:
+        d = np.hypot(dx, dy)
     dh = wrap_angle(states[..., 4] - gh)
     e_h = np.abs(np.sin(dh)) if scene.spot else 0.5 * (1.0 - np.cos(dh))
     return d, e_h, np.abs(speed(states))
@@ -225,11 +240,10 @@ def reward(
         cfg: weights.
         pos_std: predicted position std ``[..., T]`` [m]; clearances shrink by ``kappa * pos_std``.
     """
-    d, e_h, v = goal_terms(states, scene)
-    near = np.exp(-d / cfg.heading_radius)
-    r = -cfg.goal * d - cfg.heading * e_h * near
+    d, e_h, v = goal_terms(states, scene, cfg.lateral)
+    r = -cfg.goal * d - cfg.heading * e_h * np.exp(-d / cfg.heading_radius)
     if scene.spot:
-        r = r - cfg.speed * v * near
+        r = r - cfg.speed * v * np.exp(-d / cfg.speed_radius)
     shrink = cfg.kappa * np.asarray(pos_std)
     c_v = vehicle_clearance(states, scene) - (shrink[..., None] if np.ndim(shrink) else shrink)
     c_b = boundary_clearance(states, scene) - shrink
@@ -268,3 +282,8 @@ def in_spot(state: np.ndarray, goal: np.ndarray, pos_tol: float = 0.75, heading_
     dh = abs(float(wrap_angle(s[4] - goal[2])))
     e = min(dh, math.pi - dh)
     return d <= pos_tol and math.degrees(e) <= heading_tol_deg and abs(float(speed(s))) <= speed_tol
+
+
+HOLD_TOL = (0.5, 10.0, 0.3)
+"""Tighter than the success test (position [m], heading [deg], speed [m/s]): a controller holds the AV
+at rest once inside these, and keeps adjusting while it is merely inside the success tolerances."""

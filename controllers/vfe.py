@@ -10,9 +10,11 @@ the transition that just happened with the observed state::
     VFE = KL[q(θ) ‖ p(θ)] − E_q[log p(S' | S, a, θ)]
         ≈ ½ ρ ‖θ − θ_0‖² / N + mean_buffer Σ_d [½ r_d² / σ_d² + log σ_d + ½ log 2π]
 
-(a point-mass q and a Gaussian prior of precision ρ around the trained θ_0). When the mean z² over the
-last ``window`` transitions passes ``threshold``, θ is fine-tuned by Adam on the bounded buffer of recent
-transitions, at most ``budget_ms`` per step and ``iterations`` in all; each trigger and each finished
+(a point-mass q and a Gaussian prior of precision ρ around the trained θ_0). When the mean z² over
+the last ``window`` transitions passes ``threshold``, θ is fine-tuned on the bounded buffer of recent
+transitions: ``iters_per_step`` steps per decision (capped at ``budget_ms``), ``iterations`` in all;
+each step is one Adam step on log g and the closed-form MAP update of σ given g (exact for a Gaussian
+likelihood, the prior acting as ρ pseudo-observations of σ_0²). Each trigger and each finished
 refinement is an event. A plant that differs from the model (process noise on, another wheelbase)
 raises z²; the refinement lowers it. Optionally the predictor's own ``refine`` runs on the same buffer.
 """
@@ -44,13 +46,17 @@ class VFEConfig:
     sets it from held-out transitions instead)."""
     buffer: int = 200
     """Bounded buffer of recent transitions used for the fine-tune."""
-    budget_ms: float = 2.0
-    """Wall time the fine-tune may take per step [ms]."""
+    iters_per_step: int = 4
+    """Adam steps per decision while a refinement runs (fixed, so runs are deterministic)."""
+    budget_ms: float = 3.0
+    """Hard cap on the fine-tune's wall time per step [ms]; when it bites, fewer steps run that decision
+    (the refinement still ends after ``iterations`` steps, but its timing then depends on the machine)."""
     iterations: int = 40
     """Adam steps of one refinement."""
-    lr: float = 0.1
-    """Adam learning rate."""
-    prior_precision: float = 1.0
+    lr: float = 0.02
+    """Adam learning rate of the log gains (Adam's steps are ≈ lr each, so the gains move at most
+    ``exp(± lr · iterations)`` per refinement); the noise σ is set in closed form each step."""
+    prior_precision: float = 10.0
     """ρ: precision of the Gaussian prior on θ around the trained values (the KL term of eq. 28)."""
     cooldown: int = 20
     """Steps after a refinement before the monitor may trigger again."""
@@ -168,7 +174,7 @@ class VFEMonitor:
     def _start(self, step_index: int) -> None:
         import torch
 
-        self._theta_t = torch.tensor(self.theta, requires_grad=True)
+        self._theta_t = torch.tensor(self.theta[:2], requires_grad=True)
         self._opt = torch.optim.Adam([self._theta_t], lr=self.cfg.lr)
         self._iters_left = self.cfg.iterations
         self._before = self.windowed_error()
@@ -177,16 +183,35 @@ class VFEMonitor:
         self.events.append({"kind": "vfe_trigger", "step": step_index, "z2": self._before,
                             "threshold": self.cfg.threshold, "buffer": len(self.buf)})
 
+    def _noise_update(self, s: Any, a: Any, n: Any) -> None:
+        """The noise part of θ in closed form: the MAP σ² of a Gaussian, shrunk toward the trained σ_0²."""
+        import torch
+
+        with torch.no_grad():
+            mean = step(s, a * torch.exp(self._theta_t[:2]), self._params, self._dt)
+            r = n - mean
+            r = torch.cat([r[:, :4], wrap_angle(r[:, 4:5])], -1)
+            rho = self.cfg.prior_precision
+            var0 = np.exp(2 * self.theta0[2:])
+            var = (len(s) * (r**2).mean(0).numpy() + rho * var0) / (len(s) + rho)
+        self.theta[2:] = 0.5 * np.log(var)
+
     def _work(self, step_index: int) -> None:
         t0 = time.perf_counter()
         s, a, n = self._tensors()
-        while self._iters_left > 0 and (time.perf_counter() - t0) * 1e3 < self.cfg.budget_ms:
-            loss = self._vfe(self._theta_t, s, a, n)
+        done = 0
+        while (self._iters_left > 0 and done < self.cfg.iters_per_step
+               and (time.perf_counter() - t0) * 1e3 < self.cfg.budget_ms):
+            done += 1
+            import torch
+
+            loss = self._vfe(torch.cat([self._theta_t, torch.as_tensor(self.theta[2:])]), s, a, n)
             self._opt.zero_grad()
             loss.backward()
             self._opt.step()
             self._iters_left -= 1
-        self.theta = self._theta_t.detach().numpy().copy()
+            self.theta[:2] = self._theta_t.detach().numpy()
+            self._noise_update(s, a, n)
         if self.predictor is not None and self.cfg.refine_predictor and hasattr(self.predictor, "refine"):
             st, ac, nx, go = (np.stack(c) for c in zip(*self.buf, strict=True))
             self.predictor.refine(st, ac, nx, go, steps=1)

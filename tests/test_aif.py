@@ -1,0 +1,72 @@
+"""AIF controller: parks with the fake predictor, EFE used as designed, deterministic, bad input."""
+
+import math
+
+import numpy as np
+import pytest
+
+from controllers.aif import AIFConfig, AIFController
+from controllers.testing import GoalSeekingPredictor, make_observation, run_episode
+from cosim.dynamics import VehicleParams, make_state
+from networks.geometry import parking_lot
+
+LOT = parking_lot("t", 3)
+SPOTS = {s.id: s for s in LOT.spots}
+
+
+def aif(seed=0, **kw):
+    return AIFController(seed, GoalSeekingPredictor(), AIFConfig(**kw))
+
+
+def test_aif_parks_in_empty_lot():
+    r = run_episode(aif(), LOT, make_state(4.0, 9.5, 1.0, 0.0), SPOTS["B1"], [], steps=200)
+    assert r.parked and not r.collided
+
+
+def test_aif_parks_between_cars_deterministically():
+    start = make_state(16.0, 10.0, 0.5, math.pi)
+    parked = [SPOTS["B0"], SPOTS["B2"]]
+    runs = [run_episode(aif(5), LOT, start, SPOTS["B1"], parked, steps=200) for _ in range(2)]
+    assert runs[0].parked and not runs[0].collided
+    np.testing.assert_array_equal(runs[0].actions, runs[1].actions)
+    other = run_episode(aif(6), LOT, start, SPOTS["B1"], parked, steps=200)
+    assert not np.array_equal(other.actions, runs[0].actions)  # the seed matters
+
+
+def test_predictor_is_queried_a_bounded_number_of_times():
+    pred = GoalSeekingPredictor()
+    c = AIFController(0, pred, AIFConfig(horizon=20, requery=5))
+    p = VehicleParams()
+    obs = make_observation(LOT, make_state(4.0, 9.5, 1.0, 0.0), SPOTS["B1"], [], 0, 0.1, p)
+    c.reset(obs)
+    c.act(obs)
+    assert pred.calls == 4  # ⌈T / requery⌉ batched calls, not one per candidate or per step
+    assert c.last is not None and c.last.G.shape == (48 + 40 + 2 + 6,)
+
+
+def test_avoids_a_car_close_ahead():
+    # 3 m/s toward a parked car 1.2 m ahead: the controller must brake (and may swerve), never hit it
+    from controllers.reward import Scene, vehicle_clearance
+    from cosim.bus import Vehicle
+    from cosim.dynamics import step
+
+    p = VehicleParams()
+    s = make_state(8.0, 9.5, 3.0, 0.0)
+    cars = [Vehicle("c", "parked", 8.0 + p.length + 1.2, 9.5, 0.0, 0.0, 0.0, p.length, p.width)]
+    c = aif()
+    for k in range(20):
+        obs = make_observation(LOT, s, SPOTS["T2"], cars, k, 0.1, p)
+        if k == 0:
+            c.reset(obs)
+        a = c.act(obs)
+        s = step(s, np.array([a.throttle, a.steer]), p, 0.1)
+        assert vehicle_clearance(s[None, None], Scene.from_observation(obs))[0, 0, 0] > 0
+
+
+def test_non_finite_observation_is_rejected():
+    p = VehicleParams()
+    obs = make_observation(LOT, make_state(4.0, 9.5, 1.0, 0.0), SPOTS["B1"], [], 0, 0.1, p)
+    obs = obs.__class__(**{f: getattr(obs, f) for f in obs.__struct_fields__} | {"ego": (math.nan, 9.5, 0, 0, 0)})
+    c = aif()
+    with pytest.raises(ValueError, match="non-finite"):
+        c.act(obs)

@@ -1,0 +1,92 @@
+"""VFE monitor: triggers when the plant differs from the model, and the bounded refinement lowers the error."""
+
+import math
+
+import numpy as np
+
+from controllers.aif import AIFConfig, AIFController
+from controllers.testing import GoalSeekingPredictor, run_episode
+from controllers.vfe import VFEConfig, VFEMonitor, threshold_from_validation
+from cosim.dynamics import VehicleParams, make_state, step
+from networks.geometry import parking_lot
+
+NOISE = np.array([0.02, 0.02, 0.05, 0.05, 0.01])
+
+
+def transitions(plant, n=120, noise=None, seed=0, steer=0.5):
+    rng = np.random.default_rng(seed)
+    s = make_state(5.0, 9.5, 3.0, 0.0)
+    out = []
+    for _ in range(n):
+        a = np.array([rng.uniform(-1, 1), rng.uniform(-steer, steer)])
+        eps = None if noise is None else rng.normal(0, 1, 5) * noise
+        nxt = step(s, a, plant, 0.1, eps)
+        out.append((s, a, nxt))
+        s = nxt if abs(nxt[0]) < 50 else make_state(5.0, 9.5, 2.0, 0.0)
+    return out
+
+
+def feed(mon, trans, p):
+    for k, (s, a, n) in enumerate(trans):
+        mon.observe(s, a, n, np.zeros(3), p, 0.1, k)
+
+
+def test_calibrated_plant_never_triggers():
+    p = VehicleParams()
+    mon = VFEMonitor(NOISE, VFEConfig())
+    feed(mon, transitions(p, noise=NOISE), p)
+    assert mon.windowed_error() < 2.0
+    assert mon.events == []
+
+
+def test_refinement_lowers_error_with_process_noise():
+    p = VehicleParams()
+    mon = VFEMonitor(NOISE, VFEConfig(budget_ms=50.0, iters_per_step=60, iterations=60, cooldown=1000))
+    feed(mon, transitions(p, noise=5 * NOISE), p)
+    kinds = [e["kind"] for e in mon.events]
+    assert kinds[:2] == ["vfe_trigger", "vfe_refined"]
+    done = mon.events[1]
+    assert done["z2_after"] < 0.5 * done["z2_before"]
+    assert done["vfe_after"] < done["vfe_before"]
+    assert np.all(mon.noise_std > NOISE)  # it learned that the plant is noisier
+
+
+def test_refinement_lowers_error_with_another_wheelbase():
+    declared, plant = VehicleParams(), VehicleParams(wheelbase=4.0)
+    mon = VFEMonitor(NOISE, VFEConfig(budget_ms=50.0, iters_per_step=80, iterations=80, cooldown=1000))
+    trans = transitions(plant, noise=NOISE, steer=0.75)
+    feed(mon, trans, declared)
+    done = [e for e in mon.events if e["kind"] == "vfe_refined"]
+    assert done and done[0]["z2_after"] < 0.5 * done[0]["z2_before"]
+    assert mon.gains[1] < 0.95  # a longer wheelbase turns less: the steering gain fell
+
+
+def test_refinement_time_is_bounded_per_step():
+    p = VehicleParams()
+    mon = VFEMonitor(NOISE, VFEConfig(budget_ms=1.0, iters_per_step=100, iterations=40))
+    import time
+
+    worst = 0.0
+    for k, (s, a, n) in enumerate(transitions(p, noise=5 * NOISE, n=80)):
+        t0 = time.perf_counter()
+        mon.observe(s, a, n, np.zeros(3), p, 0.1, k)
+        worst = max(worst, (time.perf_counter() - t0) * 1e3)
+    assert any(e["kind"] == "vfe_refined" for e in mon.events)
+    assert worst < 25.0  # one Adam step (a few ms at most) past the 1 ms budget, never the whole refinement
+
+
+def test_threshold_from_validation():
+    z2 = np.random.default_rng(0).chisquare(5, 5000) / 5
+    thr = threshold_from_validation(z2, 20)
+    assert 1.2 < thr < 2.5
+
+
+def test_controller_logs_refinement_with_noisy_plant():
+    lot = parking_lot("t", 3)
+    spot = {s.id: s for s in lot.spots}["B1"]
+    c = AIFController(0, GoalSeekingPredictor(), AIFConfig())
+    r = run_episode(c, lot, make_state(4.0, 9.5, 1.0, 0.0), spot, [], steps=100, noise_std=3 * NOISE, seed=1,
+                    stop_when_parked=1000)
+    assert not r.collided
+    assert any(e["kind"] == "vfe_refined" for e in c.events)
+    assert math.isfinite(c.vfe.noise_std.sum())
