@@ -52,6 +52,13 @@ def others_array(obs: Observation) -> np.ndarray:
 
 ControllerFactory = Callable[[int], Controller]
 _REGISTRY: dict[str, tuple[str, ControllerFactory]] = {}
+BUILTIN_MODULES = {
+    "reference": "controllers.reference",
+    "aif": "controllers.aif",
+    "mpc": "controllers.mpc",
+}
+"""Built-in controller names → the module that registers each; imported only when asked for, so a
+process that runs the reference controller never pays for importing torch."""
 
 
 def register(name: str, summary: str) -> Callable[[ControllerFactory], ControllerFactory]:
@@ -64,26 +71,34 @@ def register(name: str, summary: str) -> Callable[[ControllerFactory], Controlle
     return deco
 
 
+def known_names() -> list[str]:
+    """Names ``make_controller`` accepts, without importing any controller module."""
+    return sorted(set(BUILTIN_MODULES) | set(_REGISTRY))
+
+
 def available() -> dict[str, str]:
-    """Controller names with their one-line summaries."""
-    _load_builtins()
+    """Controller names with their one-line summaries (imports every built-in)."""
+    for name in BUILTIN_MODULES:
+        _load(name)
     return {k: v[0] for k, v in sorted(_REGISTRY.items())}
 
 
 def make_controller(name: str, seed: int) -> Controller:
     """Instantiate the controller called ``name``; ``KeyError`` naming the known ones otherwise."""
-    _load_builtins()
+    _load(name)
     if name not in _REGISTRY:
-        raise KeyError(f"unknown controller {name!r}; known: {sorted(_REGISTRY)}")
+        raise KeyError(f"unknown controller {name!r}; known: {known_names()}")
     return _REGISTRY[name][1](seed)
 
 
-def _load_builtins() -> None:
+def _load(name: str) -> None:
     import importlib
 
-    for mod in ("controllers.reference", "controllers.aif", "controllers.mpc"):
-        try:
-            importlib.import_module(mod)
-        except ModuleNotFoundError as e:
-            if e.name != mod:  # a real missing dependency inside an existing module
-                raise
+    mod = BUILTIN_MODULES.get(name)
+    if mod is None or name in _REGISTRY:
+        return
+    try:
+        importlib.import_module(mod)
+    except ModuleNotFoundError as e:
+        if e.name != mod:  # a real missing dependency inside an existing module
+            raise

@@ -8,6 +8,7 @@ up within ``wait_s``.
 
 from __future__ import annotations
 
+import os
 import sys
 import threading
 import time
@@ -47,8 +48,9 @@ class ControllerProcessConfig:
     """Authority token the simulator handed out for these AVs."""
     wait_s: float = 120.0
     """Give up if the simulator has not appeared after this long [s]."""
-    spin_s: float = 0.002
-    """Busy-poll this long [s] after each command before sleeping (a sleeping process wakes slowly)."""
+    spin_s: float = 0.02
+    """Busy-poll this long [s] after each command before sleeping: a sleeping process wakes slowly
+    (≈1.5 ms on these 2-vCPU machines), which would add to every step's round trip."""
 
 
 def main(cfg: ControllerProcessConfig) -> int:
@@ -67,7 +69,7 @@ def main(cfg: ControllerProcessConfig) -> int:
             (sim_gone if sample.kind == zenoh.SampleKind.DELETE else sim_seen).set()
 
         watch = session.liveliness().declare_subscriber(key_sim(cfg.run), on_sim, history=True)
-        subs = {av: session.declare_subscriber(key_obs(cfg.run, av), zenoh.handlers.RingChannel(64)) for av in cfg.avs}
+        subs = {av: session.declare_subscriber(key_obs(cfg.run, av), zenoh.handlers.FifoChannel(1024)) for av in cfg.avs}
         pubs = {av: session.declare_publisher(key_cmd(cfg.run, av)) for av in cfg.avs}
         last = dict.fromkeys(cfg.avs, -1)
         # tokens last: when the simulator sees them, the subscribers above are already declared
@@ -115,6 +117,8 @@ def main(cfg: ControllerProcessConfig) -> int:
                     idle_since = now
                 elif now - idle_since > cfg.spin_s:
                     time.sleep(0.0002)
+                else:
+                    os.sched_yield()
         finally:
             for t in tokens:
                 t.undeclare()

@@ -60,9 +60,9 @@ def _controller(args: argparse.Namespace) -> int:
 
 
 def _check_controller(name: str) -> None:
-    from controllers.base import available
+    from controllers.base import known_names
 
-    known = available()
+    known = known_names()
     if name not in known:
         raise UserError(f"--controller {name!r}: expected one of {', '.join(known)}")
 

@@ -30,7 +30,7 @@ from cosim import bus as busmod
 from cosim import dynamics
 from cosim.bus import SCHEMA_VERSION, BusConfig, Command, Observation, Vehicle, VehicleSpec
 from cosim.errors import BadMessage, FatalError, UserError
-from cosim.recorder import Recorder, fmt, plot_trajectories
+from cosim.recorder import Recorder, plot_trajectories
 from cosim.scenario import Scenario
 from cosim.scenario import load as load_scenario
 from cosim.sumo import Sumo, SumoVehicle
@@ -43,6 +43,8 @@ GOAL_HEADING_TOL = math.radians(15.0)
 """Parked: heading within this angle of the spot axis, either way [rad]."""
 GOAL_SPEED_TOL = 0.5
 """Parked: speed at most this [m/s]."""
+_ROW = "%d,%.6f,%s,%s,%.6f,%.6f,%.6f,%.6f,%.6f,%.6f\n"
+"""One trajectories.csv row: fixed decimals so equal runs are byte-identical."""
 REACH = 60.0
 """Other vehicles farther than this from an AV are left out of its observation [m]."""
 WARMUP_STEPS = 2
@@ -117,6 +119,10 @@ class Run:
         self.humans_seen: set[str] = set()
         self.parked_ids: set[str] = set()
         self.step_ms: list[float] = []
+        self.sumo_ms: list[float] = []
+        self.overhead_ms: list[float] = []
+        self.world: list[SumoVehicle] = []
+        self._bnd_cache: dict[int, tuple] = {}
         self.rtt_ms: list[float] = []
         self.dropped = 0
         self.rejected: dict[str, int] = {}
@@ -173,6 +179,13 @@ class Run:
         if self.net.kind == "lot":
             return self.net.boundary
         return self.net.segments[min(av.segment, len(self.net.segments) - 1)].polygon
+
+    def _boundary_tuple(self, av: AV) -> tuple:
+        key = av.segment if self.net.kind == "road" else -1
+        if key not in self._bnd_cache:
+            coords = list(self._boundary(av).exterior.coords)[:-1]
+            self._bnd_cache[key] = tuple((float(x), float(y)) for x, y in coords)
+        return self._bnd_cache[key]
 
     def _sample_starts(self, parked_polys: list) -> dict[str, np.ndarray]:
         """Start states: given poses, or random inside the lot (paper Fig. 8), or the road's entry."""
@@ -237,7 +250,7 @@ class Run:
             if o.id != av.id:
                 s = o.state
                 others.append(Vehicle(o.id, "av", *map(float, s), o.params.length, o.params.width))
-        bnd = tuple((float(x), float(y)) for x, y in list(self._boundary(av).exterior.coords)[:-1])
+        bnd = self._boundary_tuple(av)
         p = av.params
         return Observation(
             SCHEMA_VERSION,
@@ -271,6 +284,8 @@ class Run:
                     return got
                 if now > spin_until:
                     time.sleep(0.0001)
+                else:
+                    os.sched_yield()  # spin, but let a contending controller process run
                 continue
             try:
                 cmd = busmod.decode(sample.payload.to_bytes(), Command)
@@ -299,12 +314,9 @@ class Run:
     def tick(self) -> None:
         """One lockstep step."""
         t0 = time.perf_counter()
-        # sumo → bus
-        world = [w for w in self.sim.vehicles() if w.id not in self.avs]
+        # sumo → bus (the world as SUMO left it after the previous step)
+        world = self.world
         world_xy = np.array([(w.x, w.y) for w in world]) if world else np.zeros((0, 2))
-        for w in world:
-            if w.id not in self.parked_ids:
-                self.humans_seen.add(w.id)
         active = [av for av in self.avs.values() if not av.reached]
         t_pub = time.perf_counter()
         for av in active:
@@ -312,55 +324,56 @@ class Run:
         # bus → plant
         waiting = {av.id for av in active if av.id in self.alive}
         cmds = self.collect(waiting, t_pub) if waiting else {}
-        # plant → sumo
+        # plant → sumo: one batched bicycle-model step for every AV
         t_now = self.sim.time()
-        for av in self.avs.values():
+        avs = list(self.avs.values())
+        states = np.stack([av.state for av in avs])
+        actions = np.empty((len(avs), 2))
+        for i, av in enumerate(avs):
             cmd = cmds.get(av.id)
-            if av.reached:
-                action = dynamics.braking_action(av.state, av.params, self.dt)
-            elif cmd is None:
-                action = dynamics.braking_action(av.state, av.params, self.dt)
+            if cmd is not None and not av.reached:
+                actions[i] = (cmd.throttle, cmd.steer)
+                av.decision_ms.append(cmd.compute_ms)
+                continue
+            actions[i] = dynamics.braking_action(av.state, av.params, self.dt)
+            if not av.reached:
                 av.fallback_steps += 1
                 reason = "no_controller" if av.id not in self.alive else "deadline"
                 self.rec.event("fallback", self.k, t_now, av=av.id, reason=reason)
-            else:
-                action = np.array([cmd.throttle, cmd.steer])
-                av.decision_ms.append(cmd.compute_ms)
-            noise = self.rng.normal(0.0, self.noise) if self.noise.any() else None
-            av.state = dynamics.step(av.state, action, av.params, self.dt, noise)
-            av.last_action = action
-            self.sim.place(av.id, *av.state[[0, 1, 4]], float(dynamics.speed(av.state)), av.params.length)
+        noise = self.rng.normal(0.0, self.noise, size=states.shape) if self.noise.any() else None
+        states = dynamics.step(states, actions, self.scen.vehicle, self.dt, noise)
+        speeds = dynamics.speed(states)
+        for i, av in enumerate(avs):
+            av.state, av.last_action = states[i], actions[i]
+            self.sim.place(av.id, states[i, 0], states[i, 1], states[i, 4], float(speeds[i]), av.params.length)
+        t_sumo = time.perf_counter()
         self.sim.step()
+        self.sumo_ms.append((time.perf_counter() - t_sumo) * 1e3)
         self.k += 1
-        self._after_step(world)
+        self.read_world()
+        self._record(speeds)
+        self._collisions_and_goals(self.world, self.sim.time())
         self.step_ms.append((time.perf_counter() - t0) * 1e3)
+        # what the lockstep costs beyond SUMO's step and the slowest controller's own compute
+        compute = max((c.compute_ms for c in cmds.values()), default=0.0)
+        self.overhead_ms.append(self.step_ms[-1] - self.sumo_ms[-1] - compute)
 
-    def _after_step(self, world_before: list[SumoVehicle]) -> None:
+    def read_world(self) -> None:
+        """Read every non-AV vehicle from SUMO (once per step: obs k+1 and the record of step k share it)."""
+        self.world = [w for w in self.sim.vehicles() if w.id not in self.avs]
+        for w in self.world:
+            if w.id not in self.parked_ids:
+                self.humans_seen.add(w.id)
+
+    def _record(self, av_speeds: np.ndarray) -> None:
         t = self.sim.time()
-        world = [w for w in self.sim.vehicles() if w.id not in self.avs]
-        rows = []
-        for av in self.avs.values():
-            s = av.state
-            rows.append((self.k, fmt(t), av.id, "av", *map(fmt, s), fmt(float(dynamics.speed(s)))))
-        for w in world:
+        k = self.k
+        rows = [_ROW % (k, t, av.id, "av", *av.state, av_speeds[i]) for i, av in enumerate(self.avs.values())]
+        for w in self.world:
             kind = "parked" if w.id in self.parked_ids else "human"
             c, sn = math.cos(w.h), math.sin(w.h)
-            rows.append(
-                (
-                    self.k,
-                    fmt(t),
-                    w.id,
-                    kind,
-                    fmt(w.x),
-                    fmt(w.y),
-                    fmt(w.speed * c),
-                    fmt(w.speed * sn),
-                    fmt(w.h),
-                    fmt(w.speed),
-                )
-            )
-        self.rec.step(rows)
-        self._collisions_and_goals(world, t)
+            rows.append(_ROW % (k, t, w.id, kind, w.x, w.y, w.speed * c, w.speed * sn, w.h, w.speed))
+        self.rec.step_text("".join(rows))
 
     def _collisions_and_goals(self, world: list[SumoVehicle], t: float) -> None:
         polys = {w.id: (w, None) for w in world}
@@ -466,6 +479,8 @@ class Run:
             "rejected_messages": dict(sorted(self.rejected.items())),
             "step_ms": {"p50": _pct(self.step_ms, 50), "p99": _pct(self.step_ms, 99)},
             "bus_rtt_ms": {"p50": _pct(self.rtt_ms, 50), "p99": _pct(self.rtt_ms, 99)},
+            "sumo_step_ms": {"p50": _pct(self.sumo_ms, 50), "p99": _pct(self.sumo_ms, 99)},
+            "overhead_ms": {"p50": _pct(self.overhead_ms, 50), "p99": _pct(self.overhead_ms, 99)},
             "avs": avs,
             "run_id": self.run_id,
         }
@@ -515,7 +530,7 @@ def run(cfg: RunConfig) -> dict:
     argv = [
         *built.sumo_args(),
         "-r",
-        str(routes),
+        ",".join([str(routes), *scen.route_files]),
         "--step-length",
         str(r.dt),
         "--seed",
@@ -557,7 +572,7 @@ def run(cfg: RunConfig) -> dict:
                     r.alive.add(av)
 
             alive_sub = session.liveliness().declare_subscriber(f"cosim/{r.run_id}/ctl/*", on_alive, history=True)
-            r.cmd_sub = session.declare_subscriber(f"cosim/{r.run_id}/av/*/cmd", zenoh.handlers.RingChannel(4096))
+            r.cmd_sub = session.declare_subscriber(f"cosim/{r.run_id}/av/*/cmd", zenoh.handlers.FifoChannel(1 << 16))
             r.obs_pub = {a.id: session.declare_publisher(busmod.key_obs(r.run_id, a.id)) for a in scen.avs}
             try:
                 _prepare_world(r, sim)
@@ -608,6 +623,7 @@ def _prepare_world(r: Run, sim: Sumo) -> None:
                 sim.place(
                     av.id, av.state[0], av.state[1], av.state[4], float(dynamics.speed(av.state)), av.params.length
                 )
+    r.read_world()
     missing = [a for a in r.avs if a not in sim.ids()]
     if missing:
         raise FatalError(f"SUMO could not insert the AVs {missing} on route av_route")

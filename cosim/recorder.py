@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import csv
 import json
-import math
 import os
 from pathlib import Path
 from typing import Any
@@ -49,8 +48,7 @@ class Recorder:
         self.out = Path(out)
         self.out.mkdir(parents=True, exist_ok=True)
         self._traj_f = open(self.out / "trajectories.csv", "w", newline="", encoding="utf-8")
-        self._traj = csv.writer(self._traj_f)
-        self._traj.writerow(TRAJECTORY_COLUMNS)
+        self._traj_f.write(",".join(TRAJECTORY_COLUMNS) + "\n")
         self._events_f = open(self.out / "events.jsonl", "w", encoding="utf-8")
         self.n_events = 0
 
@@ -65,9 +63,9 @@ class Recorder:
         self._events_f.flush()
         self.n_events += 1
 
-    def step(self, rows: list[tuple]) -> None:
-        """Append one step's rows (see ``TRAJECTORY_COLUMNS``) and flush."""
-        self._traj.writerows(rows)
+    def step_text(self, text: str) -> None:
+        """Append one step's CSV rows (already formatted, see ``TRAJECTORY_COLUMNS``) and flush."""
+        self._traj_f.write(text)
         self._traj_f.flush()
 
     def summary(self, summary: dict) -> None:
@@ -85,11 +83,6 @@ class Recorder:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-
-def fmt(v: float) -> str:
-    """Fixed 6-decimal text of a float: trajectories compare byte for byte across runs."""
-    return f"{v:.6f}" if math.isfinite(v) else "nan"
 
 
 def plot_trajectories(out: Path, boundary: Any, spots: list[Any], segments: list[Any], av_ids: list[str]) -> Path:

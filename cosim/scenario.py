@@ -107,6 +107,8 @@ class Scenario:
     """The AVs' physical parameters."""
     process_noise: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)
     """Std of the plant's additive state noise on ``[x, y, vx, vy, h]`` ("slippery" runs); 0 = none."""
+    route_files: tuple[str, ...] = ()
+    """Extra SUMO route files loaded after the generated demand (absolute, resolved against the file)."""
     source: str = ""
     """The file it was read from."""
 
@@ -216,6 +218,7 @@ def parse(raw: dict, source: str, network_names: list[str] | None = None) -> Sce
             "flow",
             "vehicle",
             "process_noise",
+            "route_files",
         },
         "",
     )
@@ -294,7 +297,16 @@ def parse(raw: dict, source: str, network_names: list[str] | None = None) -> Sce
         isinstance(v, int | float) and not isinstance(v, bool) and 0 <= v <= sys.float_info.max for v in noise
     ):
         raise r.fail("process_noise", noise, "5 non-negative numbers (std of x, y, vx, vy, h)")
+    route_files = []
+    for i, rf in enumerate(r.get(raw, "route_files", list, "", [])):
+        if not isinstance(rf, str):
+            raise r.fail(f"route_files[{i}]", rf, "a path to a SUMO route file")
+        path = Path(source).parent / rf
+        if not path.is_file():
+            raise r.fail(f"route_files[{i}]", rf, f"an existing SUMO route file (looked for {path})")
+        route_files.append(str(path.resolve()))
     return Scenario(
+        route_files=tuple(route_files),
         name=r.get(raw, "name", str, "", Path(source).stem),
         description=r.get(raw, "description", str, "", ""),
         network=network,
