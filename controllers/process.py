@@ -69,7 +69,9 @@ def main(cfg: ControllerProcessConfig) -> int:
             (sim_gone if sample.kind == zenoh.SampleKind.DELETE else sim_seen).set()
 
         watch = session.liveliness().declare_subscriber(key_sim(cfg.run), on_sim, history=True)
-        subs = {av: session.declare_subscriber(key_obs(cfg.run, av), zenoh.handlers.FifoChannel(1024)) for av in cfg.avs}
+        subs = {
+            av: session.declare_subscriber(key_obs(cfg.run, av), zenoh.handlers.FifoChannel(1024)) for av in cfg.avs
+        }
         pubs = {av: session.declare_publisher(key_cmd(cfg.run, av)) for av in cfg.avs}
         last = dict.fromkeys(cfg.avs, -1)
         # tokens last: when the simulator sees them, the subscribers above are already declared

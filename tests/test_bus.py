@@ -4,8 +4,8 @@ import time
 import msgspec
 import pytest
 import zenoh
-
 from conftest import spawn_controller, wait_alive
+
 from cosim import bus
 from cosim.errors import BadMessage
 
