@@ -5,12 +5,13 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 
 from networks.geometry import parking_lot
-from networks.lot import lot_network
+from networks.lot import busy_lot_network, lot_network
 from networks.network import BuiltNetwork, Network
-from networks.road import unmarked_road
+from networks.road import reference_line, road_network, unmarked_road
 
 __all__ = ["BuiltNetwork", "Network", "get", "names"]
 
@@ -21,7 +22,37 @@ _BUILTINS: dict[str, Callable[[], Network]] = {
     "parking-10x6": lambda: lot_network(
         parking_lot("parking-10x6", 5), "10-spot lot (2 rows of 5), 27 x 19 m, 8 m aisle"
     ),
+    "parking-busy": lambda: busy_lot_network(
+        parking_lot("parking-busy", 6),
+        "12-spot lot (2 rows of 6), 30 x 19 m, with entry/exit roads: human visitors park 60 s in the top row "
+        "and B0/B5, then leave",
+        visitor_spots=("T0", "T1", "T2", "T3", "T4", "T5", "B0", "B5"),
+    ),
     "unmarked-road": lambda: unmarked_road("unmarked-road"),
+    "unmarked-road-long": lambda: unmarked_road("unmarked-road-long", length=5000.0),
+    "unmarked-curve": lambda: road_network(
+        "unmarked-curve",
+        # 100 m straight, 90 deg left and 90 deg right at 80 m radius, 100 m straight: 451 m
+        reference_line([(100.0, 0.0), (40 * math.pi, 1 / 80), (40 * math.pi, -1 / 80), (100.0, 0.0)]),
+        segment_length=50.0,
+        description="451 m S-curve (2 x 90 deg at 80 m radius), no lane markings: one 6 m lane per direction, "
+        "50 m segments",
+    ),
+    "unmarked-bottleneck": lambda: road_network(
+        "unmarked-bottleneck",
+        reference_line([(600.0, 0.0)]),
+        narrowing=(250.0, 350.0, 3.5),
+        shoulder=(120.0, 170.0),
+        description="600 m two-way road, 6 m lanes; the eastbound lane narrows to 3.5 m on 250-350 m; "
+        "shoulder places P0 (120 m), P1 (170 m)",
+    ),
+    "unmarked-two-way": lambda: road_network(
+        "unmarked-two-way",
+        reference_line([(1000.0, 0.0)]),
+        layout="shared",
+        width=9.0,
+        description="1000 m straight road, one 9 m carriageway shared by both directions (SUMO bidi edges)",
+    ),
 }
 
 

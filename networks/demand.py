@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 from xml.sax.saxutils import quoteattr
 
 import numpy as np
@@ -20,7 +21,7 @@ from networks.vtypes import (
     HumanType,
 )
 
-__all__ = ["AV_ROUTE_ID", "HUMAN_TYPES", "Flow", "Parked", "write_routes"]
+__all__ = ["AV_ROUTE_ID", "BACKLOG_WARN", "HUMAN_TYPES", "Flow", "Parked", "insertion_backlog", "write_routes"]
 
 AV_ROUTE_ID = "av_route"
 """``<route id>`` over ``Network.av_route``."""
@@ -44,6 +45,9 @@ class Flow:
     """First insertion [s] (plus a seeded phase within one period)."""
     end: float = 3600.0
     """No insertion after this [s]."""
+    park_s: float | None = None
+    """On a visiting route of a busy lot (``Network.visits``): how long each vehicle parks [s];
+    ``None``: the network's default."""
 
 
 @dataclass(frozen=True)
@@ -87,13 +91,25 @@ def _validate(network: Network, flows: Sequence[Flow], parked: Sequence[Parked])
             raise ValueError(f"flow vehs_per_hour must be positive, got {f.vehs_per_hour!r}")
         if not (0 <= f.begin < f.end):
             raise ValueError(f"flow needs 0 <= begin < end, got begin={f.begin!r} end={f.end!r}")
-    if parked and network.lot is None:
-        raise ValueError(f"network {network.name!r} has no parking spots; parked cars need a lot")
+        if f.park_s is not None:
+            if f.route not in network.visits:
+                raise ValueError(
+                    f"flow park_s needs a visiting route; {network.name!r} has {sorted(network.visits) or 'none'}"
+                )
+            if not (f.park_s > 0 and np.isfinite(f.park_s)):
+                raise ValueError(f"flow park_s must be positive, got {f.park_s!r}")
+    if parked and network.lot is None and not network.roadside:
+        raise ValueError(
+            f"network {network.name!r} has no parking spots; parked cars need a lot or a road with shoulder places"
+        )
     seen = set()
     for p in parked:
         if p.type not in HUMAN_TYPES:
             raise ValueError(f"parked type {p.type!r} unknown; types: {sorted(HUMAN_TYPES)}")
-        spot = network.lot.spot(p.spot)  # KeyError naming the spots
+        if network.lot is None:
+            spot = network.roadside_spot(p.spot).spot  # KeyError naming the places
+        else:
+            spot = network.lot.spot(p.spot)  # KeyError naming the spots
         if p.spot in seen:
             raise ValueError(f"spot {p.spot!r} holds two parked vehicles")
         seen.add(p.spot)
@@ -109,6 +125,8 @@ def _insertion_waves(network: Network, parked: Sequence[Parked]) -> list[Parked]
     step later; SUMO stops trying an edge's insertions at the first vehicle that does not fit (no
     ``--eager-insert``), so cars whose aisle footprints do not overlap go first, wave by wave.
     """
+    if network.lot is None:
+        return list(parked)  # shoulder places are on different stretches of the road
     pa = {s.id: s for s in network.source.parking}
     items = sorted(parked, key=lambda p: -pa[network.parking_area(p.spot)].end_pos)
     order: list[Parked] = []
@@ -150,20 +168,49 @@ def write_routes(path: Path, network: Network, flows: Sequence[Flow], parked: Se
     )
     lines.append(f'    <route id="{AV_ROUTE_ID}" edges="{" ".join(network.av_route)}"/>')
     departures = []
+    taken = {network.parking_area(p.spot) for p in parked} if network.lot is not None else set()
+    n_visit = 0
     for i, f in enumerate(flows):
         o, d = network.flows_from_to[f.route]
         period = 3600.0 / f.vehs_per_hour
         begin = f.begin + float(rng.uniform(0.0, min(period, f.end - f.begin)))
+        head = (
+            f'    <flow id="flow{i}_{f.type}_{f.route}" type="{f.type}" from="{o}" to="{d}"'
+            f' begin="{begin:.2f}" end="{f.end:.2f}" vehsPerHour="{f.vehs_per_hour:g}"'
+            f' departLane="best" departPosLat="{network.depart_pos_lat}" departSpeed="max"'
+        )
+        visit = network.visits.get(f.route)
+        if visit is None:
+            departures.append((begin, head + "/>"))
+            continue
+        # a first target per flow, spread over the free visitor spaces; the network's rerouter on the
+        # entry edge sends a vehicle whose target is occupied to another free one
+        free = [a for a in visit.areas if a not in taken] or list(visit.areas)
+        target = free[n_visit % len(free)]
+        n_visit += 1
+        duration = visit.duration if f.park_s is None else f.park_s
         departures.append(
-            (
-                begin,
-                f'    <flow id="flow{i}_{f.type}_{f.route}" type="{f.type}" from="{o}" to="{d}"'
-                f' begin="{begin:.2f}" end="{f.end:.2f}" vehsPerHour="{f.vehs_per_hour:g}"'
-                ' departLane="best" departPosLat="random" departSpeed="max"/>',
-            )
+            (begin, f'{head}>\n        <stop parkingArea="{target}" duration="{duration:g}"/>\n    </flow>')
         )
     areas = {s.id: s for s in network.source.parking}
     for p in _insertion_waves(network, parked):
+        if network.lot is None:
+            r = network.roadside_spot(p.spot)
+            t = HUMAN_TYPES[p.type]
+            edge = r.lane.rsplit("_", 1)[0]
+            front = r.pos + t.length / 2
+            departures.append(
+                (
+                    0.0,
+                    f'    <vehicle id="parked_{p.spot}" type="{PARKED_PREFIX}{p.type}" depart="0"'
+                    f' departPos="{front:.3f}" departPosLat="{r.pos_lat:.3f}" departSpeed="0">\n'
+                    f'        <route edges="{edge}"/>\n'
+                    f'        <stop lane="{r.lane}" startPos="{front - t.length:.3f}" endPos="{front:.3f}"'
+                    f' posLat="{r.pos_lat:.3f}" until="{PARKED_UNTIL:g}"/>\n'
+                    "    </vehicle>",
+                )
+            )
+            continue
         area = areas[network.parking_area(p.spot)]
         edge = area.lane.rsplit("_", 1)[0]
         departures.append(
@@ -182,3 +229,22 @@ def write_routes(path: Path, network: Network, flows: Sequence[Flow], parked: Se
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("\n".join(lines) + "\n")
     return path
+
+
+def insertion_backlog(sumo_module: Any) -> dict[str, int]:
+    """Return the vehicles SUMO wanted to insert but could not yet, per flow id (``libsumo`` or ``traci``).
+
+    Pass the connected ``libsumo``/``traci`` module (this package imports neither). A backlog that keeps
+    growing means the demand exceeds what the network can take at its entry (SUMO then delays insertions
+    silently): the caller should log a warning (e.g. when a flow's backlog passes
+    :data:`BACKLOG_WARN` vehicles) rather than report the run's demand as given.
+    """
+    counts: dict[str, int] = {}
+    for vid in sumo_module.simulation.getPendingVehicles():
+        flow = vid.rsplit(".", 1)[0]
+        counts[flow] = counts.get(flow, 0) + 1
+    return counts
+
+
+BACKLOG_WARN = 5
+"""Pending insertions of one flow [vehicles] from which the demand counts as not insertable."""

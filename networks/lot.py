@@ -59,3 +59,61 @@ def lot_network(lot: Lot, description: str) -> Network:
         flows_from_to={"aisle": (AISLE_EDGE, AISLE_EDGE)},
         source=NetSource(nodes, edges, tuple(parking)),
     )
+
+
+ACCESS_EDGES = ("lot_in", "lot_out")
+"""Edge ids of a busy lot's entry road (west of the lot) and exit road (east of it)."""
+VISIT_ROUTE = "visit"
+"""Key of ``flows_from_to`` of a busy lot: in, park in a free space, out."""
+
+
+def busy_lot_network(
+    lot: Lot,
+    description: str,
+    visitor_spots: tuple[str, ...],
+    park_s: float = 60.0,
+    access_length: float = 40.0,
+    access_width: float = 4.0,
+) -> Network:
+    """Make ``lot`` with an entry road from the west and an exit road to the east for visiting humans.
+
+    Flows on route :data:`VISIT_ROUTE` drive ``lot_in`` → ``aisle`` → ``lot_out`` and stop ``park_s`` [s]
+    in a free space of ``visitor_spots`` (a ``<rerouter>`` on ``lot_in`` sends them to another free space
+    when theirs is taken). Keep the AVs' goals out of ``visitor_spots``. The drivable area of the AVs
+    (``boundary``) stays the lot; the access roads are ``access_length`` x ``access_width`` [m].
+    """
+    from networks.network import Rerouter, Visit
+
+    base = lot_network(lot, description)
+    for s in visitor_spots:
+        lot.spot(s)  # KeyError naming the spots
+    if not visitor_spots:
+        raise ValueError("a busy lot needs at least one visitor spot")
+    minx, _, maxx, _ = lot.boundary.bounds
+    y = lot.aisle_y
+    nodes = (
+        PlainNode("in0", minx - access_length, y, "dead_end"),
+        PlainNode("a0", minx, y, "priority"),
+        PlainNode("a1", maxx, y, "priority"),
+        PlainNode("out1", maxx + access_length, y, "dead_end"),
+    )
+    edges = (
+        PlainEdge(ACCESS_EDGES[0], "in0", "a0", access_width, AISLE_SPEED, "center"),
+        base.source.edges[0],
+        PlainEdge(ACCESS_EDGES[1], "a1", "out1", access_width, AISLE_SPEED, "center"),
+    )
+    areas = tuple(parking_area_id(s) for s in visitor_spots)
+    source = NetSource(nodes, edges, base.source.parking, (Rerouter("visit_reroute", ACCESS_EDGES[0], areas),))
+    return Network(
+        name=lot.name,
+        description=description,
+        kind="lot",
+        boundary=lot.boundary,
+        lot=lot,
+        segments=(),
+        av_route=(AISLE_EDGE,),
+        lateral_resolution=None,
+        flows_from_to={"aisle": (AISLE_EDGE, AISLE_EDGE), VISIT_ROUTE: ACCESS_EDGES},
+        source=source,
+        visits={VISIT_ROUTE: Visit(areas, park_s)},
+    )

@@ -17,9 +17,9 @@ from pathlib import Path
 from typing import Literal
 from xml.sax.saxutils import quoteattr
 
-from shapely.geometry import Polygon
+from shapely.geometry import LineString, Polygon
 
-from networks.geometry import Lot, Segment
+from networks.geometry import Lot, Segment, Spot
 
 NETCONVERT_OPTIONS: tuple[str, ...] = (
     "--offset.disable-normalization",
@@ -58,6 +58,10 @@ class PlainEdge:
     """Speed limit [m/s]."""
     spread_type: Literal["right", "center"] = "right"
     """``right``: the lane lies right of the node line (two-way roads); ``center``: on it."""
+    shape: tuple[tuple[float, float], ...] = ()
+    """Points between the end nodes [m] (curves); empty: a straight edge."""
+    bidi: bool = False
+    """Shares its lane's geometry with the reverse edge (SUMO ``bidi``: one carriageway both ways)."""
 
 
 @dataclass(frozen=True)
@@ -88,12 +92,54 @@ class ParkingSpace:
 
 
 @dataclass(frozen=True)
+class RoadsideSpot:
+    """A place on a road's shoulder where a parked car stands on the lane (an obstacle, not off-road).
+
+    SUMO writes it as a stop on ``lane`` at ``pos`` with lateral offset ``pos_lat`` (sublane model).
+    """
+
+    spot: Spot
+    """Footprint and id (``Parked(spot.id)`` on the road) [m]."""
+    lane: str
+    """SUMO lane id."""
+    pos: float
+    """Lane position of the parked car's centre [m]."""
+    pos_lat: float
+    """Lateral offset of its centre from the lane's centre line, positive left [m]."""
+
+
+@dataclass(frozen=True)
+class Rerouter:
+    """A SUMO ``<rerouter>`` with ``<parkingAreaReroute>`` on ``edge``.
+
+    A vehicle entering ``edge`` whose parking area is full is sent to a free one of ``areas`` (how the
+    visitors of a busy lot find free spaces).
+    """
+
+    id: str
+    edge: str
+    areas: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class Visit:
+    """What a flow on a visiting route does: park in one free space of ``areas``, stay, leave."""
+
+    areas: tuple[str, ...]
+    """``parkingArea`` ids the visitors may use; the first free one at writing time is the target, the
+    rerouter on the entry edge redirects to another free one if it is taken."""
+    duration: float
+    """Default parking duration [s] (``Flow.park_s`` overrides)."""
+
+
+@dataclass(frozen=True)
 class NetSource:
-    """The source of a SUMO network: plain-XML nodes and edges, plus parking areas."""
+    """The source of a SUMO network: plain-XML nodes and edges, plus parking areas and rerouters."""
 
     nodes: tuple[PlainNode, ...]
     edges: tuple[PlainEdge, ...]
     parking: tuple[ParkingSpace, ...] = ()
+    rerouters: tuple[Rerouter, ...] = ()
 
     def nod_xml(self) -> str:
         """Return the ``.nod.xml`` text."""
@@ -102,16 +148,24 @@ class NetSource:
 
     def edg_xml(self) -> str:
         """Return the ``.edg.xml`` text (one lane per edge)."""
-        rows = [
-            f'    <edge id="{e.id}" from="{e.from_node}" to="{e.to_node}" numLanes="1" speed="{e.speed:.3f}"'
-            f' spreadType="{e.spread_type}">\n        <lane index="0" width="{e.width:.3f}"/>\n    </edge>'
-            for e in self.edges
-        ]
+        rows = []
+        for e in self.edges:
+            shape = ""
+            if e.shape:
+                ends = {n.id: (n.x, n.y) for n in self.nodes if n.id in (e.from_node, e.to_node)}
+                pts = [ends[e.from_node], *e.shape, ends[e.to_node]]
+                shape = ' shape="' + " ".join(f"{x:.3f},{y:.3f}" for x, y in pts) + '"'
+            bidi = ' bidi="true"' if e.bidi else ""
+            rows.append(
+                f'    <edge id="{e.id}" from="{e.from_node}" to="{e.to_node}" numLanes="1" speed="{e.speed:.3f}"'
+                f' spreadType="{e.spread_type}"{shape}{bidi}>\n        <lane index="0" width="{e.width:.3f}"/>\n'
+                "    </edge>"
+            )
         return "<edges>\n" + "\n".join(rows) + "\n</edges>\n"
 
     def add_xml(self) -> str | None:
-        """Return the additional file with the parking areas, or ``None`` without any."""
-        if not self.parking:
+        """Return the additional file with the parking areas and rerouters, or ``None`` without any."""
+        if not self.parking and not self.rerouters:
             return None
         rows = []
         for p in self.parking:
@@ -120,6 +174,12 @@ class NetSource:
                 f' endPos="{p.end_pos:.3f}" roadsideCapacity="0">\n'
                 f'        <space x="{p.x:.3f}" y="{p.y:.3f}" angle="{p.angle:.3f}" width="{p.width:.3f}"'
                 f' length="{p.length:.3f}"/>\n    </parkingArea>'
+            )
+        for r in self.rerouters:
+            areas = "".join(f'\n            <parkingAreaReroute id={quoteattr(a)} visible="true"/>' for a in r.areas)
+            rows.append(
+                f"    <rerouter id={quoteattr(r.id)} edges={quoteattr(r.edge)}>\n"
+                f'        <interval begin="0" end="1e9">{areas}\n        </interval>\n    </rerouter>'
             )
         return "<additional>\n" + "\n".join(rows) + "\n</additional>\n"
 
@@ -165,6 +225,25 @@ class Network:
     """Named origin/destination edge pairs for demand."""
     source: NetSource = field(repr=False)
     """The SUMO source this network is built from."""
+    reference_line: LineString | None = field(default=None, repr=False)
+    """Roads: the line the road frame ``(s, d)`` is measured against (:mod:`cosim.frames`), in the AV's
+    direction of travel; ``None`` for lots."""
+    roadside: tuple[RoadsideSpot, ...] = ()
+    """Roads: shoulder places for ``Parked`` cars (ids ``P0, P1, ...``)."""
+    visits: dict[str, Visit] = field(default_factory=dict)
+    """Routes (keys of ``flows_from_to``) whose vehicles park in the lot and leave (busy lots)."""
+    depart_pos_lat: str = "random"
+    """SUMO ``departPosLat`` of the flows: ``right`` on a carriageway shared by both directions, so a new
+    vehicle does not appear in front of oncoming traffic."""
+
+    def roadside_spot(self, spot_id: str) -> RoadsideSpot:
+        """Return the shoulder place ``spot_id``; ``KeyError`` naming the known ones otherwise."""
+        for r in self.roadside:
+            if r.spot.id == spot_id:
+                return r
+        raise KeyError(
+            f"network {self.name!r} has no roadside spot {spot_id!r}; spots: {[r.spot.id for r in self.roadside]}"
+        )
 
     def parking_area(self, spot_id: str) -> str:
         """Return the SUMO ``parkingArea`` id of a spot; ``KeyError`` if the network has no such spot."""

@@ -16,7 +16,16 @@ from networks.demand import HUMAN_TYPES, Flow, Parked, write_routes
 from networks.network import sumo_binary
 from networks.road import unmarked_road
 
-BUILTINS = ["parking-10x6", "parking-6x4", "unmarked-road"]
+BUILTINS = [
+    "parking-10x6",
+    "parking-6x4",
+    "parking-busy",
+    "unmarked-bottleneck",
+    "unmarked-curve",
+    "unmarked-road",
+    "unmarked-road-long",
+    "unmarked-two-way",
+]
 
 
 def start(built: networks.BuiltNetwork, routes: Path) -> None:
