@@ -74,8 +74,11 @@ def make_ca(d: Path, stem: str):
     return key, cert
 
 
-def make_leaf(d: Path, cn: str, ca) -> None:
-    """A certificate for ``cn`` (server and client use, SAN 127.0.0.1 and localhost) signed by ``ca``."""
+def make_leaf(d: Path, cn: str, ca, stem: str | None = None) -> None:
+    """A certificate for ``cn`` (server and client use, SAN 127.0.0.1 and localhost) signed by ``ca``.
+
+    Written as ``<stem>.pem`` / ``<stem>.key`` (``stem`` defaults to ``cn``).
+    """
     ca_key, ca_cert = ca
     now = datetime.datetime.now(datetime.timezone.utc)
     key = ec.generate_private_key(ec.SECP256R1())
@@ -95,7 +98,7 @@ def make_leaf(d: Path, cn: str, ca) -> None:
         )
         .sign(ca_key, hashes.SHA256())
     )
-    _write(d, cn, key, cert)
+    _write(d, stem or cn, key, cert)
 
 
 @pytest.fixture(scope="module")
