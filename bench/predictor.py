@@ -53,6 +53,47 @@ def bench_inference(model: str | None, batch: int = 1024, reps: int = 300) -> di
     return {"batch": batch, **out}
 
 
+def analysis(seed: int = 1, episodes: int = 1000) -> dict:
+    """Reversal replay error (noise-free) at two dt, and the persistence analysis quoted in docs/predictor.md."""
+    from controllers.predictor import reverse_dataset
+    from cosim import dynamics as dyn
+
+    out = {}
+    for dt in (0.1, 0.05):
+        cfg = SamplerConfig(episodes=200, dt=dt, state_noise_std=(0.0,) * 5)
+        tr = reverse_dataset(collect(cfg, seed))
+        rep = dyn.step(tr.states, tr.actions, cfg.params, dt)
+        err = rep - tr.next_states
+        err[:, 4] = dyn.wrap_angle(err[:, 4])
+        pos = np.hypot(err[:, 0], err[:, 1])
+        out[f"reversal_dt_{dt}"] = {"pos_rms_m": float(np.sqrt((pos**2).mean())), "pos_max_m": float(pos.max()),
+                                    "heading_exact_share": float((np.abs(err[:, 4]) < 1e-9).mean()),
+                                    "speed_max_err": float(np.abs(dyn.speed(rep) - dyn.speed(tr.next_states)).max())}
+    cfg = SamplerConfig(episodes=episodes)
+    tr = reverse_dataset(collect(cfg, seed))
+
+    def mse(a):
+        e = dyn.step(tr.states, a, cfg.params, cfg.dt) - tr.next_states
+        e[:, 4] = dyn.wrap_angle(e[:, 4])
+        return float((e**2).mean())
+
+    est = np.zeros_like(tr.actions)
+    for d in range(2):
+        x, y = tr.prev_actions[:, d], tr.actions[:, d]
+        bins = np.quantile(x, np.linspace(0, 1, 41))
+        b = np.clip(np.searchsorted(bins, x) - 1, 0, 39)
+        for i in range(40):
+            m = b == i
+            if m.any():
+                est[m, d] = y[m].mean()
+    out["persistence_analysis"] = {"episodes": episodes, "seed": seed, "n": len(tr),
+                                   "mse_persistence": mse(tr.prev_actions),
+                                   "mse_binned_E_a_given_prev_a": mse(est),
+                                   "mse_zero_action": mse(np.zeros_like(tr.actions)),
+                                   "mse_true_action": mse(tr.actions)}
+    return out
+
+
 def bench_train() -> dict:
     with tempfile.TemporaryDirectory() as d:
         t = time.perf_counter()
@@ -69,7 +110,11 @@ def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--model", default=None)
     ap.add_argument("--train", action="store_true")
+    ap.add_argument("--analysis", action="store_true", help="reversal error and persistence analysis only")
     args = ap.parse_args()
+    if args.analysis:
+        print(json.dumps(analysis(), indent=1))
+        return 0
     res = {"sampler": bench_sampler(3000), "inference": bench_inference(args.model),
            "cpu_count": os.cpu_count(), "torch": torch.__version__}
     if args.train:

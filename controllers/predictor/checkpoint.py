@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import pickle
-import zipfile
 from pathlib import Path
 
 import torch
@@ -44,7 +42,7 @@ def read_checkpoint(path: str | Path) -> dict:
         raise PredictorError(path, "checkpoint file not found")
     try:
         blob = torch.load(path, map_location="cpu", weights_only=True)
-    except (RuntimeError, EOFError, OSError, ValueError, pickle.UnpicklingError, zipfile.BadZipFile) as e:
+    except Exception as e:  # torch.load raises many types on junk (struct.error, UnpicklingError, ...)
         raise PredictorError(path, f"not a predictor checkpoint (corrupt or wrong format: {e})") from None
     if not isinstance(blob, dict) or blob.get("format") != CHECKPOINT_FORMAT:
         fmt = blob.get("format") if isinstance(blob, dict) else type(blob).__name__
