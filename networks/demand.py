@@ -10,7 +10,7 @@ from xml.sax.saxutils import quoteattr
 
 import numpy as np
 
-from networks.network import Network
+from networks.network import Network, Visit
 from networks.vtypes import (
     AV_COLOR,
     AV_PARAMS,
@@ -144,6 +144,41 @@ def _insertion_waves(network: Network, parked: Sequence[Parked]) -> list[Parked]
     return order
 
 
+VISIT_SLACK = 30.0
+"""Time [s] booked before and after a visitor's stay for driving in and out: a space is given to the next
+visitor only this long after the previous one is due to have left."""
+
+
+def _visitor_vehicles(
+    network: Network, visits: list[tuple[float, str, Flow, Visit]], taken: set[str]
+) -> list[tuple[float, str]]:
+    """Write the visitors of a busy lot as vehicles, each with a stop in a space free when it arrives.
+
+    SUMO's parking search (the ``<rerouter>`` on the entry edge) picks a space that is free when the
+    vehicle passes the rerouter, so several visitors pick the same one and queue on the aisle; booking the
+    spaces here, in arrival order with :data:`VISIT_SLACK`, keeps the aisle clear. An arrival that finds
+    every space booked is dropped (the lot is full: the demand above its capacity never comes).
+    """
+    free_at: dict[str, float] = {}
+    out = []
+    for t, vid, f, visit in sorted(visits, key=lambda v: (v[0], v[1])):
+        duration = visit.duration if f.park_s is None else f.park_s
+        areas = [a for a in visit.areas if a not in taken and free_at.get(a, -1.0) <= t]
+        if not areas:
+            continue
+        a = areas[0]
+        free_at[a] = t + duration + 2 * VISIT_SLACK
+        out.append(
+            (
+                t,
+                f'    <vehicle id="{vid}" type="{f.type}" depart="{t:.2f}" departLane="best" departSpeed="max">\n'
+                f'        <route edges="{" ".join(visit.edges)}"/>\n'
+                f'        <stop parkingArea="{a}" duration="{duration:g}"/>\n    </vehicle>',
+            )
+        )
+    return out
+
+
 def write_routes(path: Path, network: Network, flows: Sequence[Flow], parked: Sequence[Parked], seed: int) -> Path:
     """Write a SUMO route file for ``network``: vTypes, the AV route, flows and parked cars.
 
@@ -169,7 +204,7 @@ def write_routes(path: Path, network: Network, flows: Sequence[Flow], parked: Se
     lines.append(f'    <route id="{AV_ROUTE_ID}" edges="{" ".join(network.av_route)}"/>')
     departures = []
     taken = {network.parking_area(p.spot) for p in parked} if network.lot is not None else set()
-    n_visit = 0
+    visits: list[tuple[float, str, Flow, Visit]] = []
     for i, f in enumerate(flows):
         o, d = network.flows_from_to[f.route]
         period = 3600.0 / f.vehs_per_hour
@@ -183,15 +218,11 @@ def write_routes(path: Path, network: Network, flows: Sequence[Flow], parked: Se
         if visit is None:
             departures.append((begin, head + "/>"))
             continue
-        # a first target per flow, spread over the free visitor spaces; the network's rerouter on the
-        # entry edge sends a vehicle whose target is occupied to another free one
-        free = [a for a in visit.areas if a not in taken] or list(visit.areas)
-        target = free[n_visit % len(free)]
-        n_visit += 1
-        duration = visit.duration if f.park_s is None else f.park_s
-        departures.append(
-            (begin, f'{head}>\n        <stop parkingArea="{target}" duration="{duration:g}"/>\n    </flow>')
-        )
+        k = 0
+        while begin + k * period < f.end:
+            visits.append((begin + k * period, f"flow{i}_{f.type}_{f.route}.{k}", f, visit))
+            k += 1
+    departures += _visitor_vehicles(network, visits, taken)
     areas = {s.id: s for s in network.source.parking}
     for p in _insertion_waves(network, parked):
         if network.lot is None:

@@ -78,8 +78,9 @@ def busy_lot_network(
     """Make ``lot`` with an entry road from the west and an exit road to the east for visiting humans.
 
     Flows on route :data:`VISIT_ROUTE` drive ``lot_in`` → ``aisle`` → ``lot_out`` and stop ``park_s`` [s]
-    in a free space of ``visitor_spots`` (a ``<rerouter>`` on ``lot_in`` sends them to another free space
-    when theirs is taken). Keep the AVs' goals out of ``visitor_spots``. The drivable area of the AVs
+    in a space of ``visitor_spots`` that is free when they arrive (booked by ``write_routes``; a
+    ``<rerouter>`` on ``lot_in`` sends a vehicle to another free space should its own be taken).
+    Keep the AVs' goals out of ``visitor_spots``. The drivable area of the AVs
     (``boundary``) stays the lot; the access roads are ``access_length`` x ``access_width`` [m].
     """
     from networks.network import Rerouter, Visit
@@ -115,5 +116,5 @@ def busy_lot_network(
         lateral_resolution=None,
         flows_from_to={"aisle": (AISLE_EDGE, AISLE_EDGE), VISIT_ROUTE: ACCESS_EDGES},
         source=source,
-        visits={VISIT_ROUTE: Visit(areas, park_s)},
+        visits={VISIT_ROUTE: Visit(areas, park_s, (ACCESS_EDGES[0], AISLE_EDGE, ACCESS_EDGES[1]))},
     )

@@ -130,6 +130,8 @@ class Visit:
     rerouter on the entry edge redirects to another free one if it is taken."""
     duration: float
     """Default parking duration [s] (``Flow.park_s`` overrides)."""
+    edges: tuple[str, ...] = ()
+    """The visitors' route: entry road, aisle, exit road."""
 
 
 @dataclass(frozen=True)

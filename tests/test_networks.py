@@ -12,7 +12,8 @@ import libsumo
 import pytest
 
 import networks
-from networks.demand import HUMAN_TYPES, Flow, Parked, write_routes
+from cosim import frames
+from networks.demand import BACKLOG_WARN, HUMAN_TYPES, Flow, Parked, insertion_backlog, write_routes
 from networks.network import sumo_binary
 from networks.road import unmarked_road
 
@@ -316,3 +317,108 @@ def test_write_routes_is_deterministic_per_seed(tmp_path):
     assert types["av"].get("color") and types["av"].get("vClass") == "passenger"
     (route,) = [r for r in root.iter("route") if r.get("id") == "av_route"]
     assert route.get("edges").split() == list(road.av_route)
+
+
+# --- the roads and the busy lot of issue 5 -------------------------------------------------------------
+
+MIXED = {"car": 900.0, "truck": 150.0, "motorcycle": 450.0, "bicycle": 300.0}
+
+
+def _run_mixed(net, cache, tmp_path, steps, parked=()):
+    flows = [Flow(t, r, v) for r in net.flows_from_to for t, v in MIXED.items()]
+    start(net.build(cache), write_routes(tmp_path / "m.rou.xml", net, flows, list(parked), seed=4))
+    types, lat, xy = set(), [], []
+    try:
+        for k in range(steps):
+            libsumo.simulationStep()
+            if k % 50 == 49:
+                for v in libsumo.vehicle.getIDList():
+                    types.add(libsumo.vehicle.getTypeID(v))
+                    if v.startswith("flow"):
+                        lat.append(libsumo.vehicle.getLateralLanePosition(v))
+                        xy.append((v, *centre(v)[:2]))
+        backlog = insertion_backlog(libsumo)
+        stopped = {
+            v: (centre(v), libsumo.vehicle.isStopped(v)) for v in libsumo.vehicle.getIDList() if v.startswith("parked_")
+        }
+    finally:
+        libsumo.close()
+    return types, lat, xy, backlog, stopped
+
+
+@pytest.mark.parametrize("name", ["unmarked-curve", "unmarked-bottleneck", "unmarked-two-way"])
+def test_new_roads_carry_every_type_spread_laterally(name, cache, tmp_path):
+    net = networks.get(name)
+    parked = [Parked(r.spot.id) for r in net.roadside]
+    types, lat, xy, backlog, stopped = _run_mixed(net, cache, tmp_path, 900, parked)
+    assert set(MIXED) <= types and backlog == {}
+    assert statistics.pstdev(lat) > 0.5 and len({round(v) for v in lat}) >= 4
+    road = net.boundary.buffer(0.5)
+    assert all(road.contains(_point_xy(x, y)) for _, x, y in xy)
+    for r in net.roadside:  # shoulder-parked cars stand where the network says, on the lane
+        (x, y, _), is_stopped = stopped[f"parked_{r.spot.id}"]
+        assert is_stopped and math.hypot(x - r.spot.x, y - r.spot.y) < 0.3
+    if name == "unmarked-two-way":  # one carriageway: each direction keeps right but may use all of it
+        east = [y for v, _, y in xy if "_east" in v]
+        west = [y for v, _, y in xy if "_west" in v]
+        assert statistics.mean(east) < -1.0 < 1.0 < statistics.mean(west)
+        assert max(east) > -1.0 or min(west) < 1.0
+
+
+def test_curve_lanes_follow_the_reference_line(cache):
+    net = networks.get("unmarked-curve")
+    root = ET.parse(net.build(cache).net_file).getroot()
+    for ln in root.iter("lane"):
+        if ln.get("id", "").startswith(("e", "w")):
+            side = -1 if ln.get("id").startswith("e") else 1
+            for p in ln.get("shape").split():
+                x, y = map(float, p.split(","))
+                # lane centres 3 m right (eastbound) / left (westbound) of the line, within chord error
+                _, d, _ = frames.enu_to_road(net.reference_line, x, y)
+                assert d == pytest.approx(3.0 * side, abs=0.05)
+
+
+def test_parking_busy_visitors_park_and_leave(cache, tmp_path):
+    net = networks.get("parking-busy")
+    flows = [Flow("car", "visit", 600.0, park_s=20.0), Flow("motorcycle", "visit", 120.0, park_s=20.0)]
+    routes = write_routes(tmp_path / "v.rou.xml", net, flows, [Parked("T2")], seed=1)
+    start(net.build(cache), routes)
+    visitor_areas = set(net.visits["visit"].areas)
+    parked_in: dict[str, str] = {}
+    try:
+        for _ in range(1500):
+            libsumo.simulationStep()
+            for v in libsumo.vehicle.getIDList():
+                if v.startswith("flow") and libsumo.vehicle.isStoppedParking(v):
+                    parked_in[v] = libsumo.vehicle.getStops(v)[0].stoppingPlaceID
+        running = set(libsumo.vehicle.getIDList())
+        backlog = insertion_backlog(libsumo)
+    finally:
+        libsumo.close()
+    left = [v for v in parked_in if v not in running]
+    assert len(parked_in) >= 10 and len(left) >= 8, (len(parked_in), len(left))  # 14 and 11 measured
+    assert set(parked_in.values()) <= visitor_areas - {"pa_T2"} and len(set(parked_in.values())) >= 3
+    assert backlog == {}
+
+
+def test_insertion_backlog_reports_demand_sumo_cannot_insert(cache, tmp_path):
+    net = unmarked_road(length=200.0)
+    routes = write_routes(tmp_path / "b.rou.xml", net, [Flow("truck", "east", 20000.0)], [], seed=0)
+    start(net.build(cache), routes)
+    try:
+        for _ in range(300):
+            libsumo.simulationStep()
+        backlog = insertion_backlog(libsumo)
+    finally:
+        libsumo.close()
+    assert backlog.get("flow0_truck_east", 0) > BACKLOG_WARN
+
+
+def test_roadside_and_visit_demand_validation(tmp_path):
+    road, busy = networks.get("unmarked-bottleneck"), networks.get("parking-busy")
+    with pytest.raises(KeyError, match="P0"):
+        write_routes(tmp_path / "x", road, [], [Parked("P7")], 0)
+    with pytest.raises(ValueError, match="visiting route"):
+        write_routes(tmp_path / "x", road, [Flow("car", "east", 10, park_s=5.0)], [], 0)
+    with pytest.raises(ValueError, match="park_s"):
+        write_routes(tmp_path / "x", busy, [Flow("car", "visit", 10, park_s=-1.0)], [], 0)
