@@ -37,7 +37,9 @@ RICH = {
     "vehicle": {"length": 4.5, "width": 1.8, "wheelbase": 2.7, "max_accel": 5.0, "max_steer": 0.7},
     "process_noise": [0.0, 0.0, 0.01, 0.01, 0.0],
 }
-BASES = [RICH] + [scenario.tomllib.loads(p.read_text()) for p in scenario.builtin_scenarios().values()]
+_BUILTINS = [scenario.tomllib.loads(p.read_text()) for p in scenario.builtin_scenarios().values()]
+# route_files are resolved against the scenario's own folder, which the fuzzed copies are not in.
+BASES = [RICH] + [d for d in _BUILTINS if "route_files" not in d]
 
 # Every value a TOML document can hold (datetimes included), sized so the test stays fast.
 toml_leaf = (
