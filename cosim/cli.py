@@ -7,6 +7,7 @@ without a traceback.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -93,7 +94,11 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--av", action="append", required=True, help="AV id to drive (repeat for several)")
     c.add_argument("--controller", default="reference", help="controller name")
     c.add_argument("--seed", type=int, default=0)
-    c.add_argument("--token", default="", help="authority token handed out by the simulator")
+    c.add_argument(
+        "--token",
+        default=os.environ.get("COSIM_TOKEN", ""),
+        help="authority token the simulator handed out for this AV (default: $COSIM_TOKEN)",
+    )
     c.add_argument("--wait-s", type=float, default=120.0, help="give up if no simulator appears [s]")
     add_bus_arguments(c)
     c.set_defaults(func=_controller)

@@ -12,6 +12,7 @@ One step ``k`` of :meth:`Run.tick` reads as three blocks:
 
 from __future__ import annotations
 
+import hmac
 import math
 import os
 import secrets
@@ -76,6 +77,8 @@ class RunConfig:
     """How long to wait for all controllers to announce themselves [s] (``--external``: 10x)."""
     run_id: str | None = None
     """Bus run id; random when None (it never influences the trajectories)."""
+    authority: bool = True
+    """Hand each AV's controller a secret token and reject commands without it."""
 
 
 @dataclass
@@ -113,6 +116,8 @@ class Run:
         self.steps = cfg.steps if cfg.steps is not None else scen.steps
         self.rng = np.random.default_rng(self.seed)
         self.run_id = cfg.run_id or f"{scen.name}-{secrets.token_hex(4)}"
+        # per-AV authority tokens: only the process given an AV's token may command it
+        self.tokens = {a.id: secrets.token_hex(16) for a in scen.avs} if cfg.authority else {}
         self.net = networks.get(scen.network)
         self.noise = np.asarray(scen.process_noise, dtype=float)
         self.avs: dict[str, AV] = {}
@@ -122,6 +127,8 @@ class Run:
         self.sumo_ms: list[float] = []
         self.overhead_ms: list[float] = []
         self.world: list[SumoVehicle] = []
+        self.started = False
+        self.bus_cfg = cfg.bus
         self._bnd_cache: dict[int, tuple] = {}
         self.rtt_ms: list[float] = []
         self.dropped = 0
@@ -229,7 +236,7 @@ class Run:
             "deadline_ms": self.cfg.deadline_ms,
             "external": self.cfg.external,
             "gui": self.cfg.gui,
-            "bus": asdict(self.cfg.bus),
+            "bus": asdict(self.bus_cfg),
             "schema_version": SCHEMA_VERSION,
         }
 
@@ -295,6 +302,9 @@ class Run:
             key_av = busmod.av_from_key(sample.key_expr)
             if cmd.run != self.run_id or cmd.av != key_av or cmd.av not in self.avs:
                 self._reject("wrong_run_or_av")
+                continue
+            if self.tokens and not hmac.compare_digest(cmd.token, self.tokens[cmd.av]):
+                self._reject("bad_token")
                 continue
             if cmd.step != self.k:
                 self.dropped += 1
@@ -551,6 +561,7 @@ def run(cfg: RunConfig) -> dict:
         [] if cfg.bus.connect or cfg.bus.config_file else [f"tcp/127.0.0.1:{busmod.free_tcp_port()}"]
     )
     bus_cfg = BusConfig(cfg.bus.connect, tuple(listen), cfg.bus.config_file)
+    r.bus_cfg = bus_cfg
     ctl_endpoints = list(cfg.bus.connect) or [e for e in listen if not e.endswith(":0")]
     t_wall = time.perf_counter()
     interrupted, error = False, None
@@ -570,6 +581,8 @@ def run(cfg: RunConfig) -> dict:
                     rec.event("controller_lost", r.k, float(r.k * r.dt), av=av)
                 else:
                     r.alive.add(av)
+                    if r.started:
+                        rec.event("controller_joined", r.k, float(r.k * r.dt), av=av)
 
             alive_sub = session.liveliness().declare_subscriber(f"cosim/{r.run_id}/ctl/*", on_alive, history=True)
             r.cmd_sub = session.declare_subscriber(f"cosim/{r.run_id}/av/*/cmd", zenoh.handlers.FifoChannel(1 << 16))
@@ -578,6 +591,7 @@ def run(cfg: RunConfig) -> dict:
                 _prepare_world(r, sim)
                 _start_controllers(r, out, ctl_endpoints)
                 rec.event("start", 0, sim.time(), run_id=r.run_id, avs=list(r.avs))
+                r.started = True
                 while r.k < r.steps and not all(a.reached for a in r.avs.values()):
                     r.tick()
                     for p in r.procs:
@@ -635,7 +649,8 @@ def _start_controllers(r: Run, out: Path, endpoints: list[str]) -> None:
     if r.cfg.external:
         print(f"cosim: waiting for {len(avs)} controller(s) of run {r.run_id}; start them with:", flush=True)
         for av in avs:
-            print("  " + " ".join(r.controller_argv(av, endpoints)), flush=True)
+            token = f"COSIM_TOKEN={r.tokens[av]} " if r.tokens else ""
+            print("  " + token + " ".join(r.controller_argv(av, endpoints)), flush=True)
     else:
         for av in avs:
             argv = [sys.executable, "-m", "cosim", *r.controller_argv(av, endpoints)[1:]]
@@ -645,7 +660,8 @@ def _start_controllers(r: Run, out: Path, endpoints: list[str]) -> None:
                 stdout=log,
                 stderr=subprocess.STDOUT,
                 stdin=subprocess.DEVNULL,
-                env={**os.environ, "PYTHONUNBUFFERED": "1"},
+                # the token goes by environment, not argv: other local users can read argv in ps
+                env={**os.environ, "PYTHONUNBUFFERED": "1", "COSIM_TOKEN": r.tokens.get(av, "")},
             )
             log.close()
             r.procs.append(p)

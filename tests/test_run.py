@@ -106,9 +106,12 @@ def test_external_controllers_started_by_hand(tmp_path):
         while len(lines) < 2:
             line = sim.stdout.readline()
             assert line, "cosim run ended before printing the controller commands"
-            if line.startswith("  cosim controller"):
-                lines.append(line.split()[1:])
-        ctls = [subprocess.Popen([sys.executable, "-m", "cosim", *argv]) for argv in lines]
+            if "cosim controller" in line:
+                env_part, cmd = line.strip().split(" cosim ", 1)
+                assert env_part.startswith("COSIM_TOKEN=")  # the authority token, handed out by the simulator
+                lines.append((env_part.split("=", 1)[1], cmd.split()))
+        ctls = [subprocess.Popen([sys.executable, "-m", "cosim", *argv], env={**os.environ, "COSIM_TOKEN": tok})
+                for tok, argv in lines]
         assert sim.wait(timeout=120) == 0
     finally:
         sim.kill()

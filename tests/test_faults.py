@@ -1,0 +1,147 @@
+"""Controller faults and hostile commands against a real run: killed, hung, restarted, intruder."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import zenoh
+
+from cosim import bus
+
+
+ROAD_2AV = """
+network = "unmarked-road"
+[[av]]
+id = "av0"
+goal = "exit"
+[[av]]
+id = "av1"
+goal = "exit"
+[[flow]]
+type = "car"
+route = "west"
+vehs_per_hour = 300
+"""
+
+
+def start_run(tmp_path, *extra, steps=300, deadline=200, scenario=None, run_id="fault"):
+    """A run whose AVs cannot finish early: two AVs on 1 km of road take ~670 steps."""
+    if scenario is None:
+        scenario = tmp_path / "road2.toml"
+        scenario.write_text(ROAD_2AV)
+    out = tmp_path / "run"
+    p = subprocess.Popen([sys.executable, "-m", "cosim", "run", str(scenario), "--steps", str(steps), "--out", str(out),
+                          "--deadline-ms", str(deadline), "--run-id", run_id, *extra],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return p, out
+
+
+def steps_done(out):
+    t = out / "trajectories.csv"
+    if not t.exists():
+        return 0
+    lines = t.read_text().splitlines()
+    return int(lines[-1].split(",")[0]) if len(lines) > 1 and lines[-1][0].isdigit() else 0
+
+
+def wait_steps(out, proc, n, timeout=120):
+    t0 = time.monotonic()
+    while steps_done(out) < n:
+        assert proc.poll() is None, proc.stderr.read()
+        assert time.monotonic() - t0 < timeout
+        time.sleep(0.02)
+
+
+def controller_pid(run_id, av):
+    r = subprocess.run(["pgrep", "-f", f"cosim controller --run {run_id} --av {av} "], capture_output=True, text=True)
+    pids = [int(x) for x in r.stdout.split()]
+    assert len(pids) == 1, r.stdout
+    return pids[0]
+
+
+def finish(proc, out):
+    assert proc.wait(timeout=180) == 0, proc.stderr.read()
+    s = json.loads((out / "summary.json").read_text())
+    events = [json.loads(x) for x in (out / "events.jsonl").read_text().splitlines()]
+    return s, events
+
+
+def test_killed_controller_gets_fallback_and_restart_takes_over(tmp_path):
+    rid = f"kill{os.getpid()}"
+    proc, out = start_run(tmp_path, steps=5000, run_id=rid)
+    wait_steps(out, proc, 30)
+    pid = controller_pid(rid, "av0")
+    env = dict(x.split("=", 1) for x in open(f"/proc/{pid}/environ").read().split("\0") if "=" in x)
+    os.kill(pid, signal.SIGKILL)
+    k_kill = steps_done(out)
+    wait_steps(out, proc, k_kill + 40)
+    # a restarted controller with the AV's token rejoins and takes over
+    again = subprocess.Popen([sys.executable, "-m", "cosim", "controller", "--run", rid, "--av", "av0",
+                              "--controller", "reference", "--connect", env_connect(out)],
+                             env={**os.environ, "COSIM_TOKEN": env["COSIM_TOKEN"]})
+    t0 = time.monotonic()
+    while "controller_joined" not in (out / "events.jsonl").read_text():
+        assert time.monotonic() - t0 < 60 and proc.poll() is None
+        time.sleep(0.05)
+    s, events = finish(proc, out)
+    again.wait(timeout=30)
+    assert not s["interrupted"]
+    assert s["avs"][1]["reached"]  # the other AV drove the whole road meanwhile
+    av0, av1 = s["avs"]
+    assert av0["fallback_steps"] >= 30  # the AV braked while nobody drove it
+    assert av1["fallback_steps"] == 0  # the other AV never noticed
+    kinds = [(e["event"], e.get("av")) for e in events]
+    assert ("controller_lost", "av0") in kinds and ("controller_joined", "av0") in kinds
+    lost = next(e["step"] for e in events if e["event"] == "controller_lost")
+    joined = next(e["step"] for e in events if e["event"] == "controller_joined")
+    fb = [e["step"] for e in events if e["event"] == "fallback"]
+    assert min(fb) >= k_kill - 1 and max(fb) <= joined + 1  # fallback only while it was gone
+    assert all(e["reason"] == "no_controller" for e in events if e["event"] == "fallback" and e["step"] > lost)
+
+
+def env_connect(out):
+    cfg = json.loads((out / "config.json").read_text())
+    return cfg["bus"]["listen"][0]
+
+
+def test_hung_controller_falls_back_within_one_deadline(tmp_path):
+    rid = f"hang{os.getpid()}"
+    proc, out = start_run(tmp_path, steps=200, deadline=100, run_id=rid)
+    wait_steps(out, proc, 20)
+    pid = controller_pid(rid, "av1")
+    os.kill(pid, signal.SIGSTOP)
+    t_stop = time.monotonic()
+    k0 = steps_done(out)
+    wait_steps(out, proc, k0 + 10)
+    elapsed = time.monotonic() - t_stop
+    os.kill(pid, signal.SIGCONT)
+    s, events = finish(proc, out)
+    assert s["steps"] == 200
+    assert s["avs"][1]["fallback_steps"] >= 8
+    # each hung step cost about one deadline, not more
+    assert elapsed < 10 * 0.1 * 3 + 2.0
+    assert s["avs"][0]["fallback_steps"] == 0
+
+
+def test_intruder_without_token_is_rejected(tmp_path):
+    ep = f"tcp/127.0.0.1:{bus.free_tcp_port()}"
+    proc, out = start_run(tmp_path, "--listen", ep, steps=200, deadline=500, run_id="intr")
+    wait_steps(out, proc, 5)
+    with bus.open_session(bus.BusConfig(connect=(ep,))) as s:
+        pub = s.declare_publisher(bus.key_cmd("intr", "av0"))
+        sent = 0
+        while proc.poll() is None and sent < 20000:
+            k = steps_done(out)
+            for step in range(k, k + 3):  # aim at the current step, with full throttle and lock
+                pub.put(bus.encode(bus.Command(bus.SCHEMA_VERSION, "intr", step, 0.0, "av0", 5.0, 0.78, 0.0, "guess")))
+                sent += 1
+            pub.put(b"\x93garbage")
+            time.sleep(0.002)
+    s, _ = finish(proc, out)
+    assert s["rejected_messages"].get("bad_token", 0) > 10
+    assert s["rejected_messages"].get("malformed", 0) > 10
+    assert s["fallback_steps"] == 0  # the real controllers kept driving
+    assert s["avs"][0]["decision_ms"]["p50"] is not None
