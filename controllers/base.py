@@ -36,6 +36,10 @@ class Controller(ABC):
     def act(self, obs: Observation) -> Action:
         """The action for step ``obs.step``."""
 
+    def take_events(self) -> list[dict]:
+        """Events since the last call (JSON-serialisable dicts); the process sends them with the command."""
+        return []
+
 
 def params_of(obs: Observation) -> VehicleParams:
     """The AV's :class:`VehicleParams` from an observation."""

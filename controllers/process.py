@@ -8,6 +8,7 @@ up within ``wait_s``.
 
 from __future__ import annotations
 
+import json
 import os
 import sys
 import threading
@@ -112,7 +113,10 @@ def main(cfg: ControllerProcessConfig) -> int:
                         continue
                     ms = (time.perf_counter() - t0) * 1e3
                     last[av] = obs.step
-                    cmd = Command(SCHEMA_VERSION, cfg.run, obs.step, obs.t, av, a.throttle, a.steer, ms, cfg.token)
+                    events = tuple(json.dumps(e, default=str) for e in ctrl.take_events())
+                    cmd = Command(
+                        SCHEMA_VERSION, cfg.run, obs.step, obs.t, av, a.throttle, a.steer, ms, cfg.token, events
+                    )
                     pubs[av].put(encode(cmd))
                 now = time.perf_counter()
                 if busy:

@@ -100,6 +100,9 @@ class Command(msgspec.Struct, frozen=True, tag="cmd"):
     """Time the controller spent deciding [ms]."""
     token: str = ""
     """Authority token handed to the controller at start (empty when not enforced)."""
+    events: tuple[str, ...] = ()
+    """Controller events since its previous command (JSON objects, e.g. a VFE refinement); logged by the
+    simulator as ``controller_event``."""
 
 
 Message = Observation | Command

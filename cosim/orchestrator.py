@@ -13,6 +13,7 @@ One step ``k`` of :meth:`Run.tick` reads as three blocks:
 from __future__ import annotations
 
 import hmac
+import json
 import math
 import os
 import secrets
@@ -99,6 +100,14 @@ class AV:
     decision_ms: list = field(default_factory=list)
     pid: int | None = None
     last_action: np.ndarray = field(default_factory=lambda: np.zeros(2))
+
+
+def _parse_event(text: str) -> object:
+    """A controller's event as JSON, or the raw text if it is not JSON (never trusted, never fatal)."""
+    try:
+        return json.loads(text)
+    except ValueError:
+        return text[:1000]
 
 
 def _pct(values: list[float], q: float) -> float | None:
@@ -341,6 +350,9 @@ class Run:
         actions = np.empty((len(avs), 2))
         for i, av in enumerate(avs):
             cmd = cmds.get(av.id)
+            if cmd is not None and cmd.events:
+                for e in cmd.events:
+                    self.rec.event("controller_event", self.k, t_now, av=av.id, detail=_parse_event(e))
             if cmd is not None and not av.reached:
                 actions[i] = (cmd.throttle, cmd.steer)
                 av.decision_ms.append(cmd.compute_ms)

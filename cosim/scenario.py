@@ -302,7 +302,11 @@ def parse(raw: dict, source: str, network_names: list[str] | None = None) -> Sce
         if not isinstance(rf, str):
             raise r.fail(f"route_files[{i}]", rf, "a path to a SUMO route file")
         path = Path(source).parent / rf
-        if not path.is_file():
+        try:
+            found = path.is_file()
+        except OSError:  # a name too long for the file system, for example
+            found = False
+        if not found:
             raise r.fail(f"route_files[{i}]", rf, f"an existing SUMO route file (looked for {path})")
         route_files.append(str(path.resolve()))
     return Scenario(
