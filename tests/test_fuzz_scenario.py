@@ -258,3 +258,18 @@ def test_numbers_out_of_float_range(path, value):
     doc = copy.deepcopy(RICH)
     _at(doc, path[:-1])[path[-1]] = value
     check(lambda: scenario.parse(doc, SOURCE, NETWORKS), SOURCE, path)
+
+
+@pytest.mark.parametrize("value", ["a\x00b", "", "x" * 10_000, "/" + "a/" * 3000, 5, ["nested"], "missing.rou.xml"])
+def test_route_files_that_are_no_file(value):
+    doc = copy.deepcopy(RICH)
+    doc["route_files"] = [value]
+    check(lambda: scenario.parse(doc, SOURCE, NETWORKS), SOURCE, ("route_files",))
+
+
+@settings(FUZZ, max_examples=60)
+@given(value=toml_value)
+def test_route_files_fuzzed(value):
+    doc = copy.deepcopy(RICH)
+    doc["route_files"] = value
+    check(lambda: scenario.parse(doc, SOURCE, NETWORKS), SOURCE, ("route_files",))
