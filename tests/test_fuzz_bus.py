@@ -50,6 +50,9 @@ def valid_observation():
     )
 
 
+_HAS_EVENTS = "events" in bus.Command.__struct_fields__
+
+
 def valid_command():
     return st.builds(
         bus.Command,
@@ -62,6 +65,7 @@ def valid_command():
         steer=finite,
         compute_ms=finite,
         token=ident,
+        **({"events": st.lists(st.text(max_size=40), max_size=3).map(tuple)} if _HAS_EVENTS else {}),
     )
 
 
