@@ -49,6 +49,17 @@ def _run(args: argparse.Namespace) -> int:
     )
 
 
+def _replay(args: argparse.Namespace) -> int:
+    from cosim.orchestrator import RunConfig, main
+
+    run_dir = Path(args.run_dir)
+    if not (run_dir / "config.json").is_file():
+        raise UserError(f"{run_dir}: not a run folder (no config.json)")
+    if args.out.resolve() == run_dir.resolve():
+        raise UserError(f"--out {args.out}: must differ from the recorded run folder")
+    return main(RunConfig(str(run_dir), Path(args.out), replay_from=run_dir))
+
+
 def _controller(args: argparse.Namespace) -> int:
     from controllers.process import ControllerProcessConfig, main
 
@@ -88,6 +99,11 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--run-id", default=None, help="bus run id (default: random)")
     add_bus_arguments(r)
     r.set_defaults(func=_run)
+
+    rp = sub.add_parser("replay", help="re-run a recorded run from its bus.log, without controllers")
+    rp.add_argument("run_dir", type=Path, help="a run folder written by cosim run")
+    rp.add_argument("--out", type=Path, required=True, help="folder for the replayed run")
+    rp.set_defaults(func=_replay)
 
     c = sub.add_parser("controller", help="start one controller process")
     c.add_argument("--run", required=True, help="run id printed by cosim run")

@@ -21,7 +21,8 @@ import signal
 import subprocess
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from contextlib import ExitStack
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -49,6 +50,10 @@ _ROW = "%d,%.6f,%s,%s,%.6f,%.6f,%.6f,%.6f,%.6f,%.6f\n"
 """One trajectories.csv row: fixed decimals so equal runs are byte-identical."""
 REACH = 60.0
 """Other vehicles farther than this from an AV are left out of its observation [m]."""
+MAX_EVENTS = 32
+"""A command carrying more controller events than this is rejected (``oversized``)."""
+MAX_EVENT_CHARS = 8192
+"""Longest controller event accepted [characters]."""
 WARMUP_STEPS = 2
 """SUMO steps before step 0: the AVs are inserted, then placed at their start poses."""
 
@@ -80,6 +85,8 @@ class RunConfig:
     """Bus run id; random when None (it never influences the trajectories)."""
     authority: bool = True
     """Hand each AV's controller a secret token and reject commands without it."""
+    replay_from: Path | None = None
+    """Re-run a recorded run folder from its ``bus.log`` commands: no bus, no controllers."""
 
 
 @dataclass
@@ -138,6 +145,9 @@ class Run:
         self.world: list[SumoVehicle] = []
         self.started = False
         self.bus_cfg = cfg.bus
+        self.scenario_text = _read_text(scen.source)
+        self.replay: dict[int, list[bytes]] | None = None
+        """Replay mode: step → the command payloads the recorded run applied (no bus, no controllers)."""
         self._bnd_cache: dict[int, tuple] = {}
         self.rtt_ms: list[float] = []
         self.dropped = 0
@@ -247,6 +257,7 @@ class Run:
             "gui": self.cfg.gui,
             "bus": asdict(self.bus_cfg),
             "schema_version": SCHEMA_VERSION,
+            "scenario_toml": self.scenario_text,
         }
 
     # --- the loop ----------------------------------------------------------------------------------
@@ -284,8 +295,39 @@ class Run:
             av.segment,
         )
 
-    def _reject(self, reason: str) -> None:
+    def _reject(self, reason: str, av: str, payload: bytes) -> None:
         self.rejected[reason] = self.rejected.get(reason, 0) + 1
+        self.rec.message("rejected", self.k, av, payload, reason)
+
+    def _accept(self, payload: bytes, key_av: str, got: dict[str, Command]) -> Command | None:
+        """Validate one command payload; every rejection is counted by reason and logged, never applied."""
+        try:
+            cmd = busmod.decode(payload, Command)
+        except BadMessage as e:
+            self._reject(e.reason, key_av, payload)
+            return None
+        if cmd.run != self.run_id or cmd.av != key_av or cmd.av not in self.avs:
+            self._reject("wrong_run_or_av", key_av, payload)
+            return None
+        if self.tokens and not hmac.compare_digest(cmd.token, self.tokens[cmd.av]):
+            self._reject("bad_token", key_av, payload)
+            return None
+        if cmd.step != self.k:
+            self.dropped += 1
+            self.rec.message("dropped", self.k, key_av, payload)
+            return None
+        if cmd.av in got:
+            self._reject("duplicate", key_av, payload)
+            return None
+        if len(cmd.events) > MAX_EVENTS or any(len(e) > MAX_EVENT_CHARS for e in cmd.events):
+            self._reject("oversized", key_av, payload)
+            return None
+        p = self.avs[cmd.av].params
+        if abs(cmd.throttle) > p.max_accel * (1 + 1e-9) or abs(cmd.steer) > p.max_steer * (1 + 1e-9):
+            self._reject("out_of_range", key_av, payload)
+            return None
+        self.rec.message("cmd", self.k, key_av, payload)
+        return cmd
 
     def collect(self, waiting: set[str], t_pub: float) -> dict[str, Command]:
         """Wait for cmd_k of each AV in ``waiting`` until the deadline (bus → plant)."""
@@ -303,27 +345,8 @@ class Run:
                 else:
                     os.sched_yield()  # spin, but let a contending controller process run
                 continue
-            try:
-                cmd = busmod.decode(sample.payload.to_bytes(), Command)
-            except BadMessage as e:
-                self._reject(e.reason)
-                continue
-            key_av = busmod.av_from_key(sample.key_expr)
-            if cmd.run != self.run_id or cmd.av != key_av or cmd.av not in self.avs:
-                self._reject("wrong_run_or_av")
-                continue
-            if self.tokens and not hmac.compare_digest(cmd.token, self.tokens[cmd.av]):
-                self._reject("bad_token")
-                continue
-            if cmd.step != self.k:
-                self.dropped += 1
-                continue
-            if cmd.av in got:
-                self._reject("duplicate")
-                continue
-            p = self.avs[cmd.av].params
-            if abs(cmd.throttle) > p.max_accel * (1 + 1e-9) or abs(cmd.steer) > p.max_steer * (1 + 1e-9):
-                self._reject("out_of_range")
+            cmd = self._accept(sample.payload.to_bytes(), busmod.av_from_key(sample.key_expr), got)
+            if cmd is None:
                 continue
             got[cmd.av] = cmd
             self.rtt_ms.append((time.perf_counter() - t_pub) * 1e3)
@@ -339,10 +362,20 @@ class Run:
         active = [av for av in self.avs.values() if not av.reached]
         t_pub = time.perf_counter()
         for av in active:
-            self.obs_pub[av.id].put(busmod.encode(self.observation(av, world, world_xy)))
-        # bus → plant
-        waiting = {av.id for av in active if av.id in self.alive}
-        cmds = self.collect(waiting, t_pub) if waiting else {}
+            data = busmod.encode(self.observation(av, world, world_xy))
+            if self.replay is None:
+                self.obs_pub[av.id].put(data)
+            self.rec.message("obs", self.k, av.id, data)
+        # bus → plant (or the commands a recorded run applied at this step)
+        if self.replay is not None:
+            cmds = {}
+            for payload in self.replay.get(self.k, []):
+                cmd = busmod.decode(payload, Command)
+                cmds[cmd.av] = cmd
+                self.rec.message("cmd", self.k, cmd.av, payload)
+        else:
+            waiting = {av.id for av in active if av.id in self.alive}
+            cmds = self.collect(waiting, t_pub) if waiting else {}
         # plant → sumo: one batched bicycle-model step for every AV
         t_now = self.sim.time()
         avs = list(self.avs.values())
@@ -533,10 +566,54 @@ class Run:
         return argv
 
 
+def _read_text(path: str) -> str | None:
+    try:
+        return Path(path).read_text(encoding="utf-8")
+    except (OSError, ValueError):
+        return None
+
+
+def _replay_source(run_dir: Path) -> tuple[Scenario, dict, dict[int, list[bytes]]]:
+    """The scenario, config and per-step applied commands of a recorded run folder."""
+    from cosim.recorder import read_bus_log
+    from cosim.scenario import parse, tomllib
+
+    cfg_path = run_dir / "config.json"
+    try:
+        cfg = json.loads(cfg_path.read_text(encoding="utf-8"))
+        text, source = cfg["scenario_toml"], cfg["scenario"]["source"]
+        scen = parse(tomllib.loads(text), source, networks.names())
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise UserError(f"{cfg_path}: not the config.json of a cosim run ({e})") from None
+    replay: dict[int, list[bytes]] = {}
+    try:
+        for kind, step, _t, _av, _note, payload in read_bus_log(run_dir / "bus.log"):
+            if kind == "cmd":
+                replay.setdefault(step, []).append(payload)
+    except (OSError, ValueError) as e:
+        raise UserError(f"{run_dir / 'bus.log'}: cannot read the recorded bus messages ({e})") from None
+    return scen, cfg, replay
+
+
 def run(cfg: RunConfig) -> dict:
     """Run one scenario end to end; returns the summary (also written to ``cfg.out``)."""
-    scen = load_scenario(cfg.scenario, networks.names())
+    replay = None
+    if cfg.replay_from is not None:
+        scen, old, replay = _replay_source(Path(cfg.replay_from))
+        cfg = replace(
+            cfg,
+            seed=old["seed"],
+            steps=old["steps"],
+            controller=f"replay:{old['controller']}",
+            run_id=old["run_id"],
+            authority=False,
+        )
+    else:
+        scen = load_scenario(cfg.scenario, networks.names())
     r = Run(cfg, scen)
+    r.replay = replay
+    if replay is not None:
+        r.scenario_text = old.get("scenario_toml")
     out = Path(cfg.out)
     built = r.net.build()
     from networks.demand import Flow, Parked, write_routes
@@ -580,28 +657,14 @@ def run(cfg: RunConfig) -> dict:
     with Recorder(out) as rec:
         r.rec = rec
         rec.config(r.resolved_config())
-        import zenoh
-
-        with start_sumo(argv, cfg.gui) as sim, busmod.open_session(bus_cfg) as session:
+        with start_sumo(argv, cfg.gui) as sim, ExitStack() as stack:
             r.sim = sim
-            sim_token = session.liveliness().declare_token(busmod.key_sim(r.run_id))
-
-            def on_alive(sample: zenoh.Sample) -> None:
-                av = busmod.av_from_key(sample.key_expr)
-                if sample.kind == zenoh.SampleKind.DELETE:
-                    r.alive.discard(av)
-                    rec.event("controller_lost", r.k, float(r.k * r.dt), av=av)
-                else:
-                    r.alive.add(av)
-                    if r.started:
-                        rec.event("controller_joined", r.k, float(r.k * r.dt), av=av)
-
-            alive_sub = session.liveliness().declare_subscriber(f"cosim/{r.run_id}/ctl/*", on_alive, history=True)
-            r.cmd_sub = session.declare_subscriber(f"cosim/{r.run_id}/av/*/cmd", zenoh.handlers.FifoChannel(1 << 16))
-            r.obs_pub = {a.id: session.declare_publisher(busmod.key_obs(r.run_id, a.id)) for a in scen.avs}
+            if replay is None:
+                _open_bus(r, stack, scen)
             try:
                 _prepare_world(r, sim)
-                _start_controllers(r, out, ctl_endpoints)
+                if replay is None:
+                    _start_controllers(r, out, ctl_endpoints)
                 rec.event("start", 0, sim.time(), run_id=r.run_id, avs=list(r.avs))
                 r.started = True
                 while r.k < r.steps and not all(a.reached for a in r.avs.values()):
@@ -619,8 +682,7 @@ def run(cfg: RunConfig) -> dict:
             finally:
                 summary = r.summary(interrupted, time.perf_counter() - t_wall, error)
                 rec.summary(summary)
-                sim_token.undeclare()
-                alive_sub.undeclare()
+                stack.close()  # undeclares the simulator's token: controllers stop
                 _stop_controllers(r.procs)
         try:
             plot_trajectories(
@@ -631,6 +693,30 @@ def run(cfg: RunConfig) -> dict:
     if error:
         raise FatalError(f"{error} (finished steps and summary kept in {out})")
     return summary
+
+
+def _open_bus(r: Run, stack: ExitStack, scen: Scenario) -> None:
+    """Open the zenoh session, the simulator's token, the liveliness watch, publishers and subscriber."""
+    import zenoh
+
+    session = stack.enter_context(busmod.open_session(r.bus_cfg))
+    token = session.liveliness().declare_token(busmod.key_sim(r.run_id))
+    stack.callback(token.undeclare)
+
+    def on_alive(sample: zenoh.Sample) -> None:
+        av = busmod.av_from_key(sample.key_expr)
+        if sample.kind == zenoh.SampleKind.DELETE:
+            r.alive.discard(av)
+            r.rec.event("controller_lost", r.k, float(r.k * r.dt), av=av)
+        else:
+            r.alive.add(av)
+            if r.started:
+                r.rec.event("controller_joined", r.k, float(r.k * r.dt), av=av)
+
+    alive_sub = session.liveliness().declare_subscriber(f"cosim/{r.run_id}/ctl/*", on_alive, history=True)
+    stack.callback(alive_sub.undeclare)
+    r.cmd_sub = session.declare_subscriber(f"cosim/{r.run_id}/av/*/cmd", zenoh.handlers.FifoChannel(1 << 16))
+    r.obs_pub = {a.id: session.declare_publisher(busmod.key_obs(r.run_id, a.id)) for a in scen.avs}
 
 
 def _prepare_world(r: Run, sim: Sumo) -> None:

@@ -4,6 +4,7 @@
   ``config.json``        the resolved scenario and run options (written first, atomically)
   ``trajectories.csv``   one row per vehicle per step, ENU centre frame; flushed every step
   ``events.jsonl``       one JSON object per event (collision, fallback, goal reached, ...); flushed
+  ``bus.log``            every bus message (observations, commands, rejects) with step and wall time
   ``summary.json``       written atomically at the end, also after Ctrl-C (``"interrupted": true``)
   ``trajectories.png``   the paths of every AV and the lot/road geometry (like the paper's Fig. 10)
 
@@ -16,8 +17,12 @@ from __future__ import annotations
 import csv
 import json
 import os
+import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
+
+import msgspec
 
 TRAJECTORY_COLUMNS = ("step", "t", "id", "kind", "x", "y", "vx", "vy", "h", "speed")
 
@@ -50,6 +55,7 @@ class Recorder:
         self._traj_f = open(self.out / "trajectories.csv", "w", newline="", encoding="utf-8")
         self._traj_f.write(",".join(TRAJECTORY_COLUMNS) + "\n")
         self._events_f = open(self.out / "events.jsonl", "w", encoding="utf-8")
+        self._bus_f = open(self.out / "bus.log", "wb")
         self.n_events = 0
 
     def config(self, cfg: dict) -> None:
@@ -64,9 +70,19 @@ class Recorder:
         self.n_events += 1
 
     def step_text(self, text: str) -> None:
-        """Append one step's CSV rows (already formatted, see ``TRAJECTORY_COLUMNS``) and flush."""
+        """Append one step's CSV rows (already formatted, see ``TRAJECTORY_COLUMNS``) and flush.
+
+        The bus log is flushed with it: both hold every finished step.
+        """
         self._traj_f.write(text)
         self._traj_f.flush()
+        self._bus_f.flush()
+
+    def message(self, kind: str, step: int, av: str, payload: bytes, note: str = "") -> None:
+        """Append one bus message to ``bus.log`` (see :func:`read_bus_log`)."""
+        rec = _bus_encoder.encode((kind, step, time.time_ns(), av, note, payload))
+        self._bus_f.write(len(rec).to_bytes(4, "little"))
+        self._bus_f.write(rec)
 
     def summary(self, summary: dict) -> None:
         """Write summary.json atomically."""
@@ -74,7 +90,7 @@ class Recorder:
 
     def close(self) -> None:
         """Close the files (idempotent)."""
-        for f in (self._traj_f, self._events_f):
+        for f in (self._traj_f, self._events_f, self._bus_f):
             if not f.closed:
                 f.close()
 
@@ -83,6 +99,25 @@ class Recorder:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+_bus_encoder = msgspec.msgpack.Encoder()
+BUS_LOG_KINDS = ("obs", "cmd", "rejected", "dropped")
+"""``obs``: published observation; ``cmd``: accepted (and applied) command; ``rejected``: invalid payload
+(``note`` = reason); ``dropped``: a valid command for another step."""
+
+
+def read_bus_log(path: Path) -> Iterator[tuple[str, int, int, str, str, bytes]]:
+    """Records of a ``bus.log``: ``(kind, step, wall_time_ns, av, note, payload)``; stops at a torn tail."""
+    data = Path(path).read_bytes()
+    i = 0
+    while i + 4 <= len(data):
+        n = int.from_bytes(data[i : i + 4], "little")
+        if i + 4 + n > len(data):
+            break  # a record cut by a crash: everything before it is intact
+        kind, step, t_ns, av, note, payload = msgspec.msgpack.decode(data[i + 4 : i + 4 + n])
+        yield kind, step, t_ns, av, note, payload
+        i += 4 + n
 
 
 def plot_trajectories(out: Path, boundary: Any, spots: list[Any], segments: list[Any], av_ids: list[str]) -> Path:

@@ -226,8 +226,8 @@ def parse(raw: dict, source: str, network_names: list[str] | None = None) -> Sce
     if network_names is not None and network not in network_names:
         raise r.fail("network", network, f"one of {', '.join(network_names)}")
     seed = r.get(raw, "seed", int, "", 0)
-    if seed < 0:
-        raise r.fail("seed", seed, "an integer >= 0")
+    if not 0 <= seed < 2**31:
+        raise r.fail("seed", seed, "an integer in [0, 2**31) (SUMO's --seed range)")
     step_length = r.positive(raw, "step_length", float, "", 0.1)
     if step_length > 1.0:
         raise r.fail("step_length", step_length, "a step length in (0, 1] seconds")

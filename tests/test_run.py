@@ -145,3 +145,23 @@ def test_bad_flags_exit_2(tmp_path, bad):
     r = subprocess.run([sys.executable, "-m", "cosim", "run", "parking-6x4", bad, "--out", str(tmp_path / "x")],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "Traceback" not in r.stderr
+
+
+def test_replay_reproduces_trajectories_byte_for_byte(tmp_path):
+    out, s = run_scenario(tmp_path, "parking-6x4", steps=120, seed=7)
+    rep = tmp_path / "replayed"
+    cosim("replay", str(out), "--out", str(rep))
+    assert (rep / "trajectories.csv").read_bytes() == (out / "trajectories.csv").read_bytes()
+    r = json.loads((rep / "summary.json").read_text())
+    assert r["controller"] == "replay:reference" and r["steps"] == s["steps"]
+    assert [a["controller_pid"] for a in r["avs"]] == [None, None]  # no controller ran
+    from cosim.recorder import read_bus_log
+
+    kinds = [rec[0] for rec in read_bus_log(out / "bus.log")]
+    assert kinds.count("obs") == kinds.count("cmd") >= s["steps"]  # every observation answered and recorded
+
+
+def test_replay_of_a_non_run_folder_is_a_user_error(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "cosim", "replay", str(tmp_path), "--out", str(tmp_path / "x")],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "not a run folder" in r.stderr and "Traceback" not in r.stderr
