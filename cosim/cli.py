@@ -45,6 +45,7 @@ def _run(args: argparse.Namespace) -> int:
             args.deadline_ms,
             bus_config_from_args(args),
             run_id=args.run_id,
+            fallback=args.fallback,
         )
     )
 
@@ -97,6 +98,12 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--gui", action="store_true", help="TraCI + sumo-gui instead of in-process libsumo")
     r.add_argument("--deadline-ms", type=float, default=250.0, help="per-step command deadline [ms] (default 250)")
     r.add_argument("--run-id", default=None, help="bus run id (default: random)")
+    r.add_argument(
+        "--fallback",
+        choices=["brake", "sumo"],
+        default="brake",
+        help="when a command is late or missing: brake to a stop (default), or let SUMO's driver model drive",
+    )
     add_bus_arguments(r)
     r.set_defaults(func=_run)
 

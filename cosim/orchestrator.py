@@ -24,7 +24,7 @@ import time
 from contextlib import ExitStack
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -85,6 +85,8 @@ class RunConfig:
     """Bus run id; random when None (it never influences the trajectories)."""
     authority: bool = True
     """Hand each AV's controller a secret token and reject commands without it."""
+    fallback: Literal["brake", "sumo"] = "brake"
+    """A missing command: brake to a stop, or hand the AV to SUMO's own driver model until commands return."""
     replay_from: Path | None = None
     """Re-run a recorded run folder from its ``bus.log`` commands: no bus, no controllers."""
 
@@ -106,6 +108,8 @@ class AV:
     contacts: set = field(default_factory=set)
     decision_ms: list = field(default_factory=list)
     pid: int | None = None
+    released: bool = False
+    """True while SUMO's own driver model drives the AV (``--fallback sumo``)."""
     last_action: np.ndarray = field(default_factory=lambda: np.zeros(2))
 
 
@@ -379,6 +383,7 @@ class Run:
         # plant → sumo: one batched bicycle-model step for every AV
         t_now = self.sim.time()
         avs = list(self.avs.values())
+        sumo_driven: set[str] = set()
         states = np.stack([av.state for av in avs])
         actions = np.empty((len(avs), 2))
         for i, av in enumerate(avs):
@@ -394,12 +399,22 @@ class Run:
             if not av.reached:
                 av.fallback_steps += 1
                 reason = "no_controller" if av.id not in self.alive else "deadline"
-                self.rec.event("fallback", self.k, t_now, av=av.id, reason=reason)
+                self.rec.event("fallback", self.k, t_now, av=av.id, reason=reason, mode=self.cfg.fallback)
+                if self.cfg.fallback == "sumo":
+                    sumo_driven.add(av.id)
         noise = self.rng.normal(0.0, self.noise, size=states.shape) if self.noise.any() else None
         states = dynamics.step(states, actions, self.scen.vehicle, self.dt, noise)
         speeds = dynamics.speed(states)
         for i, av in enumerate(avs):
             av.state, av.last_action = states[i], actions[i]
+            if av.id in sumo_driven:
+                if not av.released:  # SUMO's own driver model takes the AV until commands come back
+                    self.sim.release(av.id)
+                    av.released = True
+                continue
+            if av.released:
+                self.sim.resume(av.id)
+                av.released = False
             self.sim.place(av.id, states[i, 0], states[i, 1], states[i, 4], float(speeds[i]), av.params.length)
         t_sumo = time.perf_counter()
         self.sim.step()
@@ -415,7 +430,12 @@ class Run:
 
     def read_world(self) -> None:
         """Read every non-AV vehicle from SUMO (once per step: obs k+1 and the record of step k share it)."""
-        self.world = [w for w in self.sim.vehicles() if w.id not in self.avs]
+        everyone = self.sim.vehicles()
+        self.world = [w for w in everyone if w.id not in self.avs]
+        for w in everyone:  # an AV driven by SUMO's fallback driver: the plant follows SUMO
+            av = self.avs.get(w.id)
+            if av is not None and av.released:
+                av.state = np.asarray(dynamics.make_state(w.x, w.y, w.speed, w.h), dtype=float)
         for w in self.world:
             if w.id not in self.parked_ids:
                 self.humans_seen.add(w.id)

@@ -158,6 +158,17 @@ class Sumo:
         self._m.vehicle.moveToXY(vid, "", -1, xf, yf, angle, keepRoute=2)
         self._m.vehicle.setPreviousSpeed(vid, max(0.0, speed))
 
+    def release(self, vid: str) -> None:
+        """Let SUMO's own car-following and lane-changing models drive ``vid`` (fallback driver)."""
+        self._m.vehicle.setSpeedMode(vid, 31)
+        self._m.vehicle.setLaneChangeMode(vid, 1621)
+        self._m.vehicle.setSpeed(vid, -1)
+
+    def resume(self, vid: str) -> None:
+        """Take ``vid`` back from SUMO's driver: positions come from :meth:`place` again."""
+        self._m.vehicle.setSpeedMode(vid, 0)
+        self._m.vehicle.setLaneChangeMode(vid, 0)
+
     def ids(self) -> set[str]:
         """Ids of the vehicles currently in the network."""
         return set(self._m.vehicle.getIDList())

@@ -7,10 +7,7 @@ import subprocess
 import sys
 import time
 
-import zenoh
-
 from cosim import bus
-
 
 ROAD_2AV = """
 network = "unmarked-road"
@@ -145,3 +142,19 @@ def test_intruder_without_token_is_rejected(tmp_path):
     assert s["rejected_messages"].get("malformed", 0) > 10
     assert s["fallback_steps"] == 0  # the real controllers kept driving
     assert s["avs"][0]["decision_ms"]["p50"] is not None
+
+
+def test_fallback_sumo_hands_the_av_to_sumos_driver(tmp_path):
+    """With --fallback sumo, an AV whose controller died keeps driving the road under SUMO's own model."""
+    rid = f"sumofb{os.getpid()}"
+    proc, out = start_run(tmp_path, "--fallback", "sumo", steps=400, run_id=rid)
+    wait_steps(out, proc, 20)
+    os.kill(controller_pid(rid, "av0"), signal.SIGKILL)
+    s, events = finish(proc, out)
+    fb = [e for e in events if e["event"] == "fallback" and e["av"] == "av0"]
+    assert fb and all(e["mode"] == "sumo" for e in fb)
+    rows = [x.split(",") for x in (out / "trajectories.csv").read_text().splitlines()[1:]]
+    av0 = [(int(r[0]), float(r[4]), float(r[9])) for r in rows if r[2] == "av0"]
+    last_steps = [v for k, _, v in av0 if k > fb[-1]["step"] - 50]
+    assert min(last_steps) > 2.0  # still moving: SUMO drives it, it did not brake to a stop
+    assert av0[-1][1] - av0[0][1] > 150  # and it kept going along the road
