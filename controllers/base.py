@@ -60,6 +60,8 @@ BUILTIN_MODULES = {
     "reference": "controllers.reference",
     "aif": "controllers.aif",
     "mpc": "controllers.mpc",
+    "slow": "controllers.faulty",
+    "crash": "controllers.faulty",
 }
 """Built-in controller names → the module that registers each; imported only when asked for, so a
 process that runs the reference controller never pays for importing torch."""

@@ -635,6 +635,8 @@ def run(cfg: RunConfig) -> dict:
     if replay is not None:
         r.scenario_text = old.get("scenario_toml")
     out = Path(cfg.out)
+    if "," in str(out.resolve()):  # SUMO reads comma-separated file lists
+        raise UserError(f"--out {out}: SUMO cannot use a folder whose path contains ','")
     built = r.net.build()
     from networks.demand import Flow, Parked, write_routes
 
@@ -677,11 +679,11 @@ def run(cfg: RunConfig) -> dict:
     with Recorder(out) as rec:
         r.rec = rec
         rec.config(r.resolved_config())
-        with start_sumo(argv, cfg.gui) as sim, ExitStack() as stack:
-            r.sim = sim
-            if replay is None:
-                _open_bus(r, stack, scen)
+        with ExitStack() as stack:
             try:
+                r.sim = sim = stack.enter_context(start_sumo(argv, cfg.gui))
+                if replay is None:
+                    _open_bus(r, stack, scen)
                 _prepare_world(r, sim)
                 if replay is None:
                     _start_controllers(r, out, ctl_endpoints)

@@ -158,3 +158,28 @@ def test_fallback_sumo_hands_the_av_to_sumos_driver(tmp_path):
     last_steps = [v for k, _, v in av0 if k > fb[-1]["step"] - 50]
     assert min(last_steps) > 2.0  # still moving: SUMO drives it, it did not brake to a stop
     assert av0[-1][1] - av0[0][1] > 150  # and it kept going along the road
+
+
+def test_sumo_failing_mid_run_keeps_steps_and_summary(tmp_path):
+    (tmp_path / "bad.rou.xml").write_text(
+        '<routes><vehicle id="late" depart="3" departLane="5"><route edges="e0 e1"/></vehicle></routes>\n')
+    sc = tmp_path / "fails.toml"
+    sc.write_text('route_files = ["bad.rou.xml"]\n' + ROAD_2AV)
+    proc, out = start_run(tmp_path, steps=300, scenario=sc)
+    assert proc.wait(timeout=120) == 1
+    err = proc.stderr.read()
+    assert "Traceback" not in err and "departLane" in err and str(out) in err
+    s = json.loads((out / "summary.json").read_text())
+    assert s["interrupted"] is True and "departLane" in s["error"]
+    assert 0 < s["steps"] < 300 and steps_done(out) == s["steps"]  # every finished step is on disk
+    assert json.loads((out / "events.jsonl").read_text().splitlines()[-1])["event"] == "fatal"
+
+
+def test_sigterm_writes_summary_and_keeps_steps(tmp_path):
+    proc, out = start_run(tmp_path, steps=100000)
+    wait_steps(out, proc, 50)
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=60) == 130
+    s = json.loads((out / "summary.json").read_text())
+    assert s["interrupted"] is True and s["steps"] == steps_done(out) >= 50
+    assert not list(out.glob("*.tmp"))  # atomic writes leave no temporaries
