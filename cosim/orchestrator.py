@@ -39,6 +39,7 @@ from cosim.scenario import load as load_scenario
 from cosim.sumo import Sumo, SumoVehicle
 from cosim.sumo import start as start_sumo
 from networks.geometry import vehicle_polygon
+from networks.segmenter import lot_view
 
 GOAL_POSITION_TOL = 0.75
 """Parked: centre within this distance of the spot centre [m]."""
@@ -50,6 +51,12 @@ _ROW = "%d,%.6f,%s,%s,%.6f,%.6f,%.6f,%.6f,%.6f,%.6f\n"
 """One trajectories.csv row: fixed decimals so equal runs are byte-identical."""
 REACH = 60.0
 """Other vehicles farther than this from an AV are left out of its observation [m]."""
+TRAFFIC_REACH = 50.0
+"""Traffic metrics look at vehicles this close to the AV [m]."""
+HARD_BRAKE = -4.0
+"""A human braking harder than this [m/s²] behind the AV counts as a hard brake the AV caused."""
+BACKLOG_EVERY = 50
+"""Every this many steps, check for demand SUMO could not insert [steps]."""
 MAX_EVENTS = 32
 """A command carrying more controller events than this is rejected (``oversized``)."""
 MAX_EVENT_CHARS = 8192
@@ -108,6 +115,14 @@ class AV:
     contacts: set = field(default_factory=set)
     decision_ms: list = field(default_factory=list)
     pid: int | None = None
+    speeds: list = field(default_factory=list)
+    """The AV's speed [m/s] at every step it was driving (not yet at its goal)."""
+    human_speeds: list = field(default_factory=list)
+    """Speeds [m/s] of human vehicles on the same stretch (same direction, within TRAFFIC_REACH) at those steps."""
+    min_ttc: float = math.inf
+    min_lateral: float = math.inf
+    hard_brakers: set = field(default_factory=set)
+    braking_now: set = field(default_factory=set)
     released: bool = False
     """True while SUMO's own driver model drives the AV (``--fallback sumo``)."""
     last_action: np.ndarray = field(default_factory=lambda: np.zeros(2))
@@ -119,6 +134,14 @@ def _parse_event(text: str) -> object:
         return json.loads(text)
     except ValueError:
         return text[:1000]
+
+
+def _mean(values: list[float]) -> float | None:
+    return round(float(np.mean(values)), 4) if len(values) else None
+
+
+def _finite_or_none(v: float) -> float | None:
+    return None if math.isinf(v) else round(v, 4)
 
 
 def _pct(values: list[float], q: float) -> float | None:
@@ -149,6 +172,8 @@ class Run:
         self.world: list[SumoVehicle] = []
         self.started = False
         self.bus_cfg = cfg.bus
+        self.backlogged: set[str] = set()
+        self.drivable = self._drivable()
         self.scenario_text = _read_text(scen.source)
         self.replay: dict[int, list[bytes]] | None = None
         """Replay mode: step → the command payloads the recorded run applied (no bus, no controllers)."""
@@ -209,6 +234,20 @@ class Run:
         if self.net.kind == "lot":
             return self.net.boundary
         return self.net.segments[min(av.segment, len(self.net.segments) - 1)].polygon
+
+    def _drivable(self) -> Any:
+        """Where a footprint is not a wall contact: the lot, or the road with its open ends.
+
+        An AV leaving the last segment, or still behind the first one, is off the road's polygon but has hit
+        nothing.
+        """
+        if self.net.kind != "road" or not self.net.segments:
+            return self.net.boundary
+        ends = []
+        for pose, sign in ((self.net.segments[-1].exit_pose, 1.0), (self.net.segments[0].entry, -1.0)):
+            c, s = math.cos(pose.h), math.sin(pose.h)
+            ends.append(vehicle_polygon(pose.x + sign * 15 * c, pose.y + sign * 15 * s, pose.h, 30.0, 60.0))
+        return self.net.boundary.union(ends[0]).union(ends[1])
 
     def _boundary_tuple(self, av: AV) -> tuple:
         key = av.segment if self.net.kind == "road" else -1
@@ -282,6 +321,11 @@ class Run:
                 s = o.state
                 others.append(Vehicle(o.id, "av", *map(float, s), o.params.length, o.params.width))
         bnd = self._boundary_tuple(av)
+        if kind == "exit":
+            # the segment as a lot: its "spot" is the free place on the exit edge closest to its middle
+            seg = self.net.segments[min(av.segment, len(self.net.segments) - 1)]
+            view = lot_view(seg, av.state, others, REACH, av_length=av.params.length, av_width=av.params.width)
+            goal = (view.goal.x, view.goal.y, view.goal.h)
         p = av.params
         return Observation(
             SCHEMA_VERSION,
@@ -422,7 +466,10 @@ class Run:
         self.k += 1
         self.read_world()
         self._record(speeds)
+        self._traffic(self.world, self.sim.time())
         self._collisions_and_goals(self.world, self.sim.time())
+        if self.k % BACKLOG_EVERY == 0:
+            self._check_backlog()
         self.step_ms.append((time.perf_counter() - t0) * 1e3)
         # what the lockstep costs beyond SUMO's step and the slowest controller's own compute
         compute = max((c.compute_ms for c in cmds.values()), default=0.0)
@@ -450,6 +497,63 @@ class Run:
             rows.append(_ROW % (k, t, w.id, kind, w.x, w.y, w.speed * c, w.speed * sn, w.h, w.speed))
         self.rec.step_text("".join(rows))
 
+    def _traffic(self, world: list[SumoVehicle], t: float) -> None:
+        """Per AV: speed vs humans on the same stretch, time to collision, lateral clearance, hard brakes."""
+        if not world:
+            for av in self.avs.values():
+                if not av.reached:
+                    av.speeds.append(abs(float(dynamics.speed(av.state))))
+            return
+        w = np.array([(v.x, v.y, v.h, v.speed, v.accel, v.length, v.width) for v in world])
+        humans = np.array([v.id not in self.parked_ids for v in world])
+        for av in self.avs.values():
+            if av.reached:
+                continue
+            x, y, _, _, h = av.state
+            v_av = float(dynamics.speed(av.state))
+            av.speeds.append(abs(v_av))
+            c, s = math.cos(h), math.sin(h)
+            dx, dy = w[:, 0] - x, w[:, 1] - y
+            lon, lat = c * dx + s * dy, -s * dx + c * dy
+            near = np.hypot(dx, dy) < TRAFFIC_REACH
+            same_dir = np.cos(w[:, 2] - h) > math.cos(math.radians(45))
+            stretch = near & same_dir & humans
+            av.human_speeds.extend(w[stretch, 3].tolist())
+            # along the AV's axis: gaps ahead/behind in its corridor, and closing speeds
+            half_l = (av.params.length + w[:, 5]) / 2
+            half_w = (av.params.width + w[:, 6]) / 2
+            v_lon = w[:, 3] * np.cos(w[:, 2] - h)
+            corridor = near & (np.abs(lat) < half_w)
+            gap = np.abs(lon) - half_l
+            closing = np.where(lon > 0, v_av - v_lon, v_lon - v_av)
+            ttc_mask = corridor & (gap > 0) & (closing > 1e-3)
+            if ttc_mask.any():
+                av.min_ttc = min(av.min_ttc, float((gap[ttc_mask] / closing[ttc_mask]).min()))
+            beside = near & (np.abs(lon) < half_l)
+            if beside.any():
+                av.min_lateral = min(av.min_lateral, float(np.maximum(np.abs(lat[beside]) - half_w[beside], 0).min()))
+            behind = corridor & (lon < 0) & same_dir & humans
+            braking = {world[j].id for j in np.flatnonzero(behind & (w[:, 4] < HARD_BRAKE))}
+            for vid in sorted(braking - av.braking_now):
+                av.hard_brakers.add(vid)
+                self.rec.event("human_hard_brake", self.k, t, av=av.id, human=vid)
+            av.braking_now = braking
+
+    def _check_backlog(self) -> None:
+        from networks.demand import BACKLOG_WARN, backlog_by_flow
+
+        for flow, n in backlog_by_flow(self.sim.pending_ids()).items():
+            if n >= BACKLOG_WARN and flow not in self.backlogged:
+                self.backlogged.add(flow)
+                self.rec.event(
+                    "demand_backlog",
+                    self.k,
+                    self.sim.time(),
+                    flow=flow,
+                    pending=n,
+                    warning="SUMO cannot insert this flow's demand as given",
+                )
+
     def _collisions_and_goals(self, world: list[SumoVehicle], t: float) -> None:
         polys = {w.id: (w, None) for w in world}
         av_polys = {
@@ -472,7 +576,7 @@ class Run:
                     contacts.add(oid)
             if not av.reached:
                 self._check_goal(av, t)
-            if not av.reached and not self.net.boundary.contains(fp):  # a road's AV leaves it at the end
+            if not av.reached and not self.drivable.contains(fp):
                 contacts.add("boundary")
             for c in sorted(contacts - av.contacts):
                 av.collisions += 1
@@ -490,6 +594,11 @@ class Run:
         if kind == "spot":
             dh = min(dh, math.pi - dh)
         return pos, dh
+
+    def _segments_done(self, av: AV) -> int:
+        if self.net.kind != "road":
+            return 0
+        return min(av.segment, len(self.net.segments))
 
     def _check_goal(self, av: AV, t: float) -> None:
         if self.net.kind == "lot":
@@ -536,6 +645,13 @@ class Run:
                     "position_error_m": round(pos, 4),
                     "heading_error_deg": round(math.degrees(dh), 3),
                     "decision_ms": {"p50": _pct(av.decision_ms, 50), "p99": _pct(av.decision_ms, 99)},
+                    "segments_completed": self._segments_done(av),
+                    "segments_total": len(self.net.segments),
+                    "av_speed_mps": _mean(av.speeds),
+                    "human_speed_mps": _mean(av.human_speeds),
+                    "min_ttc_s": _finite_or_none(av.min_ttc),
+                    "min_lateral_clearance_m": _finite_or_none(av.min_lateral),
+                    "human_hard_brakes": len(av.hard_brakers),
                 }
             )
         out = {
@@ -556,6 +672,15 @@ class Run:
             "bus_rtt_ms": {"p50": _pct(self.rtt_ms, 50), "p99": _pct(self.rtt_ms, 99)},
             "sumo_step_ms": {"p50": _pct(self.sumo_ms, 50), "p99": _pct(self.sumo_ms, 99)},
             "overhead_ms": {"p50": _pct(self.overhead_ms, 50), "p99": _pct(self.overhead_ms, 99)},
+            "segments_completed": sum(a["segments_completed"] for a in avs),
+            "segments_total": sum(a["segments_total"] for a in avs),
+            "av_speed_mps": _mean([v for a in self.avs.values() for v in a.speeds]),
+            "human_speed_mps": _mean([v for a in self.avs.values() for v in a.human_speeds]),
+            "min_ttc_s": _finite_or_none(min((a.min_ttc for a in self.avs.values()), default=math.inf)),
+            "min_lateral_clearance_m": _finite_or_none(
+                min((a.min_lateral for a in self.avs.values()), default=math.inf)
+            ),
+            "human_hard_brakes": sum(a["human_hard_brakes"] for a in avs),
             "avs": avs,
             "run_id": self.run_id,
         }

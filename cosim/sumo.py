@@ -169,6 +169,10 @@ class Sumo:
         self._m.vehicle.setSpeedMode(vid, 0)
         self._m.vehicle.setLaneChangeMode(vid, 0)
 
+    def pending_ids(self) -> list[str]:
+        """Vehicles SUMO wanted to insert but could not yet."""
+        return list(self._m.simulation.getPendingVehicles())
+
     def ids(self) -> set[str]:
         """Ids of the vehicles currently in the network."""
         return set(self._m.vehicle.getIDList())

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -21,7 +21,16 @@ from networks.vtypes import (
     HumanType,
 )
 
-__all__ = ["AV_ROUTE_ID", "BACKLOG_WARN", "HUMAN_TYPES", "Flow", "Parked", "insertion_backlog", "write_routes"]
+__all__ = [
+    "AV_ROUTE_ID",
+    "BACKLOG_WARN",
+    "HUMAN_TYPES",
+    "Flow",
+    "Parked",
+    "backlog_by_flow",
+    "insertion_backlog",
+    "write_routes",
+]
 
 AV_ROUTE_ID = "av_route"
 """``<route id>`` over ``Network.av_route``."""
@@ -262,19 +271,23 @@ def write_routes(path: Path, network: Network, flows: Sequence[Flow], parked: Se
     return path
 
 
-def insertion_backlog(sumo_module: Any) -> dict[str, int]:
-    """Return the vehicles SUMO wanted to insert but could not yet, per flow id (``libsumo`` or ``traci``).
+def backlog_by_flow(pending_ids: Iterable[str]) -> dict[str, int]:
+    """Count pending insertions (``simulation.getPendingVehicles()``) per flow id (``flow.N`` → ``flow``).
 
-    Pass the connected ``libsumo``/``traci`` module (this package imports neither). A backlog that keeps
-    growing means the demand exceeds what the network can take at its entry (SUMO then delays insertions
-    silently): the caller should log a warning (e.g. when a flow's backlog passes
-    :data:`BACKLOG_WARN` vehicles) rather than report the run's demand as given.
+    A backlog that keeps growing means the demand exceeds what the network can take at its entry (SUMO
+    then delays insertions silently): the simulator logs a ``demand_backlog`` warning event when a flow's
+    backlog reaches :data:`BACKLOG_WARN` vehicles rather than report the run's demand as given.
     """
     counts: dict[str, int] = {}
-    for vid in sumo_module.simulation.getPendingVehicles():
+    for vid in pending_ids:
         flow = vid.rsplit(".", 1)[0]
         counts[flow] = counts.get(flow, 0) + 1
     return counts
+
+
+def insertion_backlog(sumo_module: Any) -> dict[str, int]:
+    """:func:`backlog_by_flow` of a connected ``libsumo``/``traci`` module (this package imports neither)."""
+    return backlog_by_flow(sumo_module.simulation.getPendingVehicles())
 
 
 BACKLOG_WARN = 5
