@@ -18,6 +18,8 @@ Each decision:
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import sys
 from dataclasses import dataclass, field
 from typing import Any, Literal
@@ -29,7 +31,7 @@ from controllers.efe import EFEConfig, EFEResult, action_nll, expected_free_ener
 from controllers.reward import HOLD_TOL, PreferenceConfig, Scene, in_spot
 from controllers.vfe import VFEConfig, VFEMonitor
 from cosim.bus import Observation
-from cosim.dynamics import braking_action, step
+from cosim.dynamics import braking_action, speed, wrap_angle
 
 
 @dataclass(frozen=True)
@@ -37,41 +39,125 @@ class AIFConfig:
     """AIF controller settings (docs/controllers.md gives the reasons for the defaults)."""
 
     horizon: int = 20
-    """Planning horizon T [steps]."""
+    """Planning horizon T [planning steps] (T · plan_step · dt seconds)."""
+    plan_step: int = 2
+    """Control periods per planning step: rollouts advance ``plan_step · dt`` per step and hold each action
+    that long, so a horizon of T steps looks ``plan_step`` times further for the same cost."""
     n_prior: int = 48
     """Candidates sampled from the predictor's action distribution."""
     n_local: int = 40
     """Candidates around the previous plan."""
-    requery: int = 5
-    """Query the predictor every this many steps along each candidate (its action is held in between)."""
+    requery: int = 4
+    """Query the predictor every this many planning steps along each candidate (its action is held in between)."""
     local_std: tuple[float, float] = (2.0, 0.35)
     """Std of the perturbations of the previous plan (throttle [m/s²], steer [rad])."""
     local_corr: float = 0.8
     """AR(1) correlation of successive perturbations [-]."""
     prior_scale: float = 1.0
     """Scale of the predictor's std when sampling candidates (1: the predictor's own) [-]."""
+    primitive_speeds: tuple[float, ...] = (0.4, 1.2)
+    """Target speeds of the manoeuvre candidates [m/s] (slow ones to creep the last metre)."""
+    two_phase: bool = True
+    """Add the two-phase manoeuvres (one direction, then the other) to the candidates."""
     selection: Literal["argmin", "sample", "average"] = "argmin"
     """argmin G, a sample of q(π), or the q(π)-weighted mean sequence."""
     hold_when_parked: bool = True
     """Once in the spot (issue 4's test) brake and stay: Algorithm 1 line 13 runs *until* parked."""
     pref: PreferenceConfig = field(default_factory=PreferenceConfig)
     """Preference C_β (eq. 29–31)."""
-    efe: EFEConfig = field(default_factory=lambda: EFEConfig(gamma=0.5))
+    efe: EFEConfig = field(default_factory=lambda: EFEConfig(gamma=0.5, terminal=10.0))
     """EFE weights and the policy precision γ."""
     vfe: VFEConfig = field(default_factory=VFEConfig)
     """Prediction-error monitor and online refinement."""
 
     def __post_init__(self) -> None:
-        if self.horizon < 1 or self.n_prior < 1 or self.n_local < 0 or self.requery < 1:
-            raise ValueError(f"AIFConfig: horizon, n_prior, requery >= 1 and n_local >= 0 required: {self}")
+        if self.horizon < 1 or self.n_prior < 1 or self.n_local < 0 or self.requery < 1 or self.plan_step < 1:
+            raise ValueError(f"AIFConfig: horizon, n_prior, requery, plan_step >= 1 and n_local >= 0 required: {self}")
 
 
 class NumpyPredictor:
-    """Adapts a predictor (numpy fake or torch ``MotionPredictor``) to numpy in, numpy out."""
+    """Adapts a predictor (numpy fake or torch ``MotionPredictor``) to numpy in, numpy out.
+
+    For a ``MotionPredictor`` with the ``goal-frame/1`` features and an MLP encoder, :meth:`heads` computes
+    the features in numpy and runs only the encoder's matmuls in torch, from copies of its weights
+    (:meth:`sync` copies them again after a refinement): the module's own call costs ≈ 0.7 ms at
+    batch ≈ 100 on this machine (per-op overhead), this ≈ 0.2 ms; the matmuls stay in torch because
+    numpy's OpenBLAS threads, which a controller cannot limit without another dependency, made
+    decisions 10× slower on a loaded 2-core machine. ``tests/test_aif_run.py`` checks both agree.
+    """
 
     def __init__(self, pred: Any) -> None:
         self.pred = pred
         self._torch = hasattr(pred, "parameters")  # a torch.nn.Module takes and returns tensors
+        self._layers: list[tuple[Any, Any]] | None = None
+        if self._torch:
+            self.sync()
+
+    def sync(self) -> None:
+        """Copy the torch module's weights into the numpy fast path (or disable it if it does not fit)."""
+        self._layers = None
+        try:
+            from torch import nn
+
+            from controllers.predictor.model import FEATURES, POS_SCALE, SPEED_SCALE
+        except ImportError:
+            return
+        mods = list(getattr(self.pred, "encoder", []))
+        lin = [m for m in mods if isinstance(m, nn.Linear)]
+        if (FEATURES != "goal-frame/1" or not lin or len(mods) != 2 * len(lin) - 1
+                or any(not isinstance(m, nn.SiLU) for m in mods[1::2])):
+            return
+        self._scales = (float(POS_SCALE), float(SPEED_SCALE))
+        self._layers = [(m.weight.detach().T.contiguous().float(), m.bias.detach().float()) for m in lin]
+        c = self.pred.config
+        self._half = self.pred.half_range.detach().numpy().astype(np.float64)
+        self._frac = (float(c.sigma_floor), float(1.0 - 2 * c.reg_eps - c.sigma_floor))
+        self._hetero = float(c.noise_log_range) if c.heteroscedastic else 0.0
+        self._log_noise = self.pred.log_noise_std.detach().numpy().astype(np.float64)
+
+    def _features(self, s: np.ndarray, g: np.ndarray) -> np.ndarray:
+        pos, spd = self._scales
+        dx, dy = s[:, 0] - g[:, 0], s[:, 1] - g[:, 1]
+        cg, sg = np.cos(g[:, 2]), np.sin(g[:, 2])
+        ch, sh = np.cos(s[:, 4]), np.sin(s[:, 4])
+        rel = s[:, 4] - g[:, 2]
+        dist = np.sqrt(dx * dx + dy * dy + 1e-12)
+        bx, by = -(ch * dx + sh * dy), -(-sh * dx + ch * dy)
+        far = dist > 1e-6
+        safe = np.where(far, dist, 1.0)
+        return np.stack([(cg * dx + sg * dy) / pos, (-sg * dx + cg * dy) / pos, np.cos(rel), np.sin(rel),
+                         (s[:, 2] * ch + s[:, 3] * sh) / spd, (-s[:, 2] * sh + s[:, 3] * ch) / spd,
+                         np.where(far, bx / safe, 1.0), np.where(far, by / safe, 0.0), dist / pos], -1)
+
+    def heads(self, states: np.ndarray, goals: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Action mean and std ``[B, 2]`` and the per-state plant noise std Σ^½(S) ``[B, 5]``."""
+        states = np.asarray(states, dtype=float)
+        goals = np.asarray(goals, dtype=float)
+        if self._layers is not None:
+            import torch
+
+            with torch.no_grad():  # the matmuls in torch: its thread count is set, OpenBLAS's is not
+                t = torch.from_numpy(self._features(states, goals).astype(np.float32))
+                for i, (w, b) in enumerate(self._layers):
+                    t = torch.addmm(b, t, w)
+                    if i < len(self._layers) - 1:
+                        t = torch.nn.functional.silu(t)
+            h = t.numpy().astype(float)
+            lo, span = self._frac
+            std = (lo + span / (1.0 + np.exp(-h[:, 2:4]))) * self._half
+            log_n = self._log_noise + (self._hetero * np.tanh(h[:, 4:9] / self._hetero) if self._hetero else 0.0)
+            return h[:, :2] * self._half, std, np.exp(log_n)
+        m, s = self.action_distribution(states, goals)
+        if self._torch:
+            import torch
+
+            n = self.pred.noise_std(torch.as_tensor(states, dtype=torch.float32),
+                                    torch.as_tensor(goals, dtype=torch.float32)).numpy().astype(float)
+        elif hasattr(self.pred, "noise_std"):
+            n = np.asarray(self.pred.noise_std(states, goals), dtype=float)
+        else:
+            n = np.broadcast_to(self.state_noise_std, (len(states), 5))
+        return m, s, n
 
     def action_distribution(self, states: np.ndarray, goals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Mean and std ``[B, 2]``."""
@@ -80,22 +166,25 @@ class NumpyPredictor:
             return np.asarray(m, dtype=float), np.asarray(s, dtype=float)
         import torch
 
-        m, s = self.pred.action_distribution(torch.as_tensor(states, dtype=torch.float32),
-                                             torch.as_tensor(goals, dtype=torch.float32))
+        m, s = self.pred.action_distribution(torch.as_tensor(np.array(states), dtype=torch.float32),
+                                             torch.as_tensor(np.array(goals), dtype=torch.float32))
         return m.numpy().astype(float), s.numpy().astype(float)
 
     @property
     def state_noise_std(self) -> np.ndarray:
-        """Σ^½ ``[5]``."""
+        """Σ^½ ``[5]`` (the base level of a heteroscedastic model)."""
         s = self.pred.state_noise_std
         return np.asarray(s.numpy() if hasattr(s, "numpy") else s, dtype=float)
 
     def refine(self, states: np.ndarray, actions: np.ndarray, nxt: np.ndarray, goals: np.ndarray,
                steps: int = 1) -> Any:
-        """The predictor's own fine-tune on observed transitions (when it has one)."""
+        """The predictor's own fine-tune on observed transitions (when it has one); re-syncs the fast path."""
         from controllers.predictor.train import refine
 
-        return refine(self.pred, states, actions, nxt, goals, steps=steps)
+        out = refine(self.pred, states, actions, nxt, goals, steps=steps)
+        if self._torch:
+            self.sync()
+        return out
 
 
 class AIFController(Controller):
@@ -111,20 +200,31 @@ class AIFController(Controller):
         self.pred = predictor if isinstance(predictor, NumpyPredictor) else NumpyPredictor(predictor)
         refiner = self.pred if self.cfg.vfe.refine_predictor else None
         self.vfe = VFEMonitor(self.pred.state_noise_std, self.cfg.vfe, refiner)
-        self.plan = np.zeros((self.cfg.horizon, 2))
+        self._n_fine = self.cfg.horizon * self.cfg.plan_step
+        self.plan = np.zeros((self._n_fine, 2))
+        """The chosen sequence at the control period (each planning step's action repeated)."""
         self.prev_action = np.zeros(2)
         self.prev_ego: np.ndarray | None = None
         self.last: EFEResult | None = None
         """The EFE terms of the last decision (for inspection and tests)."""
+        self._sent = 0
+        self.last_rollout: tuple[np.ndarray, np.ndarray] | None = None
 
     @property
     def events(self) -> list[dict]:
         """VFE refinement events so far."""
         return self.vfe.events
 
+    def take_events(self) -> list[dict]:
+        """VFE events since the last call (they land in the run's events.jsonl as ``controller_event``)."""
+        self._sent = min(self._sent, len(self.vfe.events))
+        new = self.vfe.events[self._sent:]
+        self._sent = len(self.vfe.events)
+        return list(new)
+
     def reset(self, obs: Observation) -> None:
         """Forget the plan and the last transition (the refined model is kept)."""
-        self.plan = np.zeros((self.cfg.horizon, 2))
+        self.plan = np.zeros((self._n_fine, 2))
         self.prev_action = np.zeros(2)
         self.prev_ego = None
 
@@ -144,58 +244,122 @@ class AIFController(Controller):
             self.prev_action = a
             return Action(float(a[0]), float(a[1]))
 
+        k = cfg.plan_step
+        dt = k * obs.dt
         scene = Scene.from_observation(obs, cfg.pref.max_others)
+        if k != 1:
+            scene = dataclasses.replace(scene, dt=dt)
         low, high = p.action_low, p.action_high
         T, K, L = cfg.horizon, cfg.n_prior, cfg.n_local
-        prims = _primitives(p)
-        B = K + L + 2 + len(prims)
-        acts = np.empty((B, T, 2))
-        acts[K + 2 + L:] = prims[:, None, :]
+        prims = _primitives(p.max_steer, T, cfg.primitive_speeds, cfg.two_phase)  # [M, T, 2]: target speed, steer
+        P0 = K + 2 + L
+        B = P0 + len(prims)
+        plan = self.plan[::k]  # [T, 2] at the planning step
+        acts = np.zeros((B, T, 2))
+        acts[P0:, :, 1] = prims[:, :, 1]
         # local candidates: the plan (row K), a hard stop (row K+1), perturbations of the plan
         w = self.rng.standard_normal((L, T, 2))
         for t in range(1, T):
             w[:, t] = cfg.local_corr * w[:, t - 1] + np.sqrt(1 - cfg.local_corr**2) * w[:, t]
-        acts[K] = self.plan
-        acts[K + 1] = braking_action(ego, p, obs.dt)
-        acts[K + 2:K + 2 + L] = np.clip(self.plan + w * np.asarray(cfg.local_std), low, high)
+        acts[K] = plan
+        acts[K + 2:K + 2 + L] = np.clip(plan + w * np.asarray(cfg.local_std), low, high)
         # prior candidates: sampled from p(a | S; φ) block by block, during the rollout
         n_blocks = -(-T // cfg.requery)
         xi = self.rng.standard_normal((n_blocks, K, 2)) * cfg.prior_scale
         xi[:, 0] = 0.0  # the predictor's mean action sequence
         gains = self.vfe.gains
-        goals = np.broadcast_to(goal, (B, 3))
-        s = np.broadcast_to(ego, (B, 5)).copy()
+        # Σ(S) from the predictor along each rollout, scaled by what the VFE monitor learned; per planning
+        # step the variance of k control periods
+        noise_scale2 = (self.vfe.noise_std / np.maximum(self.vfe.noise_std0, 1e-9)) ** 2 * k
         states = np.empty((B, T, 5))
-        prior_nll = np.zeros(B)
+        noise_var = np.empty((B, T, 5))
+        # the predictor at the current state (batch 1): the first action's prior for every candidate and
+        # Σ(S_0) along every rollout (see docs/controllers.md)
+        mean0, std0, n0 = self.pred.heads(ego[None], goal[None])
+        std0 = np.maximum(std0, 1e-3)
+        noise_var[:] = n0**2 * noise_scale2
+        goals = np.broadcast_to(goal, (K, 3))
+        # the bicycle model of cosim.dynamics.step, kept as (x, y, v, h) along the rollout (the same
+        # arithmetic without rebuilding [vx, vy] every step; tests/test_aif_run.py compares the two)
+        x = np.full(B, ego[0])
+        y = np.full(B, ego[1])
+        v = np.full(B, float(speed(ego)))
+        h = np.full(B, ego[4])
+        lr = p.wheelbase / 2
+        half_lag = 0.5 * (dt - obs.dt)
         for t in range(T):
             if t % cfg.requery == 0:
-                mean, std = self.pred.action_distribution(s, goals)
+                # prior candidates: the predictor on their own states (batch K)
+                if t == 0:
+                    mean, std = mean0, std0
+                else:
+                    st = np.stack([x[:K], y[:K], v[:K] * np.cos(h[:K]), v[:K] * np.sin(h[:K]), h[:K]], -1)
+                    mean, std = self.pred.heads(st, goals)[:2]
                 std = np.maximum(std, 1e-3)
-                acts[:K, t:t + cfg.requery] = np.clip(mean[:K] + std[:K] * xi[t // cfg.requery], low, high)[:, None]
-                prior_nll += action_nll(acts[:, t], mean, std)
-            s = step(s, acts[:, t] * gains, p, obs.dt)
-            states[:, t] = s
+                acts[:K, t:t + cfg.requery] = np.clip(mean + std * xi[t // cfg.requery], low, high)[:, None]
+            acts[K + 1, t] = (min(max(-v[K + 1] / dt, -p.max_accel), p.max_accel), 0.0)  # stop, then stay
+            # manoeuvres track their target speed (closed loop inside the rollout)
+            track = (prims[:, t, 0] - v[P0:]) / max(dt, 0.5)
+            acts[P0:, t, 0] = np.minimum(np.maximum(track, -p.max_accel), p.max_accel)
+            thr = np.minimum(np.maximum(acts[:, t, 0] * gains[0], -p.max_accel), p.max_accel)
+            beta = np.arctan(0.5 * np.tan(np.minimum(np.maximum(acts[:, t, 1] * gains[1], -p.max_steer), p.max_steer)))
+            hb = h + beta
+            # k control periods of explicit Euler travel k·dt_c·v + dt_c²·thr·k(k−1)/2 on a straight line:
+            # the speed at the middle of the period, so a coarse step brakes (and reaches) as far as the plant
+            vm = v + thr * half_lag if k > 1 else v
+            x = x + vm * np.cos(hb) * dt
+            y = y + vm * np.sin(hb) * dt
+            h = h + vm * np.sin(beta) / lr * dt
+            v = np.minimum(np.maximum(v + thr * dt, -p.max_reverse_speed), p.max_speed)
+            h = wrap_angle(h)
+            states[:, t, 0] = x
+            states[:, t, 1] = y
+            states[:, t, 2] = v
+            states[:, t, 4] = h
+        prior_nll = action_nll(acts[:, 0], mean0, std0)  # −log p(a_0 | S_0; φ)
+        vv = states[..., 2].copy()
+        states[..., 2] = vv * np.cos(states[..., 4])
+        states[..., 3] = vv * np.sin(states[..., 4])
         res = expected_free_energy(states, acts, self.prev_action, scene, cfg.pref, cfg.efe,
-                                   self.vfe.noise_std**2, prior_nll, float(gains[1]))
+                                   noise_var, prior_nll, float(gains[1]))
         self.last = res
+        self.last_rollout = (acts, states)
+        """Candidates ``[B, T, 2]`` and their predicted means ``[B, T, 5]`` of the last decision."""
         if cfg.selection == "argmin":
             seq = acts[int(np.argmin(res.G))]
         else:
             q = policy_posterior(res.G, cfg.efe.gamma)
             seq = acts[int(self.rng.choice(B, p=q))] if cfg.selection == "sample" else np.einsum("b,btk->tk", q, acts)
-        a = np.clip(seq[0], low, high)
-        self.plan = np.concatenate([seq[1:], seq[-1:]], 0)
+        if int(np.argmin(res.G)) == K + 1 and cfg.selection == "argmin":
+            a = braking_action(ego, p, obs.dt)  # the stop candidate, at the control period
+        else:
+            a = np.clip(seq[0], low, high)
+        fine = np.repeat(seq, k, axis=0)
+        self.plan = np.concatenate([fine[1:], fine[-1:]], 0)
         self.prev_action = a
         return Action(float(a[0]), float(a[1]))
 
 
-def _primitives(p: Any) -> np.ndarray:
-    """Held manoeuvres ``[6, 2]``: creep forward/backward at full lock either way or straight.
+@functools.lru_cache(maxsize=8)
+def _primitives(max_steer: float, T: int, speeds: tuple[float, ...], two_phase: bool) -> np.ndarray:
+    """Manoeuvres ``[M, T, 2]`` as (target speed [m/s], steer [rad]) per planning step.
 
-    Cheap candidates that let the planner start a multi-point turn its samples rarely find.
+    Per speed ``v``: forward or backward at ``v`` with full lock either way or straight (6), and, with
+    ``two_phase``, the same for the first half of the horizon followed by the other direction with any
+    of the three steerings (18 more): the start of a multi-point turn or of pulling out and re-entering a spot, which
+    random samples rarely find. Their throttle tracks the target speed inside the rollout.
     """
-    thr = 0.3 * p.max_accel
-    return np.array([(s * thr, k * p.max_steer) for s in (1.0, -1.0) for k in (-1.0, 0.0, 1.0)])
+    out = []
+    for d in (s * v for v in speeds for s in (1.0, -1.0)):
+        for k1 in (-1.0, 0.0, 1.0):
+            out.append(np.broadcast_to((d, k1 * max_steer), (T, 2)))
+            if two_phase and T >= 2:
+                for k2 in (-1.0, 0.0, 1.0):
+                    seq = np.empty((T, 2))
+                    seq[: T // 2] = (d, k1 * max_steer)
+                    seq[T // 2:] = (-d, k2 * max_steer)
+                    out.append(seq)
+    return np.array(out)
 
 
 def default_predictor() -> Any:
@@ -211,6 +375,29 @@ def default_predictor() -> Any:
     return load_predictor(None)
 
 
+def warm_up(ctrl: Controller, decisions: int = 3) -> None:
+    """A few dummy decisions in a made-up lot (imports, caches, first numpy/torch calls), then reset.
+
+    The controller process declares its liveliness token after construction, so this cost is paid
+    before step 0 instead of in the first step's latency.
+    """
+    from cosim.bus import SCHEMA_VERSION, Vehicle, VehicleSpec
+    from cosim.dynamics import VehicleParams
+
+    p = VehicleParams()
+    spec = VehicleSpec(p.length, p.width, p.wheelbase, p.max_accel, p.max_steer, p.max_speed, p.max_reverse_speed)
+    car = Vehicle("warm", "parked", 7.5, 2.75, 0.0, 0.0, -1.5708, p.length, p.width)
+    obs = Observation(SCHEMA_VERSION, "warm-up", 0, 0.0, 0.1, "warm", (10.0, 9.5, 1.0, 0.0, 0.0),
+                      (10.5, 2.75, -1.5708), "spot", ((0.0, 0.0), (21.0, 0.0), (21.0, 19.0), (0.0, 19.0)),
+                      (car,), spec)
+    ctrl.reset(obs)
+    for _ in range(decisions):
+        ctrl.act(obs)
+    ctrl.reset(obs)
+    if isinstance(ctrl, AIFController):
+        ctrl.vfe.warm_up(p, 0.1)
+
+
 @register("aif", "active inference: predictor-sampled candidates, min expected free energy, VFE refinement")
 def _make(seed: int) -> Controller:
     try:
@@ -219,4 +406,6 @@ def _make(seed: int) -> Controller:
         torch.set_num_threads(1)  # one controller process per AV on a 2-core machine
     except ImportError:
         pass
-    return AIFController(seed)
+    ctrl = AIFController(seed)
+    warm_up(ctrl)
+    return ctrl

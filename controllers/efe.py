@@ -37,9 +37,12 @@ class EFEConfig:
     """λ_prior: weight of the action prior −log p(a | S; φ) from the predictor [-]."""
     gamma: float = 1.0
     """γ: precision of the policy posterior q(π) = softmax(−γ G) [-]."""
+    terminal: float = 0.0
+    """λ_T: the last step's risk counts ``1 + λ_T`` times (a cost-to-go beyond the horizon: a detour that
+    ends better is not rejected for its middle; it lets the AV pull out and re-enter a spot) [-]."""
 
     def __post_init__(self) -> None:
-        for name in ("ambiguity", "prior", "gamma"):
+        for name in ("ambiguity", "prior", "gamma", "terminal"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"EFEConfig.{name} must be >= 0, got {getattr(self, name)!r}")
 
@@ -54,24 +57,26 @@ def propagate_variance(states: np.ndarray, noise_var: np.ndarray, dt: float, whe
 
     Args:
         states: ``[..., T, 5]`` predicted means S_1..S_T.
-        noise_var: ``[5]`` state noise variances σ²_ε.
+        noise_var: state noise variances σ²_ε added per step: ``[5]`` (constant) or ``[..., T, 5]``
+            (per state, e.g. the predictor's heteroscedastic Σ(S) along each rollout).
         dt: step [s].
         wheelbase: ``L`` [m] (the centre sits at ``L/2``).
         steer: ``[..., T]`` steering of each step [rad].
     """
     T = states.shape[-2]
-    tau = np.arange(1, T + 1, dtype=float)
-    var_v = tau * 0.5 * (noise_var[2] + noise_var[3])  # [T]
-    var_v_prev = var_v - 0.5 * (noise_var[2] + noise_var[3])
+    nv = np.broadcast_to(np.asarray(noise_var, dtype=float), (*states.shape[:-2], T, 5))
+    q_v = 0.5 * (nv[..., 2] + nv[..., 3])
+    var_v = np.cumsum(q_v, -1)  # [..., T]
+    var_v_prev = var_v - q_v
     sin_b = np.sin(np.arctan(0.5 * np.tan(steer)))
-    var_h = tau * noise_var[4] + np.cumsum((dt * sin_b / (wheelbase / 2)) ** 2 * var_v_prev, -1)
-    var_h_prev = var_h - noise_var[4]
+    var_h = np.cumsum(nv[..., 4] + (dt * sin_b / (wheelbase / 2)) ** 2 * var_v_prev, -1)
+    var_h_prev = var_h - nv[..., 4]
     v = speed(states)
     h = states[..., 4]
     c2, s2 = np.cos(h) ** 2, np.sin(h) ** 2
     lat = (v * dt) ** 2 * var_h_prev
-    var_x = tau * noise_var[0] + np.cumsum(dt**2 * var_v_prev * c2 + lat * s2, -1)
-    var_y = tau * noise_var[1] + np.cumsum(dt**2 * var_v_prev * s2 + lat * c2, -1)
+    var_x = np.cumsum(nv[..., 0] + dt**2 * var_v_prev * c2 + lat * s2, -1)
+    var_y = np.cumsum(nv[..., 1] + dt**2 * var_v_prev * s2 + lat * c2, -1)
     var_vx = var_v * c2 + v**2 * var_h * s2
     var_vy = var_v * s2 + v**2 * var_h * c2
     return np.stack([var_x, var_y, var_vx + 1e-12, var_vy + 1e-12, var_h], -1)
@@ -121,12 +126,13 @@ def expected_free_energy(states: np.ndarray, actions: np.ndarray, prev_action: n
         scene: the decision's scene.
         pref: preference weights.
         cfg: EFE weights.
-        noise_var: ``[5]`` state noise variances of the generative model.
+        noise_var: state noise variances of the generative model per step, ``[5]`` or ``[B, T, 5]``.
         prior_nll: ``[B]`` summed −log p(a | S; φ), or ``None`` (no predictor: MPC).
         steer_gain: the generative model's steering gain (VFE-refined), for the variance propagation.
     """
     var = propagate_variance(states, noise_var, scene.dt, scene.params.wheelbase, actions[..., 1] * steer_gain)
-    r = risk(states, actions, prev_action, scene, pref, var).sum(-1)
+    r_t = risk(states, actions, prev_action, scene, pref, var)
+    r = r_t.sum(-1) + cfg.terminal * r_t[..., -1]
     amb = ambiguity(var).sum(-1)
     pri = np.zeros(len(states)) if prior_nll is None else prior_nll
     return EFEResult(r + cfg.ambiguity * amb + cfg.prior * pri, r, amb, pri)

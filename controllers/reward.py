@@ -49,7 +49,7 @@ class PreferenceConfig:
     """r_heading: the heading term fades in as exp(-d / r_heading) near the goal [m]."""
     speed_radius: float = 1.5
     """r_speed: the speed term fades in as exp(-d / r_speed) near a spot [m]."""
-    lateral: float = 2.0
+    lateral: float = 3.0
     """k: a spot's distance is ``sqrt(u² + (k w)²)`` in the spot frame (u along the axis, w across), a
     funnel that makes the AV line up with the spot before it drives in [-]."""
     safety: float = 6.0

@@ -97,10 +97,39 @@ class VFEMonitor:
         self._cool = 0
         self._before = 0.0
 
+    def warm_up(self, p: VehicleParams, dt: float) -> None:
+        """Run one refinement step on made-up transitions, then :meth:`reset`.
+
+        The first autograd pass and Adam step of a process cost ≈ 1 s (lazy imports and allocations);
+        paid here, at construction, instead of at the first real trigger, where it missed deadlines.
+        """
+        if not self.cfg.enabled:
+            return
+        self._params, self._dt = p, dt
+        s = np.array([5.0, 5.0, 1.0, 0.0, 0.0])
+        for i in range(4):
+            self.buf.append((s, np.array([0.5, 0.1]), s + 0.01 * i, np.zeros(3)))
+        self._start(0)
+        self._work(0)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget every transition, the refinement and the events (θ back to θ_0)."""
+        self.theta = self.theta0.copy()
+        self.buf.clear()
+        self.z2.clear()
+        self.events.clear()
+        self._opt, self._iters_left, self._cool = None, 0, 0
+
     @property
     def gains(self) -> np.ndarray:
         """Action gains ``[throttle, steer]`` of the generative model."""
         return np.exp(self.theta[:2])
+
+    @property
+    def noise_std0(self) -> np.ndarray:
+        """The trained state noise std σ_0 ``[5]``."""
+        return np.exp(self.theta0[2:])
 
     @property
     def noise_std(self) -> np.ndarray:

@@ -41,7 +41,8 @@ def test_predictor_is_queried_a_bounded_number_of_times():
     c.reset(obs)
     c.act(obs)
     assert pred.calls == 4  # ⌈T / requery⌉ batched calls, not one per candidate or per step
-    assert c.last is not None and c.last.G.shape == (48 + 40 + 2 + 6,)
+    n_prims = 2 * 2 * 3 * (1 + 3)  # 2 speeds × 2 directions × 3 steerings × (held + 3 two-phase)
+    assert c.last is not None and c.last.G.shape == (48 + 40 + 2 + n_prims,)
 
 
 def test_avoids_a_car_close_ahead():

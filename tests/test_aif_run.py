@@ -1,0 +1,100 @@
+"""AIF with the real predictor: its numpy fast paths, and real `cosim run`s (libsumo, zenoh, one process per AV)."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from controllers.aif import AIFConfig, AIFController, NumpyPredictor  # noqa: E402
+from controllers.predictor import load_predictor  # noqa: E402
+from controllers.testing import make_observation, parked_cars  # noqa: E402
+from cosim.dynamics import VehicleParams, make_state, rollout  # noqa: E402
+from networks.geometry import parking_lot  # noqa: E402
+
+LOT = parking_lot("t", 3)
+SPOTS = {s.id: s for s in LOT.spots}
+P = VehicleParams()
+
+
+@pytest.fixture(scope="module")
+def pred():
+    return load_predictor(None)
+
+
+def test_fast_heads_match_the_module(pred):
+    rng = np.random.default_rng(0)
+    s = rng.normal(size=(64, 5)) * np.array([5, 5, 2, 2, 3])
+    g = rng.normal(size=(64, 3)) * np.array([5, 5, 3])
+    m, sd, n = NumpyPredictor(pred).heads(s, g)
+    ts, tg = torch.as_tensor(s, dtype=torch.float32), torch.as_tensor(g, dtype=torch.float32)
+    tm, tsd = pred.action_distribution(ts, tg)
+    np.testing.assert_allclose(m, tm.numpy(), atol=1e-4)
+    np.testing.assert_allclose(sd, tsd.numpy(), atol=1e-4)
+    np.testing.assert_allclose(n, pred.noise_std(ts, tg).numpy(), rtol=1e-4)
+
+
+def _decide(pred, plan_step, ego=(14.0, 9.5, 1.5, 2.5)):
+    c = AIFController(0, pred, AIFConfig(plan_step=plan_step))
+    obs = make_observation(LOT, make_state(*ego), SPOTS["B1"], parked_cars([SPOTS["B0"], SPOTS["T1"]], P), 0, 0.1, P)
+    c.reset(obs)
+    c.act(obs)
+    return c.last_rollout
+
+
+def test_rollout_is_the_plant_model(pred):
+    acts, states = _decide(pred, 1)
+    s0 = np.broadcast_to(make_state(14.0, 9.5, 1.5, 2.5), (len(acts), 5))
+    np.testing.assert_allclose(states, rollout(s0, acts, P, 0.1), atol=1e-9)
+
+
+def test_coarse_planning_step_tracks_the_plant(pred):
+    # every candidate's planned states vs the plant stepping each action twice at the control period
+    acts, states = _decide(pred, 2)
+    s0 = np.broadcast_to(make_state(14.0, 9.5, 1.5, 2.5), (len(acts), 5))
+    fine = rollout(s0, np.repeat(acts, 2, axis=1), P, 0.1)[:, 1::2]
+    err = np.hypot(*(fine[..., :2] - states[..., :2]).transpose(2, 0, 1))
+    assert np.median(err[:, -1]) < 0.1 and err.max() < 1.0  # metres after 4 s (full lock at speed: the worst)
+
+
+def cosim_run(tmp_path, scenario, *extra):
+    out = tmp_path / "run"
+    r = subprocess.run([sys.executable, "-m", "cosim", "run", str(scenario), "--controller", "aif", "--out", str(out),
+                        "--deadline-ms", "1000", *extra], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    events = [json.loads(x) for x in (out / "events.jsonl").read_text().splitlines()]
+    return json.loads((out / "summary.json").read_text()), events
+
+
+def test_parks_one_av_in_an_empty_lot(tmp_path):
+    scen = tmp_path / "one.toml"
+    scen.write_text('name = "aif-one"\nnetwork = "parking-6x4"\nseed = 1\nsteps = 300\n\n'
+                    '[[av]]\nid = "av0"\ngoal = "B1"\nstart = { x = 4.5, y = 9.5, h = 0.0, speed = 1.0 }\n')
+    s, _ = cosim_run(tmp_path, scen)
+    (av,) = s["avs"]
+    assert av["reached"] and av["collisions"] == 0 and s["fallback_steps"] == 0
+    assert av["position_error_m"] <= 0.75 and av["heading_error_deg"] <= 15
+    assert av["time_to_goal_s"] < 15
+    assert av["decision_ms"]["p50"] < 50  # a loose bound: the machine is shared
+
+
+def test_two_avs_park_without_collisions(tmp_path):
+    s, _ = cosim_run(tmp_path, "parking-6x4", "--seed", "3", "--steps", "400")
+    assert s["collisions"] == 0 and s["fallback_steps"] == 0
+    assert all(a["reached"] for a in s["avs"]), s["avs"]
+    assert len({a["controller_pid"] for a in s["avs"]}) == 2
+
+
+def test_refinement_events_reach_the_run_log(tmp_path):
+    # process noise well above the predictor's Σ: the VFE monitor triggers and refines; both are logged
+    scen = tmp_path / "noisy.toml"
+    scen.write_text('name = "aif-noisy"\nnetwork = "parking-6x4"\nseed = 2\nsteps = 80\n'
+                    'process_noise = [0.1, 0.1, 0.3, 0.3, 0.05]\n\n'
+                    '[[av]]\nid = "av0"\ngoal = "T2"\nstart = { x = 4.5, y = 9.5, h = 0.0, speed = 0.0 }\n')
+    s, events = cosim_run(tmp_path, scen)
+    kinds = [(e.get("detail") or {}).get("kind") for e in events if e["event"] == "controller_event"]
+    assert "vfe_trigger" in kinds and "vfe_refined" in kinds, kinds
+    assert s["collisions"] == 0 and s["fallback_steps"] == 0  # the first refinement was warmed up
