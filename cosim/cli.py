@@ -31,7 +31,7 @@ def _run(args: argparse.Namespace) -> int:
         raise UserError(f"--deadline-ms {args.deadline_ms}: expected a positive number of milliseconds")
     if args.steps is not None and args.steps <= 0:
         raise UserError(f"--steps {args.steps}: expected a positive number of steps")
-    _check_controller(args.controller)
+    _check_controller(args.controller, sumo_ok=True)
     out = args.out or Path("runs") / f"{Path(args.scenario).stem}-{args.controller}-s{args.seed}"
     return main(
         RunConfig(
@@ -72,10 +72,10 @@ def _controller(args: argparse.Namespace) -> int:
     )
 
 
-def _check_controller(name: str) -> None:
+def _check_controller(name: str, sumo_ok: bool = False) -> None:
     from controllers.base import known_names
 
-    known = known_names()
+    known = [*known_names(), *(["sumo"] if sumo_ok else [])]
     if name not in known:
         raise UserError(f"--controller {name!r}: expected one of {', '.join(known)}")
 
@@ -90,7 +90,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     r = sub.add_parser("run", help="run a scenario end to end")
     r.add_argument("scenario", help="built-in scenario name (cosim scenarios) or a TOML file")
-    r.add_argument("--controller", default="reference", help="controller of every AV (default: reference)")
+    r.add_argument(
+        "--controller",
+        default="reference",
+        help="controller of every AV (default: reference); 'sumo': SUMO's own driver model, no controllers",
+    )
     r.add_argument("--seed", type=int, default=None, help="overrides the scenario's seed")
     r.add_argument("--out", type=Path, default=None, help="run folder (default runs/SCENARIO-CONTROLLER-sSEED)")
     r.add_argument("--steps", type=int, default=None, help="overrides the scenario's time limit [steps]")

@@ -51,6 +51,8 @@ _ROW = "%d,%.6f,%s,%s,%.6f,%.6f,%.6f,%.6f,%.6f,%.6f\n"
 """One trajectories.csv row: fixed decimals so equal runs are byte-identical."""
 REACH = 60.0
 """Other vehicles farther than this from an AV are left out of its observation [m]."""
+SUMO_DRIVER = "sumo"
+"""Controller name for baseline runs where SUMO's own driver model drives the AVs (no bus, no processes)."""
 TRAFFIC_REACH = 50.0
 """Traffic metrics look at vehicles this close to the AV [m]."""
 HARD_BRAKE = -4.0
@@ -173,6 +175,8 @@ class Run:
         self.started = False
         self.bus_cfg = cfg.bus
         self.backlogged: set[str] = set()
+        self.sumo_driver = cfg.controller == SUMO_DRIVER
+        """No controller processes: SUMO's driver model drives every AV (a baseline for traffic metrics)."""
         self.drivable = self._drivable()
         self.scenario_text = _read_text(scen.source)
         self.replay: dict[int, list[bytes]] | None = None
@@ -411,7 +415,7 @@ class Run:
         t_pub = time.perf_counter()
         for av in active:
             data = busmod.encode(self.observation(av, world, world_xy))
-            if self.replay is None:
+            if self.replay is None and not self.sumo_driver:
                 self.obs_pub[av.id].put(data)
             self.rec.message("obs", self.k, av.id, data)
         # bus → plant (or the commands a recorded run applied at this step)
@@ -421,6 +425,8 @@ class Run:
                 cmd = busmod.decode(payload, Command)
                 cmds[cmd.av] = cmd
                 self.rec.message("cmd", self.k, cmd.av, payload)
+        elif self.sumo_driver:
+            cmds = {}
         else:
             waiting = {av.id for av in active if av.id in self.alive}
             cmds = self.collect(waiting, t_pub) if waiting else {}
@@ -440,6 +446,9 @@ class Run:
                 av.decision_ms.append(cmd.compute_ms)
                 continue
             actions[i] = dynamics.braking_action(av.state, av.params, self.dt)
+            if self.sumo_driver and not av.reached:
+                sumo_driven.add(av.id)  # baseline runs: SUMO's own driver model in the AV's place
+                continue
             if not av.reached:
                 av.fallback_steps += 1
                 reason = "no_controller" if av.id not in self.alive else "deadline"
@@ -810,7 +819,7 @@ def run(cfg: RunConfig) -> dict:
                 if replay is None:
                     _open_bus(r, stack, scen)
                 _prepare_world(r, sim)
-                if replay is None:
+                if replay is None and not r.sumo_driver:
                     _start_controllers(r, out, ctl_endpoints)
                 rec.event("start", 0, sim.time(), run_id=r.run_id, avs=list(r.avs))
                 r.started = True
