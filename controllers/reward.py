@@ -64,6 +64,11 @@ class PreferenceConfig:
     """λ_smooth: weight of the squared action change, actions scaled by their half-range [-]."""
     kappa: float = 1.0
     """κ: clearances shrink by κ predicted position std (chance-constraint style) [-]."""
+    other_growth: float = 0.3
+    """Clearances to vehicles that may move (humans, other AVs) shrink by this times the look-ahead time
+    [m/s]: constant-velocity extrapolation is the mean, not a promise; without it two AVs that each
+    predict the other to hold its speed plan to pass in the same gap (measured: 2 of 5 episodes of
+    parking-6x4 collided)."""
     max_others: int = 8
     """Only the nearest this many other vehicles count (bounded cost per decision)."""
 
@@ -71,7 +76,7 @@ class PreferenceConfig:
         for name in ("beta", "heading_radius", "speed_radius", "lateral", "margin", "boundary_margin"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"PreferenceConfig.{name} must be > 0, got {getattr(self, name)!r}")
-        for name in ("goal", "heading", "speed", "safety", "collide", "smooth", "kappa"):
+        for name in ("goal", "heading", "speed", "safety", "collide", "smooth", "kappa", "other_growth"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"PreferenceConfig.{name} must be >= 0, got {getattr(self, name)!r}")
 
@@ -100,17 +105,23 @@ class Scene:
     """Boundary edge end points ``[m, 2]``."""
     convex: bool
     """Whether the boundary polygon is convex (then a signed distance is a min over edge lines)."""
+    mobile: np.ndarray | None = None
+    """``[n]`` bool: the other vehicle may move (not a parked car); its clearance margin grows with the
+    look-ahead time (``PreferenceConfig.other_growth``). ``None``: every other vehicle."""
 
     @classmethod
     def from_observation(cls, obs: Observation, max_others: int = 8) -> Scene:
         """Build the scene of ``obs``: goal, neighbours (nearest first), boundary edges."""
         p = params_of(obs)
         others = others_array(obs)
+        mobile = np.array([o.kind != "parked" for o in obs.others], dtype=bool)
         if len(others):
             d = np.hypot(others[:, 0] - obs.ego[0], others[:, 1] - obs.ego[1])
-            others = others[np.argsort(d)[:max_others]]
+            order = np.argsort(d)[:max_others]
+            others, mobile = others[order], mobile[order]
         a, b, convex = boundary_edges(np.asarray(obs.boundary, dtype=float).reshape(-1, 2))
-        return cls(np.asarray(obs.goal, dtype=float), obs.goal_kind == "spot", p, float(obs.dt), others, a, b, convex)
+        return cls(np.asarray(obs.goal, dtype=float), obs.goal_kind == "spot", p, float(obs.dt), others, a, b, convex,
+                   mobile)
 
 
 def boundary_edges(verts: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
@@ -246,6 +257,11 @@ def reward(
         r = r - cfg.speed * v * np.exp(-d / cfg.speed_radius)
     shrink = cfg.kappa * np.asarray(pos_std)
     c_v = vehicle_clearance(states, scene) - (shrink[..., None] if np.ndim(shrink) else shrink)
+    if cfg.other_growth > 0 and c_v.shape[-1]:
+        T = states.shape[-2]
+        grow = cfg.other_growth * np.arange(1, T + 1)[:, None] * scene.dt  # [T, 1]
+        mob = np.ones(c_v.shape[-1], dtype=bool) if scene.mobile is None else scene.mobile
+        c_v = c_v - grow * mob
     c_b = boundary_clearance(states, scene) - shrink
     if c_v.shape[-1]:
         r = r - cfg.safety * (np.maximum(0.0, 1.0 - c_v / cfg.margin) ** 2).sum(-1)
