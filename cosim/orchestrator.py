@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
+import shapely
 
 import networks
 from cosim import bus as busmod
@@ -38,7 +39,7 @@ from cosim.scenario import Scenario
 from cosim.scenario import load as load_scenario
 from cosim.sumo import Sumo, SumoVehicle
 from cosim.sumo import start as start_sumo
-from networks.geometry import vehicle_polygon
+from networks.geometry import footprints, vehicle_polygon
 from networks.segmenter import lot_view
 
 GOAL_POSITION_TOL = 0.75
@@ -53,6 +54,8 @@ REACH = 60.0
 """Other vehicles farther than this from an AV are left out of its observation [m]."""
 SUMO_DRIVER = "sumo"
 """Controller name for baseline runs where SUMO's own driver model drives the AVs (no bus, no processes)."""
+CLEARANCE_REACH = 20.0
+"""Footprint clearances are computed exactly for vehicles whose centres are this close [m]."""
 TRAFFIC_REACH = 50.0
 """Traffic metrics look at vehicles this close to the AV [m]."""
 HARD_BRAKE = -4.0
@@ -564,25 +567,23 @@ class Run:
                 )
 
     def _collisions_and_goals(self, world: list[SumoVehicle], t: float) -> None:
-        polys = {w.id: (w, None) for w in world}
-        av_polys = {
-            a.id: vehicle_polygon(a.state[0], a.state[1], a.state[4], a.params.length, a.params.width)
-            for a in self.avs.values()
-        }
-        for av in self.avs.values():
-            fp = av_polys[av.id]
+        avs = list(self.avs.values())
+        av_arr = np.array([(*a.state[[0, 1, 4]], a.params.length, a.params.width) for a in avs])
+        av_fp = footprints(*av_arr.T)
+        w_arr = np.array([(w.x, w.y, w.h, w.length, w.width) for w in world]).reshape(-1, 5)
+        for i, av in enumerate(avs):
+            fp = av_fp[i]
             contacts = set()
-            near = [
-                (w.id, vehicle_polygon(w.x, w.y, w.h, w.length, w.width))
-                for w, _ in polys.values()
-                if abs(w.x - av.state[0]) < 15 and abs(w.y - av.state[1]) < 15
-            ]
-            near += [(o, pp) for o, pp in av_polys.items() if o != av.id]
-            for oid, poly in near:
-                d = fp.distance(poly)
-                av.min_clearance = min(av.min_clearance, d)
-                if d <= 0.0:
-                    contacts.add(oid)
+            # exact footprint distances only for vehicles that can be within CLEARANCE_REACH
+            near = np.flatnonzero(np.hypot(w_arr[:, 0] - av_arr[i, 0], w_arr[:, 1] - av_arr[i, 1]) < CLEARANCE_REACH)
+            ids = [world[j].id for j in near] + [o.id for j, o in enumerate(avs) if j != i]
+            polys = np.concatenate(
+                [footprints(*w_arr[near].T) if len(near) else np.empty(0, dtype=object), np.delete(av_fp, i)]
+            )
+            if len(polys):
+                d = shapely.distance(fp, polys)
+                av.min_clearance = min(av.min_clearance, float(d.min()))
+                contacts.update(ids[j] for j in np.flatnonzero(d <= 0.0))
             if not av.reached:
                 self._check_goal(av, t)
             if not av.reached and not self.drivable.contains(fp):

@@ -10,6 +10,8 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+import shapely
+from numpy.typing import ArrayLike
 from shapely.geometry import Polygon, box
 from shapely.geometry.base import BaseGeometry
 
@@ -127,6 +129,21 @@ def vehicle_polygon(x: float, y: float, h: float, length: float, width: float) -
     hl, hw = length / 2, width / 2
     corners = ((hl, -hw), (hl, hw), (-hl, hw), (-hl, -hw))
     return Polygon([(x + c * a - s * b, y + s * a + c * b) for a, b in corners])
+
+
+def footprints(x: ArrayLike, y: ArrayLike, h: ArrayLike, length: ArrayLike, width: ArrayLike) -> np.ndarray:
+    """Footprint rectangles of many vehicles at once, as an array of shapely Polygons.
+
+    Vectorised: one call for all vehicles is far cheaper than one :func:`vehicle_polygon` each.
+    """
+    x, y, h, length, width = np.broadcast_arrays(
+        *(np.atleast_1d(np.asarray(a, dtype=float)) for a in (x, y, h, length, width))
+    )
+    c, s = np.cos(h), np.sin(h)
+    a = np.array([0.5, 0.5, -0.5, -0.5])[None, :] * length[:, None]
+    b = np.array([-0.5, 0.5, 0.5, -0.5])[None, :] * width[:, None]
+    coords = np.stack([x[:, None] + c[:, None] * a - s[:, None] * b, y[:, None] + s[:, None] * a + c[:, None] * b], -1)
+    return shapely.polygons(coords)
 
 
 def boundary_coords(poly: BaseGeometry) -> np.ndarray:

@@ -18,10 +18,11 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
+import shapely
 from shapely.geometry import LineString, Polygon
 
 from cosim import frames
-from networks.geometry import Pose, Segment, vehicle_polygon
+from networks.geometry import Pose, Segment, footprints
 from networks.vtypes import AV_PARAMS
 
 __all__ = ["LotView", "Neighbour", "lot_view", "segment_road"]
@@ -243,19 +244,28 @@ def lot_view(
     neighbours = tuple(n for _, n in near)
     e = segment.exit_pose
     t_arrive = min(10.0, math.hypot(e.x - x, e.y - y) / max(1.0, math.hypot(vx, vy)))
-    obstacles = []
-    for n in neighbours:
-        obstacles.append(vehicle_polygon(n.x, n.y, n.h, n.length, n.width))
-        obstacles.append(vehicle_polygon(n.x + n.vx * t_arrive, n.y + n.vy * t_arrive, n.h, n.length, n.width))
     half = max(0.0, segment.exit_width / 2 - av_width / 2 - margin)
     offsets = np.linspace(-half, half, max(1, samples)) if half > 0 else np.zeros(1)
+    offsets = np.array(sorted(offsets.tolist(), key=lambda o: (abs(o), o)))  # closest to the middle first
     nx, ny = -math.sin(e.h), math.cos(e.h)
     off, free = 0.0, False
-    for cand in sorted(offsets.tolist(), key=lambda o: (abs(o), o)):  # closest to the middle first
-        fp = vehicle_polygon(e.x + cand * nx, e.y + cand * ny, e.h, av_length, av_width).buffer(margin)
-        if not any(fp.intersects(p) for p in obstacles):
-            off, free = cand, True
-            break
+    if neighbours:
+        nb = np.array([(n.x, n.y, n.vx, n.vy, n.h, n.length, n.width) for n in neighbours])
+        obstacles = np.concatenate(
+            [
+                footprints(nb[:, 0], nb[:, 1], nb[:, 4], nb[:, 5], nb[:, 6]),
+                footprints(
+                    nb[:, 0] + nb[:, 2] * t_arrive, nb[:, 1] + nb[:, 3] * t_arrive, nb[:, 4], nb[:, 5], nb[:, 6]
+                ),
+            ]
+        )
+        # the AV's footprint at each candidate, grown by the margin on every side
+        cands = footprints(e.x + offsets * nx, e.y + offsets * ny, e.h, av_length + 2 * margin, av_width + 2 * margin)
+        hit = shapely.intersects(cands[:, None], obstacles[None, :]).any(axis=1)
+        if not hit.all():
+            off, free = float(offsets[int(np.argmin(hit))]), True
+    else:
+        off, free = float(offsets[0]), True
     return LotView(
         boundary=segment.polygon,
         origin=segment.entry,
