@@ -165,3 +165,34 @@ def test_replay_of_a_non_run_folder_is_a_user_error(tmp_path):
     r = subprocess.run([sys.executable, "-m", "cosim", "replay", str(tmp_path), "--out", str(tmp_path / "x")],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "not a run folder" in r.stderr and "Traceback" not in r.stderr
+
+
+@pytest.mark.parametrize("name", ["unmarked-curve", "unmarked-bottleneck", "unmarked-two-way", "parking-busy",
+                                  "unmarked-road-long"])
+def test_every_other_builtin_scenario_runs(tmp_path, name):
+    """Each remaining built-in runs end to end with its controllers in separate processes."""
+    from cosim.scenario import builtin_scenarios, load
+
+    assert name in builtin_scenarios()
+    out, s = run_scenario(tmp_path, name, steps=150)
+    check_common(out, s, len(load(name).avs))
+    assert s["steps"] > 0
+    net = networks.get(load(name).network)
+    if net.kind == "road":
+        assert s["segments_total"] == len(net.segments) * len(s["avs"])
+        assert s["av_speed_mps"] > 0
+
+
+def test_process_noise_is_seeded(tmp_path):
+    """'Slippery' runs: the plant's noise changes the trajectory, and the same seed reproduces it."""
+    base = (tmp_path / "n.toml")
+    text = 'network = "parking-6x4"\nsteps = 60\n[[av]]\nid = "av0"\ngoal = "B1"\n'
+    base.write_text(text)
+    noisy = tmp_path / "noisy.toml"
+    noisy.write_text("process_noise = [0.02, 0.02, 0.05, 0.05, 0.01]\n" + text)
+    a, _ = run_scenario(tmp_path / "a", str(base), steps=60)
+    b, _ = run_scenario(tmp_path / "b", str(noisy), steps=60)
+    c, _ = run_scenario(tmp_path / "c", str(noisy), steps=60)
+    tb = (b / "trajectories.csv").read_bytes()
+    assert tb == (c / "trajectories.csv").read_bytes()
+    assert tb != (a / "trajectories.csv").read_bytes()
