@@ -114,6 +114,9 @@ def run_one(out: Path, road: str, demand: int, n_av: int, controller: str, seed:
     argv = [sys.executable, "-m", "cosim", "run", str(scen), "--controller", controller, "--seed", str(seed),
             "--out", str(d)]
     r = subprocess.run(argv, capture_output=True, text=True)
+    if d.exists():  # a run can write its summary and still end with an exception: keep the evidence
+        (d / "runner.json").write_text(json.dumps({"argv": argv, "returncode": r.returncode,
+                                                   "stderr_tail": r.stderr.strip()[-2000:]}, indent=1))
     if not f.exists():
         print(f"  {d.name}: exit {r.returncode}: {r.stderr.strip()[-300:]}", file=sys.stderr)
         return None, True
@@ -178,7 +181,23 @@ def diagnose(run_dir: Path, summary: dict, road: str) -> dict:
             s, dd, dh = enu_to_road(ref, tr[-1, 1], tr[-1, 2], tr[-1, 3])
             seg = net.segments[min(a["segments_completed"], len(net.segments) - 1)]
             mid = (seg.extra.get("left", 0.0) + seg.extra.get("right", 0.0)) / 2 if seg.extra else None
+            # first stand of 2 s or more: where (road s) and how far before the exit of the segment it is in
+            standing = np.abs(tr[:, 4]) < STALL_SPEED
+            run_len, first_stop = 0, None
+            for j, st in enumerate(standing):
+                run_len = run_len + 1 if st else 0
+                if run_len == 20:
+                    first_stop = j - 19
+                    break
+            if first_stop is not None:
+                fs, _, _ = enu_to_road(ref, tr[first_stop, 1], tr[first_stop, 2], tr[first_stop, 3])
+                sg = next((g for g in net.segments if g.s_start <= fs < g.s_end), net.segments[-1])
+                d["first_stand"] = {"t": round(float(tr[first_stop, 0]) * 0.1, 1), "s_m": round(float(fs), 2),
+                                    "segment": sg.index, "before_exit_m": round(float(sg.s_end - fs), 2)}
+            else:
+                d["first_stand"] = None
             d.update({
+                "end_distance_to_exit_m": round(float(seg.s_end - s), 2),
                 "end_s_m": round(float(s), 2),
                 "end_d_m": round(float(dd), 2),
                 "end_band_middle_d_m": None if mid is None else round(float(mid), 2),
@@ -208,6 +227,10 @@ def collect(out: Path) -> list[dict]:
             continue
         ev = _events(f.parent)
         avs = {a["id"] for a in s["avs"]}
+        runner = json.loads((f.parent / "runner.json").read_text()) if (f.parent / "runner.json").exists() else {}
+        # ended before the time limit with an AV still driving: the simulator stopped early (an exception
+        # after which the summary was still written); such a run is not a complete episode
+        truncated = s["steps"] < cfg.get("steps", s["steps"]) and not all(a["reached"] for a in s["avs"])
         kinds = [_other_kind(e["other"], avs) for e in ev if e["event"] == "collision"]
         rec = {
             "run": name, "road": road, "demand_vph": int(demand), "avs": int(n_av), "controller": controller,
@@ -221,6 +244,7 @@ def collect(out: Path) -> list[dict]:
             "human_hard_brakes": s.get("human_hard_brakes"), "min_ttc_s": s.get("min_ttc_s"),
             "min_lateral_clearance_m": s.get("min_lateral_clearance_m"),
             "fallback_steps": s.get("fallback_steps"),
+            "truncated": truncated, "returncode": runner.get("returncode"),
             "demand_backlog_flows": sorted({e["flow"] for e in ev if e["event"] == "demand_backlog"}),
             "per_av": {a["id"]: {k: a.get(k) for k in ("reached", "segments_completed", "segments_total",
                                                         "av_speed_mps", "human_speed_mps", "min_ttc_s",
@@ -228,7 +252,7 @@ def collect(out: Path) -> list[dict]:
                                                         "collisions")} for a in s["avs"]},
             "scenario_file": cfg.get("scenario", {}).get("source") if isinstance(cfg.get("scenario"), dict) else None,
         }
-        if controller == "aif":
+        if (f.parent / "trajectories.csv").exists():
             for i, dg in diagnose(f.parent, s, road).items():
                 rec["per_av"][i]["diagnosis"] = dg
         recs.append(rec)
@@ -246,7 +270,14 @@ def cells(recs: list[dict]) -> list[dict]:
                   key=lambda k: (ROADS.index(k[0]) if k[0] in ROADS else 99, k[1], k[2], k[3]))
     rows = []
     for road, dem, n, c in keys:
-        rs = [r for r in recs if (r["road"], r["demand_vph"], r["avs"], r["controller"]) == (road, dem, n, c)]
+        every = [r for r in recs if (r["road"], r["demand_vph"], r["avs"], r["controller"]) == (road, dem, n, c)]
+        rs = [r for r in every if not r["truncated"]]
+        if not rs:
+            rows.append({"road": road, "demand_vph": dem, "avs": n, "controller": c, "runs": 0,
+                         "truncated_runs": len(every), "seeds": sorted(r["seed"] for r in every),
+                         "hard_brakes_per_run_truncated": _mean([r["human_hard_brakes"] for r in every]),
+                         "collisions_truncated": sum(r["collisions"] for r in every)})
+            continue
         av_v, hu_v = _mean([r["av_speed_mps"] for r in rs]), _mean([r["human_speed_mps"] for r in rs])
         paired = [(r["av_speed_mps"], r["human_speed_mps"]) for r in rs
                   if r["av_speed_mps"] is not None and r["human_speed_mps"] is not None]
@@ -254,6 +285,7 @@ def cells(recs: list[dict]) -> list[dict]:
         lat = [r["min_lateral_clearance_m"] for r in rs if r["min_lateral_clearance_m"] is not None]
         rows.append({
             "road": road, "demand_vph": dem, "avs": n, "controller": c, "runs": len(rs),
+            "truncated_runs": len(every) - len(rs),
             "seeds": sorted(r["seed"] for r in rs),
             "collisions": sum(r["collisions"] for r in rs),
             "runs_with_collision": sum(1 for r in rs if r["collisions"] > 0),
@@ -281,17 +313,36 @@ def _f(x: float | None, fmt: str = "{:.1f}") -> str:
     return "—" if x is None else fmt.format(x)
 
 
+def _baseline(rows: list[dict]) -> dict:
+    """(road, demand, AVs) -> (sumo hard brakes per run, exact?). Runs that ended early give a lower bound."""
+    out = {}
+    for r in rows:
+        if r["controller"] != "sumo":
+            continue
+        k = (r["road"], r["demand_vph"], r["avs"])
+        if r["runs"]:
+            out[k] = (r["hard_brakes_per_run"], True)
+        elif r.get("hard_brakes_per_run_truncated") is not None:
+            out[k] = (r["hard_brakes_per_run_truncated"], False)
+    return out
+
+
 def markdown(rows: list[dict]) -> str:
-    base = {(r["road"], r["demand_vph"], r["avs"]): r for r in rows if r["controller"] == "sumo"}
+    base = _baseline(rows)
     lines = ["| road | veh/h | AVs | controller | runs | AV collisions (runs) | all segments | AV / human speed [m/s] "
              "| ratio | hard brakes / run (sumo) | min TTC [s] (median) | min lat. clearance [m] (median) |",
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in rows:
+        if not r["runs"]:
+            lines.append(f"| {r['road']} | {r['demand_vph']} | {r['avs']} | {r['controller']} | 0 "
+                         f"({r['truncated_runs']} ended early) | — | — | — | — | — | — | — |")
+            continue
         b = base.get((r["road"], r["demand_vph"], r["avs"]))
-        bh = _f(b["hard_brakes_per_run"], "{:.2f}") if b else "—"
+        bh = "—" if b is None else ("" if b[1] else "≥ ") + _f(b[0], "{:.2f}")
         kinds = ", ".join(f"{k} {v}" for k, v in r["collisions_by_kind"].items())
         lines.append(
-            f"| {r['road']} | {r['demand_vph']} | {r['avs']} | {r['controller']} | {r['runs']} "
+            f"| {r['road']} | {r['demand_vph']} | {r['avs']} | {r['controller']} | {r['runs']}"
+            f"{' (+' + str(r['truncated_runs']) + ' ended early)' if r['truncated_runs'] else ''} "
             f"| {r['collisions']} ({r['runs_with_collision']}){' ' + kinds if kinds else ''} "
             f"| {100 * r['all_segments_share']:.0f} % | {_f(r['av_speed_mps'])} / {_f(r['human_speed_mps'])} "
             f"| {_f(r['speed_ratio'], '{:.2f}')} | {_f(r['hard_brakes_per_run'], '{:.2f}')} ({bh}) "
@@ -302,16 +353,21 @@ def markdown(rows: list[dict]) -> str:
 
 def targets(rows: list[dict]) -> dict:
     """Per controller: each issue-5 target, met or not, with the numbers behind it."""
-    base = {(r["road"], r["demand_vph"], r["avs"]): r for r in rows if r["controller"] == "sumo"}
+    base = _baseline(rows)
     out = {}
     for c in sorted({r["controller"] for r in rows}):
-        rs = [r for r in rows if r["controller"] == c]
+        rs = [r for r in rows if r["controller"] == c and r["runs"]]
         n = sum(r["runs"] for r in rs)
         comp = [r for r in rs if r["all_segments_share"] < TARGET_COMPLETED]
         slow = [r for r in rs if r["speed_ratio"] is not None and r["speed_ratio"] < TARGET_SPEED_RATIO]
-        worse = [r for r in rs if (b := base.get((r["road"], r["demand_vph"], r["avs"]))) is not None
-                 and r["hard_brakes_per_run"] is not None and b["hard_brakes_per_run"] is not None
-                 and r["hard_brakes_per_run"] > b["hard_brakes_per_run"]]
+        worse, unknown = [], []
+        if c != "sumo":
+            for r in rs:
+                b = base.get((r["road"], r["demand_vph"], r["avs"]))
+                if b is None or b[0] is None:
+                    unknown.append(r)
+                elif r["hard_brakes_per_run"] > b[0]:
+                    (worse if b[1] else unknown).append(r)  # above a lower bound: undecided
         out[c] = {
             "runs": n, "cells": len(rs),
             "collisions": sum(r["collisions"] for r in rs),
@@ -321,6 +377,7 @@ def targets(rows: list[dict]) -> dict:
                                          for r in slow],
             "cells_with_speed_ratio": sum(1 for r in rs if r["speed_ratio"] is not None),
             "cells_more_hard_brakes_than_sumo": [f"{r['road']} {r['demand_vph']} {r['avs']}" for r in worse],
+            "cells_hard_brakes_undecided": [f"{r['road']} {r['demand_vph']} {r['avs']}" for r in unknown],
         }
     return out
 
@@ -341,13 +398,13 @@ def plots(rows: list[dict], recs: list[dict], img: Path) -> list[Path]:
             for n, ls in ((1, "-"), (3, "--")):
                 pts = sorted((r["demand_vph"], r["av_speed_mps"]) for r in rows
                              if r["road"] == road and r["controller"] == c and r["avs"] == n
-                             and r["av_speed_mps"] is not None)
+                             and r.get("av_speed_mps") is not None)
                 if pts:
                     ax.plot(*zip(*pts, strict=True), ls, marker="o", color=colours[c], label=f"AV {c}, {n} AV")
         for n, ls in ((1, "-"), (3, "--")):
             hum = {}
             for r in recs:
-                if r["road"] == road and r["avs"] == n and r["human_speed_mps"] is not None:
+                if r["road"] == road and r["avs"] == n and r["human_speed_mps"] is not None and not r["truncated"]:
                     hum.setdefault(r["demand_vph"], []).append(r["human_speed_mps"])
             if hum:
                 xs = sorted(hum)
@@ -370,7 +427,7 @@ def plots(rows: list[dict], recs: list[dict], img: Path) -> list[Path]:
     for ax, road in zip(axes[0], roads, strict=False):
         for c in colours:
             v = [a["min_lateral_clearance_m"] for r in recs if r["road"] == road and r["controller"] == c
-                 for a in r["per_av"].values() if a["min_lateral_clearance_m"] is not None]
+                 and not r["truncated"] for a in r["per_av"].values() if a["min_lateral_clearance_m"] is not None]
             if v:
                 ax.hist(np.clip(v, 0, 3), bins=bins, histtype="step", color=colours[c], label=f"{c} (n={len(v)})")
         ax.set_title(road)
@@ -385,9 +442,10 @@ def plots(rows: list[dict], recs: list[dict], img: Path) -> list[Path]:
     return paths
 
 
-def aif_diagnosis(recs: list[dict]) -> dict:
-    """Where the AIF AVs end: segments done, road-frame pose at the end, standing time, first collision."""
-    av = [(r, i, a) for r in recs if r["controller"] == "aif" for i, a in r["per_av"].items()]
+def aif_diagnosis(recs: list[dict], controller: str = "aif") -> dict:
+    """Where a controller's AVs end: segments done, road-frame pose at the end, standing time, first collision."""
+    av = [(r, i, a) for r in recs if r["controller"] == controller and not r["truncated"]
+          for i, a in r["per_av"].items()]
     if not av:
         return {}
     dg = [a["diagnosis"] for _, _, a in av if "diagnosis" in a]
@@ -398,6 +456,15 @@ def aif_diagnosis(recs: list[dict]) -> dict:
                                for k in sorted({a["segments_completed"] for _, _, a in av})},
         "reached": sum(1 for _, _, a in av if a["reached"]),
         "end_s_m_median": _median([d.get("end_s_m") for d in dg]),
+        "end_distance_to_exit_m_median": _median([d.get("end_distance_to_exit_m") for d in dg]),
+        "end_distance_to_exit_m_quartiles": _quartiles([d.get("end_distance_to_exit_m") for d in dg]),
+        "with_first_stand": sum(1 for d in dg if d.get("first_stand")),
+        "first_stand_before_exit_m_median": _median([d["first_stand"]["before_exit_m"] for d in dg
+                                                     if d.get("first_stand")]),
+        "first_stand_before_exit_m_quartiles": _quartiles([d["first_stand"]["before_exit_m"] for d in dg
+                                                          if d.get("first_stand")]),
+        "first_stand_segment": {str(k): sum(1 for d in dg if d.get("first_stand") and d["first_stand"]["segment"] == k)
+                                for k in sorted({d["first_stand"]["segment"] for d in dg if d.get("first_stand")})},
         "end_s_m_max": max((d["end_s_m"] for d in dg if "end_s_m" in d), default=None),
         "end_heading_error_deg_median_abs": _median([abs(d["end_heading_error_deg"]) for d in dg
                                                     if "end_heading_error_deg" in d]),
@@ -412,6 +479,11 @@ def aif_diagnosis(recs: list[dict]) -> dict:
     }
 
 
+def _quartiles(xs: list) -> list[float] | None:
+    xs = [x for x in xs if x is not None]
+    return [round(float(q), 2) for q in np.percentile(xs, [25, 50, 75])] if xs else None
+
+
 def _median(xs: list) -> float | None:
     xs = [x for x in xs if x is not None]
     return float(np.median(xs)) if xs else None
@@ -420,14 +492,15 @@ def _median(xs: list) -> float | None:
 def report(out: Path, img: Path | None) -> dict:
     recs = collect(out)
     rows = cells(recs)
-    res = {"runs": recs, "cells": rows, "targets": targets(rows), "aif_diagnosis": aif_diagnosis(recs)}
+    res = {"runs": recs, "cells": rows, "targets": targets(rows),
+           "diagnosis": {c: aif_diagnosis(recs, c) for c in CONTROLLERS}}
     (out / "roads.json").write_text(json.dumps(res, indent=1))
     (out / "roads.md").write_text(markdown(rows) + "\n")
     if img is not None and rows:
         for p in plots(rows, recs, img):
             print(f"wrote {p}")
     print(markdown(rows))
-    print(json.dumps({"targets": res["targets"], "aif_diagnosis": res["aif_diagnosis"]}, indent=1))
+    print(json.dumps({"targets": res["targets"], "diagnosis": res["diagnosis"]}, indent=1))
     return res
 
 
