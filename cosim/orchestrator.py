@@ -178,6 +178,8 @@ class Run:
         self.started = False
         self.bus_cfg = cfg.bus
         self.backlogged: set[str] = set()
+        self.pending: tuple[int, float, list[SumoVehicle]] | None = None
+        """Step k's bookkeeping (record, collisions, metrics), done during step k+1's wait for commands."""
         self.sumo_driver = cfg.controller == SUMO_DRIVER
         """No controller processes: SUMO's driver model drives every AV (a baseline for traffic metrics)."""
         self.drivable = self._drivable()
@@ -421,6 +423,8 @@ class Run:
             if self.replay is None and not self.sumo_driver:
                 self.obs_pub[av.id].put(data)
             self.rec.message("obs", self.k, av.id, data)
+        # the previous step's bookkeeping runs while the controllers decide
+        self.flush()
         # bus → plant (or the commands a recorded run applied at this step)
         if self.replay is not None:
             cmds = {}
@@ -477,15 +481,27 @@ class Run:
         self.sumo_ms.append((time.perf_counter() - t_sumo) * 1e3)
         self.k += 1
         self.read_world()
-        self._record(speeds)
-        self._traffic(self.world, self.sim.time())
-        self._collisions_and_goals(self.world, self.sim.time())
-        if self.k % BACKLOG_EVERY == 0:
-            self._check_backlog()
+        t = self.sim.time()
+        for av in avs:  # goals and segments now: the next observation depends on them
+            if not av.reached:
+                self._check_goal(av, t)
+        self.pending = (self.k, t, self.world)
         self.step_ms.append((time.perf_counter() - t0) * 1e3)
         # what the lockstep costs beyond SUMO's step and the slowest controller's own compute
         compute = max((c.compute_ms for c in cmds.values()), default=0.0)
         self.overhead_ms.append(self.step_ms[-1] - self.sumo_ms[-1] - compute)
+
+    def flush(self) -> None:
+        """Record step k and check its collisions and traffic metrics (deferred into step k+1's wait)."""
+        if self.pending is None:
+            return
+        k, t, world = self.pending
+        self.pending = None
+        self._record(k, t, world)
+        self._traffic(world, t)
+        self._collisions(world, t)
+        if k % BACKLOG_EVERY == 0:
+            self._check_backlog()
 
     def read_world(self) -> None:
         """Read every non-AV vehicle from SUMO (once per step: obs k+1 and the record of step k share it)."""
@@ -499,11 +515,9 @@ class Run:
             if w.id not in self.parked_ids:
                 self.humans_seen.add(w.id)
 
-    def _record(self, av_speeds: np.ndarray) -> None:
-        t = self.sim.time()
-        k = self.k
-        rows = [_ROW % (k, t, av.id, "av", *av.state, av_speeds[i]) for i, av in enumerate(self.avs.values())]
-        for w in self.world:
+    def _record(self, k: int, t: float, world: list[SumoVehicle]) -> None:
+        rows = [_ROW % (k, t, av.id, "av", *av.state, dynamics.speed(av.state)) for av in self.avs.values()]
+        for w in world:
             kind = "parked" if w.id in self.parked_ids else "human"
             c, sn = math.cos(w.h), math.sin(w.h)
             rows.append(_ROW % (k, t, w.id, kind, w.x, w.y, w.speed * c, w.speed * sn, w.h, w.speed))
@@ -566,7 +580,7 @@ class Run:
                     warning="SUMO cannot insert this flow's demand as given",
                 )
 
-    def _collisions_and_goals(self, world: list[SumoVehicle], t: float) -> None:
+    def _collisions(self, world: list[SumoVehicle], t: float) -> None:
         avs = list(self.avs.values())
         av_arr = np.array([(*a.state[[0, 1, 4]], a.params.length, a.params.width) for a in avs])
         av_fp = footprints(*av_arr.T)
@@ -584,8 +598,6 @@ class Run:
                 d = shapely.distance(fp, polys)
                 av.min_clearance = min(av.min_clearance, float(d.min()))
                 contacts.update(ids[j] for j in np.flatnonzero(d <= 0.0))
-            if not av.reached:
-                self._check_goal(av, t)
             if not av.reached and not self.drivable.contains(fp):
                 contacts.add("boundary")
             for c in sorted(contacts - av.contacts):
@@ -837,6 +849,10 @@ def run(cfg: RunConfig) -> dict:
                 interrupted, error = True, str(e)
                 rec.event("fatal", r.k, float(r.k * r.dt), error=error)
             finally:
+                try:
+                    r.flush()  # the last finished step is recorded too
+                except Exception as e:  # never lose the summary to a failing check
+                    rec.event("fatal", r.k, float(r.k * r.dt), error=f"recording the last step: {e}")
                 summary = r.summary(interrupted, time.perf_counter() - t_wall, error)
                 rec.summary(summary)
                 stack.close()  # undeclares the simulator's token: controllers stop
