@@ -210,6 +210,12 @@ class Run:
                         f"{src}: field 'av[{i}].goal' = {a.goal!r}: expected a spot of "
                         f"{self.net.name}: {', '.join(sorted(spot_ids))}"
                     )
+                visitor = {v for visit in getattr(self.net, "visits", {}).values() for v in visit.areas}
+                if self.net.parking_area(a.goal) in visitor:
+                    raise UserError(
+                        f"{src}: field 'av[{i}].goal' = {a.goal!r}: expected a spot human visitors do not use "
+                        f"(visitors park in {', '.join(sorted(v.removeprefix('pa_') for v in visitor))})"
+                    )
                 used.setdefault(a.goal, f"av[{i}].goal")
             for i, p in enumerate(self.scen.parked):
                 if p.spot not in spot_ids or p.spot in used:
@@ -785,16 +791,10 @@ def run(cfg: RunConfig) -> dict:
     if "," in str(out.resolve()):  # SUMO reads comma-separated file lists
         raise UserError(f"--out {out}: SUMO cannot use a folder whose path contains ','")
     built = r.net.build()
-    from networks.demand import Flow, Parked, write_routes
+    from networks.demand import write_routes
 
     out.mkdir(parents=True, exist_ok=True)
-    routes = write_routes(
-        out / "routes.rou.xml",
-        r.net,
-        [Flow(f.type, f.route, f.vehs_per_hour, f.begin, f.end) for f in scen.flows],
-        [Parked(p.spot, p.type) for p in scen.parked],
-        r.seed,
-    )
+    routes = write_routes(out / "routes.rou.xml", r.net, scen.flows, scen.parked, r.seed)
     argv = [
         *built.sumo_args(),
         "-r",

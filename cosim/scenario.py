@@ -37,6 +37,7 @@ from typing import Any
 
 from cosim.dynamics import VehicleParams
 from cosim.errors import UserError
+from networks.demand import Flow, Parked
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -70,25 +71,6 @@ class AVSpec:
 
 
 @dataclass(frozen=True)
-class FlowSpec:
-    """A flow of human vehicles."""
-
-    type: str
-    route: str
-    vehs_per_hour: float
-    begin: float = 0.0
-    end: float = 3600.0
-
-
-@dataclass(frozen=True)
-class ParkedSpec:
-    """A human car parked in a spot for the whole run."""
-
-    spot: str
-    type: str = "car"
-
-
-@dataclass(frozen=True)
 class Scenario:
     """A resolved, validated scenario."""
 
@@ -101,8 +83,8 @@ class Scenario:
     steps: int
     """Time limit in steps."""
     avs: tuple[AVSpec, ...]
-    parked: tuple[ParkedSpec, ...] = ()
-    flows: tuple[FlowSpec, ...] = ()
+    parked: tuple[Parked, ...] = ()
+    flows: tuple[Flow, ...] = ()
     vehicle: VehicleParams = field(default_factory=VehicleParams)
     """The AVs' physical parameters."""
     process_noise: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)
@@ -266,23 +248,24 @@ def parse(raw: dict, source: str, network_names: list[str] | None = None) -> Sce
         if not isinstance(p, dict):
             raise r.fail(f"parked[{i}]", p, "a table")
         r.unknown(p, {"spot", "type"}, where)
-        parked.append(ParkedSpec(r.get(p, "spot", str, where), r.get(p, "type", str, where, "car")))
+        parked.append(Parked(r.get(p, "spot", str, where), r.get(p, "type", str, where, "car")))
     flows = []
     for i, f in enumerate(r.get(raw, "flow", list, "", [])):
         where = f"flow[{i}]."
         if not isinstance(f, dict):
             raise r.fail(f"flow[{i}]", f, "a table")
-        r.unknown(f, {"type", "route", "vehs_per_hour", "begin", "end"}, where)
+        r.unknown(f, {"type", "route", "vehs_per_hour", "begin", "end", "park_s"}, where)
         t = r.get(f, "type", str, where)
         if t not in HUMAN_TYPES:
             raise r.fail(f"{where}type", t, f"one of {', '.join(HUMAN_TYPES)}")
         flows.append(
-            FlowSpec(
+            Flow(
                 t,
                 r.get(f, "route", str, where),
                 r.positive(f, "vehs_per_hour", float, where),
                 r.get(f, "begin", float, where, 0.0),
                 r.get(f, "end", float, where, 3600.0),
+                r.positive(f, "park_s", float, where, None) if "park_s" in f else None,
             )
         )
 

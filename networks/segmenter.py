@@ -22,6 +22,7 @@ import shapely
 from shapely.geometry import LineString, Polygon
 
 from cosim import frames
+from cosim.bus import Vehicle
 from networks.geometry import Pose, Segment, footprints
 from networks.vtypes import AV_PARAMS
 
@@ -171,27 +172,8 @@ class VehicleLike(Protocol):
     width: float
 
 
-@dataclass(frozen=True)
-class Neighbour:
-    """Another vehicle of the lot, ENU centre frame."""
-
-    id: str
-    kind: str
-    """``human``, ``parked``, ``av`` (whatever the caller passed)."""
-    x: float
-    """Centre [m]."""
-    y: float
-    """[m]"""
-    vx: float
-    """Velocity [m/s]."""
-    vy: float
-    """[m/s]"""
-    h: float
-    """Heading [rad]."""
-    length: float
-    """[m]"""
-    width: float
-    """[m]"""
+Neighbour = Vehicle
+"""Another vehicle of the lot: the bus's own record (id, kind, x, y, vx, vy, h, length, width)."""
 
 
 @dataclass(frozen=True)
