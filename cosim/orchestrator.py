@@ -1,13 +1,17 @@
 """The orchestrator: owns the lockstep loop, the AV plants and the id maps.
 
-One step ``k`` of :meth:`Run.tick` reads as three blocks:
+One step ``k`` of :meth:`Run.tick` reads as these blocks:
 
-1. **sumo → bus**: read every vehicle, build each AV's observation, publish obs_k.
-2. **bus → plant**: wait for cmd_k of every AV whose controller is alive, up to the deadline; a late or
-   missing command gets the fallback (brake to stop), logged as an event; commands for any other step
-   are dropped and counted.
-3. **plant → sumo**: advance each AV's bicycle model with its action, place it in SUMO with
-   ``moveToXY(keepRoute=2)`` plus its speed (so human drivers react), step SUMO, record.
+1. **sumo → bus**: from the world SUMO left after step k-1, build each AV's observation (goal: its spot,
+   or the free place on its segment's exit), publish obs_k, and log it to ``bus.log``.
+2. **deferred bookkeeping**: record step k-1 and check its collisions and traffic metrics while the
+   controllers decide.
+3. **bus → plant**: wait for cmd_k of every AV whose controller is alive, up to the deadline; a late or
+   missing command gets the fallback (brake, or SUMO's driver), logged as an event; commands for any other
+   step are dropped, invalid ones rejected, both counted.
+4. **plant → sumo**: advance every AV's bicycle model in one batched call, place each in SUMO with
+   ``moveToXY(keepRoute=2)`` plus its speed (so human drivers react), step SUMO, read the world once,
+   check goals and segment hand-overs.
 """
 
 from __future__ import annotations
@@ -130,7 +134,6 @@ class AV:
     braking_now: set = field(default_factory=set)
     released: bool = False
     """True while SUMO's own driver model drives the AV (``--fallback sumo``)."""
-    last_action: np.ndarray = field(default_factory=lambda: np.zeros(2))
 
 
 def _parse_event(text: str) -> object:
@@ -472,7 +475,7 @@ class Run:
         states = dynamics.step(states, actions, self.scen.vehicle, self.dt, noise)
         speeds = dynamics.speed(states)
         for i, av in enumerate(avs):
-            av.state, av.last_action = states[i], actions[i]
+            av.state = states[i]
             if av.id in sumo_driven:
                 if not av.released:  # SUMO's own driver model takes the AV until commands come back
                     self.sim.release(av.id)
@@ -836,11 +839,12 @@ def run(cfg: RunConfig) -> dict:
                     _start_controllers(r, out, ctl_endpoints)
                 rec.event("start", 0, sim.time(), run_id=r.run_id, avs=list(r.avs))
                 r.started = True
+                exited: set[int] = set()
                 while r.k < r.steps and not all(a.reached for a in r.avs.values()):
                     r.tick()
                     for p in r.procs:
-                        if p.poll() is not None and not getattr(p, "_reported", False):
-                            p._reported = True  # type: ignore[attr-defined]
+                        if p.pid not in exited and p.poll() is not None:
+                            exited.add(p.pid)
                             rec.event("controller_exit", r.k, sim.time(), pid=p.pid, returncode=p.returncode)
             except KeyboardInterrupt:
                 interrupted = True
