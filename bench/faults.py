@@ -54,6 +54,8 @@ class Case:
             "cosim",
             "run",
             scenario,
+            "--controller",
+            "reference",
             "--steps",
             str(steps),
             "--out",

@@ -49,9 +49,10 @@ class ControllerProcessConfig:
     """Authority token the simulator handed out for these AVs."""
     wait_s: float = 120.0
     """Give up if the simulator has not appeared after this long [s]."""
-    spin_s: float = 0.02
+    spin_s: float = 0.003
     """Busy-poll this long [s] after each command before sleeping: a sleeping process wakes slowly
-    (≈1.5 ms on these 2-vCPU machines), which would add to every step's round trip."""
+    (≈1.5 ms on these 2-vCPU machines), which would add to every step's round trip; longer spins steal
+    the cores from SUMO and the other AVs' controllers in multi-AV runs."""
 
 
 def main(cfg: ControllerProcessConfig) -> int:

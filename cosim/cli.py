@@ -67,7 +67,14 @@ def _controller(args: argparse.Namespace) -> int:
     _check_controller(args.controller)
     return main(
         ControllerProcessConfig(
-            args.run, tuple(args.av), args.controller, args.seed, bus_config_from_args(args), args.token, args.wait_s
+            args.run,
+            tuple(args.av),
+            args.controller,
+            args.seed,
+            bus_config_from_args(args),
+            args.token,
+            args.wait_s,
+            args.spin_ms / 1e3,
         )
     )
 
@@ -127,6 +134,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="authority token the simulator handed out for this AV (default: $COSIM_TOKEN)",
     )
     c.add_argument("--wait-s", type=float, default=120.0, help="give up if no simulator appears [s]")
+    c.add_argument("--spin-ms", type=float, default=3.0, help="busy-poll this long after a command [ms]")
     add_bus_arguments(c)
     c.set_defaults(func=_controller)
 

@@ -30,9 +30,29 @@ def start_run(tmp_path, *extra, steps=300, deadline=200, scenario=None, run_id="
         scenario = tmp_path / "road2.toml"
         scenario.write_text(ROAD_2AV)
     out = tmp_path / "run"
-    p = subprocess.Popen([sys.executable, "-m", "cosim", "run", str(scenario), "--steps", str(steps), "--out", str(out),
-                          "--deadline-ms", str(deadline), "--run-id", run_id, *extra],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    p = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "cosim",
+            "run",
+            str(scenario),
+            "--controller",
+            "reference",
+            "--steps",
+            str(steps),
+            "--out",
+            str(out),
+            "--deadline-ms",
+            str(deadline),
+            "--run-id",
+            run_id,
+            *extra,
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     return p, out
 
 
@@ -76,9 +96,23 @@ def test_killed_controller_gets_fallback_and_restart_takes_over(tmp_path):
     k_kill = steps_done(out)
     wait_steps(out, proc, k_kill + 40)
     # a restarted controller with the AV's token rejoins and takes over
-    again = subprocess.Popen([sys.executable, "-m", "cosim", "controller", "--run", rid, "--av", "av0",
-                              "--controller", "reference", "--connect", env_connect(out)],
-                             env={**os.environ, "COSIM_TOKEN": env["COSIM_TOKEN"]})
+    again = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "cosim",
+            "controller",
+            "--run",
+            rid,
+            "--av",
+            "av0",
+            "--controller",
+            "reference",
+            "--connect",
+            env_connect(out),
+        ],
+        env={**os.environ, "COSIM_TOKEN": env["COSIM_TOKEN"]},
+    )
     t0 = time.monotonic()
     while "controller_joined" not in (out / "events.jsonl").read_text():
         assert time.monotonic() - t0 < 60 and proc.poll() is None
@@ -162,7 +196,8 @@ def test_fallback_sumo_hands_the_av_to_sumos_driver(tmp_path):
 
 def test_sumo_failing_mid_run_keeps_steps_and_summary(tmp_path):
     (tmp_path / "bad.rou.xml").write_text(
-        '<routes><vehicle id="late" depart="3" departLane="5"><route edges="e0 e1"/></vehicle></routes>\n')
+        '<routes><vehicle id="late" depart="3" departLane="5"><route edges="e0 e1"/></vehicle></routes>\n'
+    )
     sc = tmp_path / "fails.toml"
     sc.write_text('route_files = ["bad.rou.xml"]\n' + ROAD_2AV)
     proc, out = start_run(tmp_path, steps=300, scenario=sc)

@@ -12,10 +12,32 @@ import pytest
 
 import networks
 
-SUMMARY_KEYS = {"scenario", "controller", "seed", "steps", "sim_time_s", "wall_time_s", "interrupted", "humans",
-                "collisions", "fallback_steps", "dropped_commands", "step_ms", "bus_rtt_ms", "avs"}
-AV_KEYS = {"id", "goal", "reached", "time_to_goal_s", "collisions", "min_clearance_m", "fallback_steps",
-           "controller_pid"}
+SUMMARY_KEYS = {
+    "scenario",
+    "controller",
+    "seed",
+    "steps",
+    "sim_time_s",
+    "wall_time_s",
+    "interrupted",
+    "humans",
+    "collisions",
+    "fallback_steps",
+    "dropped_commands",
+    "step_ms",
+    "bus_rtt_ms",
+    "avs",
+}
+AV_KEYS = {
+    "id",
+    "goal",
+    "reached",
+    "time_to_goal_s",
+    "collisions",
+    "min_clearance_m",
+    "fallback_steps",
+    "controller_pid",
+}
 
 
 def cosim(*args, timeout=300):
@@ -26,7 +48,21 @@ def cosim(*args, timeout=300):
 
 def run_scenario(tmp_path, name, *extra, steps=300, seed=1):
     out = tmp_path / f"{name}-{seed}"
-    cosim("run", name, "--seed", str(seed), "--steps", str(steps), "--out", str(out), "--deadline-ms", "3000", *extra)
+    cosim(
+        "run",
+        name,
+        "--controller",
+        "reference",
+        "--seed",
+        str(seed),
+        "--steps",
+        str(steps),
+        "--out",
+        str(out),
+        "--deadline-ms",
+        "3000",
+        *extra,
+    )
     return out, json.loads((out / "summary.json").read_text())
 
 
@@ -98,8 +134,26 @@ def test_same_seed_same_trajectories(tmp_path):
 
 def test_external_controllers_started_by_hand(tmp_path):
     out = tmp_path / "ext"
-    sim = subprocess.Popen([sys.executable, "-m", "cosim", "run", "parking-6x4", "--external", "--steps", "50",
-                            "--out", str(out), "--deadline-ms", "3000"], stdout=subprocess.PIPE, text=True)
+    sim = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "cosim",
+            "run",
+            "parking-6x4",
+            "--controller",
+            "reference",
+            "--external",
+            "--steps",
+            "50",
+            "--out",
+            str(out),
+            "--deadline-ms",
+            "3000",
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     ctls = []
     try:
         lines = []
@@ -110,8 +164,10 @@ def test_external_controllers_started_by_hand(tmp_path):
                 env_part, cmd = line.strip().split(" cosim ", 1)
                 assert env_part.startswith("COSIM_TOKEN=")  # the authority token, handed out by the simulator
                 lines.append((env_part.split("=", 1)[1], cmd.split()))
-        ctls = [subprocess.Popen([sys.executable, "-m", "cosim", *argv], env={**os.environ, "COSIM_TOKEN": tok})
-                for tok, argv in lines]
+        ctls = [
+            subprocess.Popen([sys.executable, "-m", "cosim", *argv], env={**os.environ, "COSIM_TOKEN": tok})
+            for tok, argv in lines
+        ]
         assert sim.wait(timeout=120) == 0
     finally:
         sim.kill()
@@ -124,8 +180,24 @@ def test_external_controllers_started_by_hand(tmp_path):
 
 def test_ctrl_c_keeps_finished_steps(tmp_path):
     out = tmp_path / "int"
-    sim = subprocess.Popen([sys.executable, "-m", "cosim", "run", "unmarked-road", "--steps", "100000",
-                            "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    sim = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "cosim",
+            "run",
+            "unmarked-road",
+            "--controller",
+            "reference",
+            "--steps",
+            "100000",
+            "--out",
+            str(out),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     traj = out / "trajectories.csv"
     t0 = time.monotonic()
     while not (traj.exists() and traj.stat().st_size > 20_000):
@@ -142,8 +214,12 @@ def test_ctrl_c_keeps_finished_steps(tmp_path):
 
 @pytest.mark.parametrize("bad", ["--deadline-ms=0", "--steps=-3"])
 def test_bad_flags_exit_2(tmp_path, bad):
-    r = subprocess.run([sys.executable, "-m", "cosim", "run", "parking-6x4", bad, "--out", str(tmp_path / "x")],
-                       capture_output=True, text=True, timeout=60)
+    r = subprocess.run(
+        [sys.executable, "-m", "cosim", "run", "parking-6x4", bad, "--out", str(tmp_path / "x")],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert r.returncode == 2 and "Traceback" not in r.stderr
 
 
@@ -162,13 +238,18 @@ def test_replay_reproduces_trajectories_byte_for_byte(tmp_path):
 
 
 def test_replay_of_a_non_run_folder_is_a_user_error(tmp_path):
-    r = subprocess.run([sys.executable, "-m", "cosim", "replay", str(tmp_path), "--out", str(tmp_path / "x")],
-                       capture_output=True, text=True, timeout=60)
+    r = subprocess.run(
+        [sys.executable, "-m", "cosim", "replay", str(tmp_path), "--out", str(tmp_path / "x")],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert r.returncode == 2 and "not a run folder" in r.stderr and "Traceback" not in r.stderr
 
 
-@pytest.mark.parametrize("name", ["unmarked-curve", "unmarked-bottleneck", "unmarked-two-way", "parking-busy",
-                                  "unmarked-road-long"])
+@pytest.mark.parametrize(
+    "name", ["unmarked-curve", "unmarked-bottleneck", "unmarked-two-way", "parking-busy", "unmarked-road-long"]
+)
 def test_every_other_builtin_scenario_runs(tmp_path, name):
     """Each remaining built-in runs end to end with its controllers in separate processes."""
     from cosim.scenario import builtin_scenarios, load
@@ -185,7 +266,7 @@ def test_every_other_builtin_scenario_runs(tmp_path, name):
 
 def test_process_noise_is_seeded(tmp_path):
     """'Slippery' runs: the plant's noise changes the trajectory, and the same seed reproduces it."""
-    base = (tmp_path / "n.toml")
+    base = tmp_path / "n.toml"
     text = 'network = "parking-6x4"\nsteps = 60\n[[av]]\nid = "av0"\ngoal = "B1"\n'
     base.write_text(text)
     noisy = tmp_path / "noisy.toml"
