@@ -109,7 +109,10 @@ def run_one(out: Path, road: str, demand: int, n_av: int, controller: str, seed:
     d = out / "runs" / f"{cell_name(road, demand, n_av)}-{controller}-s{seed}"
     f = d / "summary.json"
     if f.exists():
-        return json.loads(f.read_text()), False
+        s = json.loads(f.read_text())
+        if not s.get("interrupted"):
+            return s, False
+        # an interrupted run (Ctrl-C, SIGTERM) is not an episode: run it again
     scen = write_variant(out / "scenarios", road, demand, n_av)
     argv = [sys.executable, "-m", "cosim", "run", str(scen), "--controller", controller, "--seed", str(seed),
             "--out", str(d)]

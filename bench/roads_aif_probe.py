@@ -12,6 +12,9 @@ observation, never the controller:
 - `open-exit`: boundary = current segment ∪ next segment (the exit edge is no longer a wall).
 - `open-exit+lookahead-goal`: as `open-exit`, and the goal is the exit pose moved 10 m beyond the exit
   (inside the next segment), so the handover point is not the goal's minimum.
+- `open-exit+lookahead-goal+road-speeds`: as the last, and the AIF's
+  manoeuvre candidates given road target speeds (`AIFConfig(primitive_speeds=(0.4, 1.2, 6.0, 14.0))`, a
+  configuration value, not a code change; the defaults 0.4 and 1.2 m/s are lot speeds).
 """
 
 from __future__ import annotations
@@ -24,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-VARIANTS = ("as-simulator", "open-exit", "open-exit+lookahead-goal")
+VARIANTS = ("as-simulator", "open-exit", "open-exit+lookahead-goal", "open-exit+lookahead-goal+road-speeds")
 
 
 def probe(variant: str, steps: int, seed: int = 0, start_speed: float = 5.0) -> dict:
@@ -40,7 +43,14 @@ def probe(variant: str, steps: int, seed: int = 0, start_speed: float = 5.0) -> 
     p = dynamics.VehicleParams()
     e0 = segs[0].entry
     state = np.array([e0.x + 5.0, e0.y, start_speed * math.cos(e0.h), start_speed * math.sin(e0.h), e0.h])
-    ctrl = make_controller("aif", seed)
+    if variant.endswith("road-speeds"):
+        from controllers.aif import AIFConfig, AIFController, warm_up
+
+        ctrl = AIFController(seed, config=AIFConfig(primitive_speeds=(0.4, 1.2, 6.0, 14.0)))
+        warm_up(ctrl)
+    else:
+        ctrl = make_controller("aif", seed)
+    ahead = 10.0
     seg, dt = 0, 0.1
     done_t, speeds, xs, boundary_hits = [], [], [], 0
     spec = VehicleSpec(p.length, p.width, p.wheelbase, p.max_accel, p.max_steer, p.max_speed, p.max_reverse_speed)
@@ -52,8 +62,8 @@ def probe(variant: str, steps: int, seed: int = 0, start_speed: float = 5.0) -> 
             poly = poly.union(segs[seg + 1].polygon)
         ex = cur.exit_pose
         goal = (ex.x, ex.y, ex.h)
-        if variant == "open-exit+lookahead-goal":
-            goal = (ex.x + 10.0 * math.cos(ex.h), ex.y + 10.0 * math.sin(ex.h), ex.h)
+        if "lookahead-goal" in variant:
+            goal = (ex.x + ahead * math.cos(ex.h), ex.y + ahead * math.sin(ex.h), ex.h)
         bnd = tuple((float(x), float(y)) for x, y in poly.exterior.coords[:-1])
         obs = Observation(SCHEMA_VERSION, "probe", k, k * dt, dt, "av0", tuple(map(float, state)), goal, "exit",
                           bnd, (), spec, seg)
