@@ -404,15 +404,14 @@ def plots(rows: list[dict], recs: list[dict], img: Path) -> list[Path]:
                              and r.get("av_speed_mps") is not None)
                 if pts:
                     ax.plot(*zip(*pts, strict=True), ls, marker="o", color=colours[c], label=f"AV {c}, {n} AV")
-        for n, ls in ((1, "-"), (3, "--")):
-            hum = {}
-            for r in recs:
-                if r["road"] == road and r["avs"] == n and r["human_speed_mps"] is not None and not r["truncated"]:
-                    hum.setdefault(r["demand_vph"], []).append(r["human_speed_mps"])
-            if hum:
-                xs = sorted(hum)
-                ax.plot(xs, [np.mean(hum[x]) for x in xs], ls, marker="s", color="k", alpha=0.6,
-                        label=f"humans on the AV's stretch, {n} AV")
+        for c in colours:  # the humans on the AV's stretch, in the runs of that controller
+            for n, ls in ((1, ":"), (3, "-.")):
+                pts = sorted((r["demand_vph"], r["human_speed_mps"]) for r in rows
+                             if r["road"] == road and r["controller"] == c and r["avs"] == n
+                             and r.get("human_speed_mps") is not None)
+                if pts:
+                    ax.plot(*zip(*pts, strict=True), ls, marker="s", color=colours[c], alpha=0.5, markersize=4,
+                            label=f"humans near the AV, {c}, {n} AV")
         ax.set_title(road)
         ax.set_xlabel("human demand [veh/h]")
         ax.set_xticks(DEMANDS)
