@@ -182,6 +182,8 @@ class Run:
         self.bus_cfg = cfg.bus
         self.backlogged: set[str] = set()
         self.pending: tuple[int, float, list[SumoVehicle]] | None = None
+        self.in_sumo: set[str] = set()
+        """AV ids SUMO has in its network after the last step."""
         """Step k's bookkeeping (record, collisions, metrics), done during step k+1's wait for commands."""
         self.sumo_driver = cfg.controller == SUMO_DRIVER
         """No controller processes: SUMO's driver model drives every AV (a baseline for traffic metrics)."""
@@ -335,7 +337,7 @@ class Run:
                     Vehicle(w.id, k, w.x, w.y, w.speed * math.cos(w.h), w.speed * math.sin(w.h), w.h, w.length, w.width)
                 )
         for o in self.avs.values():
-            if o.id != av.id:
+            if o.id != av.id and o.id in self.in_sumo:
                 s = o.state
                 others.append(Vehicle(o.id, "av", *map(float, s), o.params.length, o.params.width))
         bnd = self._boundary_tuple(av)
@@ -475,6 +477,8 @@ class Run:
         states = dynamics.step(states, actions, self.scen.vehicle, self.dt, noise)
         speeds = dynamics.speed(states)
         for i, av in enumerate(avs):
+            if av.id not in self.in_sumo:  # SUMO removed it: its own driver took it to the route's end
+                continue
             av.state = states[i]
             if av.id in sumo_driven:
                 if not av.released:  # SUMO's own driver model takes the AV until commands come back
@@ -516,16 +520,36 @@ class Run:
         """Read every non-AV vehicle from SUMO (once per step: obs k+1 and the record of step k share it)."""
         everyone = self.sim.vehicles()
         self.world = [w for w in everyone if w.id not in self.avs]
+        in_sumo = set()
         for w in everyone:  # an AV driven by SUMO's fallback driver: the plant follows SUMO
             av = self.avs.get(w.id)
-            if av is not None and av.released:
-                av.state = np.asarray(dynamics.make_state(w.x, w.y, w.speed, w.h), dtype=float)
+            if av is not None:
+                in_sumo.add(w.id)
+                if av.released:
+                    av.state = np.asarray(dynamics.make_state(w.x, w.y, w.speed, w.h), dtype=float)
+        for vid in sorted(self.in_sumo - in_sumo):
+            self._left_network(self.avs[vid])
+        self.in_sumo = in_sumo
         for w in self.world:
             if w.id not in self.parked_ids:
                 self.humans_seen.add(w.id)
 
+    def _left_network(self, av: AV) -> None:
+        """SUMO removed an AV (its driver model drove it off the end of its route)."""
+        t = self.sim.time()
+        self.rec.event("av_left_network", self.k, t, av=av.id)
+        if self.net.kind == "road" and not av.reached and av.segment >= len(self.net.segments) - 1:
+            self.rec.event("segment_completed", self.k, t, av=av.id, segment=av.segment)
+            av.segment = len(self.net.segments)
+            av.reached, av.time_to_goal = True, round(self.k * self.dt, 6)
+            self.rec.event("goal_reached", self.k, t, av=av.id)
+
     def _record(self, k: int, t: float, world: list[SumoVehicle]) -> None:
-        rows = [_ROW % (k, t, av.id, "av", *av.state, dynamics.speed(av.state)) for av in self.avs.values()]
+        rows = [
+            _ROW % (k, t, av.id, "av", *av.state, dynamics.speed(av.state))
+            for av in self.avs.values()
+            if av.id in self.in_sumo
+        ]
         for w in world:
             kind = "parked" if w.id in self.parked_ids else "human"
             c, sn = math.cos(w.h), math.sin(w.h)
@@ -590,7 +614,9 @@ class Run:
                 )
 
     def _collisions(self, world: list[SumoVehicle], t: float) -> None:
-        avs = list(self.avs.values())
+        avs = [a for a in self.avs.values() if a.id in self.in_sumo]  # an AV that left the network hits nothing
+        if not avs:
+            return
         av_arr = np.array([(*a.state[[0, 1, 4]], a.params.length, a.params.width) for a in avs])
         av_fp = footprints(*av_arr.T)
         w_arr = np.array([(w.x, w.y, w.h, w.length, w.width) for w in world]).reshape(-1, 5)
@@ -852,6 +878,10 @@ def run(cfg: RunConfig) -> dict:
             except FatalError as e:
                 interrupted, error = True, str(e)
                 rec.event("fatal", r.k, float(r.k * r.dt), error=error)
+            except Exception as e:  # a bug: the summary says so, then the traceback shows where
+                interrupted, error = True, f"internal error: {e!r}"
+                rec.event("fatal", r.k, float(r.k * r.dt), error=error)
+                raise
             finally:
                 try:
                     r.flush()  # the last finished step is recorded too

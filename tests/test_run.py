@@ -277,3 +277,17 @@ def test_process_noise_is_seeded(tmp_path):
     tb = (b / "trajectories.csv").read_bytes()
     assert tb == (c / "trajectories.csv").read_bytes()
     assert tb != (a / "trajectories.csv").read_bytes()
+
+
+def test_sumo_driver_baseline_with_three_avs(tmp_path):
+    """--controller sumo: SUMO's driver in every AV's place, no controller processes; AVs that SUMO takes
+    off the road's end count as arrived and leave no ghost behind."""
+    sc = tmp_path / "r3.toml"
+    sc.write_text('network = "unmarked-road"\n' + "".join(f'[[av]]\nid = "av{i}"\ngoal = "exit"\n' for i in range(3)))
+    out = tmp_path / "o"
+    cosim("run", str(sc), "--controller", "sumo", "--steps", "1500", "--out", str(out))
+    s = json.loads((out / "summary.json").read_text())
+    assert not s["interrupted"] and "error" not in s
+    assert all(a["reached"] and a["controller_pid"] is None for a in s["avs"])
+    assert s["segments_completed"] == s["segments_total"] == 30
+    assert s["collisions"] == 0 and s["fallback_steps"] == 0
