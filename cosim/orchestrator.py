@@ -251,9 +251,18 @@ class Run:
         return (e.x, e.y, e.h), "exit"
 
     def _boundary(self, av: AV) -> Any:
+        """The AV's lot: the lot itself, or its segment plus the next one.
+
+        DESIGN.md: the lot is segment i plus its overlap into i+1, so the exit edge is a passage, not a wall.
+        """
         if self.net.kind == "lot":
             return self.net.boundary
-        return self.net.segments[min(av.segment, len(self.net.segments) - 1)].polygon
+        segs = self.net.segments
+        i = min(av.segment, len(segs) - 1)
+        if i + 1 >= len(segs):
+            return segs[i].polygon
+        merged = segs[i].polygon.union(segs[i + 1].polygon)
+        return merged if merged.geom_type == "Polygon" else segs[i].polygon
 
     def _drivable(self) -> Any:
         """Where a footprint is not a wall contact: the lot, or the road with its open ends.
