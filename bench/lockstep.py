@@ -42,8 +42,9 @@ def humans_routes(net: networks.Network, n: int, path: Path, seed: int) -> Path:
     lines = ["<routes>"]
     for i in range(n):
         edges = east if i % 2 == 0 else west
-        # the first 60 % of the road: they are still on it after the measured steps
-        j = int(rng.integers(0, max(1, int(len(edges) * 0.6))))
+        # from the second edge on (the AV is inserted on the first), up to 60 % of the road: they are
+        # still on it after the measured steps
+        j = int(rng.integers(1, max(2, int(len(edges) * 0.6))))
         lines.append(
             f'  <vehicle id="bench_{TYPES[i % 3]}_{i}" type="{TYPES[i % 3]}" depart="0" departPos="random_free" '
             f'departLane="best" departPosLat="random" departSpeed="desired">'

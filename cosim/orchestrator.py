@@ -72,6 +72,8 @@ MAX_EVENT_CHARS = 8192
 """Longest controller event accepted [characters]."""
 WARMUP_STEPS = 2
 """SUMO steps before step 0: the AVs are inserted, then placed at their start poses."""
+INSERT_RETRY_STEPS = 50
+"""More steps SUMO may take to find room to insert an AV in dense traffic before the run gives up."""
 
 
 @dataclass(frozen=True)
@@ -944,7 +946,9 @@ def _prepare_world(r: Run, sim: Sumo) -> None:
     for i, a in enumerate(r.scen.avs):
         sim.add_vehicle(a.id, "av_route", "av", depart_pos=5.0 + 5.5 * i)
         r.avs[a.id] = AV(a.id, a.goal, starts[a.id], r.scen.vehicle)
-    for _ in range(WARMUP_STEPS):
+    for k in range(WARMUP_STEPS + INSERT_RETRY_STEPS):
+        if k >= WARMUP_STEPS and all(a in sim.ids() for a in r.avs):
+            break
         sim.step()
         for av in r.avs.values():
             if av.id in sim.ids():

@@ -136,14 +136,17 @@ def footprints(x: ArrayLike, y: ArrayLike, h: ArrayLike, length: ArrayLike, widt
 
     Vectorised: one call for all vehicles is far cheaper than one :func:`vehicle_polygon` each.
     """
-    x, y, h, length, width = np.broadcast_arrays(
-        *(np.atleast_1d(np.asarray(a, dtype=float)) for a in (x, y, h, length, width))
-    )
+    x, y, h = np.asarray(x, dtype=float), np.asarray(y, dtype=float), np.asarray(h, dtype=float)
     c, s = np.cos(h), np.sin(h)
-    a = np.array([0.5, 0.5, -0.5, -0.5])[None, :] * length[:, None]
-    b = np.array([-0.5, 0.5, 0.5, -0.5])[None, :] * width[:, None]
-    coords = np.stack([x[:, None] + c[:, None] * a - s[:, None] * b, y[:, None] + s[:, None] * a + c[:, None] * b], -1)
-    return shapely.polygons(coords)
+    hl, hw = 0.5 * np.asarray(length, dtype=float), 0.5 * np.asarray(width, dtype=float)
+    lc, ls, wc, ws = hl * c, hl * s, hw * c, hw * s
+    coords = np.empty((*np.broadcast(x, y, lc, wc).shape, 4, 2))
+    # corners (front-right, front-left, rear-left, rear-right), counter-clockwise
+    coords[..., 0, 0], coords[..., 0, 1] = x + lc + ws, y + ls - wc
+    coords[..., 1, 0], coords[..., 1, 1] = x + lc - ws, y + ls + wc
+    coords[..., 2, 0], coords[..., 2, 1] = x - lc - ws, y - ls + wc
+    coords[..., 3, 0], coords[..., 3, 1] = x - lc + ws, y - ls - wc
+    return np.atleast_1d(shapely.polygons(coords))
 
 
 def boundary_coords(poly: BaseGeometry) -> np.ndarray:
