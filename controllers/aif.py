@@ -28,7 +28,7 @@ import numpy as np
 
 from controllers.base import Action, Controller, params_of, register
 from controllers.efe import EFEConfig, EFEResult, action_nll, expected_free_energy, policy_posterior
-from controllers.reward import HOLD_TOL, PreferenceConfig, Scene, in_spot
+from controllers.reward import HOLD_TOL, PreferenceConfig, Scene, in_spot, road_frame
 from controllers.vfe import VFEConfig, VFEMonitor
 from cosim.bus import Observation
 from cosim.dynamics import braking_action, speed, wrap_angle
@@ -61,6 +61,13 @@ class AIFConfig:
     """Add the two-phase manoeuvres (one direction, then the other) to the candidates."""
     selection: Literal["argmin", "sample", "average"] = "argmin"
     """argmin G, a sample of q(π), or the q(π)-weighted mean sequence."""
+    cruise_fractions: tuple[float, ...] = (1.0, 0.75, 0.5, 0.25)
+    """Exits only: target speeds of the cruise candidates as fractions of the cruise speed ``v_c``
+    (``PreferenceConfig.cruise_speed``, capped by the vehicle's maximum) [-]."""
+    cruise_offsets: tuple[float, ...] = (0.0, 1.2, -1.2, 2.5, -2.5)
+    """Exits only: lateral targets of the cruise candidates [m], relative to the AV's current offset
+    from the segment's centre line (0: keep it; positive: drift left), plus one toward the centre;
+    clipped to the segment's width. Each is tracked closed-loop inside the rollout (pure pursuit)."""
     hold_when_parked: bool = True
     """Once in the spot (issue 4's test) brake and stay: Algorithm 1 line 13 runs *until* parked."""
     pref: PreferenceConfig = field(default_factory=PreferenceConfig)
@@ -253,10 +260,12 @@ class AIFController(Controller):
         T, K, L = cfg.horizon, cfg.n_prior, cfg.n_local
         prims = _primitives(p.max_steer, T, cfg.primitive_speeds, cfg.two_phase)  # [M, T, 2]: target speed, steer
         P0 = K + 2 + L
-        B = P0 + len(prims)
+        C0 = P0 + len(prims)
+        cruise = _cruise_targets(ego, scene, p, cfg) if scene.walls is not None else np.zeros((0, 2))
+        B = C0 + len(cruise)
         plan = self.plan[::k]  # [T, 2] at the planning step
         acts = np.zeros((B, T, 2))
-        acts[P0:, :, 1] = prims[:, :, 1]
+        acts[P0:C0, :, 1] = prims[:, :, 1]
         # local candidates: the plan (row K), a hard stop (row K+1), perturbations of the plan
         w = self.rng.standard_normal((L, T, 2))
         for t in range(1, T):
@@ -277,6 +286,10 @@ class AIFController(Controller):
         # Σ(S_0) along every rollout (see docs/controllers.md)
         mean0, std0, n0 = self.pred.heads(ego[None], goal[None])
         std0 = np.maximum(std0, 1e-3)
+        if scene.walls is not None:
+            # a road segment: the lot-trained Σ(S) extrapolates (it grows with the distance to the goal,
+            # ×5 on v_y from 50 to 95 m at 13 m/s); use its base level, which the VFE monitor still scales
+            n0 = np.minimum(n0, self.pred.state_noise_std)
         noise_var[:] = n0**2 * noise_scale2
         goals = np.broadcast_to(goal, (K, 3))
         # the bicycle model of cosim.dynamics.step, kept as (x, y, v, h) along the rollout (the same
@@ -299,8 +312,10 @@ class AIFController(Controller):
                 acts[:K, t:t + cfg.requery] = np.clip(mean + std * xi[t // cfg.requery], low, high)[:, None]
             acts[K + 1, t] = (min(max(-v[K + 1] / dt, -p.max_accel), p.max_accel), 0.0)  # stop, then stay
             # manoeuvres track their target speed (closed loop inside the rollout)
-            track = (prims[:, t, 0] - v[P0:]) / max(dt, 0.5)
-            acts[P0:, t, 0] = np.minimum(np.maximum(track, -p.max_accel), p.max_accel)
+            track = (prims[:, t, 0] - v[P0:C0]) / max(dt, 0.5)
+            acts[P0:C0, t, 0] = np.minimum(np.maximum(track, -p.max_accel), p.max_accel)
+            if len(cruise):
+                acts[C0:, t] = _cruise_action(x[C0:], y[C0:], v[C0:], h[C0:], cruise, scene, p, dt)
             thr = np.minimum(np.maximum(acts[:, t, 0] * gains[0], -p.max_accel), p.max_accel)
             beta = np.arctan(0.5 * np.tan(np.minimum(np.maximum(acts[:, t, 1] * gains[1], -p.max_steer), p.max_steer)))
             hb = h + beta
@@ -338,6 +353,32 @@ class AIFController(Controller):
         self.plan = np.concatenate([fine[1:], fine[-1:]], 0)
         self.prev_action = a
         return Action(float(a[0]), float(a[1]))
+
+
+def _cruise_targets(ego: np.ndarray, scene: Scene, p: Any, cfg: AIFConfig) -> np.ndarray:
+    """Cruise candidates ``[C, 2]`` for a segment: (target speed [m/s], target lateral offset [m])."""
+    v_c = min(p.max_speed, cfg.pref.cruise_speed)
+    lat, half = road_frame(ego[0:1], ego[1:2], scene)[4:]
+    room = max(0.0, float(half[0]) - p.width / 2 - cfg.pref.boundary_margin)
+    offs = sorted({round(float(np.clip(lat[0] + o, -room, room)), 3) for o in cfg.cruise_offsets} | {0.0})
+    return np.array([(f * v_c, o) for f in cfg.cruise_fractions for o in offs])
+
+
+def _cruise_action(x: np.ndarray, y: np.ndarray, v: np.ndarray, h: np.ndarray, targets: np.ndarray,
+                   scene: Scene, p: Any, dt: float) -> np.ndarray:
+    """Closed-loop (throttle, steer) ``[C, 2]`` of the cruise candidates: pure pursuit of the point at the
+    target lateral offset a look-ahead ``max(6, 0.8 v)`` ahead along the segment, speed tracking."""
+    cx, cy, nx, ny, _, _ = road_frame(x, y, scene)
+    ld = np.maximum(6.0, 0.8 * np.abs(v))
+    ax, ay = cx + ny * ld, cy - nx * ld  # ahead along the road's tangent (the left normal turned right)
+    cx, cy, nx, ny, _, _ = road_frame(ax, ay, scene)
+    tx, ty = cx + nx * targets[:, 1], cy + ny * targets[:, 1]
+    alpha = wrap_angle(np.arctan2(ty - y, tx - x) - h)
+    dist = np.maximum(np.hypot(tx - x, ty - y), 1e-3)
+    sin_b = np.clip(p.wheelbase * np.sin(alpha) / dist, -0.99, 0.99)  # curvature 2 sin α / d = sin β / (L/2)
+    steer = np.clip(np.arctan(2.0 * np.tan(np.arcsin(sin_b))), -p.max_steer, p.max_steer)
+    thr = np.clip((targets[:, 0] - v) / max(dt, 0.5), -p.max_accel, p.max_accel)
+    return np.stack([thr, steer], -1)
 
 
 @functools.lru_cache(maxsize=8)

@@ -71,12 +71,30 @@ class PreferenceConfig:
     parking-6x4 collided)."""
     max_others: int = 8
     """Only the nearest this many other vehicles count (bounded cost per decision)."""
+    progress: float = 1.0
+    """Exits only: λ_progress, reward per metre of progress ``u`` along the exit's heading (it keeps
+    growing past the exit: the next segment's exit is further on) [1/m]."""
+    cruise_speed: float = 13.89
+    """Exits only: cap of the cruise speed ``v_c = min(vehicle.max_speed, cruise_speed)`` [m/s] (the
+    built-in roads' 50 km/h limit)."""
+    overspeed: float = 4.0
+    """Exits only: λ_over, weight of ``max(0, |v| - v_c)²`` [s²/m²]."""
+    exit_lateral: float = 0.3
+    """Exits only: weight of the lateral distance to the free goal on the exit edge, faded in as
+    ``exp(-|u| / exit_lateral_radius)`` [1/m]."""
+    exit_lateral_radius: float = 20.0
+    """Exits only: fade radius of the lateral term [m]."""
+    exit_other_growth: float = 0.1
+    """Exits only: ``other_growth`` on a road [m/s]. Traffic there moves along the road: 0.3 m/s made the
+    AV brake from 12 to 3.5 m/s whenever a human overtook it with a 1.2 m gap (unmarked-two-way)."""
 
     def __post_init__(self) -> None:
-        for name in ("beta", "heading_radius", "speed_radius", "lateral", "margin", "boundary_margin"):
+        for name in ("beta", "heading_radius", "speed_radius", "lateral", "margin", "boundary_margin",
+                     "cruise_speed", "exit_lateral_radius"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"PreferenceConfig.{name} must be > 0, got {getattr(self, name)!r}")
-        for name in ("goal", "heading", "speed", "safety", "collide", "smooth", "kappa", "other_growth"):
+        for name in ("goal", "heading", "speed", "safety", "collide", "smooth", "kappa", "other_growth", "progress",
+                     "overspeed", "exit_lateral", "exit_other_growth"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"PreferenceConfig.{name} must be >= 0, got {getattr(self, name)!r}")
 
@@ -108,6 +126,10 @@ class Scene:
     mobile: np.ndarray | None = None
     """``[n]`` bool: the other vehicle may move (not a parked car); its clearance margin grows with the
     look-ahead time (``PreferenceConfig.other_growth``). ``None``: every other vehicle."""
+    walls: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
+    """Exits only: the segment's side walls as edge start/end points, ``(left_a, left_b, right_a,
+    right_b)``, counter-clockwise (inside on the left of each edge). The entry and exit edges are open
+    (:func:`road_walls`): a segment is a lot whose far side is the way on."""
 
     @classmethod
     def from_observation(cls, obs: Observation, max_others: int = 8) -> Scene:
@@ -120,8 +142,104 @@ class Scene:
             order = np.argsort(d)[:max_others]
             others, mobile = others[order], mobile[order]
         a, b, convex = boundary_edges(np.asarray(obs.boundary, dtype=float).reshape(-1, 2))
-        return cls(np.asarray(obs.goal, dtype=float), obs.goal_kind == "spot", p, float(obs.dt), others, a, b, convex,
-                   mobile)
+        goal = np.asarray(obs.goal, dtype=float)
+        walls = road_walls(a, b, goal) if obs.goal_kind == "exit" else None
+        return cls(goal, obs.goal_kind == "spot", p, float(obs.dt), others, a, b, convex, mobile, walls)
+
+
+def road_walls(a: np.ndarray, b: np.ndarray, goal: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    """Split a road's lot (CCW edges ``a → b``) into its left and right walls, both ends left open.
+
+    The lot is a band along the road: the current segment, or the segment joined with the next one
+    (then the goal's exit line crosses it inside). The line through the goal across its heading meets
+    the right wall and the left wall (the nearest crossings on either side; when the goal lies on an
+    edge, that edge is the far end). Walking counter-clockwise from the right crossing to the left one
+    passes the far end, from the left to the right one the near end (the entry); each end is the edge
+    half-way along its walk (exact when both walls are equally long, right while they differ by less
+    than the end's width). Counter-clockwise, the edges after the far end are the left wall (traversed
+    backwards), those after the entry the right wall. ``None`` when the polygon is not such a band.
+    """
+    m = len(a)
+    if m < 4:
+        return None
+    e = b - a
+    elen = np.hypot(e[:, 0], e[:, 1])
+    gx, gy, gh = float(goal[0]), float(goal[1]), float(goal[2])
+    nx, ny = -math.sin(gh), math.cos(gh)  # the goal's left
+    # crossings goal + s n = a + t e: s along the normal, t along the edge
+    den = e[:, 0] * ny - e[:, 1] * nx
+    ok = np.abs(den) > 1e-12
+    safe = np.where(ok, den, 1.0)
+    qx, qy = a[:, 0] - gx, a[:, 1] - gy
+    t = (qy * nx - qx * ny) / safe
+    sn = (e[:, 0] * qy - e[:, 1] * qx) / safe
+    hit = ok & (t >= -1e-9) & (t <= 1 + 1e-9)
+    tt = np.clip(((gx - a[:, 0]) * e[:, 0] + (gy - a[:, 1]) * e[:, 1]) / np.maximum(elen**2, 1e-12), 0, 1)
+    on = np.hypot(a[:, 0] + tt * e[:, 0] - gx, a[:, 1] + tt * e[:, 1] - gy)
+    pos = np.concatenate([[0.0], np.cumsum(elen)])  # perimeter position of each edge's start
+    total = float(pos[-1])
+
+    def mid_edge(p0: float, p1: float) -> int:
+        """The edge at the middle of the counter-clockwise walk from perimeter position p0 to p1."""
+        span = (p1 - p0) % total
+        mid = (p0 + 0.5 * span) % total
+        return int(min(np.searchsorted(pos, mid, side="right") - 1, m - 1))
+
+    if on.min() < 1e-6:  # the goal on an edge: the lot is the segment alone, that edge is its exit
+        far = int(np.argmin(on))
+        p_far = pos[far] + 0.5 * elen[far]
+        near = mid_edge(p_far, p_far + total - 1e-9)
+    else:
+        left, right = hit & (sn > 0), hit & (sn < 0)
+        if not left.any() or not right.any():
+            return None
+        il = int(np.flatnonzero(left)[np.argmin(sn[left])])
+        ir = int(np.flatnonzero(right)[np.argmax(sn[right])])
+        p_l, p_r = pos[il] + t[il] * elen[il], pos[ir] + t[ir] * elen[ir]
+        far, near = mid_edge(p_r, p_l), mid_edge(p_l, p_r)
+    if far == near:
+        return None
+    lw = (far + 1 + np.arange((near - far - 1) % m)) % m
+    rw = (near + 1 + np.arange((far - near - 1) % m)) % m
+    if len(lw) == 0 or len(rw) == 0:
+        return None
+    return a[lw], b[lw], a[rw], b[rw]
+
+
+def _chain_nearest(px: np.ndarray, py: np.ndarray, ca: np.ndarray, cb: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Nearest point ``(qx, qy)`` on a polyline (edges ``ca → cb``) to points ``[...]``, and the signed
+    distance (positive on the left of the nearest edge: inside)."""
+    e = cb - ca
+    el2 = np.maximum(e[:, 0] ** 2 + e[:, 1] ** 2, 1e-12)
+    dx, dy = px[..., None] - ca[:, 0], py[..., None] - ca[:, 1]
+    t = np.clip((dx * e[:, 0] + dy * e[:, 1]) / el2, 0.0, 1.0)
+    rx, ry = dx - t * e[:, 0], dy - t * e[:, 1]
+    d2 = rx * rx + ry * ry
+    j = np.argmin(d2, -1)[..., None]
+    qx = np.take_along_axis(ca[:, 0] + t * e[:, 0], j, -1)[..., 0]
+    qy = np.take_along_axis(ca[:, 1] + t * e[:, 1], j, -1)[..., 0]
+    ex, ey = e[j[..., 0], 0], e[j[..., 0], 1]
+    side = ex * (py - qy) - ey * (px - qx)  # > 0: left of the edge (inside of a CCW polygon)
+    dist = np.sqrt(np.take_along_axis(d2, j, -1)[..., 0])
+    return qx, qy, np.where(side >= 0, dist, -dist)
+
+
+def road_frame(px: np.ndarray, py: np.ndarray, scene: Scene
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Local road frame at points ``[...]`` from the walls: centre ``(cx, cy)``, unit left normal
+    ``(nx, ny)`` (the road's heading is ``atan2(-nx, ny)``), lateral offset from the centre [m] and half
+    width [m]. Requires ``scene.walls``."""
+    la, lb, ra, rb = scene.walls
+    lx, ly, _ = _chain_nearest(px, py, la, lb)
+    rx, ry, _ = _chain_nearest(px, py, ra, rb)
+    wx, wy = lx - rx, ly - ry
+    w = np.maximum(np.hypot(wx, wy), 1e-9)
+    nx, ny = wx / w, wy / w
+    cx, cy = 0.5 * (lx + rx), 0.5 * (ly + ry)
+    lat = (px - cx) * nx + (py - cy) * ny
+    return cx, cy, nx, ny, lat, 0.5 * w
 
 
 def boundary_edges(verts: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
@@ -195,6 +313,12 @@ def boundary_clearance(states: np.ndarray, scene: Scene) -> np.ndarray:
     hl, hw = p.length / 2, p.width / 2
     ex, ey, eh = states[..., 0, None], states[..., 1, None], states[..., 4, None]
     ec, es = np.cos(eh), np.sin(eh)
+    if scene.walls is not None:
+        # a segment: the corners' signed distances to the side walls; the entry and exit are open
+        ax, ay = _RECT_POINTS[:4, 0] * hl, _RECT_POINTS[:4, 1] * hw
+        px, py = ex + ec * ax - es * ay, ey + es * ax + ec * ay  # [..., T, 4]
+        la, lb, ra, rb = scene.walls
+        return np.minimum(_chain_nearest(px, py, la, lb)[2], _chain_nearest(px, py, ra, rb)[2]).min(-1)
     a, b = scene.edges_a, scene.edges_b
     e = b - a
     elen = np.hypot(e[:, 0], e[:, 1])
@@ -252,14 +376,26 @@ def reward(
         pos_std: predicted position std ``[..., T]`` [m]; clearances shrink by ``kappa * pos_std``.
     """
     d, e_h, v = goal_terms(states, scene, cfg.lateral)
-    r = -cfg.goal * d - cfg.heading * e_h * np.exp(-d / cfg.heading_radius)
     if scene.spot:
+        r = -cfg.goal * d - cfg.heading * e_h * np.exp(-d / cfg.heading_radius)
         r = r - cfg.speed * v * np.exp(-d / cfg.speed_radius)
+    else:
+        # a segment's exit: progress through it at cruise speed, toward the free place near it
+        gx, gy, gh = scene.goal
+        c, s = np.cos(gh), np.sin(gh)
+        dx, dy = states[..., 0] - gx, states[..., 1] - gy
+        u, w = c * dx + s * dy, c * dy - s * dx
+        near = np.exp(-np.abs(u) / cfg.exit_lateral_radius)
+        v_c = min(scene.params.max_speed, cfg.cruise_speed)
+        r = (cfg.progress * u - cfg.exit_lateral * np.abs(w) * near
+             - cfg.heading * e_h * np.exp(-np.abs(u) / cfg.heading_radius)
+             - cfg.overspeed * np.maximum(0.0, v - v_c) ** 2)
     shrink = cfg.kappa * np.asarray(pos_std)
     c_v = vehicle_clearance(states, scene) - (shrink[..., None] if np.ndim(shrink) else shrink)
-    if cfg.other_growth > 0 and c_v.shape[-1]:
+    growth = cfg.other_growth if scene.spot else cfg.exit_other_growth
+    if growth > 0 and c_v.shape[-1]:
         T = states.shape[-2]
-        grow = cfg.other_growth * np.arange(1, T + 1)[:, None] * scene.dt  # [T, 1]
+        grow = growth * np.arange(1, T + 1)[:, None] * scene.dt  # [T, 1]
         mob = np.ones(c_v.shape[-1], dtype=bool) if scene.mobile is None else scene.mobile
         c_v = c_v - grow * mob
     c_b = boundary_clearance(states, scene) - shrink
