@@ -99,8 +99,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("scenario", help="built-in scenario name (cosim scenarios) or a TOML file")
     r.add_argument(
         "--controller",
-        default="reference",
-        help="controller of every AV (default: reference); 'sumo': SUMO's own driver model, no controllers",
+        default="aif",
+        help="controller of every AV: aif (default, the paper's active inference), mpc, reference, or "
+        "'sumo': SUMO's own driver model, no controller processes",
     )
     r.add_argument("--seed", type=int, default=None, help="overrides the scenario's seed")
     r.add_argument("--out", type=Path, default=None, help="run folder (default runs/SCENARIO-CONTROLLER-sSEED)")

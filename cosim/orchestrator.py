@@ -84,7 +84,7 @@ class RunConfig:
     """Built-in scenario name or path of a TOML file."""
     out: Path
     """Run folder."""
-    controller: str = "reference"
+    controller: str = "aif"
     """Controller every AV gets (``cosim run --help`` lists them)."""
     seed: int | None = None
     """Overrides the scenario's seed."""

@@ -13,8 +13,25 @@ def run(tmp_path, scenario_text, *extra, name="s"):
     scen = tmp_path / f"{name}.toml"
     scen.write_text(scenario_text)
     out = tmp_path / f"run-{name}"
-    r = subprocess.run([sys.executable, "-m", "cosim", "run", str(scen), "--out", str(out), "--deadline-ms", "3000",
-                        *extra], capture_output=True, text=True, timeout=120)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "cosim",
+            "run",
+            str(scen),
+            "--controller",
+            "reference",
+            "--out",
+            str(out),
+            "--deadline-ms",
+            "3000",
+            *extra,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert r.returncode == 0, r.stderr
     events = [json.loads(line) for line in (out / "events.jsonl").read_text().splitlines() if line.strip()]
     return json.loads((out / "summary.json").read_text()), events
@@ -36,8 +53,14 @@ def test_av_alone_completes_every_segment_and_has_no_traffic_metrics(tmp_path):
     assert s["human_hard_brakes"] == 0
     assert s["av_speed_mps"] > 1.0
     # top level = the one AV
-    for k in ("segments_completed", "segments_total", "av_speed_mps", "human_speed_mps", "min_ttc_s",
-              "human_hard_brakes"):
+    for k in (
+        "segments_completed",
+        "segments_total",
+        "av_speed_mps",
+        "human_speed_mps",
+        "min_ttc_s",
+        "human_hard_brakes",
+    ):
         assert s["avs"][0][k] == s[k]
 
 
@@ -45,8 +68,10 @@ def test_parked_car_ahead_in_the_corridor_gives_a_small_ttc(tmp_path):
     """AV at 10 m/s, 20 m behind the centre of a parked car in its corridor: TTC at step 0 = 15.5 m / 10 m/s."""
     p = networks.get("unmarked-bottleneck").roadside_spot("P0").spot
     x0 = p.x - 20.0
-    text = (header("unmarked-bottleneck", 8) + '[[parked]]\nspot = "P0"\n'
-            f'[[av]]\nid = "av0"\ngoal = "exit"\nstart = {{ x = {x0}, y = {p.y}, h = 0.0, speed = 10.0 }}\n')
+    text = (
+        header("unmarked-bottleneck", 8) + '[[parked]]\nspot = "P0"\n'
+        f'[[av]]\nid = "av0"\ngoal = "exit"\nstart = {{ x = {x0}, y = {p.y}, h = 0.0, speed = 10.0 }}\n'
+    )
     s, _ = run(tmp_path, text)
     gap = 20.0 - (AV_LENGTH + 4.5) / 2
     assert s["min_ttc_s"] is not None
@@ -57,8 +82,10 @@ def test_parked_car_ahead_in_the_corridor_gives_a_small_ttc(tmp_path):
 
 
 def test_flow_in_the_avs_direction_gives_a_human_speed(tmp_path):
-    text = (header("unmarked-road", 300) + '[[av]]\nid = "av0"\ngoal = "exit"\n'
-            '[[flow]]\ntype = "car"\nroute = "east"\nvehs_per_hour = 1800\n')
+    text = (
+        header("unmarked-road", 300) + '[[av]]\nid = "av0"\ngoal = "exit"\n'
+        '[[flow]]\ntype = "car"\nroute = "east"\nvehs_per_hour = 1800\n'
+    )
     s, _ = run(tmp_path, text)
     assert s["humans"] > 0
     assert s["human_speed_mps"] is not None and s["human_speed_mps"] > 1.0
@@ -67,8 +94,10 @@ def test_flow_in_the_avs_direction_gives_a_human_speed(tmp_path):
 
 def test_oncoming_flow_on_a_shared_carriageway_gives_lateral_clearance_but_no_human_speed(tmp_path):
     """Oncoming humans pass beside the AV (finite lateral clearance) but are not on its stretch (opposite way)."""
-    text = (header("unmarked-two-way", 400) + '[[av]]\nid = "av0"\ngoal = "exit"\n'
-            '[[flow]]\ntype = "car"\nroute = "west"\nvehs_per_hour = 1800\n')
+    text = (
+        header("unmarked-two-way", 400) + '[[av]]\nid = "av0"\ngoal = "exit"\n'
+        '[[flow]]\ntype = "car"\nroute = "west"\nvehs_per_hour = 1800\n'
+    )
     s, _ = run(tmp_path, text)
     assert s["humans"] > 0
     assert s["min_lateral_clearance_m"] is not None
