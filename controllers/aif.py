@@ -366,8 +366,11 @@ def _cruise_targets(ego: np.ndarray, scene: Scene, p: Any, cfg: AIFConfig) -> np
 
 def _cruise_action(x: np.ndarray, y: np.ndarray, v: np.ndarray, h: np.ndarray, targets: np.ndarray,
                    scene: Scene, p: Any, dt: float) -> np.ndarray:
-    """Closed-loop (throttle, steer) ``[C, 2]`` of the cruise candidates: pure pursuit of the point at the
-    target lateral offset a look-ahead ``max(6, 0.8 v)`` ahead along the segment, speed tracking."""
+    """Closed-loop (throttle, steer) ``[C, 2]`` of the cruise candidates.
+
+    Pure pursuit of the point at the target lateral offset a look-ahead ``max(6, 0.8 v)`` ahead along the
+    segment; the throttle tracks the target speed.
+    """
     cx, cy, nx, ny, _, _ = road_frame(x, y, scene)
     ld = np.maximum(6.0, 0.8 * np.abs(v))
     ax, ay = cx + ny * ld, cy - nx * ld  # ahead along the road's tangent (the left normal turned right)

@@ -71,9 +71,11 @@ class PreferenceConfig:
     parking-6x4 collided)."""
     max_others: int = 8
     """Only the nearest this many other vehicles count (bounded cost per decision)."""
-    progress: float = 1.0
+    progress: float = 0.2
     """Exits only: λ_progress, reward per metre of progress ``u`` along the exit's heading (it keeps
-    growing past the exit: the next segment's exit is further on) [1/m]."""
+    growing past the exit: the next segment's exit is further on) [1/m]. At 1.0 the progress lost by
+    braking from 14 m/s (≈ 1100 over the horizon) outweighed a predicted collision: the AV drove into an
+    oncoming car that had stopped across its path (unmarked-two-way, seed 2)."""
     cruise_speed: float = 13.89
     """Exits only: cap of the cruise speed ``v_c = min(vehicle.max_speed, cruise_speed)`` [m/s] (the
     built-in roads' 50 km/h limit)."""
@@ -209,8 +211,10 @@ def road_walls(a: np.ndarray, b: np.ndarray, goal: np.ndarray
 
 def _chain_nearest(px: np.ndarray, py: np.ndarray, ca: np.ndarray, cb: np.ndarray
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Nearest point ``(qx, qy)`` on a polyline (edges ``ca → cb``) to points ``[...]``, and the signed
-    distance (positive on the left of the nearest edge: inside)."""
+    """Nearest point ``(qx, qy)`` on a polyline (edges ``ca → cb``) to points ``[...]``, and the signed distance.
+
+    The distance is positive on the left of the nearest edge (inside a counter-clockwise polygon).
+    """
     e = cb - ca
     el2 = np.maximum(e[:, 0] ** 2 + e[:, 1] ** 2, 1e-12)
     dx, dy = px[..., None] - ca[:, 0], py[..., None] - ca[:, 1]
@@ -228,9 +232,11 @@ def _chain_nearest(px: np.ndarray, py: np.ndarray, ca: np.ndarray, cb: np.ndarra
 
 def road_frame(px: np.ndarray, py: np.ndarray, scene: Scene
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Local road frame at points ``[...]`` from the walls: centre ``(cx, cy)``, unit left normal
-    ``(nx, ny)`` (the road's heading is ``atan2(-nx, ny)``), lateral offset from the centre [m] and half
-    width [m]. Requires ``scene.walls``."""
+    """Local road frame at points ``[...]`` from the walls (requires ``scene.walls``).
+
+    Returns the centre ``(cx, cy)``, the unit left normal ``(nx, ny)`` (the road's heading is
+    ``atan2(-nx, ny)``), the lateral offset from the centre [m] and the half width [m].
+    """
     la, lb, ra, rb = scene.walls
     lx, ly, _ = _chain_nearest(px, py, la, lb)
     rx, ry, _ = _chain_nearest(px, py, ra, rb)
@@ -405,7 +411,12 @@ def reward(
     else:
         worst = c_b
     r = r - cfg.safety * np.maximum(0.0, 1.0 - c_b / cfg.boundary_margin) ** 2
-    r = r - cfg.collide * (worst < 0)
+    hit = worst < 0
+    if not scene.spot:
+        # on a road a 0.2 s step is ~3 m: a rollout would pass through a car in a step or two, so a
+        # collision is absorbing (it counts at every later step too)
+        hit = np.maximum.accumulate(hit, axis=-1)
+    r = r - cfg.collide * hit
     p = scene.params
     half = np.array([p.max_accel, p.max_steer])
     prev = np.broadcast_to(np.asarray(prev_action, dtype=float), actions[..., :1, :].shape)
