@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 from networks.geometry import Lot
 from networks.network import NetSource, Network, ParkingSpace, PlainEdge, PlainNode, parking_area_id
@@ -105,16 +106,9 @@ def busy_lot_network(
     )
     areas = tuple(parking_area_id(s) for s in visitor_spots)
     source = NetSource(nodes, edges, base.source.parking, (Rerouter("visit_reroute", ACCESS_EDGES[0], areas),))
-    return Network(
-        name=lot.name,
-        description=description,
-        kind="lot",
-        boundary=lot.boundary,
-        lot=lot,
-        segments=(),
-        av_route=(AISLE_EDGE,),
-        lateral_resolution=None,
-        flows_from_to={"aisle": (AISLE_EDGE, AISLE_EDGE), VISIT_ROUTE: ACCESS_EDGES},
+    return replace(
+        base,
+        flows_from_to={**base.flows_from_to, VISIT_ROUTE: ACCESS_EDGES},
         source=source,
         visits={VISIT_ROUTE: Visit(areas, park_s, (ACCESS_EDGES[0], AISLE_EDGE, ACCESS_EDGES[1]))},
     )
