@@ -31,6 +31,7 @@ import numpy as np
 from controllers.base import others_array, params_of
 from cosim.bus import Observation
 from cosim.dynamics import VehicleParams, speed, wrap_angle
+from networks.geometry import PARK_HEADING_TOL, PARK_POSITION_TOL, PARK_SPEED_TOL, goal_errors
 
 
 @dataclass(frozen=True)
@@ -91,12 +92,32 @@ class PreferenceConfig:
     AV brake from 12 to 3.5 m/s whenever a human overtook it with a 1.2 m gap (unmarked-two-way)."""
 
     def __post_init__(self) -> None:
-        for name in ("beta", "heading_radius", "speed_radius", "lateral", "margin", "boundary_margin",
-                     "cruise_speed", "exit_lateral_radius"):
+        for name in (
+            "beta",
+            "heading_radius",
+            "speed_radius",
+            "lateral",
+            "margin",
+            "boundary_margin",
+            "cruise_speed",
+            "exit_lateral_radius",
+        ):
             if not getattr(self, name) > 0:
                 raise ValueError(f"PreferenceConfig.{name} must be > 0, got {getattr(self, name)!r}")
-        for name in ("goal", "heading", "speed", "safety", "collide", "smooth", "kappa", "other_growth", "progress",
-                     "overspeed", "exit_lateral", "exit_other_growth"):
+        for name in (
+            "goal",
+            "heading",
+            "speed",
+            "safety",
+            "collide",
+            "smooth",
+            "kappa",
+            "other_growth",
+            "progress",
+            "overspeed",
+            "exit_lateral",
+            "exit_other_growth",
+        ):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"PreferenceConfig.{name} must be >= 0, got {getattr(self, name)!r}")
 
@@ -149,8 +170,9 @@ class Scene:
         return cls(goal, obs.goal_kind == "spot", p, float(obs.dt), others, a, b, convex, mobile, walls)
 
 
-def road_walls(a: np.ndarray, b: np.ndarray, goal: np.ndarray
-               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+def road_walls(
+    a: np.ndarray, b: np.ndarray, goal: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
     """Split a road's lot (CCW edges ``a → b``) into its left and right walls, both ends left open.
 
     The lot is a band along the road: the current segment, or the segment joined with the next one
@@ -209,8 +231,9 @@ def road_walls(a: np.ndarray, b: np.ndarray, goal: np.ndarray
     return a[lw], b[lw], a[rw], b[rw]
 
 
-def _chain_nearest(px: np.ndarray, py: np.ndarray, ca: np.ndarray, cb: np.ndarray
-                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _chain_nearest(
+    px: np.ndarray, py: np.ndarray, ca: np.ndarray, cb: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Nearest point ``(qx, qy)`` on a polyline (edges ``ca → cb``) to points ``[...]``, and the signed distance.
 
     The distance is positive on the left of the nearest edge (inside a counter-clockwise polygon).
@@ -230,8 +253,9 @@ def _chain_nearest(px: np.ndarray, py: np.ndarray, ca: np.ndarray, cb: np.ndarra
     return qx, qy, np.where(side >= 0, dist, -dist)
 
 
-def road_frame(px: np.ndarray, py: np.ndarray, scene: Scene
-               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def road_frame(
+    px: np.ndarray, py: np.ndarray, scene: Scene
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Local road frame at points ``[...]`` from the walls (requires ``scene.walls``).
 
     Returns the centre ``(cx, cy)``, the unit left normal ``(nx, ny)`` (the road's heading is
@@ -393,9 +417,12 @@ def reward(
         u, w = c * dx + s * dy, c * dy - s * dx
         near = np.exp(-np.abs(u) / cfg.exit_lateral_radius)
         v_c = min(scene.params.max_speed, cfg.cruise_speed)
-        r = (cfg.progress * u - cfg.exit_lateral * np.abs(w) * near
-             - cfg.heading * e_h * np.exp(-np.abs(u) / cfg.heading_radius)
-             - cfg.overspeed * np.maximum(0.0, v - v_c) ** 2)
+        r = (
+            cfg.progress * u
+            - cfg.exit_lateral * np.abs(w) * near
+            - cfg.heading * e_h * np.exp(-np.abs(u) / cfg.heading_radius)
+            - cfg.overspeed * np.maximum(0.0, v - v_c) ** 2
+        )
     shrink = cfg.kappa * np.asarray(pos_std)
     c_v = vehicle_clearance(states, scene) - (shrink[..., None] if np.ndim(shrink) else shrink)
     growth = cfg.other_growth if scene.spot else cfg.exit_other_growth
@@ -437,13 +464,16 @@ def surprise(
     return -cfg.beta * reward(states, actions, prev_action, scene, cfg, pos_std)
 
 
-def in_spot(state: np.ndarray, goal: np.ndarray, pos_tol: float = 0.75, heading_tol_deg: float = 15.0,
-            speed_tol: float = 0.5) -> bool:
-    """Issue 4's success test: centre within ``pos_tol`` [m], axis within ``heading_tol_deg``, at rest."""
+def in_spot(
+    state: np.ndarray,
+    goal: np.ndarray,
+    pos_tol: float = PARK_POSITION_TOL,
+    heading_tol_deg: float = math.degrees(PARK_HEADING_TOL),
+    speed_tol: float = PARK_SPEED_TOL,
+) -> bool:
+    """The simulator's success test (:func:`networks.geometry.parked`), with tolerances a controller may tighten."""
     s = np.asarray(state, dtype=float)
-    d = math.hypot(s[0] - goal[0], s[1] - goal[1])
-    dh = abs(float(wrap_angle(s[4] - goal[2])))
-    e = min(dh, math.pi - dh)
+    d, e = goal_errors(s[0], s[1], s[4], tuple(goal), either_way=True)
     return d <= pos_tol and math.degrees(e) <= heading_tol_deg and abs(float(speed(s))) <= speed_tol
 
 

@@ -15,11 +15,12 @@ from typing import Any
 
 import numpy as np
 
+from cosim.dynamics import wrap_angle
+
 
 def compass_to_heading(angle_deg: float) -> float:
     """SUMO compass angle [deg, 0 = north, clockwise] → ENU heading [rad] in ``[-pi, pi)``."""
-    h = math.radians(90.0 - angle_deg)
-    return (h + math.pi) % (2 * math.pi) - math.pi
+    return wrap_angle(math.radians(90.0 - angle_deg))
 
 
 def heading_to_compass(h: float) -> float:
@@ -121,4 +122,4 @@ def velocity_lot_to_enu(origin: tuple[float, float, float], vx: float, vy: float
 
 
 def _wrap(h: float) -> float:
-    return float((h + math.pi) % (2 * math.pi) - math.pi)
+    return float(wrap_angle(h))

@@ -43,15 +43,9 @@ from cosim.scenario import Scenario
 from cosim.scenario import load as load_scenario
 from cosim.sumo import Sumo, SumoVehicle
 from cosim.sumo import start as start_sumo
-from networks.geometry import footprints, vehicle_polygon
+from networks.geometry import footprints, goal_errors, parked, vehicle_polygon
 from networks.segmenter import lot_view
 
-GOAL_POSITION_TOL = 0.75
-"""Parked: centre within this distance of the spot centre [m]."""
-GOAL_HEADING_TOL = math.radians(15.0)
-"""Parked: heading within this angle of the spot axis, either way [rad]."""
-GOAL_SPEED_TOL = 0.5
-"""Parked: speed at most this [m/s]."""
 _ROW = "%d,%.6f,%s,%s,%.6f,%.6f,%.6f,%.6f,%.6f,%.6f\n"
 """One trajectories.csv row: fixed decimals so equal runs are byte-identical."""
 REACH = 60.0
@@ -656,12 +650,8 @@ class Run:
                 self.rec.event("sumo_collision", self.k, t, collider=c.collider, victim=c.victim, type=c.kind)
 
     def _goal_errors(self, av: AV) -> tuple[float, float]:
-        (gx, gy, gh), kind = self._goal(av)
-        pos = math.hypot(av.state[0] - gx, av.state[1] - gy)
-        dh = abs(dynamics.wrap_angle(av.state[4] - gh))
-        if kind == "spot":
-            dh = min(dh, math.pi - dh)
-        return pos, dh
+        goal, kind = self._goal(av)
+        return goal_errors(av.state[0], av.state[1], av.state[4], goal, either_way=kind == "spot")
 
     def _segments_done(self, av: AV) -> int:
         if self.net.kind != "road":
@@ -671,8 +661,7 @@ class Run:
     def _check_goal(self, av: AV, t: float) -> None:
         if self.net.kind == "lot":
             pos, dh = self._goal_errors(av)
-            v = abs(float(dynamics.speed(av.state)))
-            if pos <= GOAL_POSITION_TOL and dh <= GOAL_HEADING_TOL and v <= GOAL_SPEED_TOL:
+            if parked(av.state[0], av.state[1], av.state[4], float(dynamics.speed(av.state)), self._goal(av)[0]):
                 av.reached, av.time_to_goal = True, round(self.k * self.dt, 6)
                 self.rec.event(
                     "goal_reached",

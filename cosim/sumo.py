@@ -7,9 +7,7 @@ frame (:mod:`cosim.frames`).
 
 from __future__ import annotations
 
-import shutil
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 from cosim.errors import FatalError
@@ -51,36 +49,13 @@ class SumoCollision:
 
 
 def sumo_binary(gui: bool = False) -> str:
-    """Path of the ``sumo`` (or ``sumo-gui``) binary from the eclipse-sumo wheel, else from PATH."""
-    name = "sumo-gui" if gui else "sumo"
+    """Path of the ``sumo`` (or ``sumo-gui``) binary: the eclipse-sumo wheel, ``$SUMO_HOME/bin``, ``PATH``."""
+    from networks.network import sumo_binary as find_tool
+
     try:
-        import sumo as sumo_pkg
-
-        p = Path(sumo_pkg.SUMO_HOME) / "bin" / name
-        if p.exists():
-            return str(p)
-    except ImportError:
-        pass
-    found = shutil.which(name)
-    if found is None:
-        raise FatalError(f"cannot find the {name} binary: install eclipse-sumo (pip) or put {name} on PATH")
-    return found
-
-
-def netconvert_binary() -> str:
-    """Path of ``netconvert`` from the eclipse-sumo wheel, else from PATH."""
-    try:
-        import sumo as sumo_pkg
-
-        p = Path(sumo_pkg.SUMO_HOME) / "bin" / "netconvert"
-        if p.exists():
-            return str(p)
-    except ImportError:
-        pass
-    found = shutil.which("netconvert")
-    if found is None:
-        raise FatalError("cannot find netconvert: install eclipse-sumo (pip) or put netconvert on PATH")
-    return found
+        return str(find_tool("sumo-gui" if gui else "sumo"))
+    except FileNotFoundError as e:
+        raise FatalError(str(e)) from None
 
 
 class Sumo:

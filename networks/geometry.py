@@ -15,6 +15,8 @@ from numpy.typing import ArrayLike
 from shapely.geometry import Polygon, box
 from shapely.geometry.base import BaseGeometry
 
+from cosim.dynamics import wrap_angle
+
 
 @dataclass(frozen=True)
 class Pose:
@@ -99,6 +101,32 @@ class Segment:
     s_end: float = 0.0
     """Arc length where it ends [m]."""
     extra: dict = field(default_factory=dict, compare=False)
+
+
+PARK_POSITION_TOL = 0.75
+"""Parked: the centre is within this distance of the spot centre [m]."""
+PARK_HEADING_TOL = math.radians(15.0)
+"""Parked: the heading is within this angle of the spot axis, either way [rad]."""
+PARK_SPEED_TOL = 0.5
+"""Parked: the speed is at most this [m/s]."""
+
+
+def goal_errors(
+    x: float, y: float, h: float, goal: tuple[float, float, float], either_way: bool
+) -> tuple[float, float]:
+    """Position error [m] and heading error [rad] to a goal pose ``(x, y, h)``.
+
+    ``either_way``: the goal heading counts along its axis in both directions (a spot: front-in or back-in).
+    """
+    pos = math.hypot(x - goal[0], y - goal[1])
+    dh = abs(wrap_angle(h - goal[2]))
+    return pos, (min(dh, math.pi - dh) if either_way else dh)
+
+
+def parked(x: float, y: float, h: float, speed: float, spot: tuple[float, float, float]) -> bool:
+    """The success test of parking (both the simulator's and the controllers'): in the spot, on its axis, at rest."""
+    pos, dh = goal_errors(x, y, h, spot, either_way=True)
+    return pos <= PARK_POSITION_TOL and dh <= PARK_HEADING_TOL and abs(speed) <= PARK_SPEED_TOL
 
 
 def parking_lot(
