@@ -176,6 +176,10 @@ class Run:
         self.world: list[SumoVehicle] = []
         self.started = False
         self.bus_cfg = cfg.bus
+        v = scen.vehicle  # every AV of a scenario shares its VehicleParams: one spec for every observation
+        self.spec = VehicleSpec(
+            v.length, v.width, v.wheelbase, v.max_accel, v.max_steer, v.max_speed, v.max_reverse_speed
+        )
         self.backlogged: set[str] = set()
         self.pending: tuple[int, float, list[SumoVehicle]] | None = None
         self.in_sumo: set[str] = set()
@@ -351,7 +355,6 @@ class Run:
             seg = self.net.segments[min(av.segment, len(self.net.segments) - 1)]
             view = lot_view(seg, av.state, others, REACH, av_length=av.params.length, av_width=av.params.width)
             goal = (view.goal.x, view.goal.y, view.goal.h)
-        p = av.params
         return Observation(
             SCHEMA_VERSION,
             self.run_id,
@@ -364,7 +367,7 @@ class Run:
             kind,
             bnd,
             tuple(others),
-            VehicleSpec(p.length, p.width, p.wheelbase, p.max_accel, p.max_steer, p.max_speed, p.max_reverse_speed),
+            self.spec,
             av.segment,
         )
 
