@@ -130,7 +130,11 @@ def test_killed_controller_gets_fallback_and_restart_takes_over(tmp_path):
     joined = next(e["step"] for e in events if e["event"] == "controller_joined")
     fb = [e["step"] for e in events if e["event"] == "fallback"]
     assert min(fb) >= k_kill - 1 and max(fb) <= joined + 1  # fallback only while it was gone
-    assert all(e["reason"] == "no_controller" for e in events if e["event"] == "fallback" and e["step"] > lost)
+    # while it is gone the AV gets the fallback without waiting for the deadline; after it rejoins, its
+    # cold first decision may still miss one deadline (reason "deadline"), which is allowed
+    assert all(
+        e["reason"] == "no_controller" for e in events if e["event"] == "fallback" and lost < e["step"] < joined
+    )
 
 
 def env_connect(out):
