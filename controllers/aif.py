@@ -68,6 +68,9 @@ class AIFConfig:
     """Exits only: lateral targets of the cruise candidates [m], relative to the AV's current offset
     from the segment's centre line (0: keep it; positive: drift left), plus one toward the centre;
     clipped to the segment's width. Each is tracked closed-loop inside the rollout (pure pursuit)."""
+    share_plan: bool = True
+    """Send the chosen rollout's poses with each command (``Command.plan``): the other AVs' controllers then
+    predict this AV along its intended path instead of at constant velocity (docs/controllers.md)."""
     hold_when_parked: bool = True
     """Once in the spot (issue 4's test) brake and stay: Algorithm 1 line 13 runs *until* parked."""
     pref: PreferenceConfig = field(default_factory=PreferenceConfig)
@@ -267,9 +270,7 @@ class AIFController(Controller):
         acts = np.zeros((B, T, 2))
         acts[P0:C0, :, 1] = prims[:, :, 1]
         # local candidates: the plan (row K), a hard stop (row K+1), perturbations of the plan
-        w = self.rng.standard_normal((L, T, 2))
-        for t in range(1, T):
-            w[:, t] = cfg.local_corr * w[:, t - 1] + np.sqrt(1 - cfg.local_corr**2) * w[:, t]
+        w = np.einsum("ts,lsk->ltk", _ar1(T, cfg.local_corr), self.rng.standard_normal((L, T, 2)))
         acts[K] = plan
         acts[K + 2:K + 2 + L] = np.clip(plan + w * np.asarray(cfg.local_std), low, high)
         # prior candidates: sampled from p(a | S; φ) block by block, during the rollout
@@ -340,19 +341,26 @@ class AIFController(Controller):
         self.last = res
         self.last_rollout = (acts, states)
         """Candidates ``[B, T, 2]`` and their predicted means ``[B, T, 5]`` of the last decision."""
+        idx = int(np.argmin(res.G))
         if cfg.selection == "argmin":
-            seq = acts[int(np.argmin(res.G))]
+            seq = acts[idx]
         else:
             q = policy_posterior(res.G, cfg.efe.gamma)
-            seq = acts[int(self.rng.choice(B, p=q))] if cfg.selection == "sample" else np.einsum("b,btk->tk", q, acts)
-        if int(np.argmin(res.G)) == K + 1 and cfg.selection == "argmin":
+            if cfg.selection == "sample":
+                idx = int(self.rng.choice(B, p=q))
+                seq = acts[idx]
+            else:
+                seq = np.einsum("b,btk->tk", q, acts)  # the path sent along is the argmin's
+        if idx == K + 1 and cfg.selection == "argmin":
             a = braking_action(ego, p, obs.dt)  # the stop candidate, at the control period
         else:
             a = np.clip(seq[0], low, high)
         fine = np.repeat(seq, k, axis=0)
         self.plan = np.concatenate([fine[1:], fine[-1:]], 0)
         self.prev_action = a
-        return Action(float(a[0]), float(a[1]))
+        # the intended path goes out with the command: the other AVs plan around it (cosim.bus.Vehicle.plan)
+        path = tuple(map(tuple, states[idx][:, (0, 1, 4)].tolist())) if cfg.share_plan else ()
+        return Action(float(a[0]), float(a[1]), path, dt if path else 0.0)
 
 
 def _cruise_targets(ego: np.ndarray, scene: Scene, p: Any, cfg: AIFConfig) -> np.ndarray:
@@ -382,6 +390,19 @@ def _cruise_action(x: np.ndarray, y: np.ndarray, v: np.ndarray, h: np.ndarray, t
     steer = np.clip(np.arctan(2.0 * np.tan(np.arcsin(sin_b))), -p.max_steer, p.max_steer)
     thr = np.clip((targets[:, 0] - v) / max(dt, 0.5), -p.max_accel, p.max_accel)
     return np.stack([thr, steer], -1)
+
+
+@functools.lru_cache(maxsize=8)
+def _ar1(T: int, rho: float) -> np.ndarray:
+    """``[T, T]`` lower-triangular map of white noise ``e`` to a stationary AR(1) sequence of unit variance.
+
+    ``w_0 = e_0``, ``w_t = ρ w_{t-1} + √(1-ρ²) e_t``.
+    """
+    i = np.arange(T)
+    m = np.where(i[:, None] >= i, rho ** np.abs(i[:, None] - i) * np.sqrt(1 - rho**2), 0.0)
+    m[:, 0] = rho ** i
+    m.flags.writeable = False
+    return m
 
 
 @functools.lru_cache(maxsize=8)

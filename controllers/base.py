@@ -22,6 +22,10 @@ class Action:
 
     throttle: float
     steer: float
+    plan: tuple[tuple[float, float, float], ...] = ()
+    """Optional: the intended path, centre poses ``(x, y, h)`` at ``plan_dt``, ``2 plan_dt``, ... after now
+    (sent with the command; the other AVs' controllers see it, ``cosim.bus.Vehicle.plan``)."""
+    plan_dt: float = 0.0
 
 
 class Controller(ABC):

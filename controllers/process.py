@@ -116,7 +116,8 @@ def main(cfg: ControllerProcessConfig) -> int:
                     last[av] = obs.step
                     events = tuple(json.dumps(e, default=str) for e in ctrl.take_events())
                     cmd = Command(
-                        SCHEMA_VERSION, cfg.run, obs.step, obs.t, av, a.throttle, a.steer, ms, cfg.token, events
+                        SCHEMA_VERSION, cfg.run, obs.step, obs.t, av, a.throttle, a.steer, ms, cfg.token, events,
+                        a.plan, a.plan_dt,
                     )
                     pubs[av].put(encode(cmd))
                 now = time.perf_counter()

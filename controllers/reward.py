@@ -23,13 +23,15 @@ Everything is vectorised in numpy over ``[B, T]`` candidate rollouts; no shapely
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from controllers.base import others_array, params_of
-from cosim.bus import Observation
+from cosim.bus import Observation, Vehicle
 from cosim.dynamics import VehicleParams, speed, wrap_angle
 from networks.geometry import PARK_HEADING_TOL, PARK_POSITION_TOL, PARK_SPEED_TOL, goal_errors
 
@@ -149,6 +151,10 @@ class Scene:
     mobile: np.ndarray | None = None
     """``[n]`` bool: the other vehicle may move (not a parked car); its clearance margin grows with the
     look-ahead time (``PreferenceConfig.other_growth``). ``None``: every other vehicle."""
+    plans: tuple[tuple[np.ndarray, np.ndarray] | None, ...] = ()
+    """Per other vehicle (aligned with ``others``): its intended path as sent by its controller — times
+    relative to now ``[m]`` [s] and centre poses ``[m, 3]`` (x, y, h, headings unwrapped) — or ``None``
+    (then it is extrapolated at constant velocity). Empty: none has a plan."""
     walls: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
     """Exits only: the segment's side walls as edge start/end points, ``(left_a, left_b, right_a,
     right_b)``, counter-clockwise (inside on the left of each edge). The entry and exit edges are open
@@ -160,14 +166,71 @@ class Scene:
         p = params_of(obs)
         others = others_array(obs)
         mobile = np.array([o.kind != "parked" for o in obs.others], dtype=bool)
+        plans: tuple = ()
         if len(others):
             d = np.hypot(others[:, 0] - obs.ego[0], others[:, 1] - obs.ego[1])
             order = np.argsort(d)[:max_others]
             others, mobile = others[order], mobile[order]
-        a, b, convex = boundary_edges(np.asarray(obs.boundary, dtype=float).reshape(-1, 2))
+            if any(o.plan for o in obs.others):
+                plans = tuple(_plan_track(obs.others[j], obs.t) for j in order)
+        bnd = tuple(map(tuple, obs.boundary))
+        a, b, convex = _boundary(bnd)
         goal = np.asarray(obs.goal, dtype=float)
-        walls = road_walls(a, b, goal) if obs.goal_kind == "exit" else None
-        return cls(goal, obs.goal_kind == "spot", p, float(obs.dt), others, a, b, convex, mobile, walls)
+        walls = _walls(bnd, tuple(obs.goal)) if obs.goal_kind == "exit" else None
+        return cls(goal, obs.goal_kind == "spot", p, float(obs.dt), others, a, b, convex, mobile, plans, walls)
+
+    def other_poses(self, T: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The others' centres and headings at ``τ dt``, τ = 1..T: ``x, y, h``, each ``[T, n]``.
+
+        At constant velocity (heading held), or along the vehicle's plan where it sent one: from its
+        observed pose now through the plan's poses, linear in between, held after the plan's end.
+        """
+        o = self.others
+        tau = np.arange(1, T + 1)[:, None] * self.dt  # [T, 1]
+        x, y = o[:, 0] + o[:, 2] * tau, o[:, 1] + o[:, 3] * tau
+        h = np.broadcast_to(o[:, 4], x.shape)
+        if self.plans:
+            h = h.copy()
+            for j, pl in enumerate(self.plans):
+                if pl is not None:
+                    ts, poses = pl
+                    t = tau[:, 0]
+                    x[:, j] = np.interp(t, ts, poses[:, 0])
+                    y[:, j] = np.interp(t, ts, poses[:, 1])
+                    h[:, j] = np.interp(t, ts, poses[:, 2])
+        return x, y, h
+
+
+def _plan_track(v: Vehicle, now: float) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(times [m], poses [m, 3])`` from ``v``'s pose now through the future poses of its plan, or ``None``."""
+    if not v.plan:
+        return None
+    ts = v.plan_t0 - now + v.plan_dt * np.arange(len(v.plan))
+    keep = ts > 1e-9
+    if not keep.any():
+        return None
+    poses = np.concatenate([[(v.x, v.y, v.h)], np.asarray(v.plan, dtype=float)[keep]])
+    poses[:, 2] = np.unwrap(poses[:, 2])
+    return np.concatenate([[0.0], ts[keep]]), poses
+
+
+@functools.lru_cache(maxsize=16)
+def _boundary(boundary: tuple) -> tuple[np.ndarray, np.ndarray, bool]:
+    """:func:`boundary_edges` of an observation's boundary, cached: it is the same decision after decision."""
+    a, b, convex = boundary_edges(np.asarray(boundary, dtype=float).reshape(-1, 2))
+    a.flags.writeable = b.flags.writeable = False
+    return a, b, convex
+
+
+@functools.lru_cache(maxsize=16)
+def _walls(boundary: tuple, goal: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    """:func:`road_walls` of an exit's segment, cached like :func:`_boundary`."""
+    a, b, _ = _boundary(boundary)
+    walls = road_walls(a, b, np.asarray(goal, dtype=float))
+    if walls is not None:
+        for w in walls:
+            w.flags.writeable = False
+    return walls
 
 
 def road_walls(
@@ -297,30 +360,32 @@ def _box_signed_distance(px: np.ndarray, py: np.ndarray, hl: np.ndarray, hw: np.
     return outside + inside
 
 
-def vehicle_clearance(states: np.ndarray, scene: Scene) -> np.ndarray:
+def vehicle_clearance(
+    states: np.ndarray, scene: Scene, poses: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+) -> np.ndarray:
     """Separation [m] of the ego's rectangle from each other vehicle: ``[..., T, n]`` (< 0: overlap).
 
-    ``states`` is ``[..., T, 5]``; step τ (1-based) is compared with the others extrapolated at constant
-    velocity to time ``τ dt``. The separation is the separating-axis gap: the largest gap between the
-    two rectangles' projections on their four edge normals. It is exact for overlap (negative: the
-    smallest push that separates them) and for side-by-side cars, and a lower bound of the Euclidean
-    distance when the nearest features are two corners (conservative).
+    ``states`` is ``[..., T, 5]``; step τ (1-based) is compared with the others at time ``τ dt``
+    (:meth:`Scene.other_poses`: at constant velocity, or along their plans). The separation is the
+    separating-axis gap: the largest gap between the two rectangles' projections on their four edge
+    normals. It is exact for overlap (negative: the smallest push that separates them) and for
+    side-by-side cars, and a lower bound of the Euclidean distance when the nearest features are two
+    corners (conservative).
     """
     n = len(scene.others)
     lead = states.shape[:-1]
     if n == 0:
         return np.full((*lead, 0), np.inf)
-    T = states.shape[-2]
     o = scene.others
-    tau = (np.arange(1, T + 1) * scene.dt)[:, None]  # [T, 1]
-    dx = (o[:, 0] + o[:, 2] * tau) - states[..., 0, None]  # [..., T, n] other centre minus ego centre
-    dy = (o[:, 1] + o[:, 3] * tau) - states[..., 1, None]
+    ox, oy, oh = scene.other_poses(states.shape[-2]) if poses is None else poses  # [T, n]
+    dx = ox - states[..., 0, None]  # [..., T, n] other centre minus ego centre
+    dy = oy - states[..., 1, None]
     p = scene.params
     hl, hw = p.length / 2, p.width / 2
     ohl, ohw = o[:, 5] / 2, o[:, 6] / 2
     eh = states[..., 4, None]
     ec, es = np.cos(eh), np.sin(eh)
-    oc, os_ = np.cos(o[:, 4]), np.sin(o[:, 4])
+    oc, os_ = np.cos(oh), np.sin(oh)
     c = np.abs(ec * oc + es * os_)  # |cos| and |sin| of the relative heading
     s = np.abs(es * oc - ec * os_)
     g1 = np.abs(ec * dx + es * dy) - hl - ohl * c - ohw * s  # on the ego's axes
@@ -328,6 +393,29 @@ def vehicle_clearance(states: np.ndarray, scene: Scene) -> np.ndarray:
     g3 = np.abs(oc * dx + os_ * dy) - ohl - hl * c - hw * s  # on the other's axes
     g4 = np.abs(oc * dy - os_ * dx) - ohw - hl * s - hw * c
     return np.maximum(np.maximum(g1, g2), np.maximum(g3, g4))
+
+
+def _within_reach(
+    states: np.ndarray, scene: Scene, poses: tuple[np.ndarray, np.ndarray, np.ndarray], reach: float
+) -> np.ndarray:
+    """Indices of the others whose separation from some rollout state may be below ``reach`` [m].
+
+    A lower bound of the separating-axis gap of :func:`vehicle_clearance`: with ``D`` the centre distance,
+    one of the ego's axes carries at least ``D/√2`` of it, and each rectangle reaches at most its half
+    diagonal (the ego's: its larger half extent) along any axis. ``D`` is bounded below by the distance
+    from the other's centre to the box around all rollouts' centres at that step. The others left out
+    have a gap ≥ ``reach`` at every step, so they add nothing to a penalty that is zero beyond it.
+    """
+    T = states.shape[-2]
+    xy = states[..., :2].reshape(-1, T, 2)
+    lo, hi = xy.min(0), xy.max(0)  # [T, 2]
+    ox, oy, _ = poses
+    ddx = np.maximum(np.maximum(lo[:, :1] - ox, ox - hi[:, :1]), 0.0)  # [T, n]
+    ddy = np.maximum(np.maximum(lo[:, 1:] - oy, oy - hi[:, 1:]), 0.0)
+    p = scene.params
+    o = scene.others
+    bound = np.hypot(ddx, ddy).min(0) / math.sqrt(2) - max(p.length, p.width) / 2 - np.hypot(o[:, 5], o[:, 6]) / 2
+    return np.flatnonzero(bound < reach)
 
 
 def boundary_clearance(states: np.ndarray, scene: Scene) -> np.ndarray:
@@ -424,12 +512,22 @@ def reward(
             - cfg.overspeed * np.maximum(0.0, v - v_c) ** 2
         )
     shrink = cfg.kappa * np.asarray(pos_std)
-    c_v = vehicle_clearance(states, scene) - (shrink[..., None] if np.ndim(shrink) else shrink)
     growth = cfg.other_growth if scene.spot else cfg.exit_other_growth
+    T = states.shape[-2]
+    mob = np.ones(len(scene.others), dtype=bool) if scene.mobile is None else scene.mobile
+    if len(scene.others):
+        # only the others a rollout may come within the penalty's reach of (the rest add exactly 0)
+        poses = scene.other_poses(T)
+        reach = cfg.margin + growth * T * scene.dt + float(np.max(shrink))
+        near = _within_reach(states, scene, poses, reach)
+        scene = dataclasses.replace(scene, others=scene.others[near], mobile=mob[near],
+                                    plans=tuple(scene.plans[j] for j in near) if scene.plans else ())
+        poses, mob = tuple(q[:, near] for q in poses), mob[near]
+    else:
+        poses = None
+    c_v = vehicle_clearance(states, scene, poses) - (shrink[..., None] if np.ndim(shrink) else shrink)
     if growth > 0 and c_v.shape[-1]:
-        T = states.shape[-2]
         grow = growth * np.arange(1, T + 1)[:, None] * scene.dt  # [T, 1]
-        mob = np.ones(c_v.shape[-1], dtype=bool) if scene.mobile is None else scene.mobile
         c_v = c_v - grow * mob
     c_b = boundary_clearance(states, scene) - shrink
     if c_v.shape[-1]:

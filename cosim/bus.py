@@ -27,8 +27,11 @@ import msgspec
 
 from cosim.errors import BadMessage, UserError
 
-SCHEMA_VERSION = 1
-"""Bumped on every incompatible change of a message struct."""
+SCHEMA_VERSION = 2
+"""Bumped on every incompatible change of a message struct (2: intended paths, ``plan``)."""
+
+MAX_PLAN = 64
+"""Most poses a command's (and so an observed vehicle's) ``plan`` may carry."""
 
 
 class Vehicle(msgspec.Struct, array_like=True, frozen=True):
@@ -44,6 +47,13 @@ class Vehicle(msgspec.Struct, array_like=True, frozen=True):
     h: float
     length: float
     width: float
+    plan: tuple[tuple[float, float, float], ...] = ()
+    """Another AV's intended path, as its controller last sent it: centre poses ``(x, y, h)`` at sim times
+    ``plan_t0, plan_t0 + plan_dt, ...`` (empty for humans, parked cars and AVs whose controller sends none)."""
+    plan_t0: float = 0.0
+    """Sim time of the first pose of ``plan`` [s]."""
+    plan_dt: float = 0.0
+    """Time between the poses of ``plan`` [s]."""
 
 
 class VehicleSpec(msgspec.Struct, array_like=True, frozen=True):
@@ -103,6 +113,12 @@ class Command(msgspec.Struct, frozen=True, tag="cmd"):
     events: tuple[str, ...] = ()
     """Controller events since its previous command (JSON objects, e.g. a VFE refinement); logged by the
     simulator as ``controller_event``."""
+    plan: tuple[tuple[float, float, float], ...] = ()
+    """Optional: the path the controller intends, centre poses ``(x, y, h)`` at ``t + plan_dt``,
+    ``t + 2 plan_dt``, ... (at most :data:`MAX_PLAN`). The simulator passes it on to the other AVs'
+    observations (``Vehicle.plan``), so planners can coordinate; it never moves the AV."""
+    plan_dt: float = 0.0
+    """Time between the poses of ``plan`` [s] (> 0 when ``plan`` is not empty)."""
 
 
 Message = Observation | Command
@@ -122,6 +138,16 @@ def _finite(values: Any) -> bool:
     return all(math.isfinite(v) for v in values)
 
 
+def _plan_ok(plan: tuple[tuple[float, float, float], ...], plan_dt: float) -> bool:
+    """A plan is finite, at most :data:`MAX_PLAN` poses, and has a positive spacing when not empty."""
+    if not plan:
+        return True
+    if len(plan) > MAX_PLAN or not (math.isfinite(plan_dt) and plan_dt > 0):
+        raise BadMessage("malformed", f"plan of {len(plan)} poses with plan_dt {plan_dt} "
+                                      f"(expected at most {MAX_PLAN} poses and plan_dt > 0)")
+    return _finite(c for p in plan for c in p)
+
+
 def decode(data: bytes, kind: type[Observation] | type[Command]) -> Any:
     """Decode and validate a message of type ``kind``.
 
@@ -137,12 +163,13 @@ def decode(data: bytes, kind: type[Observation] | type[Command]) -> Any:
     if msg.step < 0:
         raise BadMessage("bad_step", f"step {msg.step}")
     if isinstance(msg, Command):
-        ok = _finite((msg.t, msg.throttle, msg.steer, msg.compute_ms))
+        ok = _finite((msg.t, msg.throttle, msg.steer, msg.compute_ms, msg.plan_dt)) and _plan_ok(msg.plan, msg.plan_dt)
     else:
         ok = (
             _finite((msg.t, msg.dt, *msg.ego, *msg.goal, *msgspec.structs.astuple(msg.vehicle)))
             and _finite(c for p in msg.boundary for c in p)
-            and _finite(c for o in msg.others for c in (o.x, o.y, o.vx, o.vy, o.h, o.length, o.width))
+            and _finite(c for o in msg.others for c in (o.x, o.y, o.vx, o.vy, o.h, o.length, o.width, o.plan_t0))
+            and all(_plan_ok(o.plan, o.plan_dt) for o in msg.others)
         )
     if not ok:
         raise BadMessage("non_finite", "NaN or inf in a numeric field")

@@ -130,6 +130,10 @@ class AV:
     braking_now: set = field(default_factory=set)
     released: bool = False
     """True while SUMO's own driver model drives the AV (``--fallback sumo``)."""
+    plan: tuple = ()
+    """The intended path its controller last sent (``Command.plan``), passed on to the other AVs."""
+    plan_t0: float = 0.0
+    plan_dt: float = 0.0
 
 
 def _parse_event(text: str) -> object:
@@ -348,7 +352,8 @@ class Run:
         for o in self.avs.values():
             if o.id != av.id and o.id in self.in_sumo:
                 s = o.state
-                others.append(Vehicle(o.id, "av", *map(float, s), o.params.length, o.params.width))
+                others.append(Vehicle(o.id, "av", *map(float, s), o.params.length, o.params.width,
+                                      o.plan, o.plan_t0, o.plan_dt))
         bnd = self._boundary_tuple(av)
         if kind == "exit":
             # the segment as a lot: its "spot" is the free place on the exit edge closest to its middle
@@ -470,7 +475,9 @@ class Run:
             if cmd is not None and not av.reached:
                 actions[i] = (cmd.throttle, cmd.steer)
                 av.decision_ms.append(cmd.compute_ms)
+                av.plan, av.plan_t0, av.plan_dt = cmd.plan, cmd.t + cmd.plan_dt, cmd.plan_dt
                 continue
+            av.plan = ()  # braking (fallback or at its goal): the last plan no longer holds
             actions[i] = dynamics.braking_action(av.state, av.params, self.dt)
             if self.sumo_driver and not av.reached:
                 sumo_driven.add(av.id)  # baseline runs: SUMO's own driver model in the AV's place

@@ -12,7 +12,9 @@ torch = pytest.importorskip("torch")
 from controllers.aif import AIFConfig, AIFController, NumpyPredictor  # noqa: E402
 from controllers.predictor import load_predictor  # noqa: E402
 from controllers.testing import make_observation, parked_cars  # noqa: E402
+from cosim.bus import Command, Observation, decode  # noqa: E402
 from cosim.dynamics import VehicleParams, make_state, rollout  # noqa: E402
+from cosim.recorder import read_bus_log  # noqa: E402
 from networks.geometry import parking_lot  # noqa: E402
 
 LOT = parking_lot("t", 3)
@@ -86,6 +88,16 @@ def test_two_avs_park_without_collisions(tmp_path):
     assert s["collisions"] == 0 and s["fallback_steps"] == 0
     assert all(a["reached"] for a in s["avs"]), s["avs"]
     assert len({a["controller_pid"] for a in s["avs"]}) == 2
+    # each controller sends its intended path; the simulator passes it on in the other AV's observation
+    cmds, relayed = 0, 0
+    for kind, step, _, _, _, payload in read_bus_log(tmp_path / "run" / "bus.log"):
+        if kind == "cmd":
+            c = decode(payload, Command)
+            cmds += bool(c.plan) and c.plan_dt > 0
+        elif kind == "obs" and step > 0:
+            o = decode(payload, Observation)
+            relayed += any(v.kind == "av" and v.plan and v.plan_t0 > o.t - 1e-9 for v in o.others)
+    assert cmds > 10 and relayed > 10
 
 
 def test_refinement_events_reach_the_run_log(tmp_path):

@@ -57,6 +57,32 @@ def test_observation_rejects_non_finite(kw):
     assert e.value.reason == "non_finite"
 
 
+PLAN = ((1.2, 2.0, 0.0), (1.4, 2.0, 0.05))
+
+
+def test_plans_round_trip_and_are_optional():
+    c = make_cmd(plan=PLAN, plan_dt=0.2)
+    assert bus.decode(bus.encode(c), bus.Command) == c
+    v = bus.Vehicle("av1", "av", 5.0, 8.0, 1.0, 0.0, 0.0, 4.5, 1.8, PLAN, 0.4, 0.2)
+    m = make_obs(others=(v, bus.Vehicle("h1", "human", 5.0, 8.0, 1.0, 0.0, 0.0, 4.5, 1.8)))
+    assert bus.decode(bus.encode(m), bus.Observation) == m
+
+
+@pytest.mark.parametrize("kw, reason", [
+    ({"plan": PLAN, "plan_dt": 0.0}, "malformed"),
+    ({"plan": PLAN * 40, "plan_dt": 0.2}, "malformed"),
+    ({"plan": ((1.0, math.nan, 0.0),), "plan_dt": 0.2}, "non_finite"),
+    ({"plan": PLAN, "plan_dt": math.inf}, "non_finite"),
+])
+def test_bad_plans_are_rejected(kw, reason):
+    with pytest.raises(BadMessage) as e:
+        bus.decode(bus.encode(make_cmd(**kw)), bus.Command)
+    assert e.value.reason == reason
+    v = bus.Vehicle("av1", "av", 5.0, 8.0, 1.0, 0.0, 0.0, 4.5, 1.8, kw["plan"], 0.0, kw["plan_dt"])
+    with pytest.raises(BadMessage):
+        bus.decode(bus.encode(make_obs(others=(v,))), bus.Observation)
+
+
 def test_rejects_wrong_version_and_step():
     with pytest.raises(BadMessage) as e:
         bus.decode(bus.encode(make_cmd(version=bus.SCHEMA_VERSION + 1)), bus.Command)

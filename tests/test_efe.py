@@ -1,10 +1,13 @@
 """EFE terms and the preference on hand-computable cases."""
 
+import dataclasses
 import math
+from unittest import mock
 
 import numpy as np
 import pytest
 
+import controllers.reward as reward_mod
 from controllers.efe import EFEConfig, ambiguity, expected_free_energy, policy_posterior, propagate_variance, risk
 from controllers.reward import (
     PreferenceConfig,
@@ -16,6 +19,7 @@ from controllers.reward import (
     vehicle_clearance,
 )
 from controllers.testing import make_observation, parked_cars
+from cosim.bus import Vehicle
 from cosim.dynamics import VehicleParams, make_state, rollout
 from networks.geometry import parking_lot
 
@@ -116,3 +120,44 @@ def test_spot_heading_either_way_and_success_test():
     d_lat, _, _ = goal_terms(make_state(g[0] + 1.0, g[1], 0.0, g[2]), sc, lateral=2.0)
     d_ax, _, _ = goal_terms(make_state(g[0], g[1] + 1.0, 0.0, g[2]), sc, lateral=2.0)
     assert d_lat == pytest.approx(2.0) and d_ax == pytest.approx(1.0)
+
+
+def _mover(plan=(), plan_t0=0.0, plan_dt=0.0):
+    """An AV in the aisle driving +x at 2 m/s, with an optional plan."""
+    return Vehicle("av1", "av", 5.0, 9.5, 2.0, 0.0, 0.0, P.length, P.width, plan, plan_t0, plan_dt)
+
+
+def test_others_follow_their_plans_else_constant_velocity():
+    ego = make_state(15.0, 3.0, 0.0, 0.0)
+    obs = make_observation(LOT, ego, SPOTS["B1"], [_mover()], 0, 0.1, P)
+    x, y, h = dataclasses.replace(Scene.from_observation(obs), dt=0.2).other_poses(3)
+    assert np.allclose(x[:, 0], [5.4, 5.8, 6.2]) and np.allclose(y[:, 0], 9.5) and np.allclose(h[:, 0], 0.0)
+    # a plan that turns up the aisle (sent at t = -0.1 s, poses every 0.2 s from t = 0.1 s); held after its end
+    plan = ((5.2, 9.6, 0.1), (5.5, 10.0, 1.6), (5.7, 10.5, -3.0))
+    obs = make_observation(LOT, ego, SPOTS["B1"], [_mover(plan, 0.1, 0.2)], 0, 0.1, P)
+    sc = dataclasses.replace(Scene.from_observation(obs), dt=0.2)
+    x, y, h = sc.other_poses(4)
+    assert np.allclose(x[:, 0], [(5.2 + 5.5) / 2, (5.5 + 5.7) / 2, 5.7, 5.7])
+    assert np.allclose(y[:, 0], [9.8, 10.25, 10.5, 10.5])
+    assert h[1, 0] == pytest.approx((1.6 - 3.0 + 2 * math.pi) / 2)  # across ±π: unwrapped, no swing through 0
+    # the ego waiting where the plan goes is closer to the planned path than to the straight line
+    s = np.broadcast_to(make_state(5.7, 13.0, 0.0, 0.0), (1, 4, 5))
+    straight = dataclasses.replace(Scene.from_observation(
+        make_observation(LOT, ego, SPOTS["B1"], [_mover()], 0, 0.1, P)), dt=0.2)
+    assert vehicle_clearance(s, sc)[0, -1, 0] < vehicle_clearance(s, straight)[0, -1, 0]
+
+
+def test_far_vehicles_are_left_out_exactly():
+    # the reach filter drops only others that add exactly nothing: the reward is the same without it
+    sc = scene(parked=("B0", "B2", "T0", "T2"))
+    rng = np.random.default_rng(3)
+    cfg = PreferenceConfig()
+    for x0 in (1.0, 8.0, 15.0):
+        st = np.c_[rng.uniform(x0, x0 + 4, (60, 2)), rng.normal(0, 1, (60, 2)), rng.uniform(-3, 3, 60)]
+        st = st.reshape(6, 10, 5)
+        a, pos_std = rng.normal(0, 1, (6, 10, 2)), rng.uniform(0, 0.4, (6, 10))
+        kept = reward_mod._within_reach(st, sc, sc.other_poses(10), 1.0)
+        with mock.patch.object(reward_mod, "_within_reach", lambda s, c, p, r: np.arange(len(c.others))):
+            full = reward_mod.reward(st, a, np.zeros(2), sc, cfg, pos_std)
+        assert np.array_equal(reward_mod.reward(st, a, np.zeros(2), sc, cfg, pos_std), full)
+        assert len(kept) < 4 or x0 == 8.0  # at the edges of the lot the far row is left out
