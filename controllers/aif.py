@@ -104,6 +104,7 @@ class NumpyPredictor:
         """Copy the torch module's weights into the numpy fast path (or disable it if it does not fit)."""
         self._layers = None
         try:
+            import torch
             from torch import nn
 
             from controllers.predictor.model import FEATURES, POS_SCALE, SPEED_SCALE
@@ -111,9 +112,12 @@ class NumpyPredictor:
             return
         mods = list(getattr(self.pred, "encoder", []))
         lin = [m for m in mods if isinstance(m, nn.Linear)]
+        acts = {type(m) for m in mods[1::2]}
+        fns = {nn.SiLU: torch.nn.functional.silu, nn.ReLU: torch.relu}
         if (FEATURES != "goal-frame/1" or not lin or len(mods) != 2 * len(lin) - 1
-                or any(not isinstance(m, nn.SiLU) for m in mods[1::2])):
+                or len(acts) > 1 or not acts <= fns.keys()):
             return
+        self._act = fns[acts.pop()] if acts else None
         self._scales = (float(POS_SCALE), float(SPEED_SCALE))
         self._layers = [(m.weight.detach().T.contiguous().float(), m.bias.detach().float()) for m in lin]
         c = self.pred.config
@@ -148,7 +152,7 @@ class NumpyPredictor:
                 for i, (w, b) in enumerate(self._layers):
                     t = torch.addmm(b, t, w)
                     if i < len(self._layers) - 1:
-                        t = torch.nn.functional.silu(t)
+                        t = self._act(t)
             h = t.numpy().astype(float)
             lo, span = self._frac
             std = (lo + span / (1.0 + np.exp(-h[:, 2:4]))) * self._half

@@ -31,6 +31,8 @@ POS_SCALE = 10.0
 """Metres per unit of the position/distance features [m]."""
 SPEED_SCALE = 5.0
 """Metres per second per unit of the speed features [m/s]."""
+ACTIVATIONS = {"relu": nn.ReLU, "silu": nn.SiLU}
+"""Hidden-layer nonlinearities :attr:`ModelConfig.activation` may name."""
 
 
 def goal_features(states: Tensor, goals: Tensor) -> Tensor:
@@ -76,10 +78,12 @@ def goal_features(states: Tensor, goals: Tensor) -> Tensor:
 class ModelConfig:
     """Architecture and loss weights of the VAE (stored in the checkpoint)."""
 
-    hidden: int = 128
-    """Width of each hidden layer of the encoder MLP."""
+    hidden: int = 64
+    """Width of each hidden layer of the encoder MLP (64 keeps batched inference under 1 ms, docs/predictor.md)."""
     layers: int = 2
     """Number of hidden layers."""
+    activation: str = "relu"
+    """Hidden-layer nonlinearity, a key of :data:`ACTIVATIONS` (checkpoints written before this field: SiLU)."""
     sigma_floor: float = 1e-3
     """Smallest action std, as a fraction of the half-range (keeps eq. 23's log finite)."""
     reg_eps: float = 1e-3
@@ -127,10 +131,12 @@ class MotionPredictor(nn.Module):
         self.dt = float(dt)
         self.config = config or ModelConfig()
         c = self.config
+        if c.activation not in ACTIVATIONS:
+            raise ValueError(f"activation {c.activation!r} is not one of {sorted(ACTIVATIONS)}")
         dims = [FEATURE_DIM] + [c.hidden] * c.layers
         mods: list[nn.Module] = []
         for a, b in zip(dims[:-1], dims[1:], strict=True):
-            mods += [nn.Linear(a, b), nn.SiLU()]
+            mods += [nn.Linear(a, b), ACTIVATIONS[c.activation]()]
         mods.append(nn.Linear(dims[-1], 4 + (5 if c.heteroscedastic else 0)))
         self.encoder = nn.Sequential(*mods)
         self.log_noise_std = nn.Parameter(torch.log(torch.tensor(c.init_noise_std, dtype=torch.float32)))
@@ -145,28 +151,38 @@ class MotionPredictor(nn.Module):
 
     def _heads(self, states: Tensor, goals: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """Action mean, std ``[B, 2]`` (physical units), std as a fraction of the half-range, noise var ``[B, 5]``."""
-        out = self.encoder(self.features(states, goals))
-        mean = out[..., :2] * self.half_range
+        out = self._encode(states, goals)
+        return (*self._action_heads(out), self._noise_var(out))
+
+    def _encode(self, states: Tensor, goals: Tensor) -> Tensor:
+        """The encoder's raw output ``[B, 4 (+5)]``; the heads below turn it into distributions."""
+        return self.encoder(self.features(states, goals))
+
+    def _action_heads(self, out: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Action mean, std (physical units) and std as a fraction of the half-range from the encoder output."""
         c = self.config
+        mean = out[..., :2] * self.half_range
         frac = c.sigma_floor + (1.0 - 2 * c.reg_eps - c.sigma_floor) * torch.sigmoid(out[..., 2:4])
+        return mean, frac * self.half_range, frac
+
+    def _noise_var(self, out: Tensor) -> Tensor:
+        """Per-state plant noise variance ``Σ(S)`` ``[B, 5]`` from the encoder output."""
+        c = self.config
         log_std = self.log_noise_std.expand(*out.shape[:-1], 5)
         if c.heteroscedastic:
             r = c.noise_log_range
             log_std = log_std + r * torch.tanh(out[..., 4:9] / r)
-        return mean, frac * self.half_range, frac, torch.exp(2 * log_std)
-
-    def _dist(self, states: Tensor, goals: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        mean, std, frac, _ = self._heads(states, goals)
-        return mean, std, frac
+        return torch.exp(2 * log_std)
 
     def action_distribution(self, states: Tensor, goals: Tensor) -> tuple[Tensor, Tensor]:
         """``p(a | S; φ)``: mean and std ``[B, 2]`` of ``[throttle, steer]`` for states ``[B, 5]``, goals ``[B, 3]``.
 
-        Runs without autograd. The decoder clips actions to the bounds, so the effective action law is
-        this Gaussian censored at ``±(max_accel, max_steer)``.
+        Runs in ``torch.inference_mode`` (no autograd; the results cannot enter a graph) and skips the
+        plant-noise heads. The decoder clips actions to the bounds, so the effective action law is this
+        Gaussian censored at ``±(max_accel, max_steer)``.
         """
-        with torch.no_grad():
-            mean, std, _ = self._dist(states.float(), goals.float())
+        with torch.inference_mode():
+            mean, std, _ = self._action_heads(self._encode(states.float(), goals.float()))
         return mean, std
 
     @property
@@ -181,7 +197,7 @@ class MotionPredictor(nn.Module):
     def noise_std(self, states: Tensor, goals: Tensor) -> Tensor:
         """Per-state plant noise std ``[B, 5]`` (equals :attr:`state_noise_std` if not heteroscedastic)."""
         with torch.no_grad():
-            return self._heads(states.float(), goals.float())[3].sqrt()
+            return self._noise_var(self._encode(states.float(), goals.float())).sqrt()
 
     # ------------------------------------------------------------------------------------------ decoder
     def decode(self, states: Tensor, actions: Tensor, noise: bool = False, generator=None) -> Tensor:
