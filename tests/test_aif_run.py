@@ -10,7 +10,7 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from controllers.aif import AIFConfig, AIFController, NumpyPredictor  # noqa: E402
-from controllers.predictor import load_predictor  # noqa: E402
+from controllers.predictor import ModelConfig, MotionPredictor, load_predictor  # noqa: E402
 from controllers.testing import make_observation, parked_cars  # noqa: E402
 from cosim.dynamics import VehicleParams, make_state, rollout  # noqa: E402
 from networks.geometry import parking_lot  # noqa: E402
@@ -25,7 +25,10 @@ def pred():
     return load_predictor(None)
 
 
-def test_fast_heads_match_the_module(pred):
+@pytest.mark.parametrize("which", ["default", "silu"])
+def test_fast_heads_match_the_module(pred, which):
+    if which == "silu":  # an encoder with the other activation the fast path knows
+        pred = MotionPredictor(P, 0.1, ModelConfig(hidden=32, activation="silu")).eval()
     rng = np.random.default_rng(0)
     s = rng.normal(size=(64, 5)) * np.array([5, 5, 2, 2, 3])
     g = rng.normal(size=(64, 3)) * np.array([5, 5, 3])

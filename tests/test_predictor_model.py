@@ -161,6 +161,26 @@ def test_load_predictor_errors(tmp_path):
     torch.save(blob, tmp_path / "arch.pt")
     with pytest.raises(PredictorError, match="config does not match"):
         load_predictor(tmp_path / "arch.pt")
+    blob["model_config"]["hidden"] = pred.config.hidden
+    blob["model_config"]["activation"] = "tanh"
+    torch.save(blob, tmp_path / "act.pt")
+    with pytest.raises(PredictorError, match="config does not match.*activation 'tanh'"):
+        load_predictor(tmp_path / "act.pt")
+
+
+def test_checkpoint_carries_the_architecture(tmp_path):
+    # A 128-wide SiLU checkpoint from before ModelConfig.activation existed loads as what it is.
+    old = MotionPredictor(P, 0.1, ModelConfig(hidden=128, activation="silu")).eval()
+    save_checkpoint(old, tmp_path / "old.pt")
+    blob = torch.load(tmp_path / "old.pt", weights_only=True)
+    del blob["model_config"]["activation"]
+    torch.save(blob, tmp_path / "old.pt")
+    back = load_predictor(tmp_path / "old.pt")
+    assert back.config.hidden == 128 and isinstance(back.encoder[1], torch.nn.SiLU)
+    s = torch.as_tensor(dyn.make_state(np.arange(4.0), np.zeros(4), np.ones(4), np.zeros(4)), dtype=torch.float32)
+    g = torch.tensor([[5.0, 0.0, 0.0]]).expand(4, 3)
+    torch.testing.assert_close(back.action_distribution(s, g), old.action_distribution(s, g))
+    assert isinstance(MotionPredictor(P, 0.1).encoder[1], torch.nn.ReLU)  # today's default
 
 
 @pytest.mark.skipif(not DEFAULT_MODEL.exists(), reason="default model not built")
