@@ -1,6 +1,7 @@
 """Predictor benchmarks: forward-sampler throughput, batched inference latency, training time.
 
     python bench/predictor.py [--model PATH] [--train]
+    python bench/predictor.py --ablation     # inference cost per encoder width / activation / path
 
 ``--train`` also times `make_default`-equivalent training (collect + train + evaluate) in a temp dir.
 Prints one JSON object (commands and results go to docs/performance.md).
@@ -20,7 +21,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from controllers.predictor import SamplerConfig, collect, load_predictor
+from controllers.predictor import ModelConfig, MotionPredictor, SamplerConfig, collect, load_predictor
+from controllers.predictor.model import goal_features
+from cosim.dynamics import VehicleParams
 
 
 def bench_sampler(episodes: int, seed: int = 0) -> dict:
@@ -31,25 +34,63 @@ def bench_sampler(episodes: int, seed: int = 0) -> dict:
             "transitions_per_s": ds.n_transitions / dt}
 
 
-def bench_inference(model: str | None, batch: int = 1024, reps: int = 300) -> dict:
-    torch.set_num_threads(1)
-    pred = load_predictor(model)
+def _inputs(batch: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """``batch`` random candidate states around one goal in a lot."""
     rng = np.random.default_rng(0)
     s = torch.tensor(np.c_[rng.uniform(0, 20, (batch, 2)), rng.normal(0, 2, (batch, 2)),
                            rng.uniform(-3, 3, batch)], dtype=torch.float32)
     g = torch.tensor([[10.0, 2.75, -1.57]]).expand(batch, 3).contiguous()
+    return s, g
+
+
+def _timed(f, reps: int) -> dict:
+    """Median and p90 wall time [ms] of ``f()`` after 30 warm-up calls."""
+    for _ in range(30):
+        f()
+    times = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        f()
+        times.append(time.perf_counter() - t)
+    return {"median_ms": 1e3 * float(np.median(times)), "p90_ms": 1e3 * float(np.percentile(times, 90))}
+
+
+def bench_inference(model: str | None, batch: int = 1024, reps: int = 300) -> dict:
+    torch.set_num_threads(1)
+    pred = load_predictor(model)
+    s, g = _inputs(batch)
     out = {}
     for threads in (1, 2):
         torch.set_num_threads(threads)
-        for _ in range(30):
-            pred.action_distribution(s, g)
-        times = []
-        for _ in range(reps):
-            t = time.perf_counter()
-            pred.action_distribution(s, g)
-            times.append(time.perf_counter() - t)
-        out[f"threads_{threads}"] = {"median_ms": 1e3 * float(np.median(times)),
-                                     "p90_ms": 1e3 * float(np.percentile(times, 90))}
+        out[f"threads_{threads}"] = _timed(lambda: pred.action_distribution(s, g), reps)
+    torch.set_num_threads(1)
+    return {"batch": batch, "hidden": pred.config.hidden, "activation": pred.config.activation, **out}
+
+
+def bench_ablation(batch: int = 1024, reps: int = 300) -> dict:
+    """What width, activation and the inference path each cost, 1 thread, untrained encoders (same FLOPs).
+
+    ``action_distribution`` is today's path (action heads only, inference mode); ``all_heads_no_grad`` is
+    the path before it (every head, including the plant-noise one, under ``no_grad``).
+    """
+    torch.set_num_threads(1)
+    s, g = _inputs(batch)
+    out = {}
+    for activation in ("silu", "relu"):
+        for hidden in (128, 96, 64, 48):
+            pred = MotionPredictor(VehicleParams(), 0.1, ModelConfig(hidden=hidden, activation=activation)).eval()
+
+            def now(pred=pred):
+                pred.action_distribution(s, g)
+
+            def before(pred=pred):
+                with torch.no_grad():
+                    pred._heads(s, g)
+
+            out[f"{activation}_{hidden}"] = {"action_distribution_median_ms": _timed(now, reps)["median_ms"],
+                                             "all_heads_no_grad_median_ms": _timed(before, reps)["median_ms"]}
+    with torch.no_grad():
+        out["features_median_ms"] = _timed(lambda: goal_features(s, g), reps)["median_ms"]
     return {"batch": batch, **out}
 
 
@@ -111,9 +152,13 @@ def main() -> int:
     ap.add_argument("--model", default=None)
     ap.add_argument("--train", action="store_true")
     ap.add_argument("--analysis", action="store_true", help="reversal error and persistence analysis only")
+    ap.add_argument("--ablation", action="store_true", help="inference cost per encoder width/activation only")
     args = ap.parse_args()
     if args.analysis:
         print(json.dumps(analysis(), indent=1))
+        return 0
+    if args.ablation:
+        print(json.dumps({"ablation": bench_ablation(), "torch": torch.__version__}, indent=1))
         return 0
     res = {"sampler": bench_sampler(3000), "inference": bench_inference(args.model),
            "cpu_count": os.cpu_count(), "torch": torch.__version__}
