@@ -131,15 +131,16 @@ def main(argv: list[str] | None = None) -> int:
     out = args.report or args.out
     out.mkdir(parents=True, exist_ok=True)
     if args.report is None:
-        for scenario in args.scenarios:
-            for controller in args.controllers:
-                t0 = time.perf_counter()
-                for seed in range(args.first_seed, args.first_seed + args.episodes):
+        # seed by seed (every scenario and controller per seed): a run stopped early is still balanced
+        t0 = time.perf_counter()
+        for seed in range(args.first_seed, args.first_seed + args.episodes):
+            for scenario in args.scenarios:
+                for controller in args.controllers:
                     s = run_episode(out, scenario, controller, seed, args.deadline_ms)
                     if s is not None:
                         ok = "".join("P" if a["reached"] else "." for a in s["avs"])
-                        print(f"{scenario} {controller} seed {seed}: {ok} collisions {s['collisions']}", flush=True)
-                print(f"{scenario} {controller}: {time.perf_counter() - t0:.0f} s", flush=True)
+                        print(f"{scenario} {controller} seed {seed}: {ok} collisions {s['collisions']} "
+                              f"({time.perf_counter() - t0:.0f} s)", flush=True)
     rows = [r for sc in args.scenarios for c in args.controllers if (r := summarise(out, sc, c)) is not None]
     (out / "results.json").write_text(json.dumps(rows, indent=1))
     print(markdown(rows))
