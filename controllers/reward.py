@@ -172,7 +172,12 @@ class Scene:
             order = np.argsort(d)[:max_others]
             others, mobile = others[order], mobile[order]
             if any(o.plan for o in obs.others):
-                plans = tuple(_plan_track(obs.others[j], obs.t) for j in order)
+                # an AV with a plan counts twice: along its plan, and at constant velocity (it may replan,
+                # as this AV does every step); the penalty is the sum, a collision either one
+                tracks = [_plan_track(obs.others[j], obs.t) for j in order]
+                twice = [i for i, tr in enumerate(tracks) if tr is not None]
+                plans = tuple(tracks) + (None,) * len(twice)
+                others, mobile = np.concatenate([others, others[twice]]), np.concatenate([mobile, mobile[twice]])
         bnd = tuple(map(tuple, obs.boundary))
         a, b, convex = _boundary(bnd)
         goal = np.asarray(obs.goal, dtype=float)
