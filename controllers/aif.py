@@ -104,7 +104,6 @@ class NumpyPredictor:
         """Copy the torch module's weights into the numpy fast path (or disable it if it does not fit)."""
         self._layers = None
         try:
-            import torch
             from torch import nn
 
             from controllers.predictor.model import FEATURES, POS_SCALE, SPEED_SCALE
@@ -113,7 +112,7 @@ class NumpyPredictor:
         mods = list(getattr(self.pred, "encoder", []))
         lin = [m for m in mods if isinstance(m, nn.Linear)]
         acts = {type(m) for m in mods[1::2]}
-        fns = {nn.SiLU: torch.nn.functional.silu, nn.ReLU: torch.relu}
+        fns = {nn.SiLU: nn.functional.silu, nn.ReLU: nn.functional.relu}
         if (FEATURES != "goal-frame/1" or not lin or len(mods) != 2 * len(lin) - 1
                 or len(acts) > 1 or not acts <= fns.keys()):
             return
