@@ -104,7 +104,8 @@ def cell_name(road: str, demand: float, n_av: int) -> str:
 # ---------------------------------------------------------------------------------------------- running
 
 
-def run_one(out: Path, road: str, demand: int, n_av: int, controller: str, seed: int) -> tuple[dict | None, bool]:
+def run_one(out: Path, road: str, demand: int, n_av: int, controller: str, seed: int,
+            deadline_ms: float | None = None) -> tuple[dict | None, bool]:
     """Run one episode unless its summary exists; (summary or None, whether it was run now)."""
     d = out / "runs" / f"{cell_name(road, demand, n_av)}-{controller}-s{seed}"
     f = d / "summary.json"
@@ -116,6 +117,8 @@ def run_one(out: Path, road: str, demand: int, n_av: int, controller: str, seed:
     scen = write_variant(out / "scenarios", road, demand, n_av)
     argv = [sys.executable, "-m", "cosim", "run", str(scen), "--controller", controller, "--seed", str(seed),
             "--out", str(d)]
+    if deadline_ms is not None:
+        argv += ["--deadline-ms", str(deadline_ms)]
     r = subprocess.run(argv, capture_output=True, text=True)
     if d.exists():  # a run can write its summary and still end with an exception: keep the evidence
         (d / "runner.json").write_text(json.dumps({"argv": argv, "returncode": r.returncode,
@@ -515,6 +518,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--av-counts", nargs="+", type=int, default=list(AV_COUNTS))
     ap.add_argument("--controllers", nargs="+", default=list(CONTROLLERS))
     ap.add_argument("--budget-min", type=float, default=None, help="stop starting new runs after this [min]")
+    ap.add_argument("--deadline-ms", type=float, default=None,
+                    help="passed to cosim run (default: its own); the study measures behaviour, not latency")
     ap.add_argument("--out", type=Path, default=Path("runs/roads"))
     ap.add_argument("--img", type=Path, default=Path("docs/img"), help="plots go here (roads-*.png)")
     ap.add_argument("--report", type=Path, default=None, help="only summarise the runs in this folder")
@@ -533,7 +538,7 @@ def main(argv: list[str] | None = None) -> int:
                                 stop = True
                                 break
                             t1 = time.monotonic()
-                            s, ran = run_one(out, road, dem, n, c, seed)
+                            s, ran = run_one(out, road, dem, n, c, seed, args.deadline_ms)
                             if s is not None and ran:
                                 print(f"{cell_name(road, dem, n)} {c} s{seed}: segments {s.get('segments_completed')}"
                                       f"/{s.get('segments_total')} collisions {s['collisions']} "
