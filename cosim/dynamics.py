@@ -94,11 +94,41 @@ def wrap_angle(h: Any) -> Any:
     return (h + math.pi) % (2 * math.pi) - math.pi
 
 
+class _Floats:
+    """The array-namespace functions the model uses, on Python floats: the one-vehicle fast path.
+
+    A numpy call costs about a microsecond whatever the array's size, and :func:`step` makes some twenty;
+    for the simulator's handful of AVs the same equations on floats (:func:`step_one`) are ~10x faster.
+    numpy's float64 ufuncs and :mod:`math` both call the C library here, so the results are equal.
+    """
+
+    cos = staticmethod(math.cos)
+    sin = staticmethod(math.sin)
+    tan = staticmethod(math.tan)
+    arctan = staticmethod(math.atan)
+
+    @staticmethod
+    def clip(a: float, low: float, high: float) -> float:
+        return min(max(a, low), high)
+
+
+def _speed(xp: Any, vx: Any, vy: Any, h: Any) -> Any:
+    return vx * xp.cos(h) + vy * xp.sin(h)
+
+
 def speed(state: Any) -> Any:
     """Signed speed along the body axis [m/s]: ``v = vx cos h + vy sin h``."""
-    xp = _xp(state)
-    h = state[..., H]
-    return state[..., VX] * xp.cos(h) + state[..., VY] * xp.sin(h)
+    return _speed(_xp(state), state[..., VX], state[..., VY], state[..., H])
+
+
+def speed_one(state: Any) -> float:
+    """:func:`speed` of one state ``[x, y, vx, vy, h]`` as a Python float (no numpy call)."""
+    _, _, vx, vy, h = _floats(state)
+    return _speed(_Floats, vx, vy, h)
+
+
+def _floats(v: Any) -> list[float]:
+    return v.tolist() if isinstance(v, np.ndarray) else [float(c) for c in v]
 
 
 def clip_action(action: Any, p: VehicleParams) -> Any:
@@ -131,20 +161,45 @@ def step(state: Any, action: Any, p: VehicleParams, dt: float, noise: Any = None
         The next states, same shape and type as ``state``.
     """
     xp = _xp(state)
-    x, y, h = state[..., X], state[..., Y], state[..., H]
-    v = speed(state)
-    thr = xp.clip(action[..., THROTTLE], -p.max_accel, p.max_accel)
-    delta = xp.clip(action[..., STEER], -p.max_steer, p.max_steer)
+    s, a = state, action
+    out = xp.stack(
+        _euler(xp, s[..., X], s[..., Y], s[..., VX], s[..., VY], s[..., H], a[..., THROTTLE], a[..., STEER], p, dt), -1
+    )
+    if noise is not None:
+        out = out + noise
+    return out
+
+
+def step_one(
+    state: Any, action: Any, p: VehicleParams, dt: float, noise: Any = None
+) -> tuple[float, float, float, float, float]:
+    """:func:`step` of one vehicle on Python floats: the same equations without numpy's per-call cost.
+
+    ``state`` is ``[x, y, vx, vy, h]``, ``action`` ``[throttle, steer]``, ``noise`` an optional ``[5]``
+    (any sequences of numbers); returns the next state as a tuple. The simulator's plant uses it for its AVs.
+    """
+    x, y, vx, vy, h = _floats(state)
+    throttle, steer = _floats(action)
+    out = _euler(_Floats, x, y, vx, vy, h, throttle, steer, p, dt)
+    if noise is not None:
+        out = tuple(c + e for c, e in zip(out, _floats(noise), strict=True))
+    return out
+
+
+def _euler(
+    xp: Any, x: Any, y: Any, vx: Any, vy: Any, h: Any, throttle: Any, steer: Any, p: VehicleParams, dt: float
+) -> tuple:
+    """The equations of the module docstring on the namespace ``xp`` (numpy, torch or :class:`_Floats`)."""
+    v = _speed(xp, vx, vy, h)
+    thr = xp.clip(throttle, -p.max_accel, p.max_accel)
+    delta = xp.clip(steer, -p.max_steer, p.max_steer)
     lr = p.wheelbase / 2
     beta = xp.arctan(0.5 * xp.tan(delta))
     x2 = x + v * xp.cos(h + beta) * dt
     y2 = y + v * xp.sin(h + beta) * dt
     h2 = h + v * xp.sin(beta) / lr * dt
     v2 = xp.clip(v + thr * dt, -p.max_reverse_speed, p.max_speed)
-    out = xp.stack([x2, y2, v2 * xp.cos(h2), v2 * xp.sin(h2), wrap_angle(h2)], -1)
-    if noise is not None:
-        out = out + noise
-    return out
+    return x2, y2, v2 * xp.cos(h2), v2 * xp.sin(h2), wrap_angle(h2)
 
 
 def rollout(state: Any, actions: Any, p: VehicleParams, dt: float) -> Any:
@@ -168,8 +223,7 @@ def turning_radius(steer: float, p: VehicleParams) -> float:
 
 def braking_action(state: Any, p: VehicleParams, dt: float) -> np.ndarray:
     """Fallback action that brings the vehicle to a stop as fast as the throttle bound allows."""
-    v = float(speed(np.asarray(state, dtype=float)))
-    return np.array([float(np.clip(-v / dt, -p.max_accel, p.max_accel)), 0.0])
+    return np.array([_Floats.clip(-speed_one(state) / dt, -p.max_accel, p.max_accel), 0.0])
 
 
 def footprint(state: Any, p: VehicleParams) -> np.ndarray:

@@ -456,22 +456,21 @@ class Run:
         else:
             waiting = {av.id for av in active if av.id in self.alive}
             cmds = self.collect(waiting, t_pub) if waiting else {}
-        # plant → sumo: one batched bicycle-model step for every AV
+        # plant → sumo: one bicycle-model step for every AV
         t_now = self.sim.time()
         avs = list(self.avs.values())
         sumo_driven: set[str] = set()
-        states = np.stack([av.state for av in avs])
-        actions = np.empty((len(avs), 2))
-        for i, av in enumerate(avs):
+        actions = []
+        for av in avs:
             cmd = cmds.get(av.id)
             if cmd is not None and cmd.events:
                 for e in cmd.events:
                     self.rec.event("controller_event", self.k, t_now, av=av.id, detail=_parse_event(e))
             if cmd is not None and not av.reached:
-                actions[i] = (cmd.throttle, cmd.steer)
+                actions.append((cmd.throttle, cmd.steer))
                 av.decision_ms.append(cmd.compute_ms)
                 continue
-            actions[i] = dynamics.braking_action(av.state, av.params, self.dt)
+            actions.append(dynamics.braking_action(av.state, av.params, self.dt))
             if self.sumo_driver and not av.reached:
                 sumo_driven.add(av.id)  # baseline runs: SUMO's own driver model in the AV's place
                 continue
@@ -481,13 +480,13 @@ class Run:
                 self.rec.event("fallback", self.k, t_now, av=av.id, reason=reason, mode=self.cfg.fallback)
                 if self.cfg.fallback == "sumo":
                     sumo_driven.add(av.id)
-        noise = self.rng.normal(0.0, self.noise, size=states.shape) if self.noise.any() else None
-        states = dynamics.step(states, actions, self.scen.vehicle, self.dt, noise)
-        speeds = dynamics.speed(states)
+        # one noise draw for all AVs, as a batched step takes it; then the scalar step per AV (a handful)
+        noise = self.rng.normal(0.0, self.noise, size=(len(avs), 5)) if self.noise.any() else [None] * len(avs)
         for i, av in enumerate(avs):
             if av.id not in self.in_sumo:  # SUMO removed it: its own driver took it to the route's end
                 continue
-            av.state = states[i]
+            state = dynamics.step_one(av.state, actions[i], self.scen.vehicle, self.dt, noise[i])
+            av.state = np.array(state)
             if av.id in sumo_driven:
                 if not av.released:  # SUMO's own driver model takes the AV until commands come back
                     self.sim.release(av.id)
@@ -496,7 +495,7 @@ class Run:
             if av.released:
                 self.sim.resume(av.id)
                 av.released = False
-            self.sim.place(av.id, states[i, 0], states[i, 1], states[i, 4], float(speeds[i]), av.params.length)
+            self.sim.place(av.id, state[0], state[1], state[4], dynamics.speed_one(state), av.params.length)
         t_sumo = time.perf_counter()
         self.sim.step()
         self.sumo_ms.append((time.perf_counter() - t_sumo) * 1e3)
@@ -554,7 +553,7 @@ class Run:
 
     def _record(self, k: int, t: float, world: list[SumoVehicle]) -> None:
         rows = [
-            _ROW % (k, t, av.id, "av", *av.state, dynamics.speed(av.state))
+            _ROW % (k, t, av.id, "av", *av.state, dynamics.speed_one(av.state))
             for av in self.avs.values()
             if av.id in self.in_sumo
         ]
@@ -569,7 +568,7 @@ class Run:
         if not world:
             for av in self.avs.values():
                 if not av.reached:
-                    av.speeds.append(abs(float(dynamics.speed(av.state))))
+                    av.speeds.append(abs(dynamics.speed_one(av.state)))
             return
         w = np.array([(v.x, v.y, v.h, v.speed, v.accel, v.length, v.width) for v in world])
         humans = np.array([v.id not in self.parked_ids for v in world])
@@ -577,7 +576,7 @@ class Run:
             if av.reached:
                 continue
             x, y, _, _, h = av.state
-            v_av = float(dynamics.speed(av.state))
+            v_av = dynamics.speed_one(av.state)
             av.speeds.append(abs(v_av))
             c, s = math.cos(h), math.sin(h)
             dx, dy = w[:, 0] - x, w[:, 1] - y
@@ -664,7 +663,7 @@ class Run:
     def _check_goal(self, av: AV, t: float) -> None:
         if self.net.kind == "lot":
             pos, dh = self._goal_errors(av)
-            if parked(av.state[0], av.state[1], av.state[4], float(dynamics.speed(av.state)), self._goal(av)[0]):
+            if parked(av.state[0], av.state[1], av.state[4], dynamics.speed_one(av.state), self._goal(av)[0]):
                 av.reached, av.time_to_goal = True, round(self.k * self.dt, 6)
                 self.rec.event(
                     "goal_reached",
@@ -944,9 +943,7 @@ def _prepare_world(r: Run, sim: Sumo) -> None:
         sim.step()
         for av in r.avs.values():
             if av.id in sim.ids():
-                sim.place(
-                    av.id, av.state[0], av.state[1], av.state[4], float(dynamics.speed(av.state)), av.params.length
-                )
+                sim.place(av.id, av.state[0], av.state[1], av.state[4], dynamics.speed_one(av.state), av.params.length)
     r.read_world()
     missing = [a for a in r.avs if a not in sim.ids()]
     if missing:

@@ -102,3 +102,25 @@ def test_params_validation():
         d.VehicleParams(wheelbase=0.0)
     with pytest.raises(ValueError, match="max_steer"):
         d.VehicleParams(max_steer=2.0)
+
+
+def test_one_vehicle_fast_path_equals_the_vectorised_step():
+    """step_one / speed_one (Python floats, the simulator's plant) == step / speed on numpy arrays."""
+    rng = np.random.default_rng(2)
+    n = 500
+    states = np.column_stack([rng.normal(0, 50, (n, 2)), rng.normal(0, 6, (n, 2)), rng.uniform(-4, 4, n)])
+    # actions beyond the bounds too: both clip the same way
+    actions = np.column_stack([rng.normal(0, 8, n), rng.normal(0, 1.5, n)])
+    noise = rng.normal(0, 0.05, (n, 5))
+    for p in (P, d.VehicleParams(wheelbase=3.5, max_speed=8.0, max_reverse_speed=0.0)):
+        for eps in (None, noise):
+            batched = d.step(states, actions, p, 0.1, eps)
+            one = np.array(
+                [d.step_one(states[i], actions[i], p, 0.1, None if eps is None else eps[i]) for i in range(n)]
+            )
+            np.testing.assert_allclose(one, batched, rtol=0, atol=1e-12)
+    np.testing.assert_allclose([d.speed_one(s) for s in states], d.speed(states), rtol=0, atol=1e-12)
+    # any sequence of numbers, and the result is plain floats
+    out = d.step_one(tuple(states[0]), list(actions[0]), P, 0.1)
+    assert all(type(c) is float for c in out) and type(d.speed_one(list(states[0]))) is float
+    np.testing.assert_allclose(out, d.step(states[0], actions[0], P, 0.1), rtol=0, atol=1e-12)
