@@ -9,7 +9,7 @@ One step ``k`` of :meth:`Run.tick` reads as these blocks:
 3. **bus → plant**: wait for cmd_k of every AV whose controller is alive, up to the deadline; a late or
    missing command gets the fallback (brake, or SUMO's driver), logged as an event; commands for any other
    step are dropped, invalid ones rejected, both counted.
-4. **plant → sumo**: advance every AV's bicycle model in one batched call, place each in SUMO with
+4. **plant → sumo**: advance every AV's bicycle model (the one-vehicle fast path), place each in SUMO with
    ``moveToXY(keepRoute=2)`` plus its speed (so human drivers react), step SUMO, read the world once,
    check goals and segment hand-overs.
 """
@@ -35,13 +35,13 @@ import shapely
 
 import networks
 from cosim import bus as busmod
-from cosim import dynamics
+from cosim import dynamics, sumo
 from cosim.bus import SCHEMA_VERSION, BusConfig, Command, Observation, Vehicle, VehicleSpec
 from cosim.errors import BadMessage, FatalError, UserError
 from cosim.recorder import Recorder, plot_trajectories
 from cosim.scenario import Scenario
 from cosim.scenario import load as load_scenario
-from cosim.sumo import Sumo, SumoVehicle
+from cosim.sumo import Sumo, World
 from cosim.sumo import start as start_sumo
 from networks.geometry import footprints, goal_errors, parked, vehicle_polygon
 from networks.segmenter import lot_view
@@ -173,7 +173,10 @@ class Run:
         self.step_ms: list[float] = []
         self.sumo_ms: list[float] = []
         self.overhead_ms: list[float] = []
-        self.world: list[SumoVehicle] = []
+        self.world = World((), (), np.zeros((0, len(sumo.COLUMNS))))
+        """Every non-AV vehicle after the last step (SUMO's view: obs k+1 and the record of step k share it)."""
+        self.kinds: list[str] = []
+        """``parked`` or ``human``, per row of :attr:`world`."""
         self.started = False
         self.bus_cfg = cfg.bus
         v = scen.vehicle  # every AV of a scenario shares its VehicleParams: one spec for every observation
@@ -181,10 +184,10 @@ class Run:
             v.length, v.width, v.wheelbase, v.max_accel, v.max_steer, v.max_speed, v.max_reverse_speed
         )
         self.backlogged: set[str] = set()
-        self.pending: tuple[int, float, list[SumoVehicle]] | None = None
+        self.pending: tuple[int, float, World, list[str]] | None = None
+        """Step k's bookkeeping (record, collisions, metrics), done during step k+1's wait for commands."""
         self.in_sumo: set[str] = set()
         """AV ids SUMO has in its network after the last step."""
-        """Step k's bookkeeping (record, collisions, metrics), done during step k+1's wait for commands."""
         self.sumo_driver = cfg.controller == SUMO_DRIVER
         """No controller processes: SUMO's driver model drives every AV (a baseline for traffic metrics)."""
         self.drivable = self._drivable()
@@ -333,18 +336,15 @@ class Run:
         }
 
     # --- the loop ----------------------------------------------------------------------------------
-    def observation(self, av: AV, world: list[SumoVehicle], world_xy: np.ndarray) -> Observation:
+    def observation(self, av: AV, world: World, kinds: list[str]) -> Observation:
         """Build what ``av`` sees (sumo → bus)."""
         goal, kind = self._goal(av)
         others: list[Vehicle] = []
         if len(world):
-            near = np.flatnonzero(np.hypot(world_xy[:, 0] - av.state[0], world_xy[:, 1] - av.state[1]) < REACH)
-            for j in near:
-                w = world[j]
-                k = "parked" if w.id in self.parked_ids else "human"
-                others.append(
-                    Vehicle(w.id, k, w.x, w.y, w.speed * math.cos(w.h), w.speed * math.sin(w.h), w.h, w.length, w.width)
-                )
+            d = world.data
+            near = np.flatnonzero(np.hypot(d[:, sumo.X] - av.state[0], d[:, sumo.Y] - av.state[1]) < REACH)
+            for j, (x, y, h, _, _, length, width, vx, vy) in zip(near.tolist(), d[near].tolist(), strict=True):
+                others.append(Vehicle(world.ids[j], kinds[j], x, y, vx, vy, h, length, width))
         for o in self.avs.values():
             if o.id != av.id and o.id in self.in_sumo:
                 s = o.state
@@ -433,12 +433,10 @@ class Run:
         """One lockstep step."""
         t0 = time.perf_counter()
         # sumo → bus (the world as SUMO left it after the previous step)
-        world = self.world
-        world_xy = np.array([(w.x, w.y) for w in world]) if world else np.zeros((0, 2))
         active = [av for av in self.avs.values() if not av.reached]
         t_pub = time.perf_counter()
         for av in active:
-            data = busmod.encode(self.observation(av, world, world_xy))
+            data = busmod.encode(self.observation(av, self.world, self.kinds))
             if self.replay is None and not self.sumo_driver:
                 self.obs_pub[av.id].put(data)
             self.rec.message("obs", self.k, av.id, data)
@@ -505,7 +503,7 @@ class Run:
         for av in avs:  # goals and segments now: the next observation depends on them
             if not av.reached:
                 self._check_goal(av, t)
-        self.pending = (self.k, t, self.world)
+        self.pending = (self.k, t, self.world, self.kinds)
         self.step_ms.append((time.perf_counter() - t0) * 1e3)
         # what the lockstep costs beyond SUMO's step and the slowest controller's own compute
         compute = max((c.compute_ms for c in cmds.values()), default=0.0)
@@ -515,31 +513,33 @@ class Run:
         """Record step k and check its collisions and traffic metrics (deferred into step k+1's wait)."""
         if self.pending is None:
             return
-        k, t, world = self.pending
+        k, t, world, kinds = self.pending
         self.pending = None
-        self._record(k, t, world)
-        self._traffic(world, t)
+        self._record(k, t, world, kinds)
+        self._traffic(world, kinds, t)
         self._collisions(world, t)
         if k % BACKLOG_EVERY == 0:
             self._check_backlog()
 
     def read_world(self) -> None:
         """Read every non-AV vehicle from SUMO (once per step: obs k+1 and the record of step k share it)."""
-        everyone = self.sim.vehicles()
-        self.world = [w for w in everyone if w.id not in self.avs]
-        in_sumo = set()
-        for w in everyone:  # an AV driven by SUMO's fallback driver: the plant follows SUMO
-            av = self.avs.get(w.id)
-            if av is not None:
-                in_sumo.add(w.id)
-                if av.released:
-                    av.state = np.asarray(dynamics.make_state(w.x, w.y, w.speed, w.h), dtype=float)
+        everyone = self.sim.world()
+        others, in_sumo = [], set()
+        for i, vid in enumerate(everyone.ids):
+            av = self.avs.get(vid)
+            if av is None:
+                others.append(i)
+                continue
+            in_sumo.add(vid)
+            if av.released:  # an AV driven by SUMO's fallback driver: the plant follows SUMO
+                x, y, h, v = everyone.data[i, [sumo.X, sumo.Y, sumo.H, sumo.SPEED]].tolist()
+                av.state = np.asarray(dynamics.make_state(x, y, v, h), dtype=float)
+        self.world = everyone.take(others)
+        self.kinds = ["parked" if vid in self.parked_ids else "human" for vid in self.world.ids]
         for vid in sorted(self.in_sumo - in_sumo):
             self._left_network(self.avs[vid])
         self.in_sumo = in_sumo
-        for w in self.world:
-            if w.id not in self.parked_ids:
-                self.humans_seen.add(w.id)
+        self.humans_seen.update(vid for vid, kind in zip(self.world.ids, self.kinds, strict=True) if kind == "human")
 
     def _left_network(self, av: AV) -> None:
         """SUMO removed an AV (its driver model drove it off the end of its route)."""
@@ -551,55 +551,56 @@ class Run:
             av.reached, av.time_to_goal = True, round(self.k * self.dt, 6)
             self.rec.event("goal_reached", self.k, t, av=av.id)
 
-    def _record(self, k: int, t: float, world: list[SumoVehicle]) -> None:
+    def _record(self, k: int, t: float, world: World, kinds: list[str]) -> None:
         rows = [
             _ROW % (k, t, av.id, "av", *av.state, dynamics.speed_one(av.state))
             for av in self.avs.values()
             if av.id in self.in_sumo
         ]
-        for w in world:
-            kind = "parked" if w.id in self.parked_ids else "human"
-            c, sn = math.cos(w.h), math.sin(w.h)
-            rows.append(_ROW % (k, t, w.id, kind, w.x, w.y, w.speed * c, w.speed * sn, w.h, w.speed))
+        for vid, kind, (x, y, h, v, vx, vy) in zip(
+            world.ids,
+            kinds,
+            world.data[:, [sumo.X, sumo.Y, sumo.H, sumo.SPEED, sumo.VX, sumo.VY]].tolist(),
+            strict=True,
+        ):
+            rows.append(_ROW % (k, t, vid, kind, x, y, vx, vy, h, v))
         self.rec.step_text("".join(rows))
 
-    def _traffic(self, world: list[SumoVehicle], t: float) -> None:
+    def _traffic(self, world: World, kinds: list[str], t: float) -> None:
         """Per AV: speed vs humans on the same stretch, time to collision, lateral clearance, hard brakes."""
-        if not world:
-            for av in self.avs.values():
-                if not av.reached:
-                    av.speeds.append(abs(dynamics.speed_one(av.state)))
-            return
-        w = np.array([(v.x, v.y, v.h, v.speed, v.accel, v.length, v.width) for v in world])
-        humans = np.array([v.id not in self.parked_ids for v in world])
         for av in self.avs.values():
             if av.reached:
                 continue
-            x, y, _, _, h = av.state
+            x, y, _, _, h = av.state.tolist()
             v_av = dynamics.speed_one(av.state)
             av.speeds.append(abs(v_av))
+            if not len(world):
+                continue
+            # every metric looks at the vehicles within TRAFFIC_REACH only: take those rows first
+            near = np.flatnonzero(np.hypot(world.data[:, sumo.X] - x, world.data[:, sumo.Y] - y) < TRAFFIC_REACH)
+            w = world.data[near]
+            humans = np.array([kinds[j] == "human" for j in near.tolist()], dtype=bool)
             c, s = math.cos(h), math.sin(h)
-            dx, dy = w[:, 0] - x, w[:, 1] - y
+            dx, dy = w[:, sumo.X] - x, w[:, sumo.Y] - y
             lon, lat = c * dx + s * dy, -s * dx + c * dy
-            near = np.hypot(dx, dy) < TRAFFIC_REACH
-            same_dir = np.cos(w[:, 2] - h) > math.cos(math.radians(45))
-            stretch = near & same_dir & humans
-            av.human_speeds.extend(w[stretch, 3].tolist())
+            same_dir = np.cos(w[:, sumo.H] - h) > math.cos(math.radians(45))
+            stretch = same_dir & humans
+            av.human_speeds.extend(w[stretch, sumo.SPEED].tolist())
             # along the AV's axis: gaps ahead/behind in its corridor, and closing speeds
-            half_l = (av.params.length + w[:, 5]) / 2
-            half_w = (av.params.width + w[:, 6]) / 2
-            v_lon = w[:, 3] * np.cos(w[:, 2] - h)
-            corridor = near & (np.abs(lat) < half_w)
+            half_l = (av.params.length + w[:, sumo.LENGTH]) / 2
+            half_w = (av.params.width + w[:, sumo.WIDTH]) / 2
+            v_lon = w[:, sumo.SPEED] * np.cos(w[:, sumo.H] - h)
+            corridor = np.abs(lat) < half_w
             gap = np.abs(lon) - half_l
             closing = np.where(lon > 0, v_av - v_lon, v_lon - v_av)
             ttc_mask = corridor & (gap > 0) & (closing > 1e-3)
             if ttc_mask.any():
                 av.min_ttc = min(av.min_ttc, float((gap[ttc_mask] / closing[ttc_mask]).min()))
-            beside = near & (np.abs(lon) < half_l)
+            beside = np.abs(lon) < half_l
             if beside.any():
                 av.min_lateral = min(av.min_lateral, float(np.maximum(np.abs(lat[beside]) - half_w[beside], 0).min()))
             behind = corridor & (lon < 0) & same_dir & humans
-            braking = {world[j].id for j in np.flatnonzero(behind & (w[:, 4] < HARD_BRAKE))}
+            braking = {world.ids[near[j]] for j in np.flatnonzero(behind & (w[:, sumo.ACCEL] < HARD_BRAKE))}
             for vid in sorted(braking - av.braking_now):
                 av.hard_brakers.add(vid)
                 self.rec.event("human_hard_brake", self.k, t, av=av.id, human=vid)
@@ -620,19 +621,19 @@ class Run:
                     warning="SUMO cannot insert this flow's demand as given",
                 )
 
-    def _collisions(self, world: list[SumoVehicle], t: float) -> None:
+    def _collisions(self, world: World, t: float) -> None:
         avs = [a for a in self.avs.values() if a.id in self.in_sumo]  # an AV that left the network hits nothing
         if not avs:
             return
         av_arr = np.array([(*a.state[[0, 1, 4]], a.params.length, a.params.width) for a in avs])
         av_fp = footprints(*av_arr.T)
-        w_arr = np.array([(w.x, w.y, w.h, w.length, w.width) for w in world]).reshape(-1, 5)
+        w_arr = world.data[:, [sumo.X, sumo.Y, sumo.H, sumo.LENGTH, sumo.WIDTH]]
         for i, av in enumerate(avs):
             fp = av_fp[i]
             contacts = set()
             # exact footprint distances only for vehicles that can be within CLEARANCE_REACH
             near = np.flatnonzero(np.hypot(w_arr[:, 0] - av_arr[i, 0], w_arr[:, 1] - av_arr[i, 1]) < CLEARANCE_REACH)
-            ids = [world[j].id for j in near] + [o.id for j, o in enumerate(avs) if j != i]
+            ids = [world.ids[j] for j in near] + [o.id for j, o in enumerate(avs) if j != i]
             polys = np.concatenate(
                 [footprints(*w_arr[near].T) if len(near) else np.empty(0, dtype=object), np.delete(av_fp, i)]
             )

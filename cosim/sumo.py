@@ -1,14 +1,18 @@
 """The one SUMO adapter: libsumo in-process by default, TraCI + sumo-gui with ``gui=True``.
 
 This is the only module that imports libsumo or traci, and it does so inside :func:`start`: nothing
-happens at import time. Results leave this module as :class:`SumoVehicle` records in the ENU centre
-frame (:mod:`cosim.frames`).
+happens at import time. Results leave this module in the ENU centre frame (:mod:`cosim.frames`): the
+whole network as one columnar :class:`World` per step (what the simulator reads), or
+:class:`SumoVehicle` records of it.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
+
+import numpy as np
 
 from cosim.errors import FatalError
 from cosim.frames import centre_to_sumo, sumo_to_centre
@@ -37,6 +41,40 @@ class SumoVehicle:
     """[m/s²]; negative is braking."""
     length: float
     width: float
+
+
+COLUMNS = ("x", "y", "h", "speed", "accel", "length", "width", "vx", "vy")
+"""The columns of :attr:`World.data`: :class:`SumoVehicle`'s fields, plus the velocity
+``vx = speed cos h``, ``vy = speed sin h`` [m/s]."""
+X, Y, H, SPEED, ACCEL, LENGTH, WIDTH, VX, VY = range(len(COLUMNS))
+
+
+@dataclass(frozen=True)
+class World:
+    """Every vehicle in the network after a step, as columns: row ``i`` is vehicle ``ids[i]``.
+
+    One numpy array built straight from SUMO's subscription results, no object per vehicle: the simulator
+    reads the world once per step and every per-step check works on these columns.
+    """
+
+    ids: tuple[str, ...]
+    types: tuple[str, ...]
+    data: np.ndarray
+    """``[n, 9]`` float, columns :data:`COLUMNS`."""
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    def take(self, rows: list[int]) -> World:
+        """The vehicles of ``rows``, in that order."""
+        return World(tuple(self.ids[i] for i in rows), tuple(self.types[i] for i in rows), self.data[rows])
+
+    def records(self) -> list[SumoVehicle]:
+        """One :class:`SumoVehicle` per row."""
+        return [
+            SumoVehicle(vid, vt, *row[:VX])
+            for vid, vt, row in zip(self.ids, self.types, self.data.tolist(), strict=True)
+        ]
 
 
 @dataclass(frozen=True)
@@ -97,9 +135,9 @@ class Sumo:
         """Simulation time [s]."""
         return float(self._m.simulation.getTime())
 
-    def vehicles(self) -> list[SumoVehicle]:
-        """Every vehicle in the network after the last step."""
-        out = []
+    def world(self) -> World:
+        """Every vehicle in the network after the last step, as columns."""
+        ids, types, rows = [], [], []
         for vid, r in self._m.vehicle.getAllSubscriptionResults().items():
             if _VAR_POSITION not in r:
                 continue
@@ -107,8 +145,15 @@ class Sumo:
             length, width = self._dims(vtype)
             (xf, yf), angle = r[_VAR_POSITION], r[_VAR_ANGLE]
             x, y, h = sumo_to_centre(xf, yf, angle, length)
-            out.append(SumoVehicle(vid, vtype, x, y, h, r[_VAR_SPEED], r[_VAR_ACCELERATION], length, width))
-        return out
+            v = r[_VAR_SPEED]
+            ids.append(vid)
+            types.append(vtype)
+            rows.append((x, y, h, v, r[_VAR_ACCELERATION], length, width, v * math.cos(h), v * math.sin(h)))
+        return World(tuple(ids), tuple(types), np.array(rows, dtype=float).reshape(-1, len(COLUMNS)))
+
+    def vehicles(self) -> list[SumoVehicle]:
+        """Every vehicle in the network after the last step, as records."""
+        return self.world().records()
 
     def collisions(self) -> list[SumoCollision]:
         """Collisions SUMO detected during the last step."""
