@@ -56,6 +56,8 @@ CLEARANCE_REACH = 20.0
 """Footprint clearances are computed exactly for vehicles whose centres are this close [m]."""
 TRAFFIC_REACH = 50.0
 """Traffic metrics look at vehicles this close to the AV [m]."""
+SAME_DIRECTION = math.cos(math.radians(45))
+"""Another vehicle drives the AV's way when the cosine of their heading difference exceeds this (45°)."""
 HARD_BRAKE = -4.0
 """A human braking harder than this [m/s²] behind the AV counts as a hard brake the AV caused."""
 BACKLOG_EVERY = 50
@@ -191,6 +193,7 @@ class Run:
         self.sumo_driver = cfg.controller == SUMO_DRIVER
         """No controller processes: SUMO's driver model drives every AV (a baseline for traffic metrics)."""
         self.drivable = self._drivable()
+        shapely.prepare(self.drivable)  # contains() every step: the prepared form is several times faster
         self.scenario_text = _read_text(scen.source)
         self.replay: dict[int, list[bytes]] | None = None
         """Replay mode: step → the command payloads the recorded run applied (no bus, no controllers)."""
@@ -576,31 +579,32 @@ class Run:
             av.speeds.append(abs(v_av))
             if not len(world):
                 continue
-            # every metric looks at the vehicles within TRAFFIC_REACH only: take those rows first
+            # every metric looks at the vehicles within TRAFFIC_REACH only: a handful, one by one
             near = np.flatnonzero(np.hypot(world.data[:, sumo.X] - x, world.data[:, sumo.Y] - y) < TRAFFIC_REACH)
-            w = world.data[near]
-            humans = np.array([kinds[j] == "human" for j in near.tolist()], dtype=bool)
             c, s = math.cos(h), math.sin(h)
-            dx, dy = w[:, sumo.X] - x, w[:, sumo.Y] - y
-            lon, lat = c * dx + s * dy, -s * dx + c * dy
-            same_dir = np.cos(w[:, sumo.H] - h) > math.cos(math.radians(45))
-            stretch = same_dir & humans
-            av.human_speeds.extend(w[stretch, sumo.SPEED].tolist())
-            # along the AV's axis: gaps ahead/behind in its corridor, and closing speeds
-            half_l = (av.params.length + w[:, sumo.LENGTH]) / 2
-            half_w = (av.params.width + w[:, sumo.WIDTH]) / 2
-            v_lon = w[:, sumo.SPEED] * np.cos(w[:, sumo.H] - h)
-            corridor = np.abs(lat) < half_w
-            gap = np.abs(lon) - half_l
-            closing = np.where(lon > 0, v_av - v_lon, v_lon - v_av)
-            ttc_mask = corridor & (gap > 0) & (closing > 1e-3)
-            if ttc_mask.any():
-                av.min_ttc = min(av.min_ttc, float((gap[ttc_mask] / closing[ttc_mask]).min()))
-            beside = np.abs(lon) < half_l
-            if beside.any():
-                av.min_lateral = min(av.min_lateral, float(np.maximum(np.abs(lat[beside]) - half_w[beside], 0).min()))
-            behind = corridor & (lon < 0) & same_dir & humans
-            braking = {world.ids[near[j]] for j in np.flatnonzero(behind & (w[:, sumo.ACCEL] < HARD_BRAKE))}
+            braking = set()
+            for j, (wx, wy, wh, v, accel, length, width) in zip(
+                near.tolist(), world.data[near, : sumo.VX].tolist(), strict=True
+            ):
+                human = kinds[j] == "human"
+                dx, dy = wx - x, wy - y
+                lon, lat = c * dx + s * dy, -s * dx + c * dy
+                same_dir = math.cos(wh - h) > SAME_DIRECTION
+                if same_dir and human:  # on the same stretch
+                    av.human_speeds.append(v)
+                # along the AV's axis: gaps ahead/behind in its corridor, and closing speeds
+                half_l = (av.params.length + length) / 2
+                half_w = (av.params.width + width) / 2
+                v_lon = v * math.cos(wh - h)
+                corridor = abs(lat) < half_w
+                gap = abs(lon) - half_l
+                closing = v_av - v_lon if lon > 0 else v_lon - v_av
+                if corridor and gap > 0 and closing > 1e-3:
+                    av.min_ttc = min(av.min_ttc, gap / closing)
+                if abs(lon) < half_l:  # beside
+                    av.min_lateral = min(av.min_lateral, max(abs(lat) - half_w, 0.0))
+                if corridor and lon < 0 and same_dir and human and accel < HARD_BRAKE:  # braking behind
+                    braking.add(world.ids[j])
             for vid in sorted(braking - av.braking_now):
                 av.hard_brakers.add(vid)
                 self.rec.event("human_hard_brake", self.k, t, av=av.id, human=vid)
@@ -625,22 +629,29 @@ class Run:
         avs = [a for a in self.avs.values() if a.id in self.in_sumo]  # an AV that left the network hits nothing
         if not avs:
             return
+        # every other vehicle, then the AVs: x, y, h, length, width
         av_arr = np.array([(*a.state[[0, 1, 4]], a.params.length, a.params.width) for a in avs])
-        av_fp = footprints(*av_arr.T)
-        w_arr = world.data[:, [sumo.X, sumo.Y, sumo.H, sumo.LENGTH, sumo.WIDTH]]
+        everyone = np.concatenate([world.data[:, [sumo.X, sumo.Y, sumo.H, sumo.LENGTH, sumo.WIDTH]], av_arr])
+        ids = world.ids + tuple(a.id for a in avs)
+        is_av = np.arange(len(everyone)) >= len(world)
+        # bounding circles: two footprints are at least (centre distance - both radii) apart
+        radius = 0.5 * np.hypot(everyone[:, 3], everyone[:, 4])
         for i, av in enumerate(avs):
-            fp = av_fp[i]
+            me = len(world) + i
+            x, y, h, length, width = av_arr[i].tolist()
+            dist = np.hypot(everyone[:, 0] - x, everyone[:, 1] - y)
+            # exact footprint distances for the other AVs and the vehicles within CLEARANCE_REACH, but only
+            # where the bounding circles come closer than the AV's clearance so far: the others can neither
+            # touch it nor lower its minimum clearance
+            check = (is_av | (dist < CLEARANCE_REACH)) & (dist - radius - radius[me] < av.min_clearance + 1e-6)
+            check[me] = False
+            near = np.flatnonzero(check)
+            fp = vehicle_polygon(x, y, h, length, width) if len(near) or not av.reached else None
             contacts = set()
-            # exact footprint distances only for vehicles that can be within CLEARANCE_REACH
-            near = np.flatnonzero(np.hypot(w_arr[:, 0] - av_arr[i, 0], w_arr[:, 1] - av_arr[i, 1]) < CLEARANCE_REACH)
-            ids = [world.ids[j] for j in near] + [o.id for j, o in enumerate(avs) if j != i]
-            polys = np.concatenate(
-                [footprints(*w_arr[near].T) if len(near) else np.empty(0, dtype=object), np.delete(av_fp, i)]
-            )
-            if len(polys):
-                d = shapely.distance(fp, polys)
+            if len(near):
+                d = shapely.distance(fp, footprints(*everyone[near].T))
                 av.min_clearance = min(av.min_clearance, float(d.min()))
-                contacts.update(ids[j] for j in np.flatnonzero(d <= 0.0))
+                contacts.update(ids[j] for j in near[d <= 0.0].tolist())
             if not av.reached and not self.drivable.contains(fp):
                 contacts.add("boundary")
             for c in sorted(contacts - av.contacts):

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import shapely
@@ -151,12 +152,21 @@ def parking_lot(
     return Lot(name, box(0.0, 0.0, width, height), tuple(spots), spot_depth + aisle_width / 2, aisle_width)
 
 
+def _corners(xp: Any, x: Any, y: Any, h: Any, length: Any, width: Any) -> tuple:
+    """Corners ``(x, y)`` of a footprint: front-right, front-left, rear-left, rear-right (counter-clockwise).
+
+    ``xp`` is :mod:`math` for one vehicle or :mod:`numpy` for arrays: the same arithmetic either way.
+    """
+    c, s = xp.cos(h), xp.sin(h)
+    hl, hw = 0.5 * length, 0.5 * width
+    lc, ls, wc, ws = hl * c, hl * s, hw * c, hw * s
+    front_right, front_left = (x + lc + ws, y + ls - wc), (x + lc - ws, y + ls + wc)
+    return front_right, front_left, (x - lc - ws, y - ls + wc), (x - lc + ws, y - ls - wc)
+
+
 def vehicle_polygon(x: float, y: float, h: float, length: float, width: float) -> Polygon:
     """Footprint rectangle of a vehicle centred at (x, y) with heading h."""
-    c, s = math.cos(h), math.sin(h)
-    hl, hw = length / 2, width / 2
-    corners = ((hl, -hw), (hl, hw), (-hl, hw), (-hl, -hw))
-    return Polygon([(x + c * a - s * b, y + s * a + c * b) for a, b in corners])
+    return shapely.polygons(_corners(math, float(x), float(y), float(h), float(length), float(width)))
 
 
 def footprints(x: ArrayLike, y: ArrayLike, h: ArrayLike, length: ArrayLike, width: ArrayLike) -> np.ndarray:
@@ -165,15 +175,11 @@ def footprints(x: ArrayLike, y: ArrayLike, h: ArrayLike, length: ArrayLike, widt
     Vectorised: one call for all vehicles is far cheaper than one :func:`vehicle_polygon` each.
     """
     x, y, h = np.asarray(x, dtype=float), np.asarray(y, dtype=float), np.asarray(h, dtype=float)
-    c, s = np.cos(h), np.sin(h)
-    hl, hw = 0.5 * np.asarray(length, dtype=float), 0.5 * np.asarray(width, dtype=float)
-    lc, ls, wc, ws = hl * c, hl * s, hw * c, hw * s
-    coords = np.empty((*np.broadcast(x, y, lc, wc).shape, 4, 2))
-    # corners (front-right, front-left, rear-left, rear-right), counter-clockwise
-    coords[..., 0, 0], coords[..., 0, 1] = x + lc + ws, y + ls - wc
-    coords[..., 1, 0], coords[..., 1, 1] = x + lc - ws, y + ls + wc
-    coords[..., 2, 0], coords[..., 2, 1] = x - lc - ws, y - ls + wc
-    coords[..., 3, 0], coords[..., 3, 1] = x - lc + ws, y - ls - wc
+    length, width = np.asarray(length, dtype=float), np.asarray(width, dtype=float)
+    corners = _corners(np, x, y, h, length, width)
+    coords = np.empty((*np.broadcast(x, y, h, length, width).shape, 4, 2))
+    for i, (cx, cy) in enumerate(corners):
+        coords[..., i, 0], coords[..., i, 1] = cx, cy
     return np.atleast_1d(shapely.polygons(coords))
 
 

@@ -422,3 +422,18 @@ def test_roadside_and_visit_demand_validation(tmp_path):
         write_routes(tmp_path / "x", road, [Flow("car", "east", 10, park_s=5.0)], [], 0)
     with pytest.raises(ValueError, match="park_s"):
         write_routes(tmp_path / "x", busy, [Flow("car", "visit", 10, park_s=-1.0)], [], 0)
+
+
+def test_one_footprint_is_the_vectorised_footprint():
+    """vehicle_polygon (one vehicle, math) and footprints (arrays, numpy) build the same rectangle."""
+    import numpy as np
+    import shapely
+
+    from networks.geometry import footprints, vehicle_polygon
+
+    rng = np.random.default_rng(5)
+    a = np.column_stack([rng.normal(0, 500, (300, 2)), rng.uniform(-4, 4, 300), rng.uniform(0.5, 20, (300, 2))])
+    one = shapely.get_coordinates([vehicle_polygon(*row) for row in a.tolist()])
+    np.testing.assert_allclose(one, shapely.get_coordinates(footprints(*a.T)), rtol=0, atol=1e-9)
+    p = vehicle_polygon(1.0, 2.0, math.pi / 2, 4.0, 2.0)
+    assert p.is_valid and p.area == pytest.approx(8.0) and p.bounds == pytest.approx((0.0, 0.0, 2.0, 4.0))
