@@ -12,6 +12,7 @@ pose as origin.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -159,6 +160,15 @@ def _pose_at(coords: np.ndarray, vertex_s: np.ndarray, s: float, d: float) -> Po
     return Pose(*frames.road_to_enu(coords, s, d))
 
 
+@functools.lru_cache(maxsize=64)
+def _goal_offsets(half: float, samples: int) -> np.ndarray:
+    """Lateral offsets [m] of the goal candidates across an exit, closest to the middle first."""
+    offsets = np.linspace(-half, half, max(1, samples)) if half > 0 else np.zeros(1)
+    out = np.array(sorted(offsets.tolist(), key=lambda o: (abs(o), o)))
+    out.flags.writeable = False  # shared by every call
+    return out
+
+
 class VehicleLike(Protocol):
     """What :func:`lot_view` reads of another vehicle (ENU centre frame)."""
 
@@ -219,35 +229,34 @@ def lot_view(
     for o in others:
         dist = math.hypot(o.x - x, o.y - y)
         if dist <= reach:
-            near.append(
-                (dist, Neighbour(o.id, getattr(o, "kind", "human"), o.x, o.y, o.vx, o.vy, o.h, o.length, o.width))
-            )
+            if not isinstance(o, Neighbour):
+                o = Neighbour(o.id, getattr(o, "kind", "human"), o.x, o.y, o.vx, o.vy, o.h, o.length, o.width)
+            near.append((dist, o))
     near.sort(key=lambda t: (t[0], t[1].id))
     neighbours = tuple(n for _, n in near)
     e = segment.exit_pose
     t_arrive = min(10.0, math.hypot(e.x - x, e.y - y) / max(1.0, math.hypot(vx, vy)))
     half = max(0.0, segment.exit_width / 2 - av_width / 2 - margin)
-    offsets = np.linspace(-half, half, max(1, samples)) if half > 0 else np.zeros(1)
-    offsets = np.array(sorted(offsets.tolist(), key=lambda o: (abs(o), o)))  # closest to the middle first
+    offsets = _goal_offsets(half, samples)
     nx, ny = -math.sin(e.h), math.cos(e.h)
-    off, free = 0.0, False
+    off, free = float(offsets[0]), True
     if neighbours:
         nb = np.array([(n.x, n.y, n.vx, n.vy, n.h, n.length, n.width) for n in neighbours])
-        obstacles = np.concatenate(
-            [
-                footprints(nb[:, 0], nb[:, 1], nb[:, 4], nb[:, 5], nb[:, 6]),
-                footprints(
-                    nb[:, 0] + nb[:, 2] * t_arrive, nb[:, 1] + nb[:, 3] * t_arrive, nb[:, 4], nb[:, 5], nb[:, 6]
-                ),
-            ]
-        )
-        # the AV's footprint at each candidate, grown by the margin on every side
-        cands = footprints(e.x + offsets * nx, e.y + offsets * ny, e.h, av_length + 2 * margin, av_width + 2 * margin)
-        hit = shapely.intersects(cands[:, None], obstacles[None, :]).any(axis=1)
-        if not hit.all():
-            off, free = float(offsets[int(np.argmin(hit))]), True
-    else:
-        off, free = float(offsets[0]), True
+        # each neighbour now and at the AV's arrival: x, y, h, length, width
+        obstacles = np.concatenate([nb[:, [0, 1, 4, 5, 6]], nb[:, [0, 1, 4, 5, 6]]])
+        obstacles[len(nb) :, 0] += nb[:, 2] * t_arrive
+        obstacles[len(nb) :, 1] += nb[:, 3] * t_arrive
+        # the candidates (the AV's footprint at each offset, grown by the margin on every side) all lie in
+        # one rectangle around the exit's middle: only obstacles whose bounding circles reach it can touch one
+        cand_l, cand_w = av_length + 2 * margin, av_width + 2 * margin
+        dx, dy = obstacles[:, 0] - e.x, obstacles[:, 1] - e.y
+        radius = 0.5 * np.hypot(obstacles[:, 3], obstacles[:, 4]) + 1e-6
+        along, across = np.abs(ny * dx - nx * dy), np.abs(nx * dx + ny * dy)
+        close = (along < cand_l / 2 + radius) & (across < half + cand_w / 2 + radius)
+        if close.any():
+            cands = footprints(e.x + offsets * nx, e.y + offsets * ny, e.h, cand_l, cand_w)
+            hit = shapely.intersects(cands[:, None], footprints(*obstacles[close].T)[None, :]).any(axis=1)
+            off, free = (float(offsets[int(np.argmin(hit))]), True) if not hit.all() else (0.0, False)
     return LotView(
         boundary=segment.polygon,
         origin=segment.entry,

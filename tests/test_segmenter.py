@@ -210,3 +210,42 @@ def test_curved_segment_goal_follows_the_road():
     seg = networks.get("unmarked-curve").segments[3]
     view = lot_view(seg, [seg.entry.x, seg.entry.y, 5.0, 0.0, seg.entry.h], [])
     assert view.goal == seg.exit_pose and angle_diff(view.goal.h, seg.entry.h) > math.radians(20)
+
+
+def test_goal_search_skips_only_obstacles_that_cannot_touch_a_candidate():
+    """The bounding-circle prefilter of lot_view picks the goal every candidate-vs-obstacle test would pick."""
+    import numpy as np
+    import shapely
+
+    from networks.geometry import footprints
+    from networks.vtypes import AV_PARAMS as P
+
+    rng = np.random.default_rng(4)
+    hits = 0
+    for seg in (SEG, networks.get("unmarked-curve").segments[3]):
+        e = seg.exit_pose
+        for _ in range(150):
+            n = int(rng.integers(1, 6))
+            cars = [
+                Car(f"c{i}", e.x + rng.normal(0, 8), e.y + rng.normal(0, 4), rng.normal(0, 3), rng.normal(0, 1),
+                    float(rng.uniform(-math.pi, math.pi)), float(rng.uniform(2, 12)), float(rng.uniform(1.5, 2.6)))
+                for i in range(n)
+            ]
+            av = [e.x - 30 * math.cos(e.h), e.y - 30 * math.sin(e.h), 8.0, 0.0, e.h]
+            view = lot_view(seg, av, cars)
+            # every obstacle, every candidate: the search without the prefilter
+            t = min(10.0, 30.0 / 8.0)
+            nb = np.array([(c.x, c.y, c.vx, c.vy, c.h, c.length, c.width) for c in cars])
+            obstacles = np.concatenate([
+                footprints(nb[:, 0], nb[:, 1], nb[:, 4], nb[:, 5], nb[:, 6]),
+                footprints(nb[:, 0] + nb[:, 2] * t, nb[:, 1] + nb[:, 3] * t, nb[:, 4], nb[:, 5], nb[:, 6]),
+            ])
+            half = max(0.0, seg.exit_width / 2 - P.width / 2 - 0.5)
+            offsets = sorted(np.linspace(-half, half, 15).tolist(), key=lambda o: (abs(o), o))
+            nx, ny = -math.sin(e.h), math.cos(e.h)
+            free = [o for o in offsets if not shapely.intersects(
+                footprints(e.x + o * nx, e.y + o * ny, e.h, P.length + 1.0, P.width + 1.0)[0], obstacles).any()]
+            assert view.goal_free == bool(free)
+            assert view.goal_offset == (free[0] if free else 0.0)
+            hits += free[:1] != offsets[:1]
+    assert hits > 20  # the obstacles moved the goal often enough to mean something
