@@ -365,7 +365,7 @@ class Run:
             self.sim.time(),
             self.dt,
             av.id,
-            tuple(map(float, av.state)),
+            tuple(av.state.tolist()),
             goal,
             kind,
             bnd,
@@ -629,29 +629,33 @@ class Run:
         avs = [a for a in self.avs.values() if a.id in self.in_sumo]  # an AV that left the network hits nothing
         if not avs:
             return
-        # every other vehicle, then the AVs: x, y, h, length, width
-        av_arr = np.array([(*a.state[[0, 1, 4]], a.params.length, a.params.width) for a in avs])
-        everyone = np.concatenate([world.data[:, [sumo.X, sumo.Y, sumo.H, sumo.LENGTH, sumo.WIDTH]], av_arr])
-        ids = world.ids + tuple(a.id for a in avs)
-        is_av = np.arange(len(everyone)) >= len(world)
-        # bounding circles: two footprints are at least (centre distance - both radii) apart
-        radius = 0.5 * np.hypot(everyone[:, 3], everyone[:, 4])
+        # footprints (x, y, h, length, width) and their bounding circles: two footprints are at least
+        # (centre distance - both radii) apart
+        av_rows = [(s[0], s[1], s[4], a.params.length, a.params.width) for a in avs for s in [a.state.tolist()]]
+        av_radius = [0.5 * math.hypot(r[3], r[4]) for r in av_rows]
+        w = world.data[:, [sumo.X, sumo.Y, sumo.H, sumo.LENGTH, sumo.WIDTH]]
+        w_radius = 0.5 * np.hypot(w[:, 3], w[:, 4])
         for i, av in enumerate(avs):
-            me = len(world) + i
-            x, y, h, length, width = av_arr[i].tolist()
-            dist = np.hypot(everyone[:, 0] - x, everyone[:, 1] - y)
+            x, y, h, length, width = av_rows[i]
             # exact footprint distances for the other AVs and the vehicles within CLEARANCE_REACH, but only
             # where the bounding circles come closer than the AV's clearance so far: the others can neither
             # touch it nor lower its minimum clearance
-            check = (is_av | (dist < CLEARANCE_REACH)) & (dist - radius - radius[me] < av.min_clearance + 1e-6)
-            check[me] = False
-            near = np.flatnonzero(check)
-            fp = vehicle_polygon(x, y, h, length, width) if len(near) or not av.reached else None
+            reach = av.min_clearance + av_radius[i] + 1e-6
+            near = []
+            if len(world):
+                dist = np.hypot(w[:, 0] - x, w[:, 1] - y)
+                near = np.flatnonzero((dist < CLEARANCE_REACH) & (dist - w_radius < reach)).tolist()
+            near_avs = [
+                j for j, r in enumerate(av_rows) if j != i and math.hypot(r[0] - x, r[1] - y) - av_radius[j] < reach
+            ]
+            fp = vehicle_polygon(x, y, h, length, width) if near or near_avs or not av.reached else None
             contacts = set()
-            if len(near):
-                d = shapely.distance(fp, footprints(*everyone[near].T))
+            if near or near_avs:
+                others = np.concatenate([w[near], np.array([av_rows[j] for j in near_avs]).reshape(-1, 5)])
+                d = shapely.distance(fp, footprints(*others.T))
                 av.min_clearance = min(av.min_clearance, float(d.min()))
-                contacts.update(ids[j] for j in near[d <= 0.0].tolist())
+                ids = [world.ids[j] for j in near] + [avs[j].id for j in near_avs]
+                contacts.update(ids[j] for j in np.flatnonzero(d <= 0.0).tolist())
             if not av.reached and not self.drivable.contains(fp):
                 contacts.add("boundary")
             for c in sorted(contacts - av.contacts):
