@@ -169,6 +169,7 @@ class Run:
         self.tokens = {a.id: secrets.token_hex(16) for a in scen.avs} if cfg.authority else {}
         self.net = networks.get(scen.network)
         self.noise = np.asarray(scen.process_noise, dtype=float)
+        self.noisy = bool(self.noise.any())
         self.avs: dict[str, AV] = {}
         self.humans_seen: set[str] = set()
         self.parked_ids: set[str] = set()
@@ -176,6 +177,8 @@ class Run:
         self.sumo_ms: list[float] = []
         self.overhead_ms: list[float] = []
         self.world = World((), (), np.zeros((0, len(sumo.COLUMNS))))
+        self.t = 0.0
+        """SUMO's time [s] when :attr:`world` was read."""
         """Every non-AV vehicle after the last step (SUMO's view: obs k+1 and the record of step k share it)."""
         self.kinds: list[str] = []
         """``parked`` or ``human``, per row of :attr:`world`."""
@@ -362,7 +365,7 @@ class Run:
             SCHEMA_VERSION,
             self.run_id,
             self.k,
-            self.sim.time(),
+            self.t,
             self.dt,
             av.id,
             tuple(av.state.tolist()),
@@ -458,7 +461,7 @@ class Run:
             waiting = {av.id for av in active if av.id in self.alive}
             cmds = self.collect(waiting, t_pub) if waiting else {}
         # plant → sumo: one bicycle-model step for every AV
-        t_now = self.sim.time()
+        t_now = self.t
         avs = list(self.avs.values())
         sumo_driven: set[str] = set()
         actions = []
@@ -482,7 +485,7 @@ class Run:
                 if self.cfg.fallback == "sumo":
                     sumo_driven.add(av.id)
         # one noise draw for all AVs, as a batched step takes it; then the scalar step per AV (a handful)
-        noise = self.rng.normal(0.0, self.noise, size=(len(avs), 5)) if self.noise.any() else [None] * len(avs)
+        noise = self.rng.normal(0.0, self.noise, size=(len(avs), 5)) if self.noisy else [None] * len(avs)
         for i, av in enumerate(avs):
             if av.id not in self.in_sumo:  # SUMO removed it: its own driver took it to the route's end
                 continue
@@ -502,7 +505,7 @@ class Run:
         self.sumo_ms.append((time.perf_counter() - t_sumo) * 1e3)
         self.k += 1
         self.read_world()
-        t = self.sim.time()
+        t = self.t
         for av in avs:  # goals and segments now: the next observation depends on them
             if not av.reached:
                 self._check_goal(av, t)
@@ -526,6 +529,7 @@ class Run:
 
     def read_world(self) -> None:
         """Read every non-AV vehicle from SUMO (once per step: obs k+1 and the record of step k share it)."""
+        self.t = self.sim.time()
         everyone = self.sim.world()
         others, in_sumo = [], set()
         for i, vid in enumerate(everyone.ids):
