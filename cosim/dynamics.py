@@ -97,9 +97,9 @@ def wrap_angle(h: Any) -> Any:
 class _Floats:
     """The array-namespace functions the model uses, on Python floats: the one-vehicle fast path.
 
-    A numpy call costs about a microsecond whatever the array's size, and :func:`step` makes some twenty;
-    for the simulator's handful of AVs the same equations on floats (:func:`step_one`) are ~10x faster.
-    numpy's float64 ufuncs and :mod:`math` both call the C library here, so the results are equal.
+    Each numpy call has a fixed cost whatever the array's size, and :func:`step` makes some twenty: for the
+    simulator's handful of AVs the same equations on floats (:func:`step_one`) are several times faster.
+    Where numpy's float64 ufuncs call the C library, as :mod:`math` does, the results are bit-identical.
     """
 
     cos = staticmethod(math.cos)
