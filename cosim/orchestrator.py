@@ -52,6 +52,8 @@ REACH = 60.0
 """Other vehicles farther than this from an AV are left out of its observation [m]."""
 SUMO_DRIVER = "sumo"
 """Controller name for baseline runs where SUMO's own driver model drives the AVs (no bus, no processes)."""
+DEEP_MARGIN = 0.1
+"""More than GEOS's error in a shrinking buffer (arcs as chords, input simplified by 1 % of the distance) [m]."""
 CLEARANCE_REACH = 20.0
 """Footprint clearances are computed exactly for vehicles whose centres are this close [m]."""
 TRAFFIC_REACH = 50.0
@@ -197,6 +199,7 @@ class Run:
         """No controller processes: SUMO's driver model drives every AV (a baseline for traffic metrics)."""
         self.drivable = self._drivable()
         shapely.prepare(self.drivable)  # contains() every step: the prepared form is several times faster
+        self._inside: dict[float, Any] = {}
         self.scenario_text = _read_text(scen.source)
         self.replay: dict[int, list[bytes]] | None = None
         """Replay mode: step → the command payloads the recorded run applied (no bus, no controllers)."""
@@ -286,6 +289,17 @@ class Run:
             c, s = math.cos(pose.h), math.sin(pose.h)
             ends.append(vehicle_polygon(pose.x + sign * 15 * c, pose.y + sign * 15 * s, pose.h, 30.0, 60.0))
         return self.net.boundary.union(ends[0]).union(ends[1])
+
+    def _deep_inside(self, radius: float) -> Any:
+        """The drivable area shrunk by ``radius`` [m] plus DEEP_MARGIN (prepared, cached per radius).
+
+        A vehicle whose footprint fits a circle of ``radius`` around a centre in there cannot touch the edge.
+        """
+        if radius not in self._inside:
+            inner = self.drivable.buffer(-(radius + DEEP_MARGIN))
+            shapely.prepare(inner)
+            self._inside[radius] = inner
+        return self._inside[radius]
 
     def _boundary_tuple(self, av: AV) -> tuple:
         key = av.segment if self.net.kind == "road" else -1
@@ -560,16 +574,12 @@ class Run:
 
     def _record(self, k: int, t: float, world: World, kinds: list[str]) -> None:
         rows = [
-            _ROW % (k, t, av.id, "av", *av.state, dynamics.speed_one(av.state))
+            _ROW % (k, t, av.id, "av", *av.state.tolist(), dynamics.speed_one(av.state))
             for av in self.avs.values()
             if av.id in self.in_sumo
         ]
-        for vid, kind, (x, y, h, v, vx, vy) in zip(
-            world.ids,
-            kinds,
-            world.data[:, [sumo.X, sumo.Y, sumo.H, sumo.SPEED, sumo.VX, sumo.VY]].tolist(),
-            strict=True,
-        ):
+        # a row of the world is sumo.COLUMNS: x, y, h, speed, accel, length, width, vx, vy
+        for vid, kind, (x, y, h, v, _, _, _, vx, vy) in zip(world.ids, kinds, world.data.tolist(), strict=True):
             rows.append(_ROW % (k, t, vid, kind, x, y, vx, vy, h, v))
         self.rec.step_text("".join(rows))
 
@@ -637,8 +647,8 @@ class Run:
         # (centre distance - both radii) apart
         av_rows = [(s[0], s[1], s[4], a.params.length, a.params.width) for a in avs for s in [a.state.tolist()]]
         av_radius = [0.5 * math.hypot(r[3], r[4]) for r in av_rows]
-        w = world.data[:, [sumo.X, sumo.Y, sumo.H, sumo.LENGTH, sumo.WIDTH]]
-        w_radius = 0.5 * np.hypot(w[:, 3], w[:, 4])
+        w = world.data
+        w_radius = 0.5 * np.hypot(w[:, sumo.LENGTH], w[:, sumo.WIDTH])
         for i, av in enumerate(avs):
             x, y, h, length, width = av_rows[i]
             # exact footprint distances for the other AVs and the vehicles within CLEARANCE_REACH, but only
@@ -647,21 +657,25 @@ class Run:
             reach = av.min_clearance + av_radius[i] + 1e-6
             near = []
             if len(world):
-                dist = np.hypot(w[:, 0] - x, w[:, 1] - y)
+                dist = np.hypot(w[:, sumo.X] - x, w[:, sumo.Y] - y)
                 near = np.flatnonzero((dist < CLEARANCE_REACH) & (dist - w_radius < reach)).tolist()
             near_avs = [
                 j for j, r in enumerate(av_rows) if j != i and math.hypot(r[0] - x, r[1] - y) - av_radius[j] < reach
             ]
-            fp = vehicle_polygon(x, y, h, length, width) if near or near_avs or not av.reached else None
+            fp = vehicle_polygon(x, y, h, length, width) if near or near_avs else None
             contacts = set()
             if near or near_avs:
-                others = np.concatenate([w[near], np.array([av_rows[j] for j in near_avs]).reshape(-1, 5)])
+                cols = [sumo.X, sumo.Y, sumo.H, sumo.LENGTH, sumo.WIDTH]
+                others = np.concatenate([w[near][:, cols], np.array([av_rows[j] for j in near_avs]).reshape(-1, 5)])
                 d = shapely.distance(fp, footprints(*others.T))
                 av.min_clearance = min(av.min_clearance, float(d.min()))
                 ids = [world.ids[j] for j in near] + [avs[j].id for j in near_avs]
                 contacts.update(ids[j] for j in np.flatnonzero(d <= 0.0).tolist())
-            if not av.reached and not self.drivable.contains(fp):
-                contacts.add("boundary")
+            # the boundary: a centre deep inside the drivable area (by more than the bounding circle) is inside
+            if not av.reached and not shapely.contains_xy(self._deep_inside(av_radius[i]), x, y):
+                fp = vehicle_polygon(x, y, h, length, width) if fp is None else fp
+                if not self.drivable.contains(fp):
+                    contacts.add("boundary")
             for c in sorted(contacts - av.contacts):
                 av.collisions += 1
                 self.rec.event("collision", self.k, t, av=av.id, other=c)

@@ -85,3 +85,24 @@ def test_prefiltered_collision_checks_equal_the_exact_ones(tmp_path):
             assert av.min_clearance == c and av.contacts == touching and av.collisions == collisions[av.id]
     assert sum(collisions.values()) > 20 and all(0 <= c < 0.5 for c in clearance.values())
     assert len(run.rec.events) == sum(collisions.values())
+
+
+def test_a_centre_deep_inside_means_a_footprint_inside(tmp_path):
+    """The boundary shortcut: a centre in _deep_inside(r) puts any footprint within r of it inside the
+    drivable area, on lots, curves and narrowings (concave corners), right up to the shrunk edge."""
+    rng = np.random.default_rng(8)
+    for name in ("parking-6x4", "unmarked-curve", "unmarked-bottleneck"):
+        scen = load(name, networks.names())
+        run = Run(RunConfig(scenario=name, out=tmp_path / name), scen)
+        length, width = scen.vehicle.length, scen.vehicle.width
+        r = 0.5 * math.hypot(length, width)
+        inner = run._deep_inside(r)
+        # centres on and near the shrunk edge, where the shortcut is tightest
+        ring = inner.boundary
+        pts = shapely.line_interpolate_point(ring, rng.uniform(0, ring.length, 4000))
+        xy = shapely.get_coordinates(pts) + rng.normal(0, 0.05, (4000, 2))
+        h = rng.uniform(-math.pi, math.pi, 4000)
+        deep = shapely.contains_xy(inner, xy[:, 0], xy[:, 1])
+        assert 1000 < deep.sum() < 3000
+        fps = footprints(xy[deep, 0], xy[deep, 1], h[deep], length, width)
+        assert shapely.contains(run.drivable, fps).all()
