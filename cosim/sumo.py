@@ -138,17 +138,18 @@ class Sumo:
     def world(self) -> World:
         """Every vehicle in the network after the last step, as columns."""
         ids, types, rows = [], [], []
+        dims, cos, sin = self._type_dims, math.cos, math.sin
         for vid, r in self._m.vehicle.getAllSubscriptionResults().items():
             if _VAR_POSITION not in r:
                 continue
             vtype = r[_VAR_TYPE]
-            length, width = self._dims(vtype)
+            length, width = dims[vtype] if vtype in dims else self._dims(vtype)
             (xf, yf), angle = r[_VAR_POSITION], r[_VAR_ANGLE]
             x, y, h = sumo_to_centre(xf, yf, angle, length)
             v = r[_VAR_SPEED]
             ids.append(vid)
             types.append(vtype)
-            rows.append((x, y, h, v, r[_VAR_ACCELERATION], length, width, v * math.cos(h), v * math.sin(h)))
+            rows.append((x, y, h, v, r[_VAR_ACCELERATION], length, width, v * cos(h), v * sin(h)))
         return World(tuple(ids), tuple(types), np.array(rows, dtype=float).reshape(-1, len(COLUMNS)))
 
     def vehicles(self) -> list[SumoVehicle]:
