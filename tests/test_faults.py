@@ -144,7 +144,8 @@ def env_connect(out):
 
 def test_hung_controller_falls_back_within_one_deadline(tmp_path):
     rid = f"hang{os.getpid()}"
-    proc, out = start_run(tmp_path, steps=200, deadline=100, run_id=rid)
+    # enough steps that the run is still going when the controller is stopped, however fast it steps
+    proc, out = start_run(tmp_path, steps=600, deadline=100, run_id=rid)
     wait_steps(out, proc, 20)
     pid = controller_pid(rid, "av1")
     os.kill(pid, signal.SIGSTOP)
@@ -154,7 +155,7 @@ def test_hung_controller_falls_back_within_one_deadline(tmp_path):
     elapsed = time.monotonic() - t_stop
     os.kill(pid, signal.SIGCONT)
     s, events = finish(proc, out)
-    assert s["steps"] == 200
+    assert s["steps"] == 600
     assert s["avs"][1]["fallback_steps"] >= 8
     # each hung step cost about one deadline, not more
     assert elapsed < 10 * 0.1 * 3 + 2.0
