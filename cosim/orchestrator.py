@@ -179,11 +179,11 @@ class Run:
         self.sumo_ms: list[float] = []
         self.overhead_ms: list[float] = []
         self.world = World((), (), np.zeros((0, len(sumo.COLUMNS))))
-        self.t = 0.0
-        """SUMO's time [s] when :attr:`world` was read."""
         """Every non-AV vehicle after the last step (SUMO's view: obs k+1 and the record of step k share it)."""
         self.kinds: list[str] = []
         """``parked`` or ``human``, per row of :attr:`world`."""
+        self.t = 0.0
+        """SUMO's time [s] when :attr:`world` was read."""
         self.started = False
         self.bus_cfg = cfg.bus
         v = scen.vehicle  # every AV of a scenario shares its VehicleParams: one spec for every observation
@@ -200,6 +200,7 @@ class Run:
         self.drivable = self._drivable()
         shapely.prepare(self.drivable)  # contains() every step: the prepared form is several times faster
         self._inside: dict[float, Any] = {}
+        """Bounding-circle radius [m] → the drivable area shrunk by it (:meth:`_deep_inside`)."""
         self.scenario_text = _read_text(scen.source)
         self.replay: dict[int, list[bytes]] | None = None
         """Replay mode: step → the command payloads the recorded run applied (no bus, no controllers)."""
@@ -645,7 +646,8 @@ class Run:
             return
         # footprints (x, y, h, length, width) and their bounding circles: two footprints are at least
         # (centre distance - both radii) apart
-        av_rows = [(s[0], s[1], s[4], a.params.length, a.params.width) for a in avs for s in [a.state.tolist()]]
+        states = [a.state.tolist() for a in avs]
+        av_rows = [(s[0], s[1], s[4], a.params.length, a.params.width) for a, s in zip(avs, states, strict=True)]
         av_radius = [0.5 * math.hypot(r[3], r[4]) for r in av_rows]
         w = world.data
         w_radius = 0.5 * np.hypot(w[:, sumo.LENGTH], w[:, sumo.WIDTH])
