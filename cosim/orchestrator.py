@@ -9,7 +9,7 @@ One step ``k`` of :meth:`Run.tick` reads as these blocks:
 3. **bus → plant**: wait for cmd_k of every AV whose controller is alive, up to the deadline; a late or
    missing command gets the fallback (brake, or SUMO's driver), logged as an event; commands for any other
    step are dropped, invalid ones rejected, both counted.
-4. **plant → sumo**: advance every AV's bicycle model in one batched call, place each in SUMO with
+4. **plant → sumo**: advance every AV's bicycle model (the one-vehicle fast path), place each in SUMO with
    ``moveToXY(keepRoute=2)`` plus its speed (so human drivers react), step SUMO, read the world once,
    check goals and segment hand-overs.
 """
@@ -35,13 +35,13 @@ import shapely
 
 import networks
 from cosim import bus as busmod
-from cosim import dynamics
+from cosim import dynamics, sumo
 from cosim.bus import SCHEMA_VERSION, BusConfig, Command, Observation, Vehicle, VehicleSpec
 from cosim.errors import BadMessage, FatalError, UserError
 from cosim.recorder import Recorder, plot_trajectories
 from cosim.scenario import Scenario
 from cosim.scenario import load as load_scenario
-from cosim.sumo import Sumo, SumoVehicle
+from cosim.sumo import Sumo, World
 from cosim.sumo import start as start_sumo
 from networks.geometry import footprints, goal_errors, parked, vehicle_polygon
 from networks.segmenter import lot_view
@@ -52,10 +52,14 @@ REACH = 60.0
 """Other vehicles farther than this from an AV are left out of its observation [m]."""
 SUMO_DRIVER = "sumo"
 """Controller name for baseline runs where SUMO's own driver model drives the AVs (no bus, no processes)."""
+DEEP_MARGIN = 0.1
+"""More than GEOS's error in a shrinking buffer (arcs as chords, input simplified by 1 % of the distance) [m]."""
 CLEARANCE_REACH = 20.0
 """Footprint clearances are computed exactly for vehicles whose centres are this close [m]."""
 TRAFFIC_REACH = 50.0
 """Traffic metrics look at vehicles this close to the AV [m]."""
+SAME_DIRECTION = math.cos(math.radians(45))
+"""Another vehicle drives the AV's way when the cosine of their heading difference exceeds this (45°)."""
 HARD_BRAKE = -4.0
 """A human braking harder than this [m/s²] behind the AV counts as a hard brake the AV caused."""
 BACKLOG_EVERY = 50
@@ -171,13 +175,19 @@ class Run:
         self.tokens = {a.id: secrets.token_hex(16) for a in scen.avs} if cfg.authority else {}
         self.net = networks.get(scen.network)
         self.noise = np.asarray(scen.process_noise, dtype=float)
+        self.noisy = bool(self.noise.any())
         self.avs: dict[str, AV] = {}
         self.humans_seen: set[str] = set()
         self.parked_ids: set[str] = set()
         self.step_ms: list[float] = []
         self.sumo_ms: list[float] = []
         self.overhead_ms: list[float] = []
-        self.world: list[SumoVehicle] = []
+        self.world = World((), (), np.zeros((0, len(sumo.COLUMNS))))
+        """Every non-AV vehicle after the last step (SUMO's view: obs k+1 and the record of step k share it)."""
+        self.kinds: list[str] = []
+        """``parked`` or ``human``, per row of :attr:`world`."""
+        self.t = 0.0
+        """SUMO's time [s] when :attr:`world` was read."""
         self.started = False
         self.bus_cfg = cfg.bus
         v = scen.vehicle  # every AV of a scenario shares its VehicleParams: one spec for every observation
@@ -185,13 +195,16 @@ class Run:
             v.length, v.width, v.wheelbase, v.max_accel, v.max_steer, v.max_speed, v.max_reverse_speed
         )
         self.backlogged: set[str] = set()
-        self.pending: tuple[int, float, list[SumoVehicle]] | None = None
+        self.pending: tuple[int, float, World, list[str]] | None = None
+        """Step k's bookkeeping (record, collisions, metrics), done during step k+1's wait for commands."""
         self.in_sumo: set[str] = set()
         """AV ids SUMO has in its network after the last step."""
-        """Step k's bookkeeping (record, collisions, metrics), done during step k+1's wait for commands."""
         self.sumo_driver = cfg.controller == SUMO_DRIVER
         """No controller processes: SUMO's driver model drives every AV (a baseline for traffic metrics)."""
         self.drivable = self._drivable()
+        shapely.prepare(self.drivable)  # contains() every step: the prepared form is several times faster
+        self._inside: dict[float, Any] = {}
+        """Bounding-circle radius [m] → the drivable area shrunk by it (:meth:`_deep_inside`)."""
         self.scenario_text = _read_text(scen.source)
         self.replay: dict[int, list[bytes]] | None = None
         """Replay mode: step → the command payloads the recorded run applied (no bus, no controllers)."""
@@ -282,6 +295,17 @@ class Run:
             ends.append(vehicle_polygon(pose.x + sign * 15 * c, pose.y + sign * 15 * s, pose.h, 30.0, 60.0))
         return self.net.boundary.union(ends[0]).union(ends[1])
 
+    def _deep_inside(self, radius: float) -> Any:
+        """The drivable area shrunk by ``radius`` [m] plus DEEP_MARGIN (prepared, cached per radius).
+
+        A vehicle whose footprint fits a circle of ``radius`` around a centre in there cannot touch the edge.
+        """
+        if radius not in self._inside:
+            inner = self.drivable.buffer(-(radius + DEEP_MARGIN))
+            shapely.prepare(inner)
+            self._inside[radius] = inner
+        return self._inside[radius]
+
     def _boundary_tuple(self, av: AV) -> tuple:
         key = av.segment if self.net.kind == "road" else -1
         if key not in self._bnd_cache:
@@ -337,18 +361,15 @@ class Run:
         }
 
     # --- the loop ----------------------------------------------------------------------------------
-    def observation(self, av: AV, world: list[SumoVehicle], world_xy: np.ndarray) -> Observation:
+    def observation(self, av: AV, world: World, kinds: list[str]) -> Observation:
         """Build what ``av`` sees (sumo → bus)."""
         goal, kind = self._goal(av)
         others: list[Vehicle] = []
         if len(world):
-            near = np.flatnonzero(np.hypot(world_xy[:, 0] - av.state[0], world_xy[:, 1] - av.state[1]) < REACH)
-            for j in near:
-                w = world[j]
-                k = "parked" if w.id in self.parked_ids else "human"
-                others.append(
-                    Vehicle(w.id, k, w.x, w.y, w.speed * math.cos(w.h), w.speed * math.sin(w.h), w.h, w.length, w.width)
-                )
+            d = world.data
+            near = np.flatnonzero(np.hypot(d[:, sumo.X] - av.state[0], d[:, sumo.Y] - av.state[1]) < REACH)
+            for j, (x, y, h, _, _, length, width, vx, vy) in zip(near.tolist(), d[near].tolist(), strict=True):
+                others.append(Vehicle(world.ids[j], kinds[j], x, y, vx, vy, h, length, width))
         for o in self.avs.values():
             if o.id != av.id and o.id in self.in_sumo:
                 s = o.state
@@ -364,10 +385,10 @@ class Run:
             SCHEMA_VERSION,
             self.run_id,
             self.k,
-            self.sim.time(),
+            self.t,
             self.dt,
             av.id,
-            tuple(map(float, av.state)),
+            tuple(av.state.tolist()),
             goal,
             kind,
             bnd,
@@ -438,12 +459,10 @@ class Run:
         """One lockstep step."""
         t0 = time.perf_counter()
         # sumo → bus (the world as SUMO left it after the previous step)
-        world = self.world
-        world_xy = np.array([(w.x, w.y) for w in world]) if world else np.zeros((0, 2))
         active = [av for av in self.avs.values() if not av.reached]
         t_pub = time.perf_counter()
         for av in active:
-            data = busmod.encode(self.observation(av, world, world_xy))
+            data = busmod.encode(self.observation(av, self.world, self.kinds))
             if self.replay is None and not self.sumo_driver:
                 self.obs_pub[av.id].put(data)
             self.rec.message("obs", self.k, av.id, data)
@@ -461,24 +480,23 @@ class Run:
         else:
             waiting = {av.id for av in active if av.id in self.alive}
             cmds = self.collect(waiting, t_pub) if waiting else {}
-        # plant → sumo: one batched bicycle-model step for every AV
-        t_now = self.sim.time()
+        # plant → sumo: one bicycle-model step for every AV
+        t_now = self.t
         avs = list(self.avs.values())
         sumo_driven: set[str] = set()
-        states = np.stack([av.state for av in avs])
-        actions = np.empty((len(avs), 2))
-        for i, av in enumerate(avs):
+        actions = []
+        for av in avs:
             cmd = cmds.get(av.id)
             if cmd is not None and cmd.events:
                 for e in cmd.events:
                     self.rec.event("controller_event", self.k, t_now, av=av.id, detail=_parse_event(e))
             if cmd is not None and not av.reached:
-                actions[i] = (cmd.throttle, cmd.steer)
+                actions.append((cmd.throttle, cmd.steer))
                 av.decision_ms.append(cmd.compute_ms)
                 av.plan, av.plan_t0, av.plan_dt = cmd.plan, cmd.t + cmd.plan_dt, cmd.plan_dt
                 continue
             av.plan = ()  # braking (fallback or at its goal): the last plan no longer holds
-            actions[i] = dynamics.braking_action(av.state, av.params, self.dt)
+            actions.append(dynamics.braking_action(av.state, av.params, self.dt))
             if self.sumo_driver and not av.reached:
                 sumo_driven.add(av.id)  # baseline runs: SUMO's own driver model in the AV's place
                 continue
@@ -488,13 +506,13 @@ class Run:
                 self.rec.event("fallback", self.k, t_now, av=av.id, reason=reason, mode=self.cfg.fallback)
                 if self.cfg.fallback == "sumo":
                     sumo_driven.add(av.id)
-        noise = self.rng.normal(0.0, self.noise, size=states.shape) if self.noise.any() else None
-        states = dynamics.step(states, actions, self.scen.vehicle, self.dt, noise)
-        speeds = dynamics.speed(states)
+        # one noise draw for all AVs, as a batched step takes it; then the scalar step per AV (a handful)
+        noise = self.rng.normal(0.0, self.noise, size=(len(avs), 5)) if self.noisy else [None] * len(avs)
         for i, av in enumerate(avs):
             if av.id not in self.in_sumo:  # SUMO removed it: its own driver took it to the route's end
                 continue
-            av.state = states[i]
+            state = dynamics.step_one(av.state, actions[i], self.scen.vehicle, self.dt, noise[i])
+            av.state = np.array(state)
             if av.id in sumo_driven:
                 if not av.released:  # SUMO's own driver model takes the AV until commands come back
                     self.sim.release(av.id)
@@ -503,17 +521,17 @@ class Run:
             if av.released:
                 self.sim.resume(av.id)
                 av.released = False
-            self.sim.place(av.id, states[i, 0], states[i, 1], states[i, 4], float(speeds[i]), av.params.length)
+            self.sim.place(av.id, state[0], state[1], state[4], dynamics.speed_one(state), av.params.length)
         t_sumo = time.perf_counter()
         self.sim.step()
         self.sumo_ms.append((time.perf_counter() - t_sumo) * 1e3)
         self.k += 1
         self.read_world()
-        t = self.sim.time()
+        t = self.t
         for av in avs:  # goals and segments now: the next observation depends on them
             if not av.reached:
                 self._check_goal(av, t)
-        self.pending = (self.k, t, self.world)
+        self.pending = (self.k, t, self.world, self.kinds)
         self.step_ms.append((time.perf_counter() - t0) * 1e3)
         # what the lockstep costs beyond SUMO's step and the slowest controller's own compute
         compute = max((c.compute_ms for c in cmds.values()), default=0.0)
@@ -523,31 +541,34 @@ class Run:
         """Record step k and check its collisions and traffic metrics (deferred into step k+1's wait)."""
         if self.pending is None:
             return
-        k, t, world = self.pending
+        k, t, world, kinds = self.pending
         self.pending = None
-        self._record(k, t, world)
-        self._traffic(world, t)
+        self._record(k, t, world, kinds)
+        self._traffic(world, kinds, t)
         self._collisions(world, t)
         if k % BACKLOG_EVERY == 0:
             self._check_backlog()
 
     def read_world(self) -> None:
         """Read every non-AV vehicle from SUMO (once per step: obs k+1 and the record of step k share it)."""
-        everyone = self.sim.vehicles()
-        self.world = [w for w in everyone if w.id not in self.avs]
-        in_sumo = set()
-        for w in everyone:  # an AV driven by SUMO's fallback driver: the plant follows SUMO
-            av = self.avs.get(w.id)
-            if av is not None:
-                in_sumo.add(w.id)
-                if av.released:
-                    av.state = np.asarray(dynamics.make_state(w.x, w.y, w.speed, w.h), dtype=float)
+        self.t = self.sim.time()
+        everyone = self.sim.world()
+        others, in_sumo = [], set()
+        for i, vid in enumerate(everyone.ids):
+            av = self.avs.get(vid)
+            if av is None:
+                others.append(i)
+                continue
+            in_sumo.add(vid)
+            if av.released:  # an AV driven by SUMO's fallback driver: the plant follows SUMO
+                x, y, h, v = everyone.data[i, [sumo.X, sumo.Y, sumo.H, sumo.SPEED]].tolist()
+                av.state = np.asarray(dynamics.make_state(x, y, v, h), dtype=float)
+        self.world = everyone.take(others)
+        self.kinds = ["parked" if vid in self.parked_ids else "human" for vid in self.world.ids]
         for vid in sorted(self.in_sumo - in_sumo):
             self._left_network(self.avs[vid])
         self.in_sumo = in_sumo
-        for w in self.world:
-            if w.id not in self.parked_ids:
-                self.humans_seen.add(w.id)
+        self.humans_seen.update(vid for vid, kind in zip(self.world.ids, self.kinds, strict=True) if kind == "human")
 
     def _left_network(self, av: AV) -> None:
         """SUMO removed an AV (its driver model drove it off the end of its route)."""
@@ -559,55 +580,53 @@ class Run:
             av.reached, av.time_to_goal = True, round(self.k * self.dt, 6)
             self.rec.event("goal_reached", self.k, t, av=av.id)
 
-    def _record(self, k: int, t: float, world: list[SumoVehicle]) -> None:
+    def _record(self, k: int, t: float, world: World, kinds: list[str]) -> None:
         rows = [
-            _ROW % (k, t, av.id, "av", *av.state, dynamics.speed(av.state))
+            _ROW % (k, t, av.id, "av", *av.state.tolist(), dynamics.speed_one(av.state))
             for av in self.avs.values()
             if av.id in self.in_sumo
         ]
-        for w in world:
-            kind = "parked" if w.id in self.parked_ids else "human"
-            c, sn = math.cos(w.h), math.sin(w.h)
-            rows.append(_ROW % (k, t, w.id, kind, w.x, w.y, w.speed * c, w.speed * sn, w.h, w.speed))
+        # a row of the world is sumo.COLUMNS: x, y, h, speed, accel, length, width, vx, vy
+        for vid, kind, (x, y, h, v, _, _, _, vx, vy) in zip(world.ids, kinds, world.data.tolist(), strict=True):
+            rows.append(_ROW % (k, t, vid, kind, x, y, vx, vy, h, v))
         self.rec.step_text("".join(rows))
 
-    def _traffic(self, world: list[SumoVehicle], t: float) -> None:
+    def _traffic(self, world: World, kinds: list[str], t: float) -> None:
         """Per AV: speed vs humans on the same stretch, time to collision, lateral clearance, hard brakes."""
-        if not world:
-            for av in self.avs.values():
-                if not av.reached:
-                    av.speeds.append(abs(float(dynamics.speed(av.state))))
-            return
-        w = np.array([(v.x, v.y, v.h, v.speed, v.accel, v.length, v.width) for v in world])
-        humans = np.array([v.id not in self.parked_ids for v in world])
         for av in self.avs.values():
             if av.reached:
                 continue
-            x, y, _, _, h = av.state
-            v_av = float(dynamics.speed(av.state))
+            x, y, _, _, h = av.state.tolist()
+            v_av = dynamics.speed_one(av.state)
             av.speeds.append(abs(v_av))
+            if not len(world):
+                continue
+            # every metric looks at the vehicles within TRAFFIC_REACH only: a handful, one by one
+            near = np.flatnonzero(np.hypot(world.data[:, sumo.X] - x, world.data[:, sumo.Y] - y) < TRAFFIC_REACH)
             c, s = math.cos(h), math.sin(h)
-            dx, dy = w[:, 0] - x, w[:, 1] - y
-            lon, lat = c * dx + s * dy, -s * dx + c * dy
-            near = np.hypot(dx, dy) < TRAFFIC_REACH
-            same_dir = np.cos(w[:, 2] - h) > math.cos(math.radians(45))
-            stretch = near & same_dir & humans
-            av.human_speeds.extend(w[stretch, 3].tolist())
-            # along the AV's axis: gaps ahead/behind in its corridor, and closing speeds
-            half_l = (av.params.length + w[:, 5]) / 2
-            half_w = (av.params.width + w[:, 6]) / 2
-            v_lon = w[:, 3] * np.cos(w[:, 2] - h)
-            corridor = near & (np.abs(lat) < half_w)
-            gap = np.abs(lon) - half_l
-            closing = np.where(lon > 0, v_av - v_lon, v_lon - v_av)
-            ttc_mask = corridor & (gap > 0) & (closing > 1e-3)
-            if ttc_mask.any():
-                av.min_ttc = min(av.min_ttc, float((gap[ttc_mask] / closing[ttc_mask]).min()))
-            beside = near & (np.abs(lon) < half_l)
-            if beside.any():
-                av.min_lateral = min(av.min_lateral, float(np.maximum(np.abs(lat[beside]) - half_w[beside], 0).min()))
-            behind = corridor & (lon < 0) & same_dir & humans
-            braking = {world[j].id for j in np.flatnonzero(behind & (w[:, 4] < HARD_BRAKE))}
+            braking = set()
+            for j, (wx, wy, wh, v, accel, length, width) in zip(
+                near.tolist(), world.data[near, : sumo.VX].tolist(), strict=True
+            ):
+                human = kinds[j] == "human"
+                dx, dy = wx - x, wy - y
+                lon, lat = c * dx + s * dy, -s * dx + c * dy
+                same_dir = math.cos(wh - h) > SAME_DIRECTION
+                if same_dir and human:  # on the same stretch
+                    av.human_speeds.append(v)
+                # along the AV's axis: gaps ahead/behind in its corridor, and closing speeds
+                half_l = (av.params.length + length) / 2
+                half_w = (av.params.width + width) / 2
+                v_lon = v * math.cos(wh - h)
+                corridor = abs(lat) < half_w
+                gap = abs(lon) - half_l
+                closing = v_av - v_lon if lon > 0 else v_lon - v_av
+                if corridor and gap > 0 and closing > 1e-3:
+                    av.min_ttc = min(av.min_ttc, gap / closing)
+                if abs(lon) < half_l:  # beside
+                    av.min_lateral = min(av.min_lateral, max(abs(lat) - half_w, 0.0))
+                if corridor and lon < 0 and same_dir and human and accel < HARD_BRAKE:  # braking behind
+                    braking.add(world.ids[j])
             for vid in sorted(braking - av.braking_now):
                 av.hard_brakers.add(vid)
                 self.rec.event("human_hard_brake", self.k, t, av=av.id, human=vid)
@@ -628,28 +647,44 @@ class Run:
                     warning="SUMO cannot insert this flow's demand as given",
                 )
 
-    def _collisions(self, world: list[SumoVehicle], t: float) -> None:
+    def _collisions(self, world: World, t: float) -> None:
         avs = [a for a in self.avs.values() if a.id in self.in_sumo]  # an AV that left the network hits nothing
         if not avs:
             return
-        av_arr = np.array([(*a.state[[0, 1, 4]], a.params.length, a.params.width) for a in avs])
-        av_fp = footprints(*av_arr.T)
-        w_arr = np.array([(w.x, w.y, w.h, w.length, w.width) for w in world]).reshape(-1, 5)
+        # footprints (x, y, h, length, width) and their bounding circles: two footprints are at least
+        # (centre distance - both radii) apart
+        states = [a.state.tolist() for a in avs]
+        av_rows = [(s[0], s[1], s[4], a.params.length, a.params.width) for a, s in zip(avs, states, strict=True)]
+        av_radius = [0.5 * math.hypot(r[3], r[4]) for r in av_rows]
+        w = world.data
+        w_radius = 0.5 * np.hypot(w[:, sumo.LENGTH], w[:, sumo.WIDTH])
         for i, av in enumerate(avs):
-            fp = av_fp[i]
+            x, y, h, length, width = av_rows[i]
+            # exact footprint distances for the other AVs and the vehicles within CLEARANCE_REACH, but only
+            # where the bounding circles come closer than the AV's clearance so far: the others can neither
+            # touch it nor lower its minimum clearance
+            reach = av.min_clearance + av_radius[i] + 1e-6
+            near = []
+            if len(world):
+                dist = np.hypot(w[:, sumo.X] - x, w[:, sumo.Y] - y)
+                near = np.flatnonzero((dist < CLEARANCE_REACH) & (dist - w_radius < reach)).tolist()
+            near_avs = [
+                j for j, r in enumerate(av_rows) if j != i and math.hypot(r[0] - x, r[1] - y) - av_radius[j] < reach
+            ]
+            fp = vehicle_polygon(x, y, h, length, width) if near or near_avs else None
             contacts = set()
-            # exact footprint distances only for vehicles that can be within CLEARANCE_REACH
-            near = np.flatnonzero(np.hypot(w_arr[:, 0] - av_arr[i, 0], w_arr[:, 1] - av_arr[i, 1]) < CLEARANCE_REACH)
-            ids = [world[j].id for j in near] + [o.id for j, o in enumerate(avs) if j != i]
-            polys = np.concatenate(
-                [footprints(*w_arr[near].T) if len(near) else np.empty(0, dtype=object), np.delete(av_fp, i)]
-            )
-            if len(polys):
-                d = shapely.distance(fp, polys)
+            if near or near_avs:
+                cols = [sumo.X, sumo.Y, sumo.H, sumo.LENGTH, sumo.WIDTH]
+                others = np.concatenate([w[near][:, cols], np.array([av_rows[j] for j in near_avs]).reshape(-1, 5)])
+                d = shapely.distance(fp, footprints(*others.T))
                 av.min_clearance = min(av.min_clearance, float(d.min()))
-                contacts.update(ids[j] for j in np.flatnonzero(d <= 0.0))
-            if not av.reached and not self.drivable.contains(fp):
-                contacts.add("boundary")
+                ids = [world.ids[j] for j in near] + [avs[j].id for j in near_avs]
+                contacts.update(ids[j] for j in np.flatnonzero(d <= 0.0).tolist())
+            # the boundary: a centre deep inside the drivable area (by more than the bounding circle) is inside
+            if not av.reached and not shapely.contains_xy(self._deep_inside(av_radius[i]), x, y):
+                fp = vehicle_polygon(x, y, h, length, width) if fp is None else fp
+                if not self.drivable.contains(fp):
+                    contacts.add("boundary")
             for c in sorted(contacts - av.contacts):
                 av.collisions += 1
                 self.rec.event("collision", self.k, t, av=av.id, other=c)
@@ -671,7 +706,7 @@ class Run:
     def _check_goal(self, av: AV, t: float) -> None:
         if self.net.kind == "lot":
             pos, dh = self._goal_errors(av)
-            if parked(av.state[0], av.state[1], av.state[4], float(dynamics.speed(av.state)), self._goal(av)[0]):
+            if parked(av.state[0], av.state[1], av.state[4], dynamics.speed_one(av.state), self._goal(av)[0]):
                 av.reached, av.time_to_goal = True, round(self.k * self.dt, 6)
                 self.rec.event(
                     "goal_reached",
@@ -951,9 +986,7 @@ def _prepare_world(r: Run, sim: Sumo) -> None:
         sim.step()
         for av in r.avs.values():
             if av.id in sim.ids():
-                sim.place(
-                    av.id, av.state[0], av.state[1], av.state[4], float(dynamics.speed(av.state)), av.params.length
-                )
+                sim.place(av.id, av.state[0], av.state[1], av.state[4], dynamics.speed_one(av.state), av.params.length)
     r.read_world()
     missing = [a for a in r.avs if a not in sim.ids()]
     if missing:
