@@ -198,6 +198,8 @@ class Run:
         self.pending: tuple[int, float, World, list[str]] | None = None
         """Step k's bookkeeping (record, collisions, metrics), done during step k+1's wait for commands."""
         self.in_sumo: set[str] = set()
+        self.leaving: list[str] = []
+        """AVs past their road's last exit: removed from SUMO once their last step is recorded."""
         """AV ids SUMO has in its network after the last step."""
         self.sumo_driver = cfg.controller == SUMO_DRIVER
         """No controller processes: SUMO's driver model drives every AV (a baseline for traffic metrics)."""
@@ -546,6 +548,12 @@ class Run:
         self._record(k, t, world, kinds)
         self._traffic(world, kinds, t)
         self._collisions(world, t)
+        for vid in self.leaving:
+            if vid in self.in_sumo:
+                self.sim.remove(vid)
+                self.in_sumo.discard(vid)
+                self.rec.event("av_left_network", k, t, av=vid)
+        self.leaving.clear()
         if k % BACKLOG_EVERY == 0:
             self._check_backlog()
 
@@ -728,6 +736,9 @@ class Run:
         if av.segment >= len(segs):
             av.reached, av.time_to_goal = True, round(self.k * self.dt, 6)
             self.rec.event("goal_reached", self.k, t, av=av.id)
+            # past the road's last exit it leaves, as SUMO's own drivers do at their routes' ends (held
+            # there it would be a stopped car at the end of the road), once this step is recorded
+            self.leaving.append(av.id)
 
     def summary(self, interrupted: bool, wall: float, error: str | None = None) -> dict:
         """The summary.json contract."""

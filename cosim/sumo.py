@@ -185,6 +185,10 @@ class Sumo:
         self._m.vehicle.setLaneChangeMode(vid, 1621)
         self._m.vehicle.setSpeed(vid, -1)
 
+    def remove(self, vid: str) -> None:
+        """Take ``vid`` out of the simulation: an AV past the end of its road, as SUMO does at routes' ends."""
+        self._m.vehicle.remove(vid)
+
     def resume(self, vid: str) -> None:
         """Take ``vid`` back from SUMO's driver: positions come from :meth:`place` again."""
         self._m.vehicle.setSpeedMode(vid, 0)

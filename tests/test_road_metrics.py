@@ -47,6 +47,12 @@ def test_av_alone_completes_every_segment_and_has_no_traffic_metrics(tmp_path):
     assert s["segments_completed"] == s["segments_total"]
     assert [e["segment"] for e in events if e["event"] == "segment_completed"] == list(range(10))
     assert s["avs"][0]["reached"] and s["collisions"] == 0
+    # past the last exit the AV leaves the network (it is no stopped car at the road's end)
+    kinds = [e["event"] for e in events]
+    assert kinds.index("av_left_network") == kinds.index("goal_reached") + 1
+    rows = (tmp_path / "run-s" / "trajectories.csv").read_text().splitlines()
+    last_av_step = max(int(r.split(",")[0]) for r in rows[1:] if r.split(",")[2] == "av0")
+    assert last_av_step == round(s["avs"][0]["time_to_goal_s"] / 0.1) == s["steps"]  # its last step is recorded
     assert s["humans"] == 0
     assert s["human_speed_mps"] is None and s["min_ttc_s"] is None
     assert s["min_lateral_clearance_m"] is None
