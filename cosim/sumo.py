@@ -186,7 +186,12 @@ class Sumo:
         self._m.vehicle.setSpeed(vid, -1)
 
     def remove(self, vid: str) -> None:
-        """Take ``vid`` out of the simulation: an AV past the end of its road, as SUMO does at routes' ends."""
+        """Take ``vid`` out of the simulation: an AV past the end of its road, as SUMO does at routes' ends.
+
+        Its subscription goes first: removed while subscribed, libsumo fails the next step with "Vehicle
+        is not known" (libsumo 1.28; tests/test_road_metrics.py).
+        """
+        self._m.vehicle.unsubscribe(vid)
         self._m.vehicle.remove(vid)
 
     def resume(self, vid: str) -> None:

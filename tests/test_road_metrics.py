@@ -70,6 +70,15 @@ def test_av_alone_completes_every_segment_and_has_no_traffic_metrics(tmp_path):
         assert s["avs"][0][k] == s[k]
 
 
+def test_avs_leave_the_road_one_by_one_and_the_run_goes_on(tmp_path):
+    avs = "".join(f'[[av]]\nid = "av{i}"\ngoal = "exit"\n' for i in range(2))
+    s, events = run(tmp_path, header("unmarked-road", 1400) + avs)
+    assert "error" not in s and all(a["reached"] for a in s["avs"]), s
+    left = [e for e in events if e["event"] == "av_left_network"]
+    assert sorted(e["av"] for e in left) == ["av0", "av1"] and left[0]["step"] < left[1]["step"]
+    assert s["collisions"] == 0 and not any(e["event"] == "fatal" for e in events)
+
+
 def test_parked_car_ahead_in_the_corridor_gives_a_small_ttc(tmp_path):
     """AV at 10 m/s, 20 m behind the centre of a parked car in its corridor: TTC at step 0 = 15.5 m / 10 m/s."""
     p = networks.get("unmarked-bottleneck").roadside_spot("P0").spot
