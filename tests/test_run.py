@@ -179,7 +179,7 @@ def test_external_controllers_started_by_hand(tmp_path):
 
 
 def test_ctrl_c_keeps_finished_steps(tmp_path):
-    # a run that does not end by itself before the signal: the reference controller parks none of the
+    # a run that does not end by itself before the signal: the reference controller does not park all
     # three AVs in the 10-spot lot on this seed (an AV on a road leaves it at the end, and the run ends)
     out = tmp_path / "int"
     sim = subprocess.Popen(
