@@ -179,8 +179,8 @@ def test_external_controllers_started_by_hand(tmp_path):
 
 
 def test_ctrl_c_keeps_finished_steps(tmp_path):
-    # a run that does not end by itself before the signal: the reference controller does not park all
-    # three AVs in the 10-spot lot on this seed (an AV on a road leaves it at the end, and the run ends)
+    # a run that does not end by itself before the signal: the AV needs minutes of sim time for the 5 km
+    # road (an AV leaves a road at its end, and then the run ends)
     out = tmp_path / "int"
     sim = subprocess.Popen(
         [
@@ -188,9 +188,7 @@ def test_ctrl_c_keeps_finished_steps(tmp_path):
             "-m",
             "cosim",
             "run",
-            "parking-10x6",
-            "--seed",
-            "1",
+            "unmarked-road-long",
             "--controller",
             "reference",
             "--steps",
