@@ -30,7 +30,7 @@ from controllers.base import Action, Controller, params_of, register
 from controllers.efe import EFEConfig, EFEResult, action_nll, expected_free_energy, policy_posterior
 from controllers.reward import HOLD_TOL, PreferenceConfig, Scene, in_spot, road_frame
 from controllers.vfe import VFEConfig, VFEMonitor
-from cosim.bus import Observation
+from cosim.bus import MAX_PLAN, Observation
 from cosim.dynamics import braking_action, speed, wrap_angle
 
 
@@ -69,8 +69,9 @@ class AIFConfig:
     from the segment's centre line (0: keep it; positive: drift left), plus one toward the centre;
     clipped to the segment's width. Each is tracked closed-loop inside the rollout (pure pursuit)."""
     share_plan: bool = True
-    """Send the chosen rollout's poses with each command (``Command.plan``): the other AVs' controllers then
-    predict this AV along its intended path instead of at constant velocity (docs/controllers.md)."""
+    """Send the chosen rollout's poses with each command (``Command.plan``, at most ``MAX_PLAN`` of them): the
+    other AVs' controllers then predict this AV along its intended path as well as at constant velocity
+    (docs/controllers.md)."""
     hold_when_parked: bool = True
     """Once in the spot (issue 4's test) brake and stay: Algorithm 1 line 13 runs *until* parked."""
     pref: PreferenceConfig = field(default_factory=PreferenceConfig)
@@ -362,7 +363,7 @@ class AIFController(Controller):
         self.plan = np.concatenate([fine[1:], fine[-1:]], 0)
         self.prev_action = a
         # the intended path goes out with the command: the other AVs plan around it (cosim.bus.Vehicle.plan)
-        path = tuple(map(tuple, states[idx][:, (0, 1, 4)].tolist())) if cfg.share_plan else ()
+        path = tuple(map(tuple, states[idx, :MAX_PLAN][:, (0, 1, 4)].tolist())) if cfg.share_plan else ()
         return Action(float(a[0]), float(a[1]), path, dt if path else 0.0)
 
 
