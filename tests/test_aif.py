@@ -71,3 +71,18 @@ def test_non_finite_observation_is_rejected():
     c = aif()
     with pytest.raises(ValueError, match="non-finite"):
         c.act(obs)
+
+
+def test_the_shared_path_fits_the_bus():
+    # the chosen rollout goes out with the command; a horizon longer than the bus takes is cut to MAX_PLAN
+    from cosim.bus import MAX_PLAN, SCHEMA_VERSION, Command, decode, encode
+
+    p = VehicleParams()
+    for horizon in (20, MAX_PLAN + 6):
+        c = aif(horizon=horizon)
+        obs = make_observation(LOT, make_state(4.0, 9.5, 1.0, 0.0), SPOTS["B1"], [], 0, 0.1, p)
+        c.reset(obs)
+        a = c.act(obs)
+        assert len(a.plan) == min(horizon, MAX_PLAN) and a.plan_dt == pytest.approx(0.2)
+        cmd = Command(SCHEMA_VERSION, "r", 0, 0.0, "av0", a.throttle, a.steer, 1.0, "", (), a.plan, a.plan_dt)
+        assert decode(encode(cmd), Command).plan == a.plan
