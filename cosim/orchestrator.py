@@ -1061,11 +1061,14 @@ def main(cfg: RunConfig) -> int:
     def on_term(signum: int, frame: object) -> None:
         raise KeyboardInterrupt
 
-    old = signal.signal(signal.SIGTERM, on_term)
+    # SIGINT too, explicitly: a process started with SIGINT ignored (a background job, or a parent that
+    # ignores it — seen in the full test suite) would otherwise never get Python's KeyboardInterrupt
+    old = {sig: signal.signal(sig, on_term) for sig in (signal.SIGTERM, signal.SIGINT)}
     try:
         s = run(cfg)
     finally:
-        signal.signal(signal.SIGTERM, old)
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
     reached = sum(a["reached"] for a in s["avs"])
     print(
         f"cosim: {s['scenario']} with {s['controller']}: {s['steps']} steps, {reached}/{len(s['avs'])} AVs at "

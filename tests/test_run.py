@@ -199,6 +199,7 @@ def test_ctrl_c_keeps_finished_steps(tmp_path):
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN),  # as a background job starts
     )
     traj = out / "trajectories.csv"
     t0 = time.monotonic()
