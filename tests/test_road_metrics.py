@@ -41,6 +41,12 @@ def header(network, steps):
     return f'name = "t"\nnetwork = "{network}"\nseed = 1\nstep_length = 0.1\nsteps = {steps}\n'
 
 
+def av_and_flow(network, steps, route):
+    """One AV to the exit and 1800 cars/h on ``route``."""
+    return (header(network, steps) + '[[av]]\nid = "av0"\ngoal = "exit"\n'
+            f'[[flow]]\ntype = "car"\nroute = "{route}"\nvehs_per_hour = 1800\n')
+
+
 def test_av_alone_completes_every_segment_and_has_no_traffic_metrics(tmp_path):
     s, events = run(tmp_path, header("unmarked-road", 1200) + '[[av]]\nid = "av0"\ngoal = "exit"\n')
     assert s["segments_total"] == len(networks.get("unmarked-road").segments) == 10
@@ -97,11 +103,7 @@ def test_parked_car_ahead_in_the_corridor_gives_a_small_ttc(tmp_path):
 
 
 def test_flow_in_the_avs_direction_gives_a_human_speed(tmp_path):
-    text = (
-        header("unmarked-road", 300) + '[[av]]\nid = "av0"\ngoal = "exit"\n'
-        '[[flow]]\ntype = "car"\nroute = "east"\nvehs_per_hour = 1800\n'
-    )
-    s, _ = run(tmp_path, text)
+    s, _ = run(tmp_path, av_and_flow("unmarked-road", 300, "east"))
     assert s["humans"] > 0
     assert s["human_speed_mps"] is not None and s["human_speed_mps"] > 1.0
     assert s["av_speed_mps"] > 1.0
@@ -109,11 +111,7 @@ def test_flow_in_the_avs_direction_gives_a_human_speed(tmp_path):
 
 def test_oncoming_flow_on_a_shared_carriageway_gives_lateral_clearance_but_no_human_speed(tmp_path):
     """Oncoming humans pass beside the AV (finite lateral clearance) but are not on its stretch (opposite way)."""
-    text = (
-        header("unmarked-two-way", 400) + '[[av]]\nid = "av0"\ngoal = "exit"\n'
-        '[[flow]]\ntype = "car"\nroute = "west"\nvehs_per_hour = 1800\n'
-    )
-    s, _ = run(tmp_path, text)
+    s, _ = run(tmp_path, av_and_flow("unmarked-two-way", 400, "west"))
     assert s["humans"] > 0
     assert s["min_lateral_clearance_m"] is not None
     assert 0.0 <= s["min_lateral_clearance_m"] < 9.0
