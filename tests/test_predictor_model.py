@@ -20,7 +20,7 @@ from controllers.predictor import (
     save_checkpoint,
     train,
 )
-from controllers.predictor.evaluate import coverage, evaluate
+from controllers.predictor.evaluate import coverage, evaluate, variance_scale
 from controllers.predictor.model import censored_gaussian_nll
 from controllers.predictor.reverse import Transitions
 from cosim import dynamics as dyn
@@ -72,6 +72,21 @@ def test_coverage_known_answer():
     assert cov["coverage_1sigma"]["overall"] == pytest.approx(10 / 20)
 
 
+def test_variance_scale_known_answer():
+    # Errors drawn with 2x, 1x and 0.5x the predicted std: σ-scaling finds those factors, and the scaled
+    # std then covers the Gaussian shares.
+    rng = np.random.default_rng(3)
+    std = rng.uniform(0.1, 1.0, (50000, 5))
+    true_factor = np.array([2.0, 1.0, 0.5, 1.0, 3.0])
+    err = std * true_factor * rng.standard_normal(std.shape)
+    c = variance_scale(err, std)
+    np.testing.assert_allclose(c, true_factor, rtol=0.02)
+    cov = coverage(err, std * c)
+    for k, ideal in ((1, 0.6827), (2, 0.9545), (3, 0.9973)):
+        assert all(abs(v - ideal) < 0.01 for v in cov[f"coverage_{k}sigma"].values())
+    assert variance_scale(np.array([[3.0, -1.0]]), np.array([[1.5, 2.0]])).tolist() == [2.0, 0.5]
+
+
 def _exact_predictor(action, noise_std):
     """A predictor whose action law is a point mass at ``action`` and whose Σ^{1/2} is ``noise_std``."""
     pred = MotionPredictor(P, 0.1, ModelConfig(sigma_floor=1e-6))
@@ -104,6 +119,12 @@ def test_metrics_known_answer():
     for k, ideal in ((1, 0.6827), (2, 0.9545), (3, 0.9973)):
         assert abs(m[f"coverage_{k}sigma"]["overall"] - ideal) < 0.01
     assert m["baseline_mse"]["persistence"] == pytest.approx(m["mse"], rel=0.01)
+    # An over-confident copy (Σ^{1/2} a third of the truth) under-covers; its std_scale repairs that.
+    over = _exact_predictor(a.tolist(), (sd / 3).tolist())
+    assert evaluate(over, tr, n_samples=8)["coverage_1sigma"]["overall"] < 0.35
+    over.std_scale.fill_(3.0)
+    m3 = evaluate(over, tr, n_samples=8)
+    assert abs(m3["coverage_1sigma"]["overall"] - 0.6827) < 0.01 and m3["std_scale"]["vy"] == 3.0
     assert m["baseline_mse"]["zero_action"] > m["mse"]
     assert set(m) >= {"mse", "per_dim_mse", "coverage_1sigma", "coverage_2sigma", "coverage_3sigma",
                       "baseline_mse", "n", "definition"}
@@ -119,6 +140,9 @@ def test_tiny_training_loss_falls_and_refine_improves(tmp_path):
     tr_all = reverse_dataset(ds)
     assert info["n_val"] == np.isin(tr_all.episode, info["val_episodes"]).sum() > 0
     assert info["n_train"] + info["n_val"] == len(tr_all)
+    # The predictive std is calibrated on the validation split: the scale is stored and used.
+    assert info["std_scale"] == pred.std_scale.tolist() and len(info["std_scale"]) == 5
+    assert all(0.3 < c < 3.0 for c in info["std_scale"]) and info["std_scale"] != [1.0] * 5
     # API shapes.
     tr = reverse_dataset(collect(SamplerConfig(episodes=8, horizon=40), 99))
     st_ = torch.as_tensor(tr.states[:64], dtype=torch.float32)
@@ -136,6 +160,12 @@ def test_tiny_training_loss_falls_and_refine_improves(tmp_path):
     back = load_predictor(tmp_path / "m.pt")
     torch.testing.assert_close(back.action_distribution(st_, g), pred.action_distribution(st_, g))
     assert back.dt == 0.1 and back.params == P
+    torch.testing.assert_close(back.std_scale, pred.std_scale)
+    gen = torch.Generator().manual_seed(0)
+    _, raw_std, _ = pred.predictive(st_, g, 16, torch.Generator().manual_seed(0))
+    pred.std_scale.fill_(1.0)
+    _, one_std, _ = pred.predictive(st_, g, 16, gen)
+    torch.testing.assert_close(raw_std, one_std * back.std_scale)
 
 
 def test_load_predictor_errors(tmp_path):
@@ -174,9 +204,11 @@ def test_checkpoint_carries_the_architecture(tmp_path):
     save_checkpoint(old, tmp_path / "old.pt")
     blob = torch.load(tmp_path / "old.pt", weights_only=True)
     del blob["model_config"]["activation"]
+    del blob["state_dict"]["std_scale"]  # and from before the calibration: loads uncalibrated
     torch.save(blob, tmp_path / "old.pt")
     back = load_predictor(tmp_path / "old.pt")
     assert back.config.hidden == 128 and isinstance(back.encoder[1], torch.nn.SiLU)
+    assert back.std_scale.tolist() == [1.0] * 5
     s = torch.as_tensor(dyn.make_state(np.arange(4.0), np.zeros(4), np.ones(4), np.zeros(4)), dtype=torch.float32)
     g = torch.tensor([[5.0, 0.0, 0.0]]).expand(4, 3)
     torch.testing.assert_close(back.action_distribution(s, g), old.action_distribution(s, g))

@@ -71,7 +71,9 @@ def load_predictor(path: str | Path | None = None) -> MotionPredictor:
         config = ModelConfig(**mc)
         params = VehicleParams(**blob["params"])
         pred = MotionPredictor(params, float(blob["dt"]), config)
-        pred.load_state_dict(blob["state_dict"])
+        state = dict(blob["state_dict"])
+        state.setdefault("std_scale", torch.ones(5))  # checkpoints from before the calibration: uncalibrated
+        pred.load_state_dict(state)
     except (KeyError, TypeError, ValueError, RuntimeError) as e:
         raise PredictorError(path, f"checkpoint config does not match this code: {e}") from None
     pred.info = blob.get("info", {})

@@ -61,6 +61,16 @@ def coverage(err: np.ndarray, std: np.ndarray) -> dict[str, dict[str, float]]:
     return out
 
 
+def variance_scale(err: np.ndarray, std: np.ndarray) -> np.ndarray:
+    """σ-scaling: per dimension the factor ``c_d`` minimising the Gaussian NLL of ``err`` under ``N(0, (c_d std)²)``.
+
+    ``c_d = sqrt(mean((err_d / std_d)²))`` over the transitions ``[n, 5]``; 1 where the predicted std was
+    already right on average. Fitted on the validation split after training (``TrainConfig.calibrate``).
+    """
+    z2 = (np.asarray(err, dtype=float) / np.asarray(std, dtype=float)) ** 2
+    return np.sqrt(z2.mean(0))
+
+
 def evaluate(pred: MotionPredictor, tr: Transitions, n_samples: int = 256, seed: int = 0) -> dict:
     """Table II metrics for ``pred`` on ``tr`` (a dict ready for ``metrics.json``)."""
     if len(tr) == 0:
@@ -92,6 +102,7 @@ def evaluate(pred: MotionPredictor, tr: Transitions, n_samples: int = 256, seed:
         "improvement_vs_persistence": 1.0 - mse / base["persistence"] if base["persistence"] > 0 else None,
         "mean_predictive_std": _per_dim(std.mean(0)),
         "state_noise_std": _per_dim(pred.state_noise_std.double().numpy()),
+        "std_scale": _per_dim(pred.std_scale.double().numpy()),
         "n_samples": n_samples,
         "ideal": {f"coverage_{k}sigma": v for k, v in IDEAL.items()},
     }

@@ -143,6 +143,9 @@ class MotionPredictor(nn.Module):
         self.register_buffer(
             "half_range", torch.tensor([params.max_accel, params.max_steer], dtype=torch.float32)
         )
+        self.register_buffer("std_scale", torch.ones(5))
+        """Per-dimension factor on the predictive std, fitted on the validation split after training
+        (σ-scaling, :func:`controllers.predictor.evaluate.variance_scale`); ones = uncalibrated."""
 
     # ------------------------------------------------------------------------------------------ encoder
     def features(self, states: Tensor, goals: Tensor) -> Tensor:
@@ -213,7 +216,8 @@ class MotionPredictor(nn.Module):
         """Next-state predictive distribution: mean ``[B, 5]``, std ``[B, 5]``, and one reparameterised sample.
 
         Monte Carlo: ``n_samples`` actions from ``p(a|S)`` through the bicycle model; variance = sample
-        variance + ``Σ``. Heading statistics are taken on the wrapped change of heading. Differentiable.
+        variance + ``Σ``; the std is then multiplied by :attr:`std_scale` (the validation calibration).
+        Heading statistics are taken on the wrapped change of heading. Differentiable.
         """
         k = n_samples or self.config.mc_samples
         mean_a, std_a, _, noise_var = self._heads(states, goals)
@@ -225,7 +229,7 @@ class MotionPredictor(nn.Module):
         var = d.var(0, unbiased=True) + noise_var
         mean = states + dm
         mean = torch.cat([mean[..., :4], dyn.wrap_angle(mean[..., 4:5])], -1)
-        return mean, var.sqrt(), nxt[0]
+        return mean, var.sqrt() * self.std_scale, nxt[0]
 
     def forward(self, states: Tensor, goals: Tensor) -> tuple[Tensor, Tensor]:
         """Predictive next-state mean and std (the module's call form)."""

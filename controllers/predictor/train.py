@@ -10,8 +10,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from .evaluate import predict_all, variance_scale
 from .forward import Dataset
-from .model import ModelConfig, MotionPredictor
+from .model import ModelConfig, MotionPredictor, wrapped_error
 from .reverse import Transitions, reverse_dataset
 
 
@@ -33,6 +34,9 @@ class TrainConfig:
     """Seeds the split, the initial weights and the Monte Carlo draws."""
     threads: int = 2
     """torch intra-op threads (this machine has 2 cores)."""
+    calibrate: bool = True
+    """After training, fit the predictive std's per-dimension scale on the validation split
+    (:func:`controllers.predictor.evaluate.variance_scale`, stored as ``MotionPredictor.std_scale``)."""
 
     def to_dict(self) -> dict:
         """JSON-able form."""
@@ -125,6 +129,10 @@ def train(
         if progress is not None:
             progress(epoch, cfg.epochs, {"train": train_parts["loss"], "val": val_parts.get("loss", float("nan"))})
     pred.eval()
+    if cfg.calibrate and len(va):
+        mean, std, _ = predict_all(pred, va, seed=cfg.seed)
+        err = wrapped_error(torch.as_tensor(mean), torch.as_tensor(va.next_states)).numpy()
+        pred.std_scale.copy_(torch.as_tensor(variance_scale(err, std), dtype=torch.float32))
     info = {
         "data_sha256": ds.sha256,
         "data_seed": ds.seed,
@@ -134,6 +142,7 @@ def train(
         "n_val": len(va),
         "val_episodes": sorted(int(e) for e in np.unique(va.episode)),
         "history": history,
+        "std_scale": pred.std_scale.tolist(),
     }
     return pred, info
 
