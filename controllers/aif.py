@@ -74,6 +74,24 @@ class AIFConfig:
     (docs/controllers.md)."""
     hold_when_parked: bool = True
     """Once in the spot (issue 4's test) brake and stay: Algorithm 1 line 13 runs *until* parked."""
+    reentry: bool = True
+    """Spots only: an AV that has stood still near its spot without being in it (askew, or off to one side)
+    for ``reentry_after`` seconds pulls out to a staging pose on the spot's axis, ``reentry_distance`` out
+    in the aisle, and then enters again (docs/controllers.md): the pull-out-and-re-enter is longer than
+    the planning horizon, so the planner alone does not find it."""
+    reentry_after: float = 3.0
+    """Seconds at rest (speed below ``reentry_speed``) within ``reentry_radius`` of the spot before re-entering [s]."""
+    reentry_speed: float = 0.15
+    """Speed below which the AV counts as at rest for the re-entry trigger [m/s]."""
+    reentry_radius: float = 3.0
+    """Distance of the AV's centre from the spot's centre within which standing still triggers a re-entry [m]."""
+    reentry_distance: float = 6.0
+    """Staging pose: this far from the spot's centre toward the aisle, on its axis [m] (a 5.5 m space and
+    an 8 m aisle: a 4.5 m car there is clear of the space and of the opposite row)."""
+    reentry_reached: tuple[float, float] = (0.6, 10.0)
+    """The staging pose counts as reached within this position [m] and axis heading [deg] error (any speed)."""
+    reentry_timeout: float = 10.0
+    """Give up the staging pose after this long and head for the spot again [s]."""
     pref: PreferenceConfig = field(default_factory=PreferenceConfig)
     """Preference C_β (eq. 29–31)."""
     efe: EFEConfig = field(default_factory=lambda: EFEConfig(gamma=0.5, terminal=10.0))
@@ -223,6 +241,10 @@ class AIFController(Controller):
         """The EFE terms of the last decision (for inspection and tests)."""
         self._sent = 0
         self.last_rollout: tuple[np.ndarray, np.ndarray] | None = None
+        self._events: list[dict] = []
+        self._still_since: float | None = None
+        self._staging: tuple[np.ndarray, float] | None = None
+        """The staging pose of a re-entry under way, and when it is given up."""
 
     @property
     def events(self) -> list[dict]:
@@ -230,10 +252,11 @@ class AIFController(Controller):
         return self.vfe.events
 
     def take_events(self) -> list[dict]:
-        """VFE events since the last call (they land in the run's events.jsonl as ``controller_event``)."""
+        """VFE and re-entry events since the last call (they land in the run's events.jsonl as ``controller_event``)."""
         self._sent = min(self._sent, len(self.vfe.events))
-        new = self.vfe.events[self._sent:]
+        new = self.vfe.events[self._sent:] + self._events
         self._sent = len(self.vfe.events)
+        self._events = []
         return list(new)
 
     def reset(self, obs: Observation) -> None:
@@ -241,6 +264,35 @@ class AIFController(Controller):
         self.plan = np.zeros((self._n_fine, 2))
         self.prev_action = np.zeros(2)
         self.prev_ego = None
+        self._still_since = None
+        self._staging = None
+
+    def subgoal(self, ego: np.ndarray, goal: np.ndarray, obs: Observation) -> np.ndarray:
+        """The pose to plan toward now: ``goal``, or during a re-entry its staging pose (see ``AIFConfig.reentry``)."""
+        c = self.cfg
+        if not c.reentry or obs.goal_kind != "spot":
+            return goal
+        t = float(obs.t)
+        if self._staging is not None:
+            stage, until = self._staging
+            if t < until and not in_spot(ego, stage, c.reentry_reached[0], c.reentry_reached[1], np.inf):
+                return stage
+            self._staging = None
+            self._events.append({"kind": "reentry_end", "step": obs.step, "reached": t < until})
+        if (np.hypot(ego[0] - goal[0], ego[1] - goal[1]) > c.reentry_radius
+                or abs(float(speed(ego))) >= c.reentry_speed):
+            self._still_since = None
+            return goal
+        if self._still_since is None:
+            self._still_since = t
+        if t - self._still_since < c.reentry_after - 1e-9:
+            return goal
+        self._still_since = None
+        stage = goal - np.array([c.reentry_distance * np.cos(goal[2]), c.reentry_distance * np.sin(goal[2]), 0.0])
+        self._staging = (stage, t + c.reentry_timeout)
+        self._events.append({"kind": "reentry_start", "step": obs.step, "staging": stage.round(3).tolist(),
+                             "position_error_m": round(float(np.hypot(*(ego[:2] - goal[:2]))), 3)})
+        return stage
 
     def act(self, obs: Observation) -> Action:
         """One decision: VFE update, candidate rollouts, argmin/softmax of G."""
@@ -261,8 +313,8 @@ class AIFController(Controller):
         k = cfg.plan_step
         dt = k * obs.dt
         scene = Scene.from_observation(obs, cfg.pref.max_others)
-        if k != 1:
-            scene = dataclasses.replace(scene, dt=dt)
+        goal = self.subgoal(ego, goal, obs)
+        scene = dataclasses.replace(scene, dt=dt, goal=goal)
         low, high = p.action_low, p.action_high
         T, K, L = cfg.horizon, cfg.n_prior, cfg.n_local
         prims = _primitives(p.max_steer, T, cfg.primitive_speeds, cfg.two_phase)  # [M, T, 2]: target speed, steer
