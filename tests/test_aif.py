@@ -64,6 +64,40 @@ def test_avoids_a_car_close_ahead():
         assert vehicle_clearance(s[None, None], Scene.from_observation(obs))[0, 0, 0] > 0
 
 
+def test_reentry_subgoal_state_machine():
+    c = aif(reentry_after=1.0, reentry_timeout=2.0)
+    p = VehicleParams()
+    spot = SPOTS["B1"]
+    goal = np.array([spot.x, spot.y, spot.h])
+    stage = goal - np.array([6.0 * math.cos(spot.h), 6.0 * math.sin(spot.h), 0.0])
+
+    def sub(state, k, kind="spot"):
+        return c.subgoal(np.asarray(state, float), goal, make_observation(LOT, state, spot, [], k, 0.1, p, kind))
+
+    askew = make_state(spot.x + 0.6, spot.y, 0.0, spot.h + 0.6)
+    assert all(sub(askew, k) is goal for k in range(10))  # at rest for 0.9 s: not yet
+    np.testing.assert_allclose(sub(askew, 10), stage)  # 1 s: head for the staging pose
+    assert [e["kind"] for e in c.take_events()] == ["reentry_start"]
+    moving = make_state(spot.x, spot.y + 3.0, 1.0, spot.h)
+    np.testing.assert_allclose(sub(moving, 11), stage)  # kept until reached
+    at_stage = make_state(stage[0] + 0.3, stage[1], 0.8, stage[2] + math.pi)  # reached (axis either way, any speed)
+    assert sub(at_stage, 12) is goal
+    assert c.take_events() == [{"kind": "reentry_end", "step": 12, "reached": True}]
+    # moving near the spot, or at rest far from it, never triggers; a staging pose is given up after the timeout
+    creeping = make_state(spot.x, spot.y + 1.0, -0.3, spot.h)
+    assert all(sub(creeping, k) is goal for k in range(20, 60))
+    far = make_state(spot.x, spot.y + 4.0, 0.0, 0.0)
+    assert all(sub(far, k) is goal for k in range(60, 100))
+    assert all(sub(askew, k) is goal for k in range(100, 110))
+    np.testing.assert_allclose(sub(askew, 110), stage)
+    np.testing.assert_allclose(sub(far, 129), stage)
+    assert sub(far, 130) is goal and c.take_events()[-1]["reached"] is False
+    # exits (road segments) never re-enter
+    assert all(sub(askew, k, "exit") is goal for k in range(200, 240))
+    c.reset(make_observation(LOT, askew, spot, [], 0, 0.1, p))
+    assert c._staging is None and c._still_since is None
+
+
 def test_non_finite_observation_is_rejected():
     p = VehicleParams()
     obs = make_observation(LOT, make_state(4.0, 9.5, 1.0, 0.0), SPOTS["B1"], [], 0, 0.1, p)

@@ -11,7 +11,7 @@ torch = pytest.importorskip("torch")
 
 from controllers.aif import AIFConfig, AIFController, NumpyPredictor  # noqa: E402
 from controllers.predictor import ModelConfig, MotionPredictor, load_predictor  # noqa: E402
-from controllers.testing import make_observation, parked_cars  # noqa: E402
+from controllers.testing import make_observation, parked_cars, run_episode  # noqa: E402
 from cosim.bus import Command, Observation, decode  # noqa: E402
 from cosim.dynamics import VehicleParams, make_state, rollout  # noqa: E402
 from cosim.recorder import read_bus_log  # noqa: E402
@@ -72,6 +72,25 @@ def cosim_run(tmp_path, scenario, *extra):
     assert r.returncode == 0, r.stderr
     events = [json.loads(x) for x in (out / "events.jsonl").read_text().splitlines()]
     return json.loads((out / "summary.json").read_text()), events
+
+
+def test_reentry_straightens_an_askew_car(pred):
+    # The end of a failed run (parking-6x4 seed 1 before the re-entry existed): av0 at rest in B1, 37°
+    # askew, B0 parked beside it. Planning alone never leaves it within 30 s; with the re-entry the car
+    # pulls out to the staging pose and parks.
+    lot = parking_lot("parking-6x4", 3)
+    sp = {s.id: s for s in lot.spots}
+    start = np.array([11.497902, 3.025188, 0.0, 0.0, -2.209035])
+    cars = [sp["B0"], sp["T1"], sp["T2"]]
+    stuck = run_episode(AIFController(0, pred, AIFConfig(reentry=False)), lot, start, sp["B1"], cars, steps=300)
+    assert not stuck.parked and not stuck.collided
+    ctrl = AIFController(0, pred)
+    fixed = run_episode(ctrl, lot, start, sp["B1"], cars, steps=300)
+    assert fixed.parked and not fixed.collided
+    kinds = [e["kind"] for e in ctrl.take_events()]
+    assert kinds[:2] == ["reentry_start", "reentry_end"]
+    # it went out toward the staging pose (6 m out on the axis: y = 8.75) before going back in
+    assert fixed.states[:, 1].max() > 6.0
 
 
 def test_parks_one_av_in_an_empty_lot(tmp_path):
