@@ -92,6 +92,20 @@ class AIFConfig:
     """The staging pose counts as reached within this position [m] and axis heading [deg] error (any speed)."""
     reentry_timeout: float = 10.0
     """Give up the staging pose after this long and head for the spot again [s]."""
+    unstick: bool = True
+    """Spots only: an AV that has not moved more than ``unstick_radius`` for ``unstick_after`` seconds,
+    plus ``unstick_stagger`` for every AV in view with a smaller id, plans for ``unstick_time`` seconds
+    without the growing margin to vehicles that may move (``PreferenceConfig.other_growth``): two AVs
+    that each padded the other by it stood facing each other for the rest of the episode
+    (docs/controllers.md)."""
+    unstick_radius: float = 0.5
+    """Moving less than this far from where it was counts as not getting anywhere [m]."""
+    unstick_after: float = 5.0
+    """Seconds without getting anywhere before the first AV in id order drops the growing margin [s]."""
+    unstick_stagger: float = 2.0
+    """Extra seconds per AV in view with a smaller id, so that one AV moves first [s]."""
+    unstick_time: float = 3.0
+    """How long the growing margin stays off once dropped [s]."""
     pref: PreferenceConfig = field(default_factory=PreferenceConfig)
     """Preference C_β (eq. 29–31)."""
     efe: EFEConfig = field(default_factory=lambda: EFEConfig(gamma=0.5, terminal=10.0))
@@ -245,6 +259,9 @@ class AIFController(Controller):
         self._still_since: float | None = None
         self._staging: tuple[np.ndarray, float] | None = None
         """The staging pose of a re-entry under way, and when it is given up."""
+        self._anchor: tuple[float, float, float] | None = None
+        """Where the AV was (x, y) and since when (t), for the unstick trigger."""
+        self._unstuck_until = -np.inf
 
     @property
     def events(self) -> list[dict]:
@@ -266,6 +283,29 @@ class AIFController(Controller):
         self.prev_ego = None
         self._still_since = None
         self._staging = None
+        self._anchor = None
+        self._unstuck_until = -np.inf
+
+    def preference(self, ego: np.ndarray, obs: Observation) -> PreferenceConfig:
+        """The preference for this decision: ``cfg.pref``, or without the growing margin while unsticking.
+
+        See ``AIFConfig.unstick``.
+        """
+        c = self.cfg
+        if not c.unstick or obs.goal_kind != "spot":
+            return c.pref
+        t = float(obs.t)
+        if self._anchor is None or np.hypot(ego[0] - self._anchor[1], ego[1] - self._anchor[2]) > c.unstick_radius:
+            self._anchor = (t, float(ego[0]), float(ego[1]))
+        if t < self._unstuck_until:
+            return dataclasses.replace(c.pref, other_growth=0.0)
+        before = sum(1 for o in obs.others if o.kind == "av" and o.id < obs.av)
+        if t - self._anchor[0] >= c.unstick_after + c.unstick_stagger * before - 1e-9:
+            self._anchor = (t, float(ego[0]), float(ego[1]))
+            self._unstuck_until = t + c.unstick_time
+            self._events.append({"kind": "unstick", "step": obs.step, "until": round(self._unstuck_until, 3)})
+            return dataclasses.replace(c.pref, other_growth=0.0)
+        return c.pref
 
     def subgoal(self, ego: np.ndarray, goal: np.ndarray, obs: Observation) -> np.ndarray:
         """The pose to plan toward now: ``goal``, or during a re-entry its staging pose (see ``AIFConfig.reentry``)."""
@@ -312,7 +352,8 @@ class AIFController(Controller):
 
         k = cfg.plan_step
         dt = k * obs.dt
-        scene = Scene.from_observation(obs, cfg.pref.max_others)
+        pref = self.preference(ego, obs)
+        scene = Scene.from_observation(obs, pref.max_others)
         goal = self.subgoal(ego, goal, obs)
         scene = dataclasses.replace(scene, dt=dt, goal=goal)
         low, high = p.action_low, p.action_high
@@ -392,7 +433,7 @@ class AIFController(Controller):
         vv = states[..., 2].copy()
         states[..., 2] = vv * np.cos(states[..., 4])
         states[..., 3] = vv * np.sin(states[..., 4])
-        res = expected_free_energy(states, acts, self.prev_action, scene, cfg.pref, cfg.efe,
+        res = expected_free_energy(states, acts, self.prev_action, scene, pref, cfg.efe,
                                    noise_var, prior_nll, float(gains[1]))
         self.last = res
         self.last_rollout = (acts, states)

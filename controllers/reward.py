@@ -5,6 +5,7 @@
     R(S_τ, a_τ) = - λ_goal    · d_goal(S_τ)                       funnel distance to the goal [m]
                   - λ_heading · e_h(S_τ) · exp(-d / r_heading)    heading error to the spot axis (either way)
                   - λ_speed   · |v_τ| · exp(-d / r_speed)         come to rest in a spot
+                  - λ_over    · max(0, |v_τ| - v_lot)²             the lot's speed limit
                   - λ_safety  · Σ_o φ(c_o(S_τ) - κ σ_pos)         clearance to other vehicles
                   - λ_safety  · φ(c_b(S_τ) - κ σ_pos)             clearance to the boundary
                   - λ_collide · [min clearance < 0]               overlap or leaving the area
@@ -83,7 +84,11 @@ class PreferenceConfig:
     """Exits only: cap of the cruise speed ``v_c = min(vehicle.max_speed, cruise_speed)`` [m/s] (the
     built-in roads' 50 km/h limit)."""
     overspeed: float = 4.0
-    """Exits only: λ_over, weight of ``max(0, |v| - v_c)²`` [s²/m²]."""
+    """λ_over, weight of ``max(0, |v| - v_c)²`` on a road and ``max(0, |v| - lot_speed)²`` in a lot [s²/m²]."""
+    lot_speed: float = 3.0
+    """Spots only: the lot's speed limit, forward or reverse [m/s] (≈ 10 km/h). Without it the AVs crossed
+    the aisle at up to 5.7 m/s forward and 5 m/s in reverse, and 17 of the 23 contacts in 200 episodes
+    happened above 3 m/s (docs/controllers.md)."""
     exit_lateral: float = 0.3
     """Exits only: weight of the lateral distance to the free goal on the exit edge, faded in as
     ``exp(-|u| / exit_lateral_radius)`` [1/m]."""
@@ -102,6 +107,7 @@ class PreferenceConfig:
             "margin",
             "boundary_margin",
             "cruise_speed",
+            "lot_speed",
             "exit_lateral_radius",
         ):
             if not getattr(self, name) > 0:
@@ -501,7 +507,7 @@ def reward(
     d, e_h, v = goal_terms(states, scene, cfg.lateral)
     if scene.spot:
         r = -cfg.goal * d - cfg.heading * e_h * np.exp(-d / cfg.heading_radius)
-        r = r - cfg.speed * v * np.exp(-d / cfg.speed_radius)
+        r = r - cfg.speed * v * np.exp(-d / cfg.speed_radius) - cfg.overspeed * np.maximum(0.0, v - cfg.lot_speed) ** 2
     else:
         # a segment's exit: progress through it at cruise speed, toward the free place near it
         gx, gy, gh = scene.goal

@@ -1,4 +1,4 @@
-"""Fakes for the controllers' tests: a goal-seeking predictor and a tiny in-process lot simulator.
+"""Fakes for the controllers' tests: a goal-seeking predictor and a tiny in-process lot simulator (one AV or several).
 
 :class:`GoalSeekingPredictor` has the predictor's API (issue 3: ``action_distribution``,
 ``state_noise_std``, ``params``, ``dt``) with a hand-written action distribution that points toward
@@ -136,3 +136,49 @@ def run_episode(ctrl: Controller, lot: Lot, start: np.ndarray, spot: Spot, parke
         else:
             in_since = None
     return EpisodeResult(np.array(states), np.array(actions).reshape(-1, 2), parked_ok, collided, len(actions), ms)
+
+
+def run_avs(ctrls: list[Controller], lot: Lot, starts: list[np.ndarray], spots: list[Spot], parked: list[Spot],
+            steps: int = 300, dt: float = 0.1, params: VehicleParams | None = None) -> tuple[list[int | None], bool]:
+    """Several AVs in ``lot`` in lockstep, each driven by its controller.
+
+    Each sees the others as ``av`` vehicles with the plans they sent (as the simulator relays them) and
+    the cars in ``parked``.
+    An AV in its spot (issue 4's test) is held there. Returns the step each AV parked at (``None``: not
+    parked) and whether any AV touched another vehicle or left the lot.
+    """
+    p = params or VehicleParams()
+    cars = parked_cars(parked, p)
+    obstacles = [vehicle_polygon(c.x, c.y, c.h, c.length, c.width) for c in cars]
+    st = [np.asarray(s, dtype=float).copy() for s in starts]
+    plans: list[tuple] = [((), 0.0, 0.0)] * len(st)
+    parked_at: list[int | None] = [None] * len(st)
+    for k in range(steps):
+        acts = []
+        for i, ctrl in enumerate(ctrls):
+            others = cars + [Vehicle(f"av{j}", "av", *map(float, st[j]), p.length, p.width, *plans[j])
+                             for j in range(len(st)) if j != i]
+            obs = make_observation(lot, st[i], spots[i], others, k, dt, p, av=f"av{i}")
+            if k == 0:
+                ctrl.reset(obs)
+            if parked_at[i] is not None:
+                acts.append(np.zeros(2))
+                continue
+            a = ctrl.act(obs)
+            acts.append(np.array([a.throttle, a.steer]))
+            plans[i] = (a.plan, k * dt + a.plan_dt, a.plan_dt) if a.plan else ((), 0.0, 0.0)
+        for i, sp in enumerate(spots):
+            if parked_at[i] is None:
+                st[i] = step(st[i], acts[i], p, dt)
+                st[i][4] = wrap_angle(st[i][4])
+                if in_spot(st[i], np.array([sp.x, sp.y, sp.h])):
+                    parked_at[i] = k
+                    st[i][2:4] = 0.0
+        polys = [vehicle_polygon(s[0], s[1], s[4], p.length, p.width) for s in st]
+        for i, poly in enumerate(polys):
+            if (not lot.boundary.contains(poly) or any(poly.intersects(o) for o in obstacles)
+                    or any(poly.intersects(q) for q in polys[i + 1:])):
+                return parked_at, True
+        if all(a is not None for a in parked_at):
+            break
+    return parked_at, False

@@ -98,6 +98,35 @@ def test_reentry_subgoal_state_machine():
     assert c._staging is None and c._still_since is None
 
 
+def test_unstick_state_machine():
+    from cosim.bus import Vehicle
+
+    p = VehicleParams()
+    spot = SPOTS["B1"]
+    base = AIFConfig().pref
+    other = [Vehicle("av0", "av", 3.0, 9.5, 0.0, 0.0, 0.0, p.length, p.width)]
+
+    def pref(c, state, k, others=(), av="av1", kind="spot"):
+        obs = make_observation(LOT, state, spot, list(others), k, 0.1, p, kind, av)
+        return c.preference(np.asarray(state, float), obs)
+
+    c = aif()
+    fidget = [make_state(8.0 + 0.2 * (k % 2), 9.5, 0.3 * (-1) ** k, 0.0) for k in range(200)]
+    # no progress for 5 s (fidgeting in place counts): 3 s without the growing margin, then it is back
+    assert all(pref(c, fidget[k], k) == base for k in range(50))
+    assert all(pref(c, fidget[k], k).other_growth == 0.0 for k in range(50, 80))
+    assert pref(c, fidget[80], 80) == base
+    assert [e["kind"] for e in c.take_events()] == ["unstick"]
+    # the stagger: one AV in view with a smaller id, 2 s more
+    c = aif()
+    assert all(pref(c, fidget[k], k, other) == base for k in range(70))
+    assert pref(c, fidget[70], 70, other).other_growth == 0.0
+    # driving on never triggers; nor does standing still on a road segment
+    c = aif()
+    assert all(pref(c, make_state(0.1 * k, 9.5, 1.0, 0.0), k) == base for k in range(100))
+    assert all(pref(c, fidget[k], k, kind="exit") == base for k in range(100))
+
+
 def test_non_finite_observation_is_rejected():
     p = VehicleParams()
     obs = make_observation(LOT, make_state(4.0, 9.5, 1.0, 0.0), SPOTS["B1"], [], 0, 0.1, p)

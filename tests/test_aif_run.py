@@ -11,7 +11,7 @@ torch = pytest.importorskip("torch")
 
 from controllers.aif import AIFConfig, AIFController, NumpyPredictor  # noqa: E402
 from controllers.predictor import ModelConfig, MotionPredictor, load_predictor  # noqa: E402
-from controllers.testing import make_observation, parked_cars, run_episode  # noqa: E402
+from controllers.testing import make_observation, parked_cars, run_avs, run_episode  # noqa: E402
 from cosim.bus import Command, Observation, decode  # noqa: E402
 from cosim.dynamics import VehicleParams, make_state, rollout  # noqa: E402
 from cosim.recorder import read_bus_log  # noqa: E402
@@ -91,6 +91,26 @@ def test_reentry_straightens_an_askew_car(pred):
     assert kinds[:2] == ["reentry_start", "reentry_end"]
     # it went out toward the staging pose (6 m out on the axis: y = 8.75) before going back in
     assert fixed.states[:, 1].max() > 6.0
+
+
+def test_unstick_breaks_a_standoff(pred):
+    # parking-10x6 seed 2 at 10 s before the unstick existed: av0 parked in B1; av1 (to T3) and av2 (to B4)
+    # face each other in the aisle, each padding the other by the growing margin, and fidget in place for
+    # the remaining 70 s. Without the unstick they stay; with it av1 (the smaller id) moves first and all park.
+    lot = parking_lot("parking-10x6", 5)
+    sp = {s.id: s for s in lot.spots}
+    starts = [make_state(10.404, 2.9434, 0.0, 1.5971), make_state(17.426, 9.8237, 0.0, 1.0141),
+              make_state(15.639, 13.771, 0.0, -2.183)]
+    goals = [sp["B1"], sp["T3"], sp["B4"]]
+    cars = [sp["B2"], sp["T0"], sp["T4"]]
+    stuck, hit = run_avs([AIFController(i, pred, AIFConfig(unstick=False)) for i in range(3)], lot, starts,
+                         goals, cars, steps=200)
+    assert stuck[1] is None and stuck[2] is None and not hit
+    ctrls = [AIFController(i, pred) for i in range(3)]
+    done, hit = run_avs(ctrls, lot, starts, goals, cars, steps=250)
+    assert all(k is not None for k in done) and not hit
+    first = [next((e["step"] for e in c.take_events() if e["kind"] == "unstick"), None) for c in ctrls]
+    assert first[1] is not None and (first[2] is None or first[2] > first[1])
 
 
 def test_parks_one_av_in_an_empty_lot(tmp_path):
