@@ -143,9 +143,9 @@ def run_avs(ctrls: list[Controller], lot: Lot, starts: list[np.ndarray], spots: 
     """Several AVs in ``lot`` in lockstep, each driven by its controller.
 
     Each sees the others as ``av`` vehicles with the plans they sent (as the simulator relays them) and
-    the cars in ``parked``.
-    An AV in its spot (issue 4's test) is held there. Returns the step each AV parked at (``None``: not
-    parked) and whether any AV touched another vehicle or left the lot.
+    the cars in ``parked``. An AV in its spot (issue 4's test) is held there.
+    Returns the step each AV parked at (``None``: not parked) and whether any AV touched another
+    vehicle or left the lot.
     """
     p = params or VehicleParams()
     cars = parked_cars(parked, p)
