@@ -9,6 +9,7 @@
                   - λ_safety  · Σ_o φ(c_o(S_τ) - κ σ_pos)         clearance to other vehicles
                   - λ_safety  · φ(c_b(S_τ) - κ σ_pos)             clearance to the boundary
                   - λ_collide · [min clearance < 0]               overlap or leaving the area
+                  - λ_inf     · [nominal overlap with a parked car or the boundary]  (spots)
                   - λ_smooth  · ‖(a_τ - a_{τ-1}) / a_range‖²       action smoothness
 
 with ``d = sqrt(u² + (k w)²)`` in the spot's frame (a funnel along the spot's axis), heading and speed
@@ -64,6 +65,12 @@ class PreferenceConfig:
     """Clearance to the boundary below which its hinge starts [m] (spots touch the wall)."""
     collide: float = 60.0
     """λ_collide: penalty of a state that overlaps a vehicle or leaves the area [-]."""
+    infeasible: float = 1000.0
+    """Spots only: penalty of a state whose footprint, as predicted (no uncertainty shrink), overlaps a
+    parked car or leaves the lot [-]. Those obstacles are where they are; the soft ``collide`` also counts
+    conflicts that only the uncertainty margins predict, and when every candidate has some of those
+    (near a wall, with another AV coming) it no longer ranks driving through a parked car below waiting
+    (parking-10x6 seed 4, docs/controllers.md)."""
     smooth: float = 0.2
     """λ_smooth: weight of the squared action change, actions scaled by their half-range [-]."""
     kappa: float = 1.0
@@ -118,6 +125,7 @@ class PreferenceConfig:
             "speed",
             "safety",
             "collide",
+            "infeasible",
             "smooth",
             "kappa",
             "other_growth",
@@ -536,11 +544,18 @@ def reward(
         poses, mob = tuple(q[:, near] for q in poses), mob[near]
     else:
         poses = None
-    c_v = vehicle_clearance(states, scene, poses) - (shrink[..., None] if np.ndim(shrink) else shrink)
+    c_raw = vehicle_clearance(states, scene, poses)
+    c_v = c_raw - (shrink[..., None] if np.ndim(shrink) else shrink)
     if growth > 0 and c_v.shape[-1]:
         grow = growth * np.arange(1, T + 1)[:, None] * scene.dt  # [T, 1]
         c_v = c_v - grow * mob
-    c_b = boundary_clearance(states, scene) - shrink
+    c_b_raw = boundary_clearance(states, scene)
+    c_b = c_b_raw - shrink
+    if scene.spot and cfg.infeasible:
+        static = c_b_raw
+        if c_raw.shape[-1] and not mob.all():
+            static = np.minimum(static, c_raw[..., ~mob].min(-1))
+        r = r - cfg.infeasible * (static < 0)
     if c_v.shape[-1]:
         r = r - cfg.safety * (np.maximum(0.0, 1.0 - c_v / cfg.margin) ** 2).sum(-1)
         worst = np.minimum(c_v.min(-1), c_b)

@@ -176,3 +176,27 @@ def test_lot_speed_limit_in_either_direction():
     assert slow[2, 0] == pytest.approx(r[0], abs=1e-5)
     with pytest.raises(ValueError, match="lot_speed"):
         PreferenceConfig(lot_speed=0.0)
+
+
+def test_overlapping_a_parked_car_or_leaving_the_lot_is_infeasible():
+    # The same overlap costs λ_inf more when the other car is parked (it is where it is) than when it is
+    # a human car (only the soft collision penalty: the overlap may be the uncertainty's); so does a
+    # footprint outside the lot. On a segment's exit the term does not apply.
+    cfg = PreferenceConfig(other_growth=0.0)  # no growing margin: the human car counts as it stands
+    s = make_state(SPOTS["B0"].x + 1.0, SPOTS["B0"].y, 0.0, SPOTS["B0"].h)[None, None]
+    a = np.zeros((1, 1, 2))
+    sc_parked = scene(ego=(3.0, 9.5, 0.0, 0.0), parked=("B0",))
+    sc_human = dataclasses.replace(sc_parked, mobile=np.array([True]))
+    r_p = reward_mod.reward(s, a, np.zeros(2), sc_parked, cfg)[0, 0]
+    r_h = reward_mod.reward(s, a, np.zeros(2), sc_human, cfg)[0, 0]
+    assert r_h - r_p == pytest.approx(cfg.infeasible, rel=1e-6)
+    off = dataclasses.replace(cfg, infeasible=0.0)
+    assert reward_mod.reward(s, a, np.zeros(2), sc_parked, off)[0, 0] == pytest.approx(r_h)
+    out = make_state(-1.0, 9.5, 0.0, 0.0)[None, None]  # half outside the lot's left wall
+    empty = scene(ego=(3.0, 9.5, 0.0, 0.0))
+    def r(sc, c):
+        return reward_mod.reward(out, a, np.zeros(2), sc, c)[0, 0]
+
+    assert r(empty, off) - r(empty, cfg) == pytest.approx(cfg.infeasible)
+    road = dataclasses.replace(empty, spot=False)
+    assert r(road, off) == r(road, cfg)
