@@ -75,16 +75,17 @@ class AIFConfig:
     hold_when_parked: bool = True
     """Once in the spot (issue 4's test) brake and stay: Algorithm 1 line 13 runs *until* parked."""
     reentry: bool = True
-    """Spots only: an AV that has stood still near its spot without being in it (askew, or off to one side)
+    """Spots only: an AV that has got nowhere near its spot without being in it (askew, or off to one side)
     for ``reentry_after`` seconds pulls out to a staging pose on the spot's axis, ``reentry_distance`` out
     in the aisle, and then enters again (docs/controllers.md): the pull-out-and-re-enter is longer than
     the planning horizon, so the planner alone does not find it."""
     reentry_after: float = 3.0
-    """Seconds at rest (speed below ``reentry_speed``) within ``reentry_radius`` of the spot before re-entering [s]."""
-    reentry_speed: float = 0.15
-    """Speed below which the AV counts as at rest for the re-entry trigger [m/s]."""
+    """Seconds within ``reentry_still`` of one place, within ``reentry_radius`` of the spot, before re-entering [s]."""
+    reentry_still: float = 0.3
+    """Moving less than this far from where it was counts as getting nowhere for the re-entry trigger [m]:
+    an AV at rest, or one fidgeting back and forth at ±0.25 m/s (seen in the runs), but not one creeping in."""
     reentry_radius: float = 3.0
-    """Distance of the AV's centre from the spot's centre within which standing still triggers a re-entry [m]."""
+    """Distance of the AV's centre from the spot's centre within which getting nowhere triggers a re-entry [m]."""
     reentry_distance: float = 6.0
     """Staging pose: this far from the spot's centre toward the aisle, on its axis [m] (a 5.5 m space and
     an 8 m aisle: a 4.5 m car there is clear of the space and of the opposite row)."""
@@ -256,7 +257,8 @@ class AIFController(Controller):
         self._sent = 0
         self.last_rollout: tuple[np.ndarray, np.ndarray] | None = None
         self._events: list[dict] = []
-        self._still_since: float | None = None
+        self._still_since: tuple[float, float, float] | None = None
+        """Since when (t) the AV has been within ``reentry_still`` of (x, y), near its spot."""
         self._staging: tuple[np.ndarray, float] | None = None
         """The staging pose of a re-entry under way, and when it is given up."""
         self._anchor: tuple[float, float, float] | None = None
@@ -319,13 +321,13 @@ class AIFController(Controller):
                 return stage
             self._staging = None
             self._events.append({"kind": "reentry_end", "step": obs.step, "reached": t < until})
-        if (np.hypot(ego[0] - goal[0], ego[1] - goal[1]) > c.reentry_radius
-                or abs(float(speed(ego))) >= c.reentry_speed):
+        if np.hypot(ego[0] - goal[0], ego[1] - goal[1]) > c.reentry_radius:
             self._still_since = None
             return goal
-        if self._still_since is None:
-            self._still_since = t
-        if t - self._still_since < c.reentry_after - 1e-9:
+        since = self._still_since
+        if since is None or np.hypot(ego[0] - since[1], ego[1] - since[2]) > c.reentry_still:
+            self._still_since = (t, float(ego[0]), float(ego[1]))
+        if t - self._still_since[0] < c.reentry_after - 1e-9:
             return goal
         self._still_since = None
         stage = goal - np.array([c.reentry_distance * np.cos(goal[2]), c.reentry_distance * np.sin(goal[2]), 0.0])

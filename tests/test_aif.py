@@ -84,8 +84,13 @@ def test_reentry_subgoal_state_machine():
     assert sub(at_stage, 12) is goal
     assert c.take_events() == [{"kind": "reentry_end", "step": 12, "reached": True}]
     # moving near the spot, or at rest far from it, never triggers; a staging pose is given up after the timeout
-    creeping = make_state(spot.x, spot.y + 1.0, -0.3, spot.h)
-    assert all(sub(creeping, k) is goal for k in range(20, 60))
+    creeping = [make_state(spot.x, spot.y + 2.0 - 0.04 * k, 0.4, spot.h) for k in range(60)]  # 0.4 m/s in
+    assert all(sub(creeping[k - 20], k) is goal for k in range(20, 60))
+    fidget = [make_state(spot.x + 0.6, spot.y + 0.1 * (k % 3), 0.25 * (-1) ** k, spot.h + 0.6) for k in range(60)]
+    assert all(sub(fidget[k - 40], k) is goal for k in range(40, 50))  # getting nowhere, though never at rest
+    np.testing.assert_allclose(sub(fidget[10], 50), stage)
+    assert sub(at_stage, 51) is goal
+    c.take_events()
     far = make_state(spot.x, spot.y + 4.0, 0.0, 0.0)
     assert all(sub(far, k) is goal for k in range(60, 100))
     assert all(sub(askew, k) is goal for k in range(100, 110))
