@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 import sys
 from dataclasses import dataclass, field
 from typing import Any, Literal
@@ -94,12 +95,12 @@ class AIFConfig:
     reentry_timeout: float = 10.0
     """Give up the staging pose after this long and head for the spot again [s]."""
     unstick: bool = True
-    """Spots only: an AV that has not moved more than ``unstick_radius`` for ``unstick_after`` seconds,
+    """Spots only: an AV that has not moved more than ``unstick_still`` for ``unstick_after`` seconds,
     plus ``unstick_stagger`` for every AV in view with a smaller id, plans for ``unstick_time`` seconds
     without the growing margin to vehicles that may move (``PreferenceConfig.other_growth``): two AVs
     that each padded the other by it stood facing each other for the rest of the episode
     (docs/controllers.md)."""
-    unstick_radius: float = 0.5
+    unstick_still: float = 0.5
     """Moving less than this far from where it was counts as not getting anywhere [m]."""
     unstick_after: float = 5.0
     """Seconds without getting anywhere before the first AV in id order drops the growing margin [s]."""
@@ -234,6 +235,25 @@ class NumpyPredictor:
         return out
 
 
+class Dwell:
+    """How long a vehicle has stayed within ``radius`` of one place ("got nowhere"), from its poses over time."""
+
+    def __init__(self, radius: float) -> None:
+        self.radius = radius
+        self._since: tuple[float, float, float] | None = None
+
+    def update(self, t: float, state: np.ndarray) -> float:
+        """Seconds since the vehicle was last more than ``radius`` from where it has been since then."""
+        s = self._since
+        if s is None or math.hypot(state[0] - s[1], state[1] - s[2]) > self.radius:
+            self.reset(t, state)
+        return t - self._since[0]
+
+    def reset(self, t: float | None = None, state: np.ndarray | None = None) -> None:
+        """Start again (from ``state`` at ``t``, or at the next :meth:`update`)."""
+        self._since = None if t is None else (t, float(state[0]), float(state[1]))
+
+
 class AIFController(Controller):
     """Expected-free-energy planner over predictor-sampled candidates, with VFE refinement."""
 
@@ -257,12 +277,12 @@ class AIFController(Controller):
         self._sent = 0
         self.last_rollout: tuple[np.ndarray, np.ndarray] | None = None
         self._events: list[dict] = []
-        self._still_since: tuple[float, float, float] | None = None
-        """Since when (t) the AV has been within ``reentry_still`` of (x, y), near its spot."""
+        self._near_still = Dwell(self.cfg.reentry_still)
+        """How long the AV has got nowhere near its spot (re-entry trigger)."""
         self._staging: tuple[np.ndarray, float] | None = None
         """The staging pose of a re-entry under way, and when it is given up."""
-        self._anchor: tuple[float, float, float] | None = None
-        """Where the AV was (x, y) and since when (t), for the unstick trigger."""
+        self._still = Dwell(self.cfg.unstick_still)
+        """How long the AV has got nowhere (unstick trigger)."""
         self._unstuck_until = -np.inf
 
     @property
@@ -271,7 +291,7 @@ class AIFController(Controller):
         return self.vfe.events
 
     def take_events(self) -> list[dict]:
-        """VFE and re-entry events since the last call (they land in the run's events.jsonl as ``controller_event``)."""
+        """VFE, re-entry and unstick events since the last call (in the run's events.jsonl as ``controller_event``)."""
         self._sent = min(self._sent, len(self.vfe.events))
         new = self.vfe.events[self._sent:] + self._events
         self._sent = len(self.vfe.events)
@@ -283,9 +303,9 @@ class AIFController(Controller):
         self.plan = np.zeros((self._n_fine, 2))
         self.prev_action = np.zeros(2)
         self.prev_ego = None
-        self._still_since = None
+        self._near_still.reset()
         self._staging = None
-        self._anchor = None
+        self._still.reset()
         self._unstuck_until = -np.inf
 
     def preference(self, ego: np.ndarray, obs: Observation) -> PreferenceConfig:
@@ -297,13 +317,12 @@ class AIFController(Controller):
         if not c.unstick or obs.goal_kind != "spot":
             return c.pref
         t = float(obs.t)
-        if self._anchor is None or np.hypot(ego[0] - self._anchor[1], ego[1] - self._anchor[2]) > c.unstick_radius:
-            self._anchor = (t, float(ego[0]), float(ego[1]))
+        stuck_for = self._still.update(t, ego)
         if t < self._unstuck_until:
             return dataclasses.replace(c.pref, other_growth=0.0)
         before = sum(1 for o in obs.others if o.kind == "av" and o.id < obs.av)
-        if t - self._anchor[0] >= c.unstick_after + c.unstick_stagger * before - 1e-9:
-            self._anchor = (t, float(ego[0]), float(ego[1]))
+        if stuck_for >= c.unstick_after + c.unstick_stagger * before - 1e-9:
+            self._still.reset(t, ego)
             self._unstuck_until = t + c.unstick_time
             self._events.append({"kind": "unstick", "step": obs.step, "until": round(self._unstuck_until, 3)})
             return dataclasses.replace(c.pref, other_growth=0.0)
@@ -322,14 +341,11 @@ class AIFController(Controller):
             self._staging = None
             self._events.append({"kind": "reentry_end", "step": obs.step, "reached": t < until})
         if np.hypot(ego[0] - goal[0], ego[1] - goal[1]) > c.reentry_radius:
-            self._still_since = None
+            self._near_still.reset()
             return goal
-        since = self._still_since
-        if since is None or np.hypot(ego[0] - since[1], ego[1] - since[2]) > c.reentry_still:
-            self._still_since = (t, float(ego[0]), float(ego[1]))
-        if t - self._still_since[0] < c.reentry_after - 1e-9:
+        if self._near_still.update(t, ego) < c.reentry_after - 1e-9:
             return goal
-        self._still_since = None
+        self._near_still.reset()
         stage = goal - np.array([c.reentry_distance * np.cos(goal[2]), c.reentry_distance * np.sin(goal[2]), 0.0])
         self._staging = (stage, t + c.reentry_timeout)
         self._events.append({"kind": "reentry_start", "step": obs.step, "staging": stage.round(3).tolist(),

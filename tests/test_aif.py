@@ -100,7 +100,7 @@ def test_reentry_subgoal_state_machine():
     # exits (road segments) never re-enter
     assert all(sub(askew, k, "exit") is goal for k in range(200, 240))
     c.reset(make_observation(LOT, askew, spot, [], 0, 0.1, p))
-    assert c._staging is None and c._still_since is None
+    assert c._staging is None and all(sub(askew, k) is goal for k in range(300, 310))  # the timer starts again
 
 
 def test_unstick_state_machine():
