@@ -19,7 +19,9 @@ def aif(seed=0, **kw):
 
 
 def test_aif_parks_in_empty_lot():
-    r = run_episode(aif(), LOT, make_state(4.0, 9.5, 1.0, 0.0), SPOTS["B1"], [], steps=200)
+    # 30 s: the goal-seeking fake's candidates mostly exceed the lot's 3 m/s limit, so since the limit it
+    # parks here in 21.5 s instead of 15.2 s (the shipped predictor's median in the runs: 6–8 s)
+    r = run_episode(aif(), LOT, make_state(4.0, 9.5, 1.0, 0.0), SPOTS["B1"], [], steps=300)
     assert r.parked and not r.collided
 
 
