@@ -92,6 +92,12 @@ class PreferenceConfig:
     built-in roads' 50 km/h limit)."""
     overspeed: float = 4.0
     """λ_over, weight of ``max(0, |v| - v_c)²`` on a road and ``max(0, |v| - lot_speed)²`` in a lot [s²/m²]."""
+    lot_overspeed: float = 20.0
+    """Spots only: λ_lot, weight of ``max(0, |v| - lot_speed)²`` [s²/m²] (4, the road's weight, let the AVs
+    drive 3.5–4 m/s: the distance gained outweighed it)."""
+    infeasible_gap: float = 0.1
+    """Spots only: a predicted gap to a parked car or the boundary below this counts as infeasible [m]
+    (the 0.2 s planning step moves the car up to 0.7 m between checks; a corner can dip in between)."""
     lot_speed: float = 3.0
     """Spots only: the lot's speed limit, forward or reverse [m/s] (≈ 10 km/h). Without it the AVs crossed
     the aisle at up to 5.7 m/s forward and 5 m/s in reverse, and 17 of the 23 contacts in 200 episodes
@@ -515,7 +521,7 @@ def reward(
     d, e_h, v = goal_terms(states, scene, cfg.lateral)
     if scene.spot:
         r = -cfg.goal * d - cfg.heading * e_h * np.exp(-d / cfg.heading_radius)
-        r = r - cfg.speed * v * np.exp(-d / cfg.speed_radius) - cfg.overspeed * np.maximum(0.0, v - cfg.lot_speed) ** 2
+        r = r - cfg.speed * v * np.exp(-d / cfg.speed_radius) - cfg.lot_overspeed * np.maximum(0.0, v - cfg.lot_speed) ** 2
     else:
         # a segment's exit: progress through it at cruise speed, toward the free place near it
         gx, gy, gh = scene.goal
@@ -555,7 +561,7 @@ def reward(
         static = c_b_raw
         if c_raw.shape[-1] and not mob.all():
             static = np.minimum(static, c_raw[..., ~mob].min(-1))
-        r = r - cfg.infeasible * (static < 0)
+        r = r - cfg.infeasible * (static < cfg.infeasible_gap)
     if c_v.shape[-1]:
         r = r - cfg.safety * (np.maximum(0.0, 1.0 - c_v / cfg.margin) ** 2).sum(-1)
         worst = np.minimum(c_v.min(-1), c_b)

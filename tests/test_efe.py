@@ -165,13 +165,13 @@ def test_far_vehicles_are_left_out_exactly():
 
 def test_lot_speed_limit_in_either_direction():
     # Far from the spot (speed term there < 1e-6), same place: 2.9 m/s costs nothing extra,
-    # 5 m/s forward or in reverse costs λ_over (5 - 3)² more; on a road the lot's limit does not apply.
+    # 5 m/s forward or in reverse costs λ_lot (5 - 3)² more; on a road the lot's limit does not apply.
     sc = scene(ego=(3.0, 9.5, 0.0, 0.0))
     cfg = PreferenceConfig()
     states = np.stack([make_state(3.0, 9.5, v, 0.0) for v in (0.0, 2.9, 5.0, -5.0)])[:, None]
     r = reward_mod.reward(states, np.zeros((4, 1, 2)), np.zeros(2), sc, cfg)[:, 0]
     assert r[1] == pytest.approx(r[0], abs=1e-5)
-    assert r[2] == pytest.approx(r[0] - cfg.overspeed * 2.0**2, abs=1e-5) and r[3] == pytest.approx(r[2])
+    assert r[2] == pytest.approx(r[0] - cfg.lot_overspeed * 2.0**2, abs=1e-5) and r[3] == pytest.approx(r[2])
     slow = reward_mod.reward(states, np.zeros((4, 1, 2)), np.zeros(2), sc, dataclasses.replace(cfg, lot_speed=6.0))
     assert slow[2, 0] == pytest.approx(r[0], abs=1e-5)
     with pytest.raises(ValueError, match="lot_speed"):
