@@ -19,8 +19,8 @@ def aif(seed=0, **kw):
 
 
 def test_aif_parks_in_empty_lot():
-    # 30 s: the goal-seeking fake's candidates mostly exceed the lot's 3 m/s limit, so since the limit it
-    # parks here in 21.5 s instead of 15.2 s (the shipped predictor's median in the runs: 6–8 s)
+    # 30 s: the goal-seeking fake's candidates mostly exceed the lot's 3 m/s limit; with the limit at weight 4
+    # it parked here in 21.5 s (15.2 s without, 15.7 s at weight 20; the shipped predictor: 6–9 s in the runs)
     r = run_episode(aif(), LOT, make_state(4.0, 9.5, 1.0, 0.0), SPOTS["B1"], [], steps=300)
     assert r.parked and not r.collided
 
