@@ -521,7 +521,8 @@ def reward(
     d, e_h, v = goal_terms(states, scene, cfg.lateral)
     if scene.spot:
         r = -cfg.goal * d - cfg.heading * e_h * np.exp(-d / cfg.heading_radius)
-        r = r - cfg.speed * v * np.exp(-d / cfg.speed_radius) - cfg.lot_overspeed * np.maximum(0.0, v - cfg.lot_speed) ** 2
+        r = r - cfg.speed * v * np.exp(-d / cfg.speed_radius)
+        r = r - cfg.lot_overspeed * np.maximum(0.0, v - cfg.lot_speed) ** 2
     else:
         # a segment's exit: progress through it at cruise speed, toward the free place near it
         gx, gy, gh = scene.goal
