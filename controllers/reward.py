@@ -5,11 +5,11 @@
     R(S_τ, a_τ) = - λ_goal    · d_goal(S_τ)                       funnel distance to the goal [m]
                   - λ_heading · e_h(S_τ) · exp(-d / r_heading)    heading error to the spot axis (either way)
                   - λ_speed   · |v_τ| · exp(-d / r_speed)         come to rest in a spot
-                  - λ_over    · max(0, |v_τ| - v_lot)²             the lot's speed limit
+                  - λ_lot     · max(0, |v_τ| - v_lot)²             the lot's speed limit
                   - λ_safety  · Σ_o φ(c_o(S_τ) - κ σ_pos)         clearance to other vehicles
                   - λ_safety  · φ(c_b(S_τ) - κ σ_pos)             clearance to the boundary
                   - λ_collide · [min clearance < 0]               overlap or leaving the area
-                  - λ_inf     · [nominal overlap with a parked car or the boundary]  (spots)
+                  - λ_inf     · [nominal gap to a parked car or the boundary < 0.1 m]  (spots)
                   - λ_smooth  · ‖(a_τ - a_{τ-1}) / a_range‖²       action smoothness
 
 with ``d = sqrt(u² + (k w)²)`` in the spot's frame (a funnel along the spot's axis), heading and speed
@@ -91,7 +91,7 @@ class PreferenceConfig:
     """Exits only: cap of the cruise speed ``v_c = min(vehicle.max_speed, cruise_speed)`` [m/s] (the
     built-in roads' 50 km/h limit)."""
     overspeed: float = 4.0
-    """λ_over, weight of ``max(0, |v| - v_c)²`` on a road and ``max(0, |v| - lot_speed)²`` in a lot [s²/m²]."""
+    """Exits only: λ_over, weight of ``max(0, |v| - v_c)²`` [s²/m²] (in a lot: ``lot_overspeed``)."""
     lot_overspeed: float = 20.0
     """Spots only: λ_lot, weight of ``max(0, |v| - lot_speed)²`` [s²/m²] (4, the road's weight, let the AVs
     drive 3.5–4 m/s: the distance gained outweighed it)."""
@@ -132,6 +132,8 @@ class PreferenceConfig:
             "safety",
             "collide",
             "infeasible",
+            "infeasible_gap",
+            "lot_overspeed",
             "smooth",
             "kappa",
             "other_growth",
