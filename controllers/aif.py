@@ -284,6 +284,8 @@ class AIFController(Controller):
         self._still = Dwell(self.cfg.unstick_still)
         """How long the AV has got nowhere (unstick trigger)."""
         self._unstuck_until = -np.inf
+        self._pref_unstuck = dataclasses.replace(self.cfg.pref, other_growth=0.0)
+        """The preference while unsticking (built once, not per decision)."""
 
     @property
     def events(self) -> list[dict]:
@@ -319,13 +321,13 @@ class AIFController(Controller):
         t = float(obs.t)
         stuck_for = self._still.update(t, ego)
         if t < self._unstuck_until:
-            return dataclasses.replace(c.pref, other_growth=0.0)
+            return self._pref_unstuck
         before = sum(1 for o in obs.others if o.kind == "av" and o.id < obs.av)
         if stuck_for >= c.unstick_after + c.unstick_stagger * before - 1e-9:
             self._still.reset(t, ego)
             self._unstuck_until = t + c.unstick_time
             self._events.append({"kind": "unstick", "step": obs.step, "until": round(self._unstuck_until, 3)})
-            return dataclasses.replace(c.pref, other_growth=0.0)
+            return self._pref_unstuck
         return c.pref
 
     def subgoal(self, ego: np.ndarray, goal: np.ndarray, obs: Observation) -> np.ndarray:

@@ -50,6 +50,14 @@ def predict_all(
     return torch.cat(means).numpy(), torch.cat(stds).numpy(), torch.cat(samples).numpy()
 
 
+def residuals(pred: MotionPredictor, tr: Transitions, n_samples: int = 256, seed: int = 0
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``true - predictive mean`` (heading wrapped), the predictive std and one sample, each ``[n, 5]``."""
+    mean, std, sample = predict_all(pred, tr, n_samples, seed)
+    err = wrapped_error(torch.as_tensor(mean), torch.as_tensor(tr.next_states)).numpy()
+    return err, std, sample
+
+
 def coverage(err: np.ndarray, std: np.ndarray) -> dict[str, dict[str, float]]:
     """``coverage_{k}sigma`` for k = 1, 2, 3: per dimension and ``overall`` (pooled)."""
     out = {}
@@ -75,10 +83,9 @@ def evaluate(pred: MotionPredictor, tr: Transitions, n_samples: int = 256, seed:
     """Table II metrics for ``pred`` on ``tr`` (a dict ready for ``metrics.json``)."""
     if len(tr) == 0:
         raise ValueError("no transitions to evaluate")
-    mean, std, sample = predict_all(pred, tr, n_samples, seed)
+    err, std, sample = residuals(pred, tr, n_samples, seed)
     true = tr.next_states
-    err = wrapped_error(torch.as_tensor(mean), torch.as_tensor(true)).numpy()
-    mse, per_dim = _mse(mean, true)
+    mse, per_dim = float((err**2).mean()), _per_dim((err**2).mean(0))
     mse_sample, _ = _mse(sample, true)
     p, dt = pred.params, pred.dt
     base = {

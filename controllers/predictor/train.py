@@ -10,9 +10,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .evaluate import predict_all, variance_scale
+from .evaluate import residuals, variance_scale
 from .forward import Dataset
-from .model import ModelConfig, MotionPredictor, wrapped_error
+from .model import ModelConfig, MotionPredictor
 from .reverse import Transitions, reverse_dataset
 
 
@@ -130,8 +130,7 @@ def train(
             progress(epoch, cfg.epochs, {"train": train_parts["loss"], "val": val_parts.get("loss", float("nan"))})
     pred.eval()
     if cfg.calibrate and len(va):
-        mean, std, _ = predict_all(pred, va, seed=cfg.seed)
-        err = wrapped_error(torch.as_tensor(mean), torch.as_tensor(va.next_states)).numpy()
+        err, std, _ = residuals(pred, va, seed=cfg.seed)
         pred.std_scale.copy_(torch.as_tensor(variance_scale(err, std), dtype=torch.float32))
     info = {
         "data_sha256": ds.sha256,
