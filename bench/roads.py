@@ -521,7 +521,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--deadline-ms", type=float, default=None,
                     help="passed to cosim run (default: its own); the study measures behaviour, not latency")
     ap.add_argument("--out", type=Path, default=Path("runs/roads"))
-    ap.add_argument("--img", type=Path, default=Path("docs/img"), help="plots go here (roads-*.png)")
+    ap.add_argument("--img", type=Path, default=None, help="plots go here (roads-*.png; default: OUT/img)")
     ap.add_argument("--report", type=Path, default=None, help="only summarise the runs in this folder")
     args = ap.parse_args(argv)
     out = args.report or args.out
@@ -553,7 +553,7 @@ def main(argv: list[str] | None = None) -> int:
             if stop:
                 print(f"budget of {args.budget_min} min used; stopped before seed {seed} was complete", flush=True)
                 break
-    report(out, args.img)
+    report(out, args.img or out / "img")
     return 0
 
 

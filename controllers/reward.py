@@ -8,7 +8,8 @@
                   - λ_lot     · max(0, |v_τ| - v_lot)²             the lot's speed limit
                   - λ_safety  · Σ_o φ(c_o(S_τ) - κ σ_pos)         clearance to other vehicles
                   - λ_safety  · φ(c_b(S_τ) - κ σ_pos)             clearance to the boundary
-                  - λ_collide · [min clearance < 0]               overlap or leaving the area
+                  - λ_collide · [min clearance < 0]               overlap or leaving the area (lots;
+                                                                  roads: λ_collide · P(overlap))
                   - λ_inf     · [nominal gap to a parked car or the boundary < 0.1 m]  (spots)
                   - λ_smooth  · ‖(a_τ - a_{τ-1}) / a_range‖²       action smoothness
 
@@ -184,14 +185,17 @@ class Scene:
 
     @classmethod
     def from_observation(cls, obs: Observation, max_others: int = 8) -> Scene:
-        """Build the scene of ``obs``: goal, neighbours (nearest first), boundary edges."""
+        """Build the scene of ``obs``: goal, neighbours (nearest first; on a road not its :func:`followers`), edges."""
         p = params_of(obs)
         others = others_array(obs)
         mobile = np.array([o.kind != "parked" for o in obs.others], dtype=bool)
         plans: tuple = ()
         if len(others):
             d = np.hypot(others[:, 0] - obs.ego[0], others[:, 1] - obs.ego[1])
+            if obs.goal_kind == "exit":
+                d = np.where(followers(obs.ego, others, p), np.inf, d)
             order = np.argsort(d)[:max_others]
+            order = order[np.isfinite(d[order])]
             others, mobile = others[order], mobile[order]
             if any(o.plan for o in obs.others):
                 # an AV with a plan counts twice: along its plan, and at constant velocity (it may replan,
@@ -226,6 +230,32 @@ class Scene:
                     y[:, j] = np.interp(t, ts, poses[:, 1])
                     h[:, j] = np.interp(t, ts, poses[:, 2])
         return x, y, h
+
+
+FOLLOWER_HEADING = math.radians(30.0)
+"""A vehicle behind the AV heading within this of the AV's heading counts as following it (:func:`followers`)."""
+
+
+def followers(ego: np.ndarray, others: np.ndarray, p: VehicleParams) -> np.ndarray:
+    """``[n]`` bool: the other vehicle follows the AV — wholly behind it, heading its way, in its corridor.
+
+    Behind: its centre more than the two half lengths behind the AV's along the AV's heading. Its way:
+    headings within :data:`FOLLOWER_HEADING`. In the corridor: the lateral offset of the centres below the
+    two half widths (the two overlap side by side). On a road the follower keeps the gap (the rear vehicle's
+    duty in traffic law, and the rule of responsibility-sensitive safety): a follower extrapolated at
+    constant velocity "runs into" every candidate that brakes, and that made braking for an obstacle
+    ahead score worse than driving into it (unmarked-two-way, 1200 veh/h, 3 AVs, seed 1: docs/controllers.md).
+    A vehicle behind in another corridor still counts: the AV must not cut in front of it.
+    """
+    if not len(others):
+        return np.zeros(0, dtype=bool)
+    c, s = math.cos(ego[4]), math.sin(ego[4])
+    dx, dy = others[:, 0] - ego[0], others[:, 1] - ego[1]
+    u, w = c * dx + s * dy, c * dy - s * dx
+    behind = u < -(p.length + others[:, 5]) / 2
+    same_way = np.cos(others[:, 4] - ego[4]) > math.cos(FOLLOWER_HEADING)
+    corridor = np.abs(w) < (p.width + others[:, 6]) / 2
+    return behind & same_way & corridor
 
 
 def _plan_track(v: Vehicle, now: float) -> tuple[np.ndarray, np.ndarray] | None:
@@ -571,11 +601,18 @@ def reward(
     else:
         worst = c_b
     r = r - cfg.safety * np.maximum(0.0, 1.0 - c_b / cfg.boundary_margin) ** 2
-    hit = worst < 0
-    if not scene.spot:
-        # on a road a 0.2 s step is ~3 m: a rollout would pass through a car in a step or two, so a
-        # collision is absorbing (it counts at every later step too)
-        hit = np.maximum.accumulate(hit, axis=-1)
+    if scene.spot:
+        hit = worst < 0
+    else:
+        # a road: the expected collision cost, collide · P(overlap), with the margins as the std of the
+        # gap (κσ_pos, plus the growth for vehicles that move); at 14 m/s the margins are as wide as the
+        # room to evade, and the thresholded ``worst < 0`` counted swerving and braking as the same
+        # collision as driving on (docs/controllers.md). A 0.2 s step is ~3 m: a rollout would pass
+        # through a car in a step or two, so a collision is absorbing (it counts at every later step too).
+        p_hit = _normal_cdf(-c_b_raw / np.maximum(c_b_raw - c_b, 1e-6))
+        if c_v.shape[-1]:
+            p_hit = np.maximum(p_hit, _normal_cdf(-c_raw / np.maximum(c_raw - c_v, 1e-6)).max(-1))
+        hit = np.maximum.accumulate(p_hit, axis=-1)
     r = r - cfg.collide * hit
     p = scene.params
     half = np.array([p.max_accel, p.max_steer])
@@ -583,6 +620,15 @@ def reward(
     da = np.diff(np.concatenate([prev, actions], -2), axis=-2) / half
     r = r - cfg.smooth * (da**2).sum(-1)
     return r
+
+
+def _normal_cdf(x: np.ndarray) -> np.ndarray:
+    """Standard normal CDF Φ(x), vectorised (Abramowitz & Stegun 7.1.26 for erf: |error| < 1.5e-7)."""
+    z = np.abs(x) / math.sqrt(2.0)
+    t = 1.0 / (1.0 + 0.3275911 * z)
+    poly = t * (0.254829592 + t * (-0.284496736 + t * (1.421413741 + t * (-1.453152027 + t * 1.061405429))))
+    erf = 1.0 - poly * np.exp(-z * z)
+    return 0.5 * (1.0 + np.sign(x) * erf)
 
 
 def surprise(

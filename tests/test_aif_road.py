@@ -5,15 +5,20 @@ with `--steps`; and the road-lot geometry the exit preference relies on (open en
 """
 
 import json
+import math
 import subprocess
 import sys
 
 import numpy as np
 import pytest
+from shapely.geometry import Polygon
 from shapely.ops import unary_union
 
 import networks
 from controllers.reward import _chain_nearest, boundary_edges, road_walls
+from cosim.bus import SCHEMA_VERSION, Observation, Vehicle, VehicleSpec
+from cosim.dynamics import VehicleParams, make_state, step, wrap_angle
+from networks.geometry import vehicle_polygon
 
 
 @pytest.mark.parametrize("name", ["unmarked-road", "unmarked-curve", "unmarked-bottleneck", "unmarked-two-way"])
@@ -45,3 +50,46 @@ def test_aif_drives_through_road_segments(tmp_path):
     assert s["segments_completed"] >= 4, s
     assert s["collisions"] == 0 and s["sumo_collisions"] == 0 and s["fallback_steps"] == 0, s
     assert s["av_speed_mps"] > 8.0, s
+
+
+def test_aif_evades_an_oncoming_car_that_stops_in_its_path():
+    """unmarked-two-way, 1200 veh/h, 3 AVs, seed 1 (the study's one collision, docs/controllers.md), as a
+    closed loop without SUMO: on the AV's half of the carriageway an oncoming car 0.6 m into its path
+    brakes to a stop; another AV follows 20 m behind. Before the expected collision cost and the
+    follower rule every candidate scored as a collision and the AV drove on into the car; now it moves
+    over, slows and passes."""
+    torch = pytest.importorskip("torch")
+    torch.set_num_threads(1)
+    from controllers.aif import AIFController
+    from controllers.predictor import load_predictor
+
+    p, dt = VehicleParams(), 0.1
+    spec = VehicleSpec(p.length, p.width, p.wheelbase, p.max_accel, p.max_steer, p.max_speed, p.max_reverse_speed)
+    boundary = ((700.0, 0.0), (800.0, 0.0), (800.0, -4.5), (700.0, -4.5), (600.0, -4.5), (600.0, 0.0))
+    lot = Polygon(boundary)
+    ctrl = AIFController(0, load_predictor(None))
+    ego = make_state(690.0, -2.25, 13.89, 0.0)
+    car = [760.0, -1.04, -16.0]  # x, y, vx
+    fol = [670.0, 13.89]  # x, speed
+    gaps, speeds = [], []
+    for k in range(60):
+        others = (Vehicle("car", "human", car[0], car[1], car[2], 0.0, math.pi, 4.5, 1.8),
+                  Vehicle("av1", "av", fol[0], -2.25, fol[1], 0.0, 0.0, 4.5, 1.8))
+        obs = Observation(SCHEMA_VERSION, "t", k, k * dt, dt, "av2", tuple(map(float, ego)), (800.0, -2.25, 0.0),
+                          "exit", boundary, others, spec)
+        if k == 0:
+            ctrl.reset(obs)
+        a = ctrl.act(obs)
+        ego = step(ego, np.array([a.throttle, a.steer]), p, dt)
+        ego[4] = wrap_angle(ego[4])
+        car[0] += car[2] * dt
+        car[2] = min(0.0, car[2] + 4.0 * dt)  # 4 m/s² to a stop
+        fol[1] = max(0.0, min(13.89, math.hypot(ego[2], ego[3]) + (ego[0] - fol[0] - 12.0) / 2.0))  # keeps 12 m
+        fol[0] += fol[1] * dt
+        poly = vehicle_polygon(ego[0], ego[1], ego[4], p.length, p.width)
+        assert lot.contains(poly), (k, ego)
+        gaps.append(poly.distance(vehicle_polygon(car[0], car[1], math.pi, 4.5, 1.8)))
+        speeds.append(math.hypot(ego[2], ego[3]))
+    assert min(gaps) > 0.05, min(gaps)
+    assert ego[0] > car[0] + 5.0  # passed it
+    assert min(speeds) < 10.0  # and slowed for it

@@ -200,3 +200,54 @@ def test_overlapping_a_parked_car_or_leaving_the_lot_is_infeasible():
     assert r(empty, off) - r(empty, cfg) == pytest.approx(cfg.infeasible)
     road = dataclasses.replace(empty, spot=False)
     assert r(road, off) == r(road, cfg)
+
+
+ROAD = ((600.0, 0.0), (800.0, 0.0), (800.0, -4.5), (600.0, -4.5))
+
+
+def road_obs(others, ego=(700.0, -2.25, 13.0, 0.0), kind="exit"):
+    from cosim.bus import SCHEMA_VERSION, Observation, VehicleSpec
+
+    spec = VehicleSpec(P.length, P.width, P.wheelbase, P.max_accel, P.max_steer, P.max_speed, P.max_reverse_speed)
+    return Observation(SCHEMA_VERSION, "t", 0, 0.0, 0.1, "av0", tuple(map(float, make_state(*ego))),
+                       (800.0, -2.25, 0.0), kind, ROAD, tuple(others), spec)
+
+
+def test_followers_are_behind_the_av_its_way_in_its_corridor():
+    def car(i, x, y, h=0.0, w=1.8):
+        return Vehicle(f"c{i}", "av", x, y, 13.0 * math.cos(h), 13.0 * math.sin(h), h, 4.5, w)
+
+    cars = [car(0, 680.0, -2.25),  # 20 m behind, same corridor: follows
+            car(1, 680.0, -0.6),  # behind, 1.65 m to the left (< 1.8): its corridor overlaps
+            car(2, 680.0, 0.0, w=1.6),  # behind, 2.25 m to the left: another corridor
+            car(3, 720.0, -2.25),  # ahead
+            car(4, 696.0, -2.25),  # 4 m behind: the two overlap along the road, not wholly behind
+            car(5, 680.0, -2.25, math.pi),  # behind but facing the AV
+            car(6, 680.0, -2.25, 0.6)]  # behind, 34° off the AV's heading
+    obs = road_obs(cars)
+    f = reward_mod.followers(np.asarray(obs.ego), reward_mod.others_array(obs), P)
+    assert f.tolist() == [True, True, False, False, False, False, False]
+    # a road's scene leaves them out (the follower keeps the gap); a lot's keeps every vehicle
+    assert len(Scene.from_observation(obs).others) == 5
+    assert len(Scene.from_observation(road_obs(cars, kind="spot")).others) == 7
+
+
+def test_road_collision_cost_is_the_expected_one():
+    # Side by side with a parked car (no growing margin) at a separating gap c, position std σ: on a road
+    # the collision term is λ_collide · Φ(-c / κσ) (the probability of overlap), in a lot the thresholded
+    # indicator [c < κσ]; both give a predicted-mean overlap nearly the full penalty.
+    cfg = PreferenceConfig()
+    a = np.zeros((1, 1, 2))
+    s = make_state(700.0, -2.25, 0.0, 0.0)[None, None]
+
+    def collide_part(kind, gap, sigma):
+        other = Vehicle("p", "parked", 700.0, -2.25 + P.width + gap, 0.0, 0.0, 0.0, P.length, P.width)
+        sc = dataclasses.replace(Scene.from_observation(road_obs([other], kind=kind)), dt=0.2)
+        std = np.array([[sigma]])
+        on = reward_mod.reward(s, a, np.zeros(2), sc, cfg, std)[0, 0]
+        return reward_mod.reward(s, a, np.zeros(2), sc, dataclasses.replace(cfg, collide=0.0), std)[0, 0] - on
+
+    for gap, sigma in ((0.3, 0.3), (0.3, 0.6), (-0.2, 0.2), (1.0, 0.2)):
+        p_overlap = 0.5 * (1.0 + math.erf(-gap / (cfg.kappa * sigma) / math.sqrt(2.0)))
+        assert collide_part("exit", gap, sigma) == pytest.approx(cfg.collide * p_overlap, rel=1e-5, abs=1e-5)
+        assert collide_part("spot", gap, sigma) == cfg.collide * (gap < cfg.kappa * sigma)
