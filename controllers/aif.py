@@ -50,6 +50,10 @@ class AIFConfig:
     """Candidates around the previous plan."""
     requery: int = 4
     """Query the predictor every this many planning steps along each candidate (its action is held in between)."""
+    road_plan_step: int = 2
+    """Exits only: the planning step on a road segment [control periods]; the horizon and the re-query interval
+    keep their length in seconds (``horizon · plan_step`` and ``requery · plan_step`` must be multiples of it).
+    At 14 m/s a coarse step would check for collisions only every few metres."""
     local_std: tuple[float, float] = (2.0, 0.35)
     """Std of the perturbations of the previous plan (throttle [m/s²], steer [rad])."""
     local_corr: float = 0.8
@@ -116,8 +120,24 @@ class AIFConfig:
     """Prediction-error monitor and online refinement."""
 
     def __post_init__(self) -> None:
-        if self.horizon < 1 or self.n_prior < 1 or self.n_local < 0 or self.requery < 1 or self.plan_step < 1:
-            raise ValueError(f"AIFConfig: horizon, n_prior, requery, plan_step >= 1 and n_local >= 0 required: {self}")
+        if (self.horizon < 1 or self.n_prior < 1 or self.n_local < 0 or self.requery < 1 or self.plan_step < 1
+                or self.road_plan_step < 1):
+            raise ValueError("AIFConfig: horizon, n_prior, requery, plan_step, road_plan_step >= 1 and n_local >= 0 "
+                             f"required: {self}")
+        for name in ("horizon", "requery"):
+            if getattr(self, name) * self.plan_step % self.road_plan_step:
+                raise ValueError(f"AIFConfig: {name} · plan_step = {getattr(self, name) * self.plan_step} control "
+                                 f"periods is not a multiple of road_plan_step = {self.road_plan_step}")
+
+    def planning(self, goal_kind: str) -> tuple[int, int, int]:
+        """``(T, k, requery)`` of a decision toward a ``goal_kind``: horizon and re-query interval [planning steps].
+
+        The planning step ``k`` [control periods] is ``plan_step`` in a lot and ``road_plan_step`` on a road.
+        """
+        if goal_kind != "exit" or self.road_plan_step == self.plan_step:
+            return self.horizon, self.plan_step, self.requery
+        k = self.road_plan_step
+        return self.horizon * self.plan_step // k, k, self.requery * self.plan_step // k
 
 
 class NumpyPredictor:
@@ -177,8 +197,9 @@ class NumpyPredictor:
                          (s[:, 2] * ch + s[:, 3] * sh) / spd, (-s[:, 2] * sh + s[:, 3] * ch) / spd,
                          np.where(far, bx / safe, 1.0), np.where(far, by / safe, 0.0), dist / pos], -1)
 
-    def heads(self, states: np.ndarray, goals: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Action mean and std ``[B, 2]`` and the per-state plant noise std Σ^½(S) ``[B, 5]``."""
+    def heads(self, states: np.ndarray, goals: np.ndarray,
+              noise: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """Action mean and std ``[B, 2]`` and the per-state plant noise std Σ^½(S) ``[B, 5]`` (or ``None``)."""
         states = np.asarray(states, dtype=float)
         goals = np.asarray(goals, dtype=float)
         if self._layers is not None:
@@ -193,9 +214,13 @@ class NumpyPredictor:
             h = t.numpy().astype(float)
             lo, span = self._frac
             std = (lo + span / (1.0 + np.exp(-h[:, 2:4]))) * self._half
+            if not noise:
+                return h[:, :2] * self._half, std, None
             log_n = self._log_noise + (self._hetero * np.tanh(h[:, 4:9] / self._hetero) if self._hetero else 0.0)
             return h[:, :2] * self._half, std, np.exp(log_n)
         m, s = self.action_distribution(states, goals)
+        if not noise:
+            return m, s, None
         if self._torch:
             import torch
 
@@ -370,14 +395,14 @@ class AIFController(Controller):
             self.prev_action = a
             return Action(float(a[0]), float(a[1]))
 
-        k = cfg.plan_step
+        T, k, rq = cfg.planning(obs.goal_kind)
         dt = k * obs.dt
         pref = self.preference(ego, obs)
         scene = Scene.from_observation(obs, pref.max_others)
         goal = self.subgoal(ego, goal, obs)
         scene = dataclasses.replace(scene, dt=dt, goal=goal)
         low, high = p.action_low, p.action_high
-        T, K, L = cfg.horizon, cfg.n_prior, cfg.n_local
+        K, L = cfg.n_prior, cfg.n_local
         prims = _primitives(p.max_steer, T, cfg.primitive_speeds, cfg.two_phase)  # [M, T, 2]: target speed, steer
         P0 = K + 2 + L
         C0 = P0 + len(prims)
@@ -391,7 +416,7 @@ class AIFController(Controller):
         acts[K] = plan
         acts[K + 2:K + 2 + L] = np.clip(plan + w * np.asarray(cfg.local_std), low, high)
         # prior candidates: sampled from p(a | S; φ) block by block, during the rollout
-        n_blocks = -(-T // cfg.requery)
+        n_blocks = -(-T // rq)
         xi = self.rng.standard_normal((n_blocks, K, 2)) * cfg.prior_scale
         xi[:, 0] = 0.0  # the predictor's mean action sequence
         gains = self.vfe.gains
@@ -418,37 +443,48 @@ class AIFController(Controller):
         h = np.full(B, ego[4])
         lr = p.wheelbase / 2
         half_lag = 0.5 * (dt - obs.dt)
+        max_a, max_s = p.max_accel, p.max_steer
+        xs, ys, vs, hs = [], [], [], []
         for t in range(T):
-            if t % cfg.requery == 0:
+            if t % rq == 0:
                 # prior candidates: the predictor on their own states (batch K)
                 if t == 0:
                     mean, std = mean0, std0
                 else:
-                    st = np.stack([x[:K], y[:K], v[:K] * np.cos(h[:K]), v[:K] * np.sin(h[:K]), h[:K]], -1)
-                    mean, std = self.pred.heads(st, goals)[:2]
+                    vc, vs_ = v[:K] * np.cos(h[:K]), v[:K] * np.sin(h[:K])
+                    mean, std = self.pred.heads(np.stack([x[:K], y[:K], vc, vs_, h[:K]], -1), goals, noise=False)[:2]
                 std = np.maximum(std, 1e-3)
-                acts[:K, t:t + cfg.requery] = np.clip(mean + std * xi[t // cfg.requery], low, high)[:, None]
-            acts[K + 1, t] = (min(max(-v[K + 1] / dt, -p.max_accel), p.max_accel), 0.0)  # stop, then stay
+                blk = slice(t, t + rq)
+                acts[:K, blk] = np.clip(mean + std * xi[t // rq], low, high)[:, None]
+                # every candidate's steering in this block is known now (the cruise ones' is not: below)
+                beta_blk = np.arctan(0.5 * np.tan(np.minimum(np.maximum(acts[:, blk, 1] * gains[1], -max_s), max_s)))
+                sinb_blk = np.sin(beta_blk)
+            acts[K + 1, t] = (min(max(-v[K + 1] / dt, -max_a), max_a), 0.0)  # stop, then stay
             # manoeuvres track their target speed (closed loop inside the rollout)
             track = (prims[:, t, 0] - v[P0:C0]) / max(dt, 0.5)
-            acts[P0:C0, t, 0] = np.minimum(np.maximum(track, -p.max_accel), p.max_accel)
+            acts[P0:C0, t, 0] = np.minimum(np.maximum(track, -max_a), max_a)
+            thr = np.minimum(np.maximum(acts[:, t, 0] * gains[0], -max_a), max_a)
+            beta, sinb = beta_blk[:, t % rq], sinb_blk[:, t % rq]
             if len(cruise):
                 acts[C0:, t] = _cruise_action(x[C0:], y[C0:], v[C0:], h[C0:], cruise, scene, p, dt)
-            thr = np.minimum(np.maximum(acts[:, t, 0] * gains[0], -p.max_accel), p.max_accel)
-            beta = np.arctan(0.5 * np.tan(np.minimum(np.maximum(acts[:, t, 1] * gains[1], -p.max_steer), p.max_steer)))
+                thr[C0:] = np.minimum(np.maximum(acts[C0:, t, 0] * gains[0], -max_a), max_a)
+                beta = beta.copy()
+                beta[C0:] = np.arctan(0.5 * np.tan(np.minimum(np.maximum(acts[C0:, t, 1] * gains[1], -max_s), max_s)))
+                sinb = np.sin(beta)
             hb = h + beta
             # k control periods of explicit Euler travel k·dt_c·v + dt_c²·thr·k(k−1)/2 on a straight line:
             # the speed at the middle of the period, so a coarse step brakes (and reaches) as far as the plant
             vm = v + thr * half_lag if k > 1 else v
             x = x + vm * np.cos(hb) * dt
             y = y + vm * np.sin(hb) * dt
-            h = h + vm * np.sin(beta) / lr * dt
+            h = h + vm * sinb / lr * dt  # wrapped once after the loop (np.remainder is the loop's dearest op)
             v = np.minimum(np.maximum(v + thr * dt, -p.max_reverse_speed), p.max_speed)
-            h = wrap_angle(h)
-            states[:, t, 0] = x
-            states[:, t, 1] = y
-            states[:, t, 2] = v
-            states[:, t, 4] = h
+            xs.append(x)
+            ys.append(y)
+            vs.append(v)
+            hs.append(h)
+        states[..., 0], states[..., 1], states[..., 2] = (np.stack(q, 1) for q in (xs, ys, vs))
+        states[..., 4] = wrap_angle(np.stack(hs, 1))
         prior_nll = action_nll(acts[:, 0], mean0, std0)  # −log p(a_0 | S_0; φ)
         vv = states[..., 2].copy()
         states[..., 2] = vv * np.cos(states[..., 4])
