@@ -50,10 +50,6 @@ class AIFConfig:
     """Candidates around the previous plan."""
     requery: int = 4
     """Query the predictor every this many planning steps along each candidate (its action is held in between)."""
-    road_plan_step: int = 2
-    """Exits only: the planning step on a road segment [control periods]; the horizon and the re-query interval
-    keep their length in seconds (``horizon · plan_step`` and ``requery · plan_step`` must be multiples of it).
-    At 14 m/s a coarse step would check for collisions only every few metres."""
     local_std: tuple[float, float] = (2.0, 0.35)
     """Std of the perturbations of the previous plan (throttle [m/s²], steer [rad])."""
     local_corr: float = 0.8
@@ -120,24 +116,8 @@ class AIFConfig:
     """Prediction-error monitor and online refinement."""
 
     def __post_init__(self) -> None:
-        if (self.horizon < 1 or self.n_prior < 1 or self.n_local < 0 or self.requery < 1 or self.plan_step < 1
-                or self.road_plan_step < 1):
-            raise ValueError("AIFConfig: horizon, n_prior, requery, plan_step, road_plan_step >= 1 and n_local >= 0 "
-                             f"required: {self}")
-        for name in ("horizon", "requery"):
-            if getattr(self, name) * self.plan_step % self.road_plan_step:
-                raise ValueError(f"AIFConfig: {name} · plan_step = {getattr(self, name) * self.plan_step} control "
-                                 f"periods is not a multiple of road_plan_step = {self.road_plan_step}")
-
-    def planning(self, goal_kind: str) -> tuple[int, int, int]:
-        """``(T, k, requery)`` of a decision toward a ``goal_kind``: horizon and re-query interval [planning steps].
-
-        The planning step ``k`` [control periods] is ``plan_step`` in a lot and ``road_plan_step`` on a road.
-        """
-        if goal_kind != "exit" or self.road_plan_step == self.plan_step:
-            return self.horizon, self.plan_step, self.requery
-        k = self.road_plan_step
-        return self.horizon * self.plan_step // k, k, self.requery * self.plan_step // k
+        if self.horizon < 1 or self.n_prior < 1 or self.n_local < 0 or self.requery < 1 or self.plan_step < 1:
+            raise ValueError(f"AIFConfig: horizon, n_prior, requery, plan_step >= 1 and n_local >= 0 required: {self}")
 
 
 class NumpyPredictor:
@@ -395,7 +375,7 @@ class AIFController(Controller):
             self.prev_action = a
             return Action(float(a[0]), float(a[1]))
 
-        T, k, rq = cfg.planning(obs.goal_kind)
+        T, k, rq = cfg.horizon, cfg.plan_step, cfg.requery
         dt = k * obs.dt
         pref = self.preference(ego, obs)
         scene = Scene.from_observation(obs, pref.max_others)

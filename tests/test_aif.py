@@ -156,30 +156,3 @@ def test_the_shared_path_fits_the_bus():
         assert len(a.plan) == min(horizon, MAX_PLAN) and a.plan_dt == pytest.approx(0.2)
         cmd = Command(SCHEMA_VERSION, "r", 0, 0.0, "av0", a.throttle, a.steer, 1.0, "", (), a.plan, a.plan_dt)
         assert decode(encode(cmd), Command).plan == a.plan
-
-
-def test_road_segments_plan_at_their_own_step():
-    # In a lot a (10 steps × 4 periods, re-query every 2) planner looks 4 s ahead in 0.4 s steps; on a road
-    # segment it plans in road_plan_step = 2 periods and is the (20 × 2, every 4) planner exactly.
-    from cosim.bus import SCHEMA_VERSION, Observation, Vehicle, VehicleSpec
-
-    p = VehicleParams()
-    spec = VehicleSpec(p.length, p.width, p.wheelbase, p.max_accel, p.max_steer, p.max_speed, p.max_reverse_speed)
-    road = ((600.0, 0.0), (800.0, 0.0), (800.0, -4.5), (600.0, -4.5))
-    car = Vehicle("c", "human", 740.0, -1.0, -12.0, 0.0, math.pi, 4.5, 1.8)
-    coarse, fine = aif(horizon=10, plan_step=4, requery=2), aif(horizon=20, plan_step=2, requery=4)
-    for k in range(5):
-        obs = Observation(SCHEMA_VERSION, "t", k, 0.1 * k, 0.1, "av0", tuple(make_state(690.0 + k, -2.0, 13.0, 0.0)),
-                          (800.0, -2.25, 0.0), "exit", road, (car,), spec)
-        if k == 0:
-            coarse.reset(obs)
-            fine.reset(obs)
-        assert coarse.act(obs) == fine.act(obs)
-        assert coarse.last_rollout[0].shape[1] == 20
-    lot_obs = make_observation(LOT, make_state(4.0, 9.5, 1.0, 0.0), SPOTS["B1"], [], 0, 0.1, p)
-    coarse.reset(lot_obs)
-    coarse.act(lot_obs)
-    assert coarse.last_rollout[0].shape[1] == 10
-    assert AIFConfig(horizon=10, plan_step=4, requery=2).planning("exit") == (20, 2, 4)
-    with pytest.raises(ValueError, match="road_plan_step"):
-        AIFConfig(horizon=10, plan_step=4, requery=2, road_plan_step=3)
