@@ -3,6 +3,9 @@
 One observation in the 10-spot lot (5 parked cars), the controller's own thread count (torch: 1 thread,
 as in a controller process). Prints p50 / p99 / min [ms] per decision, the rollouts (candidate-steps)
 and CPU time per decision.
+
+``--breakdown`` adds the AIF's CPU time per part of a decision; ``--variants`` times cheaper AIF settings
+round-robin with the default (so that the machine's load hits all alike) and prints their cost ratios.
 """
 
 from __future__ import annotations
@@ -34,10 +37,96 @@ def latency(ctrl, obs, n: int) -> tuple[float, float, float, float]:
     return float(np.median(wall)), float(np.percentile(wall, 99)), float(min(wall)), float(np.mean(cpu))
 
 
+VARIANTS = {
+    "default": {},
+    "horizon 16": {"horizon": 16},
+    "fewer candidates (32 prior, 24 local)": {"n_prior": 32, "n_local": 24},
+    "no two-phase manoeuvres": {"two_phase": False},
+    "10 steps x 0.4 s (requery 2)": {"horizon": 10, "plan_step": 4, "requery": 2},
+}
+"""Cheaper AIF settings for ``--variants`` (AIFConfig fields); docs/performance.md says why none is the default."""
+
+
+_PARTS = [("Scene", "from_observation", "scene"),
+          ("pred", "heads", "predictor heads (1 + re-queries)"),
+          ("aif", "expected_free_energy", "EFE (the parts below)"),
+          ("efe", "surprise", "  reward"),
+          ("reward", "vehicle_clearance", "    vehicle clearance"),
+          ("reward", "boundary_clearance", "    boundary clearance"),
+          ("efe", "propagate_variance", "  variance propagation"),
+          ("efe", "ambiguity", "  ambiguity")]
+"""(module or object, function, label) of :func:`breakdown`; an indented label is part of the one above."""
+
+
+def breakdown(ctrl: AIFController, obs, n: int) -> dict[str, float]:
+    """CPU [ms] per decision spent in each part of an AIF decision (the parts nest: the EFE holds the reward)."""
+    import controllers.aif as aif_mod
+    import controllers.efe as efe_mod
+    import controllers.reward as reward_mod
+
+    acc: dict[str, float] = {}
+    patched = []
+
+    def wrap(owner, name: str, label: str) -> None:
+        f = getattr(owner, name)
+
+        def timed(*a, **k):
+            t = time.process_time()
+            try:
+                return f(*a, **k)
+            finally:
+                acc[label] = acc.get(label, 0.0) + time.process_time() - t
+
+        patched.append((owner, name, f))
+        setattr(owner, name, timed)
+
+    owners = {"aif": aif_mod, "efe": efe_mod, "reward": reward_mod, "pred": ctrl.pred, "Scene": aif_mod.Scene}
+    for owner, name, label in _PARTS:
+        wrap(owners[owner], name, label)
+    try:
+        ctrl.reset(obs)
+        for _ in range(10):
+            ctrl.act(obs)
+        acc.clear()
+        t0 = time.process_time()
+        for _ in range(n):
+            ctrl.act(obs)
+        total = time.process_time() - t0
+    finally:
+        for owner, name, f in reversed(patched):
+            setattr(owner, name, f)
+    order = [label for _, _, label in _PARTS]
+    out = {"decision": total, **{k: acc.get(k, 0.0) for k in order}}
+    out["rollout loop and the rest"] = total - sum(acc.get(k, 0.0) for k in order if not k.startswith(" "))
+    return {k: v / n * 1e3 for k, v in out.items()}
+
+
+def variants(pred, obs, n: int) -> None:
+    """CPU per decision of the :data:`VARIANTS`, measured round-robin, and their ratio to the default."""
+    ctrls = {k: AIFController(0, pred, AIFConfig(vfe=VFEConfig(enabled=False), **v)) for k, v in VARIANTS.items()}
+    for c in ctrls.values():
+        c.reset(obs)
+        for _ in range(10):
+            c.act(obs)
+    cpu: dict[str, list[float]] = {k: [] for k in ctrls}
+    for _ in range(n):
+        for k, c in ctrls.items():
+            t = time.process_time()
+            c.act(obs)
+            cpu[k].append((time.process_time() - t) * 1e3)
+    base = float(np.median(cpu["default"]))
+    for k, c in ctrls.items():
+        med = float(np.median(cpu[k]))
+        print(f"  {k:40s} {len(c.last.G):4d} x {c.last_rollout[0].shape[1]:2d}  CPU p50 {med:5.2f} ms  "
+              f"ratio {med / base:.2f}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("-n", type=int, default=200, help="decisions per controller")
     ap.add_argument("--fake", action="store_true", help="AIF with the goal-seeking fake instead of the predictor")
+    ap.add_argument("--breakdown", action="store_true", help="the AIF's CPU time per part of a decision")
+    ap.add_argument("--variants", action="store_true", help="cheaper AIF settings side by side with the default")
     args = ap.parse_args()
     lot = parking_lot("p", 5)
     p = VehicleParams()
@@ -62,6 +151,13 @@ def main() -> None:
                              ("mpc", MPPIController(0, m), f"{m.samples} x {m.horizon} x {m.iterations} iterations")):
         p50, p99, lo, cpu = latency(ctrl, obs, args.n)
         print(f"{name}: p50 {p50:.2f} p99 {p99:.2f} min {lo:.2f} ms, CPU {cpu:.2f} ms per decision ({work})")
+    if args.breakdown:
+        print("aif CPU per decision by part [ms]:")
+        for k, v in breakdown(AIFController(0, pred, AIFConfig(vfe=VFEConfig(enabled=False))), obs, args.n).items():
+            print(f"  {k:40s} {v:5.2f}")
+    if args.variants:
+        print("aif variants (candidates x planning steps), CPU per decision, round-robin:")
+        variants(pred, obs, args.n)
 
 
 if __name__ == "__main__":
