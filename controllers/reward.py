@@ -9,7 +9,8 @@
                   - λ_safety  · Σ_o φ(c_o(S_τ) - κ σ_pos)         clearance to other vehicles
                   - λ_safety  · φ(c_b(S_τ) - κ σ_pos)             clearance to the boundary
                   - λ_collide · [min clearance < 0]               overlap or leaving the area (lots;
-                                                                  roads: λ_collide · P(overlap))
+                                                                  roads: λ_collide · P(overlap) over
+                                                                  the others' uncertainty)
                   - λ_inf     · [nominal gap to a parked car or the boundary < 0.1 m]  (spots)
                   - λ_smooth  · ‖(a_τ - a_{τ-1}) / a_range‖²       action smoothness
 
@@ -185,7 +186,7 @@ class Scene:
 
     @classmethod
     def from_observation(cls, obs: Observation, max_others: int = 8) -> Scene:
-        """Build the scene of ``obs``: goal, neighbours (nearest first; on a road not its :func:`followers`), edges."""
+        """Build the scene of ``obs``: goal, neighbours (nearest first; on a road :func:`followers` held), edges."""
         p = params_of(obs)
         others = others_array(obs)
         mobile = np.array([o.kind != "parked" for o in obs.others], dtype=bool)
@@ -193,14 +194,16 @@ class Scene:
         if len(others):
             d = np.hypot(others[:, 0] - obs.ego[0], others[:, 1] - obs.ego[1])
             if obs.goal_kind == "exit":
-                d = np.where(followers(obs.ego, others, p), np.inf, d)
+                # a follower keeps its gap: held where it is (braking does not run it over, reversing does)
+                fol = followers(obs.ego, others, p)
+                others[fol, 2:4] = 0.0
             order = np.argsort(d)[:max_others]
-            order = order[np.isfinite(d[order])]
             others, mobile = others[order], mobile[order]
             if any(o.plan for o in obs.others):
+                held = set(np.flatnonzero(fol)) if obs.goal_kind == "exit" else set()
                 # an AV with a plan counts twice: along its plan, and at constant velocity (it may replan,
                 # as this AV does every step); the penalty is the sum, a collision either one
-                tracks = [_plan_track(obs.others[j], obs.t) for j in order]
+                tracks = [None if j in held else _plan_track(obs.others[j], obs.t) for j in order]
                 twice = [i for i, tr in enumerate(tracks) if tr is not None]
                 plans = tuple(tracks) + (None,) * len(twice)
                 others, mobile = np.concatenate([others, others[twice]]), np.concatenate([mobile, mobile[twice]])
@@ -242,10 +245,11 @@ def followers(ego: np.ndarray, others: np.ndarray, p: VehicleParams) -> np.ndarr
     Behind: its centre more than the two half lengths behind the AV's along the AV's heading. Its way:
     headings within :data:`FOLLOWER_HEADING`. In the corridor: the lateral offset of the centres below the
     two half widths (the two overlap side by side). On a road the follower keeps the gap (the rear vehicle's
-    duty in traffic law, and the rule of responsibility-sensitive safety): a follower extrapolated at
-    constant velocity "runs into" every candidate that brakes, and that made braking for an obstacle
-    ahead score worse than driving into it (unmarked-two-way, 1200 veh/h, 3 AVs, seed 1: docs/controllers.md).
-    A vehicle behind in another corridor still counts: the AV must not cut in front of it.
+    duty in traffic law, and the rule of responsibility-sensitive safety), so :class:`Scene` holds it where
+    it is: extrapolated at constant velocity it "ran into" every candidate that brakes, and braking for an
+    obstacle ahead scored worse than driving into it (unmarked-two-way, 1200 veh/h, 3 AVs, seed 1:
+    docs/controllers.md); left out altogether, nothing stopped the AV reversing into it. A vehicle behind in
+    another corridor moves as predicted: the AV must not cut in front of it.
     """
     if not len(others):
         return np.zeros(0, dtype=bool)
@@ -604,14 +608,18 @@ def reward(
     if scene.spot:
         hit = worst < 0
     else:
-        # a road: the expected collision cost, collide · P(overlap), with the margins as the std of the
-        # gap (κσ_pos, plus the growth for vehicles that move); at 14 m/s the margins are as wide as the
-        # room to evade, and the thresholded ``worst < 0`` counted swerving and braking as the same
-        # collision as driving on (docs/controllers.md). A 0.2 s step is ~3 m: a rollout would pass
-        # through a car in a step or two, so a collision is absorbing (it counts at every later step too).
-        p_hit = _normal_cdf(-c_b_raw / np.maximum(c_b_raw - c_b, 1e-6))
+        # a road: the expected collision cost over the other road users' uncertainty, collide · P(overlap)
+        # with P = Φ(-c / growth·t) for vehicles that move (the nominal overlap for the rest and for the
+        # edge). The AV's own predicted spread is open loop — it re-plans every control period — and stays
+        # in the soft safety margins. At 14 m/s the margins are as wide as the room to evade, and the
+        # thresholded ``worst < 0`` counted swerving and braking as the same collision as driving on; the
+        # AV's own spread in P made narrow passages cost more than standing (docs/controllers.md). A 0.2 s
+        # step is ~3 m: a rollout would pass through a car in a step or two, so a collision is absorbing
+        # (it counts at every later step too).
+        p_hit = (c_b_raw < 0).astype(float)
         if c_v.shape[-1]:
-            p_hit = np.maximum(p_hit, _normal_cdf(-c_raw / np.maximum(c_raw - c_v, 1e-6)).max(-1))
+            spread = np.maximum(growth * np.arange(1, T + 1)[:, None] * scene.dt * mob, 1e-6)  # [T, n]
+            p_hit = np.maximum(p_hit, _normal_cdf(-c_raw / spread).max(-1))
         hit = np.maximum.accumulate(p_hit, axis=-1)
     r = r - cfg.collide * hit
     p = scene.params

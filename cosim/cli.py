@@ -61,6 +61,12 @@ def _replay(args: argparse.Namespace) -> int:
     return main(RunConfig(str(run_dir), Path(args.out), replay_from=run_dir))
 
 
+def _redecide(args: argparse.Namespace) -> int:
+    from cosim.redecide import main
+
+    return main(args)
+
+
 def _controller(args: argparse.Namespace) -> int:
     from controllers.process import ControllerProcessConfig, main
 
@@ -123,6 +129,20 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("run_dir", type=Path, help="a run folder written by cosim run")
     rp.add_argument("--out", type=Path, required=True, help="folder for the replayed run")
     rp.set_defaults(func=_replay)
+
+    rd = sub.add_parser("redecide", help="re-make an AV's decisions from a run's observations and compare them")
+    rd.add_argument("run_dir", type=Path, help="a run folder written by cosim run")
+    rd.add_argument("--av", required=True, help="AV id (in the run's scenario)")
+    rd.add_argument(
+        "--controller",
+        default=None,
+        help="controller to re-decide with (default: the run's, with its seed: must reproduce every command; "
+        "another one is an open-loop experiment)",
+    )
+    rd.add_argument("--first", type=int, default=None, help="compare from this step on (earlier ones are still fed)")
+    rd.add_argument("--last", type=int, default=None, help="compare up to this step (inclusive)")
+    rd.add_argument("--print", action="store_true", help="one line per compared step")
+    rd.set_defaults(func=_redecide)
 
     c = sub.add_parser("controller", help="start one controller process")
     c.add_argument("--run", required=True, help="run id printed by cosim run")

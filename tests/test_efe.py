@@ -227,27 +227,37 @@ def test_followers_are_behind_the_av_its_way_in_its_corridor():
     obs = road_obs(cars)
     f = reward_mod.followers(np.asarray(obs.ego), reward_mod.others_array(obs), P)
     assert f.tolist() == [True, True, False, False, False, False, False]
-    # a road's scene leaves them out (the follower keeps the gap); a lot's keeps every vehicle
-    assert len(Scene.from_observation(obs).others) == 5
-    assert len(Scene.from_observation(road_obs(cars, kind="spot")).others) == 7
+    # a road's scene holds them where they are (the follower keeps the gap), the rest move; a lot's moves all
+    def speeds(kind):
+        sc = Scene.from_observation(road_obs(cars, kind=kind))
+        return sorted(np.round(np.hypot(sc.others[:, 2], sc.others[:, 3]), 6).tolist())
+
+    assert speeds("exit") == [0.0, 0.0] + [13.0] * 5 and speeds("spot") == [13.0] * 7
 
 
 def test_road_collision_cost_is_the_expected_one():
-    # Side by side with a parked car (no growing margin) at a separating gap c, position std σ: on a road
-    # the collision term is λ_collide · Φ(-c / κσ) (the probability of overlap), in a lot the thresholded
-    # indicator [c < κσ]; both give a predicted-mean overlap nearly the full penalty.
-    cfg = PreferenceConfig()
-    a = np.zeros((1, 1, 2))
-    s = make_state(700.0, -2.25, 0.0, 0.0)[None, None]
+    # Beside a human car at a constant separating gap c for 5 planning steps: on a road the collision term at
+    # step τ is λ_collide · max_τ'≤τ Φ(-c / (g τ' dt)), the probability of overlap under the other's spread
+    # (growth g), absorbing; the AV's own predicted std does not enter it. A parked car counts as it stands:
+    # [c < 0]. In a lot the thresholded indicator [c < κσ + g τ dt].
+    cfg = PreferenceConfig(exit_other_growth=0.5, other_growth=0.5)
+    T, dt = 5, 0.2
+    a = np.zeros((1, T, 2))
+    s = np.broadcast_to(make_state(700.0, -2.25, 0.0, 0.0), (1, T, 5)).copy()
 
-    def collide_part(kind, gap, sigma):
-        other = Vehicle("p", "parked", 700.0, -2.25 + P.width + gap, 0.0, 0.0, 0.0, P.length, P.width)
-        sc = dataclasses.replace(Scene.from_observation(road_obs([other], kind=kind)), dt=0.2)
-        std = np.array([[sigma]])
-        on = reward_mod.reward(s, a, np.zeros(2), sc, cfg, std)[0, 0]
-        return reward_mod.reward(s, a, np.zeros(2), sc, dataclasses.replace(cfg, collide=0.0), std)[0, 0] - on
+    def collide_part(kind, gap, sigma, who="human"):
+        other = Vehicle("p", who, 700.0, -2.25 + P.width + gap, 0.0, 0.0, 0.0, P.length, P.width)
+        sc = dataclasses.replace(Scene.from_observation(road_obs([other], kind=kind)), dt=dt)
+        std = np.full((1, T), sigma)
+        on = reward_mod.reward(s, a, np.zeros(2), sc, cfg, std)[0]
+        return reward_mod.reward(s, a, np.zeros(2), sc, dataclasses.replace(cfg, collide=0.0), std)[0] - on
 
-    for gap, sigma in ((0.3, 0.3), (0.3, 0.6), (-0.2, 0.2), (1.0, 0.2)):
-        p_overlap = 0.5 * (1.0 + math.erf(-gap / (cfg.kappa * sigma) / math.sqrt(2.0)))
-        assert collide_part("exit", gap, sigma) == pytest.approx(cfg.collide * p_overlap, rel=1e-5, abs=1e-5)
-        assert collide_part("spot", gap, sigma) == cfg.collide * (gap < cfg.kappa * sigma)
+    tau = np.arange(1, T + 1)
+    for gap in (0.3, 0.05, -0.2, 1.0):
+        p_overlap = np.array([0.5 * (1.0 + math.erf(-gap / (0.5 * k * dt) / math.sqrt(2.0))) for k in tau])
+        p_overlap = np.maximum.accumulate(p_overlap)  # absorbing: the largest so far
+        for sigma in (0.0, 0.4):
+            np.testing.assert_allclose(collide_part("exit", gap, sigma), cfg.collide * p_overlap, rtol=1e-5, atol=1e-5)
+            np.testing.assert_allclose(collide_part("exit", gap, sigma, "parked"), cfg.collide * (gap < 0), atol=1e-9)
+        lot = cfg.collide * (gap < 0.15 + 0.5 * tau * dt)
+        np.testing.assert_allclose(collide_part("spot", gap, 0.15), lot, atol=1e-9)
