@@ -24,7 +24,7 @@ from pathlib import Path
 import msgspec
 
 from cosim.bus import Command, Observation, decode
-from cosim.errors import BadMessage, UserError
+from cosim.errors import BadMessage, FatalError, UserError
 from cosim.recorder import read_bus_log
 
 OWN_REJECTS = ("out_of_range", "oversized")
@@ -113,7 +113,8 @@ def redecide(
     """Re-make ``av``'s recorded decisions with a fresh controller; one :class:`Redecision` per compared step.
 
     ``controller`` defaults to the run's. Every recorded answer up to ``last`` is fed; only the steps in
-    ``first``..``last`` (inclusive) are yielded. Bad input raises :class:`UserError` here, before any decision.
+    ``first``..``last`` (inclusive) are yielded. Bad input raises :class:`UserError` here, before any decision;
+    a controller that raises on a step, :class:`FatalError`.
     """
     return _redecide(open_run(run_dir, av), controller, first, last)
 
@@ -137,7 +138,10 @@ def _redecide(run: RunInfo, controller: str | None, first: int | None, last: int
             obs = run.observations[step]
             if i == 0:
                 ctrl.reset(obs)
-            a = ctrl.act(obs)
+            try:
+                a = ctrl.act(obs)
+            except Exception as e:  # the run's controller answered this step: a re-made one must too
+                raise FatalError(f"{name} failed on {obs.av} step {step}: {e!r}") from e
             ctrl.take_events()
             if step >= lo:
                 kind, cmd = run.commands[step]
