@@ -12,7 +12,7 @@ the transition that just happened with the observed state::
 
 (a point-mass q and a Gaussian prior of precision ρ around the trained θ_0). When the mean z² over
 the last ``window`` transitions passes ``threshold``, θ is fine-tuned on the bounded buffer of recent
-transitions: ``iters_per_step`` steps per decision (capped at ``budget_ms``), ``iterations`` in all;
+transitions: ``iters_per_step`` steps per decision (optionally capped at ``budget_ms``), ``iterations`` in all;
 each step is one Adam step on log g and the closed-form MAP update of σ given g (exact for a Gaussian
 likelihood, the prior acting as ρ pseudo-observations of σ_0²). Each trigger and each finished
 refinement is an event. A plant that differs from the model (process noise on, another wheelbase)
@@ -46,11 +46,13 @@ class VFEConfig:
     sets it from held-out transitions instead)."""
     buffer: int = 200
     """Bounded buffer of recent transitions used for the fine-tune."""
-    iters_per_step: int = 4
-    """Adam steps per decision while a refinement runs (fixed, so runs are deterministic)."""
-    budget_ms: float = 3.0
-    """Hard cap on the fine-tune's wall time per step [ms]; when it bites, fewer steps run that decision
-    (the refinement still ends after ``iterations`` steps, but its timing then depends on the machine)."""
+    iters_per_step: int = 2
+    """Adam steps per decision while a refinement runs (fixed, so runs are deterministic; ≈ 2 ms each here)."""
+    budget_ms: float | None = None
+    """Optional cap on the fine-tune's wall time per step [ms]; when it bites, fewer steps run that decision
+    and the decisions from then on depend on the machine's speed (``cosim redecide`` no longer reproduces
+    them). Off by default: same seed, same result. (It was 3 ms with 4 steps per decision; on this machine
+    only 2 fitted, and a re-decision with a 2.5× faster or 3× slower clock differed from the trigger on.)"""
     iterations: int = 40
     """Adam steps of one refinement."""
     lr: float = 0.02
@@ -229,8 +231,8 @@ class VFEMonitor:
         t0 = time.perf_counter()
         s, a, n = self._tensors()
         done = 0
-        while (self._iters_left > 0 and done < self.cfg.iters_per_step
-               and (time.perf_counter() - t0) * 1e3 < self.cfg.budget_ms):
+        cap = math.inf if self.cfg.budget_ms is None else self.cfg.budget_ms
+        while self._iters_left > 0 and done < self.cfg.iters_per_step and (time.perf_counter() - t0) * 1e3 < cap:
             done += 1
             import torch
 

@@ -154,3 +154,14 @@ def test_refinement_events_reach_the_run_log(tmp_path):
     kinds = [(e.get("detail") or {}).get("kind") for e in events if e["event"] == "controller_event"]
     assert "vfe_trigger" in kinds and "vfe_refined" in kinds, kinds
     assert s["collisions"] == 0 and s["fallback_steps"] == 0  # the first refinement was warmed up
+    # same seed, same result through a refinement, whatever the machine's speed: re-made from the recorded
+    # observations with the refinement's clock running 3× slow, every decision is the recorded one
+    import controllers.vfe as vfe_mod
+    from cosim.redecide import redecide
+
+    real = vfe_mod.time.perf_counter
+    t0 = real()
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(vfe_mod.time, "perf_counter", lambda: t0 + 3.0 * (real() - t0))
+        same = [r.identical for r in redecide(tmp_path / "run", "av0")]
+    assert len(same) > 50 and all(same), same.count(False)

@@ -64,6 +64,7 @@ def test_refinement_lowers_error_with_another_wheelbase():
 def test_refinement_time_is_bounded_per_step():
     p = VehicleParams()
     mon = VFEMonitor(NOISE, VFEConfig(budget_ms=1.0, iters_per_step=100, iterations=40))
+    mon.warm_up(p, 0.1)  # torch's import and first Adam step, paid before step 0 as a controller process does
     import time
 
     worst = 0.0
