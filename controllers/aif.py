@@ -457,14 +457,13 @@ class AIFController(Controller):
             vm = v + thr * half_lag if k > 1 else v
             x = x + vm * np.cos(hb) * dt
             y = y + vm * np.sin(hb) * dt
-            h = h + vm * sinb / lr * dt  # wrapped once after the loop (np.remainder is the loop's dearest op)
+            h = wrap_angle(h + vm * sinb / lr * dt)
             v = np.minimum(np.maximum(v + thr * dt, -p.max_reverse_speed), p.max_speed)
             xs.append(x)
             ys.append(y)
             vs.append(v)
             hs.append(h)
-        states[..., 0], states[..., 1], states[..., 2] = (np.stack(q, 1) for q in (xs, ys, vs))
-        states[..., 4] = wrap_angle(np.stack(hs, 1))
+        states[..., 0], states[..., 1], states[..., 2], states[..., 4] = (np.stack(q, 1) for q in (xs, ys, vs, hs))
         prior_nll = action_nll(acts[:, 0], mean0, std0)  # −log p(a_0 | S_0; φ)
         vv = states[..., 2].copy()
         states[..., 2] = vv * np.cos(states[..., 4])
