@@ -81,10 +81,14 @@ def enu_to_road(ref: Any, x: float, y: float, h: float = 0.0) -> tuple[float, fl
     """
     pts, u, lengths, starts = _polyline(ref)
     rel = np.array([x, y]) - pts[:-1]
-    t = np.clip(np.einsum("ij,ij->i", rel, u), 0.0, lengths)
+    raw = np.einsum("ij,ij->i", rel, u)
+    t = np.clip(raw, 0.0, lengths)
     foot = pts[:-1] + t[:, None] * u
     dist = np.hypot(x - foot[:, 0], y - foot[:, 1])
-    i = int(np.argmin(dist))
+    # at a vertex two pieces are equally near; the one whose perpendicular foot it is (not clipped) wins,
+    # so that a point road_to_enu put on that piece's normal maps back to it
+    clipped = (raw < -1e-9) | (raw > lengths + 1e-9)
+    i = int(np.argmin(dist + 1e-9 * clipped))
     ux, uy = u[i]
     s = starts[i] + t[i]
     d = ux * (y - pts[i, 1]) - uy * (x - pts[i, 0])
