@@ -144,13 +144,12 @@ def main() -> None:
         pred = load_predictor(None)
     # the same observation every decision is no transition: the VFE monitor off (it would refine on it)
     a = AIFController(0, pred, AIFConfig(vfe=VFEConfig(enabled=False)))
-    c = a.cfg
-    n_aif = c.n_prior + c.n_local + 2 + 2 * len(c.primitive_speeds) * 3 * (4 if c.two_phase else 1)
     m = MPCConfig()
-    for name, ctrl, work in (("aif", a, f"{n_aif} candidates x {c.horizon} steps"),
-                             ("mpc", MPPIController(0, m), f"{m.samples} x {m.horizon} x {m.iterations} iterations")):
+    for name, ctrl, work in (("aif", a, lambda: f"{len(a.last.G)} candidates x {a.last_rollout[0].shape[1]} steps"),
+                             ("mpc", MPPIController(0, m),
+                              lambda: f"{m.samples} x {m.horizon} x {m.iterations} iterations")):
         p50, p99, lo, cpu = latency(ctrl, obs, args.n)
-        print(f"{name}: p50 {p50:.2f} p99 {p99:.2f} min {lo:.2f} ms, CPU {cpu:.2f} ms per decision ({work})")
+        print(f"{name}: p50 {p50:.2f} p99 {p99:.2f} min {lo:.2f} ms, CPU {cpu:.2f} ms per decision ({work()})")
     if args.breakdown:
         print("aif CPU per decision by part [ms]:")
         for k, v in breakdown(AIFController(0, pred, AIFConfig(vfe=VFEConfig(enabled=False))), obs, args.n).items():

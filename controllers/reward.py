@@ -193,17 +193,15 @@ class Scene:
         plans: tuple = ()
         if len(others):
             d = np.hypot(others[:, 0] - obs.ego[0], others[:, 1] - obs.ego[1])
-            if obs.goal_kind == "exit":
-                # a follower keeps its gap: held where it is (braking does not run it over, reversing does)
-                fol = followers(obs.ego, others, p)
-                others[fol, 2:4] = 0.0
+            # on a road a follower keeps its gap: held where it is (braking does not run it over, reversing does)
+            held = followers(obs.ego, others, p) if obs.goal_kind == "exit" else np.zeros(len(others), bool)
+            others[held, 2:4] = 0.0
             order = np.argsort(d)[:max_others]
             others, mobile = others[order], mobile[order]
             if any(o.plan for o in obs.others):
-                held = set(np.flatnonzero(fol)) if obs.goal_kind == "exit" else set()
                 # an AV with a plan counts twice: along its plan, and at constant velocity (it may replan,
                 # as this AV does every step); the penalty is the sum, a collision either one
-                tracks = [None if j in held else _plan_track(obs.others[j], obs.t) for j in order]
+                tracks = [None if held[j] else _plan_track(obs.others[j], obs.t) for j in order]
                 twice = [i for i, tr in enumerate(tracks) if tr is not None]
                 plans = tuple(tracks) + (None,) * len(twice)
                 others, mobile = np.concatenate([others, others[twice]]), np.concatenate([mobile, mobile[twice]])
@@ -589,9 +587,9 @@ def reward(
         poses = None
     c_raw = vehicle_clearance(states, scene, poses)
     c_v = c_raw - (shrink[..., None] if np.ndim(shrink) else shrink)
+    grow = growth * np.arange(1, T + 1)[:, None] * scene.dt * mob  # [T, n]: the others' spread by then
     if growth > 0 and c_v.shape[-1]:
-        grow = growth * np.arange(1, T + 1)[:, None] * scene.dt  # [T, 1]
-        c_v = c_v - grow * mob
+        c_v = c_v - grow
     c_b_raw = boundary_clearance(states, scene)
     c_b = c_b_raw - shrink
     if scene.spot and cfg.infeasible:
@@ -618,8 +616,7 @@ def reward(
         # (it counts at every later step too).
         p_hit = (c_b_raw < 0).astype(float)
         if c_v.shape[-1]:
-            spread = np.maximum(growth * np.arange(1, T + 1)[:, None] * scene.dt * mob, 1e-6)  # [T, n]
-            p_hit = np.maximum(p_hit, _normal_cdf(-c_raw / spread).max(-1))
+            p_hit = np.maximum(p_hit, _normal_cdf(-c_raw / np.maximum(grow, 1e-6)).max(-1))
         hit = np.maximum.accumulate(p_hit, axis=-1)
     r = r - cfg.collide * hit
     p = scene.params

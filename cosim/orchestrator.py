@@ -815,13 +815,18 @@ class Run:
             "--controller",
             self.cfg.controller,
             "--seed",
-            str(self.seed * 1000 + i),
+            str(controller_seed(self.seed, i)),
         ]
         for e in endpoint:
             argv += ["--connect", e]
         if self.cfg.bus.config_file:
             argv += ["--config", str(self.cfg.bus.config_file)]
         return argv
+
+
+def controller_seed(run_seed: int, index: int) -> int:
+    """Seed of the controller process of the scenario's ``index``-th AV in a run seeded ``run_seed``."""
+    return run_seed * 1000 + index
 
 
 def _read_text(path: str) -> str | None:

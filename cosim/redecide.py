@@ -1,7 +1,7 @@
 """Re-make an AV's decisions from a recorded run's observations, and compare them with the recorded commands.
 
 ``cosim redecide RUN_DIR --av AV`` builds a fresh controller the way the run's controller process built it
-(same registered factory, seed ``run_seed * 1000 + i`` for the ``i``-th AV of the scenario), feeds it the
+(same registered factory, the seed of :func:`cosim.orchestrator.controller_seed`), feeds it the
 recorded observations for which the run's controller answered, in step order (``reset`` before the first),
 and compares each re-made action with the command the controller sent: throttle, steer and plan, bit for bit.
 With the run's own controller every decision must be reproduced (determinism); with ``--controller NAME``
@@ -104,7 +104,10 @@ def open_run(run_dir: Path, av: str) -> RunInfo:
     missing = sorted(set(commands) - set(observations))
     if missing:
         raise UserError(f"{log_path}: commands of {av} for steps without a recorded observation: {missing[:5]}")
-    return RunInfo(controller.removeprefix("replay:"), run_seed * 1000 + av_ids.index(av), commands, observations)
+    from cosim.orchestrator import controller_seed
+
+    seed = controller_seed(run_seed, av_ids.index(av))
+    return RunInfo(controller.removeprefix("replay:"), seed, commands, observations)
 
 
 def redecide(
