@@ -217,6 +217,8 @@ class Run:
         self.sumo_collisions = 0
         self.alive: set[str] = set()
         self.k = 0
+        self.recorded = 0
+        """The last step whose rows are in trajectories.csv (``summary.json``'s ``steps``)."""
         self.procs: list[subprocess.Popen] = []
         self._validate()
 
@@ -546,6 +548,7 @@ class Run:
         k, t, world, kinds = self.pending
         self.pending = None
         self._record(k, t, world, kinds)
+        self.recorded = k
         self._traffic(world, kinds, t)
         self._collisions(world, t)
         for vid in self.leaving:
@@ -771,8 +774,8 @@ class Run:
             "scenario": self.scen.name,
             "controller": self.cfg.controller,
             "seed": self.seed,
-            "steps": self.k,
-            "sim_time_s": round(self.k * self.dt, 6),
+            "steps": self.recorded,  # an interrupt between SUMO's step and its recording leaves that step out
+            "sim_time_s": round(self.recorded * self.dt, 6),
             "wall_time_s": round(wall, 3),
             "interrupted": interrupted,
             "humans": len(self.humans_seen),
