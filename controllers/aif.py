@@ -77,9 +77,10 @@ class AIFConfig:
     """Once in the spot (issue 4's test) brake and stay: Algorithm 1 line 13 runs *until* parked."""
     reentry: bool = True
     """Spots only: an AV that has got nowhere near its spot without being in it (askew, or off to one side)
-    for ``reentry_after`` seconds pulls out to a staging pose on the spot's axis, ``reentry_distance`` out
-    in the aisle, and then enters again (docs/controllers.md): the pull-out-and-re-enter is longer than
-    the planning horizon, so the planner alone does not find it."""
+    for ``reentry_after`` seconds, or anywhere else for ``reentry_far_after`` seconds, pulls out to a staging
+    pose on the spot's axis, ``reentry_distance`` out in the aisle, and then enters again
+    (docs/controllers.md): the pull-out-and-re-enter is longer than the planning horizon, so the planner
+    alone does not find it."""
     reentry_after: float = 3.0
     """Seconds within ``reentry_still`` of one place, within ``reentry_radius`` of the spot, before re-entering [s]."""
     reentry_still: float = 0.3
@@ -94,6 +95,16 @@ class AIFConfig:
     """The staging pose counts as reached within this position [m] and axis heading [deg] error (any speed)."""
     reentry_timeout: float = 10.0
     """Give up the staging pose after this long and head for the spot again [s]."""
+    reentry_far_after: float = 8.0
+    """Farther than ``reentry_radius`` from the spot: seconds of getting nowhere before heading for the staging
+    pose all the same [s]. An AV wedged in a wrong space or askew in the aisle sits in a local minimum of the
+    spot's funnel (every way out first moves it away from the spot's axis); longer than ``reentry_after``
+    because far from the spot getting nowhere is mostly waiting for another car to pass."""
+    reentry_lateral: float = 1.0
+    """``PreferenceConfig.lateral`` while heading for a staging pose [-]: a plain distance. The spot's funnel
+    (``lateral`` = 3) lines a car up with the space's sides; a staging pose is out in the aisle, and with the
+    funnel backing out of a space at an angle first moves the car off the staging pose's axis, so it scored
+    worse than standing still (parking-6x4 seed 83: four re-entries, none reached)."""
     unstick: bool = True
     """Spots only: an AV that has not moved more than ``unstick_still`` for ``unstick_after`` seconds,
     plus ``unstick_stagger`` for every AV in view with a smaller id, plans for ``unstick_time`` seconds
@@ -291,6 +302,9 @@ class AIFController(Controller):
         self._unstuck_until = -np.inf
         self._pref_unstuck = dataclasses.replace(self.cfg.pref, other_growth=0.0)
         """The preference while unsticking (built once, not per decision)."""
+        self._pref_staging = {id(q): dataclasses.replace(q, lateral=self.cfg.reentry_lateral)
+                              for q in (self.cfg.pref, self._pref_unstuck)}
+        """The two preferences with an aisle pose's funnel (see ``AIFConfig.reentry_lateral``)."""
 
     @property
     def events(self) -> list[dict]:
@@ -347,10 +361,8 @@ class AIFController(Controller):
                 return stage
             self._staging = None
             self._events.append({"kind": "reentry_end", "step": obs.step, "reached": t < until})
-        if np.hypot(ego[0] - goal[0], ego[1] - goal[1]) > c.reentry_radius:
-            self._near_still.reset()
-            return goal
-        if self._near_still.update(t, ego) < c.reentry_after - 1e-9:
+        near = np.hypot(ego[0] - goal[0], ego[1] - goal[1]) <= c.reentry_radius
+        if self._near_still.update(t, ego) < (c.reentry_after if near else c.reentry_far_after) - 1e-9:
             return goal
         self._near_still.reset()
         stage = goal - np.array([c.reentry_distance * np.cos(goal[2]), c.reentry_distance * np.sin(goal[2]), 0.0])
@@ -379,7 +391,10 @@ class AIFController(Controller):
         dt = k * obs.dt
         pref = self.preference(ego, obs)
         scene = Scene.from_observation(obs, pref.max_others)
-        goal = self.subgoal(ego, goal, obs)
+        sub = self.subgoal(ego, goal, obs)
+        if sub is not goal:  # a pose out in the aisle, not the space
+            pref = self._pref_staging[id(pref)]
+        goal = sub
         scene = dataclasses.replace(scene, dt=dt, goal=goal)
         low, high = p.action_low, p.action_high
         K, L = cfg.n_prior, cfg.n_local

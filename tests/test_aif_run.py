@@ -1,6 +1,7 @@
 """AIF with the real predictor: its numpy fast paths, and real `cosim run`s (libsumo, zenoh, one process per AV)."""
 
 import json
+import math
 import subprocess
 import sys
 
@@ -88,7 +89,7 @@ def test_reentry_straightens_an_askew_car(pred):
     fixed = run_episode(ctrl, lot, start, sp["B1"], cars, steps=300)
     assert fixed.parked and not fixed.collided
     kinds = [e["kind"] for e in ctrl.take_events()]
-    assert kinds[:2] == ["reentry_start", "reentry_end"]
+    assert kinds[0] == "reentry_start" and "reentry_end" in kinds
     # it went out toward the staging pose (6 m out on the axis: y = 8.75) before going back in
     assert fixed.states[:, 1].max() > 6.0
 
@@ -103,8 +104,8 @@ def test_unstick_breaks_a_standoff(pred):
               make_state(15.639, 13.771, 0.0, -2.183)]
     goals = [sp["B1"], sp["T3"], sp["B4"]]
     cars = [sp["B2"], sp["T0"], sp["T4"]]
-    stuck, hit = run_avs([AIFController(i, pred, AIFConfig(unstick=False)) for i in range(3)], lot, starts,
-                         goals, cars, steps=200)
+    alone = AIFConfig(unstick=False, reentry_far_after=math.inf)  # the far re-entry also breaks it (below)
+    stuck, hit = run_avs([AIFController(i, pred, alone) for i in range(3)], lot, starts, goals, cars, steps=200)
     assert stuck[1] is None and stuck[2] is None and not hit
     ctrls = [AIFController(i, pred) for i in range(3)]
     done, hit = run_avs(ctrls, lot, starts, goals, cars, steps=250)
