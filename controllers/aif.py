@@ -302,9 +302,6 @@ class AIFController(Controller):
         self._unstuck_until = -np.inf
         self._pref_unstuck = dataclasses.replace(self.cfg.pref, other_growth=0.0)
         """The preference while unsticking (built once, not per decision)."""
-        self._pref_staging = {id(q): dataclasses.replace(q, lateral=self.cfg.reentry_lateral)
-                              for q in (self.cfg.pref, self._pref_unstuck)}
-        """The two preferences with an aisle pose's funnel (see ``AIFConfig.reentry_lateral``)."""
 
     @property
     def events(self) -> list[dict]:
@@ -392,8 +389,8 @@ class AIFController(Controller):
         pref = self.preference(ego, obs)
         scene = Scene.from_observation(obs, pref.max_others)
         sub = self.subgoal(ego, goal, obs)
-        if sub is not goal:  # a pose out in the aisle, not the space
-            pref = self._pref_staging[id(pref)]
+        if sub is not goal:  # a staging pose out in the aisle, not the space
+            pref = dataclasses.replace(pref, lateral=cfg.reentry_lateral)
         goal = sub
         scene = dataclasses.replace(scene, dt=dt, goal=goal)
         low, high = p.action_low, p.action_high

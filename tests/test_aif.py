@@ -85,7 +85,7 @@ def test_reentry_subgoal_state_machine():
     at_stage = make_state(stage[0] + 0.3, stage[1], 0.8, stage[2] + math.pi)  # reached (axis either way, any speed)
     assert sub(at_stage, 12) is goal
     assert c.take_events() == [{"kind": "reentry_end", "step": 12, "reached": True}]
-    # moving near the spot, or at rest far from it, never triggers; a staging pose is given up after the timeout
+    # moving near the spot never triggers, nor 4 s at rest far from it; a staging pose is given up after the timeout
     creeping = [make_state(spot.x, spot.y + 2.0 - 0.04 * k, 0.4, spot.h) for k in range(60)]  # 0.4 m/s in
     assert all(sub(creeping[k - 20], k) is goal for k in range(20, 60))
     fidget = [make_state(spot.x + 0.6, spot.y + 0.1 * (k % 3), 0.25 * (-1) ** k, spot.h + 0.6) for k in range(60)]
@@ -99,6 +99,9 @@ def test_reentry_subgoal_state_machine():
     np.testing.assert_allclose(sub(askew, 110), stage)
     np.testing.assert_allclose(sub(far, 129), stage)
     assert sub(far, 130) is goal and c.take_events()[-1]["reached"] is False
+    # at rest far from the spot (4 m): the staging pose after reentry_far_after (8 s), not reentry_after
+    assert all(sub(far, k) is goal for k in range(131, 210))
+    np.testing.assert_allclose(sub(far, 210), stage)
     # exits (road segments) never re-enter
     assert all(sub(askew, k, "exit") is goal for k in range(200, 240))
     c.reset(make_observation(LOT, askew, spot, [], 0, 0.1, p))

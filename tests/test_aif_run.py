@@ -94,6 +94,23 @@ def test_reentry_straightens_an_askew_car(pred):
     assert fixed.states[:, 1].max() > 6.0
 
 
+def test_staging_pose_is_planned_with_a_plain_distance(pred):
+    # parking-6x4 seed 83 at 30 s (session 4's code): av0 at rest in B1, 51° askew, B0 parked beside it. With
+    # the spot's funnel (lateral weight 3) toward the staging pose, backing out at that angle first takes the
+    # car off the staging pose's axis and scores worse than standing: it never leaves the space. With the
+    # plain distance it pulls out toward the staging pose (y = 8.75) and parks.
+    lot = parking_lot("parking-6x4", 3)
+    sp = {s.id: s for s in lot.spots}
+    start = make_state(11.622, 3.358, 0.0, -2.4)
+    cars = [sp["B0"], sp["T1"]]
+    funnel = AIFController(0, pred, AIFConfig(reentry_lateral=3.0))
+    stuck = run_episode(funnel, lot, start, sp["B1"], cars, steps=300)
+    assert not stuck.parked and not stuck.collided and stuck.states[:, 1].max() < 4.5
+    assert [e["kind"] for e in funnel.take_events()].count("reentry_start") >= 2
+    out = run_episode(AIFController(0, pred), lot, start, sp["B1"], cars, steps=300)
+    assert out.parked and not out.collided and out.states[:, 1].max() > 7.5
+
+
 def test_unstick_breaks_a_standoff(pred):
     # parking-10x6 seed 2 at 10 s before the unstick existed: av0 parked in B1; av1 (to T3) and av2 (to B4)
     # face each other in the aisle, each padding the other by the growing margin, and fidget in place for
