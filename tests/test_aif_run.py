@@ -121,9 +121,13 @@ def test_unstick_breaks_a_standoff(pred):
               make_state(15.639, 13.771, 0.0, -2.183)]
     goals = [sp["B1"], sp["T3"], sp["B4"]]
     cars = [sp["B2"], sp["T0"], sp["T4"]]
-    alone = AIFConfig(unstick=False, reentry_far_after=math.inf)  # the far re-entry also breaks it (below)
-    stuck, hit = run_avs([AIFController(i, pred, alone) for i in range(3)], lot, starts, goals, cars, steps=200)
+    neither = AIFConfig(unstick=False, reentry_far_after=math.inf)
+    stuck, hit = run_avs([AIFController(i, pred, neither) for i in range(3)], lot, starts, goals, cars, steps=200)
     assert stuck[1] is None and stuck[2] is None and not hit
+    # the far re-entry alone (8 s at a standstill away from the spot: the staging pose) lets av1 park too
+    far, hit = run_avs([AIFController(i, pred, AIFConfig(unstick=False)) for i in range(3)], lot, starts, goals,
+                       cars, steps=200)
+    assert far[1] is not None and not hit
     ctrls = [AIFController(i, pred) for i in range(3)]
     done, hit = run_avs(ctrls, lot, starts, goals, cars, steps=250)
     assert all(k is not None for k in done) and not hit
