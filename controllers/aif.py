@@ -29,7 +29,7 @@ import numpy as np
 
 from controllers.base import Action, Controller, params_of, register
 from controllers.efe import EFEConfig, EFEResult, action_nll, expected_free_energy, policy_posterior
-from controllers.reward import HOLD_TOL, PreferenceConfig, Scene, in_spot, road_frame
+from controllers.reward import HOLD_TOL, Heading, PreferenceConfig, Scene, in_spot, road_frame
 from controllers.vfe import VFEConfig, VFEMonitor
 from cosim.bus import MAX_PLAN, Observation
 from cosim.dynamics import braking_action, speed, wrap_angle
@@ -478,10 +478,11 @@ class AIFController(Controller):
         states[..., 0], states[..., 1], states[..., 2], states[..., 4] = (np.stack(q, 1) for q in (xs, ys, vs, hs))
         prior_nll = action_nll(acts[:, 0], mean0, std0)  # −log p(a_0 | S_0; φ)
         vv = states[..., 2].copy()
-        states[..., 2] = vv * np.cos(states[..., 4])
-        states[..., 3] = vv * np.sin(states[..., 4])
+        ch, sh = np.cos(states[..., 4]), np.sin(states[..., 4])
+        states[..., 2] = vv * ch
+        states[..., 3] = vv * sh
         res = expected_free_energy(states, acts, self.prev_action, scene, pref, cfg.efe,
-                                   noise_var, prior_nll, float(gains[1]))
+                                   noise_var, prior_nll, float(gains[1]), Heading.of(states, ch, sh))
         self.last = res
         self.last_rollout = (acts, states)
         """Candidates ``[B, T, 2]`` and their predicted means ``[B, T, 5]`` of the last decision."""

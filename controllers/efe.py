@@ -21,8 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from controllers.reward import PreferenceConfig, Scene, surprise
-from cosim.dynamics import speed
+from controllers.reward import Heading, PreferenceConfig, Scene, surprise
 
 _LOG_2PI_E = math.log(2 * math.pi * math.e)
 
@@ -48,7 +47,7 @@ class EFEConfig:
 
 
 def propagate_variance(states: np.ndarray, noise_var: np.ndarray, dt: float, wheelbase: float,
-                       steer: np.ndarray) -> np.ndarray:
+                       steer: np.ndarray, heading: Heading | None = None) -> np.ndarray:
     """Diagonal variances ``[..., T, 5]`` of the predicted states (linearised, closed form).
 
     Each step adds the state noise Σ; speed noise turns into heading noise (yaw rate ∝ v) and into
@@ -62,6 +61,7 @@ def propagate_variance(states: np.ndarray, noise_var: np.ndarray, dt: float, whe
         dt: step [s].
         wheelbase: ``L`` [m] (the centre sits at ``L/2``).
         steer: ``[..., T]`` steering of each step [rad].
+        heading: the states' :class:`~controllers.reward.Heading` (computed here if not given).
     """
     T = states.shape[-2]
     nv = np.broadcast_to(np.asarray(noise_var, dtype=float), (*states.shape[:-2], T, 5))
@@ -71,9 +71,9 @@ def propagate_variance(states: np.ndarray, noise_var: np.ndarray, dt: float, whe
     sin_b = np.sin(np.arctan(0.5 * np.tan(steer)))
     var_h = np.cumsum(nv[..., 4] + (dt * sin_b / (wheelbase / 2)) ** 2 * var_v_prev, -1)
     var_h_prev = var_h - nv[..., 4]
-    v = speed(states)
-    h = states[..., 4]
-    c2, s2 = np.cos(h) ** 2, np.sin(h) ** 2
+    heading = Heading.of(states) if heading is None else heading
+    v = heading.speed
+    c2, s2 = heading.cos**2, heading.sin**2
     lat = (v * dt) ** 2 * var_h_prev
     var_x = np.cumsum(nv[..., 0] + dt**2 * var_v_prev * c2 + lat * s2, -1)
     var_y = np.cumsum(nv[..., 1] + dt**2 * var_v_prev * s2 + lat * c2, -1)
@@ -88,10 +88,10 @@ def ambiguity(var: np.ndarray) -> np.ndarray:
 
 
 def risk(states: np.ndarray, actions: np.ndarray, prev_action: np.ndarray, scene: Scene, pref: PreferenceConfig,
-         var: np.ndarray | None = None) -> np.ndarray:
+         var: np.ndarray | None = None, heading: Heading | None = None) -> np.ndarray:
     """Expected surprise under the preference, ``E_Q[−log C_β(S_τ)]`` ``[..., T]`` (eq. 29, 33)."""
     pos_std = 0.0 if var is None else np.sqrt(0.5 * (var[..., 0] + var[..., 1]))
-    return surprise(states, actions, prev_action, scene, pref, pos_std)
+    return surprise(states, actions, prev_action, scene, pref, pos_std, heading)
 
 
 def action_nll(actions: np.ndarray, mean: np.ndarray, std: np.ndarray) -> np.ndarray:
@@ -116,7 +116,8 @@ class EFEResult:
 
 def expected_free_energy(states: np.ndarray, actions: np.ndarray, prev_action: np.ndarray, scene: Scene,
                          pref: PreferenceConfig, cfg: EFEConfig, noise_var: np.ndarray,
-                         prior_nll: np.ndarray | None = None, steer_gain: float = 1.0) -> EFEResult:
+                         prior_nll: np.ndarray | None = None, steer_gain: float = 1.0,
+                         heading: Heading | None = None) -> EFEResult:
     """G (eq. 34) of ``B`` candidates.
 
     Args:
@@ -129,9 +130,12 @@ def expected_free_energy(states: np.ndarray, actions: np.ndarray, prev_action: n
         noise_var: state noise variances of the generative model per step, ``[5]`` or ``[B, T, 5]``.
         prior_nll: ``[B]`` summed −log p(a | S; φ), or ``None`` (no predictor: MPC).
         steer_gain: the generative model's steering gain (VFE-refined), for the variance propagation.
+        heading: the states' :class:`~controllers.reward.Heading` (computed here if not given).
     """
-    var = propagate_variance(states, noise_var, scene.dt, scene.params.wheelbase, actions[..., 1] * steer_gain)
-    r_t = risk(states, actions, prev_action, scene, pref, var)
+    heading = Heading.of(states) if heading is None else heading
+    var = propagate_variance(states, noise_var, scene.dt, scene.params.wheelbase, actions[..., 1] * steer_gain,
+                             heading)
+    r_t = risk(states, actions, prev_action, scene, pref, var, heading)
     r = r_t.sum(-1) + cfg.terminal * r_t[..., -1]
     amb = ambiguity(var).sum(-1)
     pri = np.zeros(len(states)) if prior_nll is None else prior_nll

@@ -410,6 +410,30 @@ def boundary_edges(verts: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
     return a, b, bool(np.all(cross >= -1e-9))
 
 
+@dataclass(frozen=True)
+class Heading:
+    """``cos h``, ``sin h`` and the signed speed of predicted states, each ``[..., T]``.
+
+    Computed once per decision (:meth:`of`) and read by every term that needs them: with each term computing
+    its own, an AIF decision took twelve cosines and sines of the same 138 × 20 headings (≈ 55 µs each here),
+    now two. The values are those each term computed itself (same operations), so decisions are unchanged
+    bit for bit.
+    """
+
+    cos: np.ndarray
+    sin: np.ndarray
+    speed: np.ndarray
+    """``vx cos h + vy sin h`` (:func:`cosim.dynamics.speed`)."""
+
+    @classmethod
+    def of(cls, states: np.ndarray, cos: np.ndarray | None = None, sin: np.ndarray | None = None) -> Heading:
+        """From states ``[..., T, 5]`` (and their headings' cosine and sine, if already computed)."""
+        h = states[..., 4]
+        c = np.cos(h) if cos is None else cos
+        s = np.sin(h) if sin is None else sin
+        return cls(c, s, states[..., 2] * c + states[..., 3] * s)
+
+
 def _box_signed_distance(px: np.ndarray, py: np.ndarray, hl: np.ndarray, hw: np.ndarray) -> np.ndarray:
     """Signed distance of points (box frame) to an axis-aligned box of half extents ``hl, hw``."""
     qx = np.abs(px) - hl
@@ -420,7 +444,8 @@ def _box_signed_distance(px: np.ndarray, py: np.ndarray, hl: np.ndarray, hw: np.
 
 
 def vehicle_clearance(
-    states: np.ndarray, scene: Scene, poses: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+    states: np.ndarray, scene: Scene, poses: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+    heading: Heading | None = None,
 ) -> np.ndarray:
     """Separation [m] of the ego's rectangle from each other vehicle: ``[..., T, n]`` (< 0: overlap).
 
@@ -442,8 +467,7 @@ def vehicle_clearance(
     p = scene.params
     hl, hw = p.length / 2, p.width / 2
     ohl, ohw = o[:, 5] / 2, o[:, 6] / 2
-    eh = states[..., 4, None]
-    ec, es = np.cos(eh), np.sin(eh)
+    ec, es = _ego_cos_sin(states, heading)
     oc, os_ = np.cos(oh), np.sin(oh)
     c = np.abs(ec * oc + es * os_)  # |cos| and |sin| of the relative heading
     s = np.abs(es * oc - ec * os_)
@@ -477,7 +501,15 @@ def _within_reach(
     return np.flatnonzero(bound < reach)
 
 
-def boundary_clearance(states: np.ndarray, scene: Scene) -> np.ndarray:
+def _ego_cos_sin(states: np.ndarray, heading: Heading | None) -> tuple[np.ndarray, np.ndarray]:
+    """``cos h``, ``sin h`` of the states ``[..., T, 1]`` (from ``heading`` when given)."""
+    if heading is None:
+        eh = states[..., 4, None]
+        return np.cos(eh), np.sin(eh)
+    return heading.cos[..., None], heading.sin[..., None]
+
+
+def boundary_clearance(states: np.ndarray, scene: Scene, heading: Heading | None = None) -> np.ndarray:
     """Signed distance [m] of the ego's rectangle to the boundary: ``[..., T]`` (< 0: partly outside).
 
     Convex boundary: the smallest distance of the rectangle's support to each edge line (exact).
@@ -488,8 +520,8 @@ def boundary_clearance(states: np.ndarray, scene: Scene) -> np.ndarray:
         return np.full(lead, np.inf)
     p = scene.params
     hl, hw = p.length / 2, p.width / 2
-    ex, ey, eh = states[..., 0, None], states[..., 1, None], states[..., 4, None]
-    ec, es = np.cos(eh), np.sin(eh)
+    ex, ey = states[..., 0, None], states[..., 1, None]
+    ec, es = _ego_cos_sin(states, heading)
     if scene.walls is not None:
         # a segment: the corners' signed distances to the side walls; the entry and exit are open
         ax, ay = _RECT_POINTS[:4, 0] * hl, _RECT_POINTS[:4, 1] * hw
@@ -516,7 +548,8 @@ def boundary_clearance(states: np.ndarray, scene: Scene) -> np.ndarray:
     return np.where(inside, dist, -dist).min(-1)
 
 
-def goal_terms(states: np.ndarray, scene: Scene, lateral: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def goal_terms(states: np.ndarray, scene: Scene, lateral: float = 1.0,
+               heading: Heading | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Funnel distance to the goal [m], heading error in [0, 1], and speed [m/s]; each ``[..., T]``.
 
     For a spot, ``d = sqrt(u² + (k w)²)`` with ``(u, w)`` the position in the spot's frame; for an exit
@@ -531,7 +564,7 @@ def goal_terms(states: np.ndarray, scene: Scene, lateral: float = 1.0) -> tuple[
         d = np.hypot(dx, dy)
     dh = wrap_angle(states[..., 4] - gh)
     e_h = np.abs(np.sin(dh)) if scene.spot else 0.5 * (1.0 - np.cos(dh))
-    return d, e_h, np.abs(speed(states))
+    return d, e_h, np.abs(speed(states) if heading is None else heading.speed)
 
 
 def reward(
@@ -541,6 +574,7 @@ def reward(
     scene: Scene,
     cfg: PreferenceConfig,
     pos_std: np.ndarray | float = 0.0,
+    heading: Heading | None = None,
 ) -> np.ndarray:
     """Reward R (eq. 30) of every step of every rollout: ``[..., T]``.
 
@@ -551,8 +585,10 @@ def reward(
         scene: the decision's :class:`Scene`.
         cfg: weights.
         pos_std: predicted position std ``[..., T]`` [m]; clearances shrink by ``kappa * pos_std``.
+        heading: the states' :class:`Heading` (computed here if not given).
     """
-    d, e_h, v = goal_terms(states, scene, cfg.lateral)
+    heading = Heading.of(states) if heading is None else heading
+    d, e_h, v = goal_terms(states, scene, cfg.lateral, heading)
     if scene.spot:
         r = -cfg.goal * d - cfg.heading * e_h * np.exp(-d / cfg.heading_radius)
         r = r - cfg.speed * v * np.exp(-d / cfg.speed_radius)
@@ -585,12 +621,12 @@ def reward(
         poses, mob = tuple(q[:, near] for q in poses), mob[near]
     else:
         poses = None
-    c_raw = vehicle_clearance(states, scene, poses)
+    c_raw = vehicle_clearance(states, scene, poses, heading)
     c_v = c_raw - (shrink[..., None] if np.ndim(shrink) else shrink)
     grow = growth * np.arange(1, T + 1)[:, None] * scene.dt * mob  # [T, n]: the others' spread by then
     if growth > 0 and c_v.shape[-1]:
         c_v = c_v - grow
-    c_b_raw = boundary_clearance(states, scene)
+    c_b_raw = boundary_clearance(states, scene, heading)
     c_b = c_b_raw - shrink
     if scene.spot and cfg.infeasible:
         static = c_b_raw
@@ -643,9 +679,10 @@ def surprise(
     scene: Scene,
     cfg: PreferenceConfig,
     pos_std: np.ndarray | float = 0.0,
+    heading: Heading | None = None,
 ) -> np.ndarray:
     """``-log C_β(S_τ)`` up to the constant c(β) (eq. 29): ``-β R``, ``[..., T]``."""
-    return -cfg.beta * reward(states, actions, prev_action, scene, cfg, pos_std)
+    return -cfg.beta * reward(states, actions, prev_action, scene, cfg, pos_std, heading)
 
 
 def in_spot(

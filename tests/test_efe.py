@@ -261,3 +261,30 @@ def test_road_collision_cost_is_the_expected_one():
             np.testing.assert_allclose(collide_part("exit", gap, sigma, "parked"), cfg.collide * (gap < 0), atol=1e-9)
         lot = cfg.collide * (gap < 0.15 + 0.5 * tau * dt)
         np.testing.assert_allclose(collide_part("spot", gap, 0.15), lot, atol=1e-9)
+
+
+def test_a_shared_heading_gives_the_terms_bit_for_bit():
+    # expected_free_energy computes cos h, sin h and the speed once (reward.Heading) for every term; each term
+    # alone computes them itself: the two must agree exactly, in a lot (convex boundary) and on a road (walls)
+    from controllers.reward import Heading
+    from cosim.dynamics import speed
+
+    rng = np.random.default_rng(7)
+    others = [Vehicle("h0", "car", 712.0, -1.0, 11.0, 0.5, 0.05, 4.5, 1.8),
+              Vehicle("p0", "parked", 690.0, -3.6, 0.0, 0.0, 0.0, 4.5, 1.8)]
+    lot, road = scene(parked=("B0", "B2")), Scene.from_observation(road_obs(others))
+    for sc, centre in ((lot, (10.5, 9.5)), (road, (700.0, -2.25))):
+        states = np.zeros((17, 12, 5))
+        states[..., 0] = centre[0] + rng.normal(0, 3, (17, 12))
+        states[..., 1] = centre[1] + rng.normal(0, 1, (17, 12))
+        states[..., 2:4] = rng.normal(0, 5, (17, 12, 2))
+        states[..., 4] = rng.uniform(-4, 4, (17, 12))
+        hd = Heading.of(states)
+        assert np.array_equal(hd.speed, speed(states))
+        assert np.array_equal(vehicle_clearance(states, sc), vehicle_clearance(states, sc, None, hd))
+        assert np.array_equal(boundary_clearance(states, sc), boundary_clearance(states, sc, hd))
+        for a, b in zip(goal_terms(states, sc, 3.0), goal_terms(states, sc, 3.0, hd), strict=True):
+            assert np.array_equal(a, b)
+        steer = rng.uniform(-0.7, 0.7, (17, 12))
+        assert np.array_equal(propagate_variance(states, np.full(5, 0.01), 0.2, 2.7, steer),
+                              propagate_variance(states, np.full(5, 0.01), 0.2, 2.7, steer, hd))
