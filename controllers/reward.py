@@ -415,9 +415,8 @@ class Heading:
     """``cos h``, ``sin h`` and the signed speed of predicted states, each ``[..., T]``.
 
     Computed once per decision (:meth:`of`) and read by every term that needs them: with each term computing
-    its own, an AIF decision took twelve cosines and sines of the same 138 × 20 headings (≈ 55 µs each here),
-    now two. The values are those each term computed itself (same operations), so decisions are unchanged
-    bit for bit.
+    its own, an AIF decision took twelve cosines and sines of the same 138 × 20 headings, now two. The
+    values are those each term computed itself (same operations), so decisions are unchanged bit for bit.
     """
 
     cos: np.ndarray
