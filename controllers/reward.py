@@ -466,7 +466,8 @@ def vehicle_clearance(
     p = scene.params
     hl, hw = p.length / 2, p.width / 2
     ohl, ohw = o[:, 5] / 2, o[:, 6] / 2
-    ec, es = _ego_cos_sin(states, heading)
+    heading = Heading.of(states) if heading is None else heading
+    ec, es = heading.cos[..., None], heading.sin[..., None]
     oc, os_ = np.cos(oh), np.sin(oh)
     c = np.abs(ec * oc + es * os_)  # |cos| and |sin| of the relative heading
     s = np.abs(es * oc - ec * os_)
@@ -500,14 +501,6 @@ def _within_reach(
     return np.flatnonzero(bound < reach)
 
 
-def _ego_cos_sin(states: np.ndarray, heading: Heading | None) -> tuple[np.ndarray, np.ndarray]:
-    """``cos h``, ``sin h`` of the states ``[..., T, 1]`` (from ``heading`` when given)."""
-    if heading is None:
-        eh = states[..., 4, None]
-        return np.cos(eh), np.sin(eh)
-    return heading.cos[..., None], heading.sin[..., None]
-
-
 def boundary_clearance(states: np.ndarray, scene: Scene, heading: Heading | None = None) -> np.ndarray:
     """Signed distance [m] of the ego's rectangle to the boundary: ``[..., T]`` (< 0: partly outside).
 
@@ -520,7 +513,8 @@ def boundary_clearance(states: np.ndarray, scene: Scene, heading: Heading | None
     p = scene.params
     hl, hw = p.length / 2, p.width / 2
     ex, ey = states[..., 0, None], states[..., 1, None]
-    ec, es = _ego_cos_sin(states, heading)
+    heading = Heading.of(states) if heading is None else heading
+    ec, es = heading.cos[..., None], heading.sin[..., None]
     if scene.walls is not None:
         # a segment: the corners' signed distances to the side walls; the entry and exit are open
         ax, ay = _RECT_POINTS[:4, 0] * hl, _RECT_POINTS[:4, 1] * hw
@@ -563,7 +557,7 @@ def goal_terms(states: np.ndarray, scene: Scene, lateral: float = 1.0,
         d = np.hypot(dx, dy)
     dh = wrap_angle(states[..., 4] - gh)
     e_h = np.abs(np.sin(dh)) if scene.spot else 0.5 * (1.0 - np.cos(dh))
-    return d, e_h, np.abs(speed(states) if heading is None else heading.speed)
+    return d, e_h, np.abs((Heading.of(states) if heading is None else heading).speed)
 
 
 def reward(
