@@ -100,6 +100,18 @@ class AIFConfig:
     pose all the same [s]. An AV wedged in a wrong space or askew in the aisle sits in a local minimum of the
     spot's funnel (every way out first moves it away from the spot's axis); longer than ``reentry_after``
     because far from the spot getting nowhere is mostly waiting for another car to pass."""
+    approach_row: float = 2.75
+    """Spots only: an AV whose centre is less than this far in front of its spot's centre along the spot's axis
+    (half the 5.5 m space: in the spot's row of spaces) and farther than ``approach_lateral`` to the side of
+    the axis, or in the opposite row (``approach_aisle``), heads for the staging pose first: out of the row,
+    down the aisle [m] (0: off). Driving along a row through free spaces toward the spot ends against the
+    first parked car in the way (docs/controllers.md)."""
+    approach_lateral: float = 4.5
+    """Farther than this from the spot's axis [m] (one 3 m space and a half) counts as off to the side for
+    ``approach_row``: the AV would have to cross at least one other space to reach its own."""
+    approach_aisle: float = 8.0
+    """The aisle's width [m]: farther than ``approach_row + approach_aisle`` in front of the spot's centre the AV is
+    in the opposite row of spaces and heads for the staging pose first as well."""
     reentry_lateral: float = 1.0
     """``PreferenceConfig.lateral`` while heading for a staging pose [-]: a plain distance. The spot's funnel
     (``lateral`` = 3) lines a car up with the space's sides; a staging pose is out in the aisle, and with the
@@ -358,14 +370,24 @@ class AIFController(Controller):
                 return stage
             self._staging = None
             self._events.append({"kind": "reentry_end", "step": obs.step, "reached": t < until})
-        near = np.hypot(ego[0] - goal[0], ego[1] - goal[1]) <= c.reentry_radius
-        if self._near_still.update(t, ego) < (c.reentry_after if near else c.reentry_far_after) - 1e-9:
+        dx, dy = ego[0] - goal[0], ego[1] - goal[1]
+        ca, sa = np.cos(goal[2]), np.sin(goal[2])
+        ahead, side = dx * ca + dy * sa, dy * ca - dx * sa  # the AV's centre in the spot's frame
+        in_row = c.approach_row > 0 and (ahead > -c.approach_row and abs(side) > c.approach_lateral
+                                         or ahead < -c.approach_row - c.approach_aisle)
+        near = np.hypot(dx, dy) <= c.reentry_radius
+        still = self._near_still.update(t, ego)
+        if in_row:
+            cause = "row"
+        elif still >= (c.reentry_after if near else c.reentry_far_after) - 1e-9:
+            cause = "near" if near else "far"
+        else:
             return goal
         self._near_still.reset()
-        stage = goal - np.array([c.reentry_distance * np.cos(goal[2]), c.reentry_distance * np.sin(goal[2]), 0.0])
+        stage = goal - np.array([c.reentry_distance * ca, c.reentry_distance * sa, 0.0])
         self._staging = (stage, t + c.reentry_timeout)
         self._events.append({"kind": "reentry_start", "step": obs.step, "staging": stage.round(3).tolist(),
-                             "position_error_m": round(float(np.hypot(*(ego[:2] - goal[:2]))), 3)})
+                             "position_error_m": round(float(np.hypot(dx, dy)), 3), "cause": cause})
         return stage
 
     def act(self, obs: Observation) -> Action:
