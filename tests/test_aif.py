@@ -159,3 +159,29 @@ def test_the_shared_path_fits_the_bus():
         assert len(a.plan) == min(horizon, MAX_PLAN) and a.plan_dt == pytest.approx(0.2)
         cmd = Command(SCHEMA_VERSION, "r", 0, 0.0, "av0", a.throttle, a.steer, 1.0, "", (), a.plan, a.plan_dt)
         assert decode(encode(cmd), Command).plan == a.plan
+
+
+def test_approach_via_the_aisle():
+    # the 10-spot lot's rows: B1's neighbour B2 is 3 m to the side, B3 6 m; T1 is across the 8 m aisle
+    lot = parking_lot("t5", 5)
+    sp = {s.id: s for s in lot.spots}
+    p = VehicleParams()
+    spot = sp["B1"]
+    goal = np.array([spot.x, spot.y, spot.h])
+    stage = goal - np.array([6.0 * math.cos(spot.h), 6.0 * math.sin(spot.h), 0.0])
+
+    def first(c, s, kind="spot"):
+        state = make_state(s.x, s.y, 1.0, s.h) if hasattr(s, "h") else s
+        out = c.subgoal(np.asarray(state, float), goal, make_observation(lot, state, spot, [], 0, 0.1, p, kind))
+        return out, c.take_events()
+
+    for where in (sp["B3"], sp["B4"], sp["T1"], sp["T4"]):  # in the row two spaces away or more, or across
+        out, ev = first(aif(), where)
+        np.testing.assert_allclose(out, stage)
+        assert [(e["kind"], e["cause"]) for e in ev] == [("reentry_start", "row")]
+    in_front_of_b4 = make_state(sp["B4"].x, spot.y + 6.0, 1.0, 0.0)
+    for where in (sp["B2"], sp["B0"], in_front_of_b4):  # the next space, or the aisle: straight for the spot
+        out, ev = first(aif(), where)
+        assert out is goal and ev == []
+    assert first(aif(approach_row=0.0), sp["B3"])[0] is goal  # off
+    assert first(aif(), sp["B3"], "exit")[0] is goal  # road segments: never

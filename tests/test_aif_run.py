@@ -121,14 +121,16 @@ def test_unstick_breaks_a_standoff(pred):
               make_state(15.639, 13.771, 0.0, -2.183)]
     goals = [sp["B1"], sp["T3"], sp["B4"]]
     cars = [sp["B2"], sp["T0"], sp["T4"]]
-    neither = AIFConfig(unstick=False, reentry_far_after=math.inf)
+    # (av2's centre is 0.3 m into the opposite row: the approach rule, off here, sends it to B4's staging pose
+    # first, and there is no standoff)
+    neither = AIFConfig(unstick=False, reentry_far_after=math.inf, approach_row=0.0)
     stuck, hit = run_avs([AIFController(i, pred, neither) for i in range(3)], lot, starts, goals, cars, steps=200)
     assert stuck[1] is None and stuck[2] is None and not hit
     # the far re-entry alone (8 s at a standstill away from the spot: the staging pose) lets av1 park too
-    far, hit = run_avs([AIFController(i, pred, AIFConfig(unstick=False)) for i in range(3)], lot, starts, goals,
-                       cars, steps=200)
+    far, hit = run_avs([AIFController(i, pred, AIFConfig(unstick=False, approach_row=0.0)) for i in range(3)], lot,
+                       starts, goals, cars, steps=200)
     assert far[1] is not None and not hit
-    ctrls = [AIFController(i, pred) for i in range(3)]
+    ctrls = [AIFController(i, pred, AIFConfig(approach_row=0.0)) for i in range(3)]
     done, hit = run_avs(ctrls, lot, starts, goals, cars, steps=250)
     assert all(k is not None for k in done) and not hit
     first = [next((e["step"] for e in c.take_events() if e["kind"] == "unstick"), None) for c in ctrls]
@@ -187,3 +189,25 @@ def test_refinement_events_reach_the_run_log(tmp_path):
         mp.setattr(vfe_mod.time, "perf_counter", lambda: t0 + 3.0 * (real() - t0))
         same = [r.identical for r in redecide(tmp_path / "run", "av0")]
     assert len(same) > 50 and all(same), same.count(False)
+
+
+def test_a_spot_is_approached_via_the_aisle(pred):
+    # parking-10x6 seed 5 at 4 s (session 5's code): av0, bound for B1, comes from the right down into the
+    # free space B4 at 2.2 m/s, heading for B1 along the row. Without the approach rule it wedges itself in B3
+    # against B2's parked car and keeps av2 (bound for B4) out: neither parks in 26 s. With it av0 heads for
+    # B1's staging pose in the aisle first, and all three park.
+    lot = parking_lot("parking-10x6", 5)
+    sp = {s.id: s for s in lot.spots}
+    starts = [np.array([20.575089, 6.149718, -1.559893, -1.612543, -2.3396]),
+              np.array([15.574089, 14.939548, 0.373832, 0.696819, 1.078389]),
+              np.array([11.384814, 7.647363, 1.886103, 0.555453, -2.855191])]  # its trajectories.csv, step 40
+    goals = [sp["B1"], sp["T3"], sp["B4"]]
+    cars = [sp["B2"], sp["T0"], sp["T4"]]
+    off = AIFConfig(approach_row=0.0)
+    stuck, hit = run_avs([AIFController(5000 + i, pred, off) for i in range(3)], lot, starts, goals, cars, steps=260)
+    assert stuck[0] is None and stuck[2] is None and not hit
+    ctrls = [AIFController(5000 + i, pred) for i in range(3)]
+    done, hit = run_avs(ctrls, lot, starts, goals, cars, steps=260)
+    assert all(k is not None for k in done) and not hit
+    first = next(e for e in ctrls[0].take_events() if e["kind"] == "reentry_start")
+    assert first["cause"] == "row" and first["step"] < 10
