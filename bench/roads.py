@@ -308,6 +308,7 @@ def cells(recs: list[dict]) -> list[dict]:
             "min_lateral_clearance_m": min(lat) if lat else None,
             "median_min_lateral_clearance_m": float(np.median(lat)) if lat else None,
             "runs_with_backlog": sum(1 for r in rs if r["demand_backlog_flows"]),
+            "runs_with_fallback": sum(1 for r in rs if r["fallback_steps"]),
         })
     return rows
 
@@ -506,6 +507,12 @@ def report(out: Path, img: Path | None) -> dict:
             print(f"wrote {p}")
     print(markdown(rows))
     print(json.dumps({"targets": res["targets"], "diagnosis": res["diagnosis"]}, indent=1))
+    late = sorted(r["run"] for r in recs if r["fallback_steps"])
+    if late:
+        # a fallback step is the simulator's braking command in place of a late one: at the study's long
+        # deadline only a starved machine causes it, and the run then measures the machine, not the controller
+        print(f"warning: {len(late)} run(s) with fallback steps (a command missed the deadline); delete their "
+              f"folders and run the study again to re-make them: {' '.join(late)}", file=sys.stderr)
     return res
 
 
