@@ -67,13 +67,20 @@ def test_refinement_time_is_bounded_per_step():
     mon.warm_up(p, 0.1)  # torch's import and first Adam step, paid before step 0 as a controller process does
     import time
 
-    worst = 0.0
+    worst, steps = 0.0, []
     for k, (s, a, n) in enumerate(transitions(p, noise=5 * NOISE, n=80)):
-        t0 = time.perf_counter()
+        left, n_events = mon._iters_left, len(mon.events)
+        t0 = time.process_time()  # CPU time: a loaded machine's preemptions are not the monitor's work
         mon.observe(s, a, n, np.zeros(3), p, 0.1, k)
-        worst = max(worst, (time.perf_counter() - t0) * 1e3)
+        worst = max(worst, (time.process_time() - t0) * 1e3)
+        if any(e["kind"] == "vfe_trigger" for e in mon.events[n_events:]):
+            left = 40  # triggered in this step, and worked on at once
+        if left:
+            steps.append(left - mon._iters_left)
     assert any(e["kind"] == "vfe_refined" for e in mon.events)
-    assert worst < 25.0  # one Adam step (a few ms at most) past the 1 ms budget, never the whole refinement
+    # the 40 iterations spread over steps, each step's share cut by the budget, never the whole refinement
+    assert len(steps) >= 2 and max(steps) < 40 and min(steps) >= 1
+    assert worst < 25.0  # one Adam step (a few ms at most) past the 1 ms budget
 
 
 def test_threshold_from_validation():
