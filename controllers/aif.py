@@ -33,6 +33,7 @@ from controllers.reward import HOLD_TOL, Heading, PreferenceConfig, Scene, in_sp
 from controllers.vfe import VFEConfig, VFEMonitor
 from cosim.bus import MAX_PLAN, Observation
 from cosim.dynamics import braking_action, speed, wrap_angle
+from cosim.frames import enu_to_lot
 
 
 @dataclass(frozen=True)
@@ -359,7 +360,11 @@ class AIFController(Controller):
         return c.pref
 
     def subgoal(self, ego: np.ndarray, goal: np.ndarray, obs: Observation) -> np.ndarray:
-        """The pose to plan toward now: ``goal``, or during a re-entry its staging pose (see ``AIFConfig.reentry``)."""
+        """The pose to plan toward now: ``goal``, or its staging pose.
+
+        The staging pose during a re-entry or an approach via the aisle (``AIFConfig.reentry``,
+        ``AIFConfig.approach_row``).
+        """
         c = self.cfg
         if not c.reentry or obs.goal_kind != "spot":
             return goal
@@ -370,12 +375,11 @@ class AIFController(Controller):
                 return stage
             self._staging = None
             self._events.append({"kind": "reentry_end", "step": obs.step, "reached": t < until})
-        dx, dy = ego[0] - goal[0], ego[1] - goal[1]
-        ca, sa = np.cos(goal[2]), np.sin(goal[2])
-        ahead, side = dx * ca + dy * sa, dy * ca - dx * sa  # the AV's centre in the spot's frame
+        ahead, side, _ = enu_to_lot(tuple(goal), ego[0], ego[1], ego[4])  # the AV's centre in the spot's frame
         in_row = c.approach_row > 0 and (ahead > -c.approach_row and abs(side) > c.approach_lateral
                                          or ahead < -c.approach_row - c.approach_aisle)
-        near = np.hypot(dx, dy) <= c.reentry_radius
+        dist = float(np.hypot(ego[0] - goal[0], ego[1] - goal[1]))
+        near = dist <= c.reentry_radius
         still = self._near_still.update(t, ego)
         if in_row:
             cause = "row"
@@ -384,10 +388,10 @@ class AIFController(Controller):
         else:
             return goal
         self._near_still.reset()
-        stage = goal - np.array([c.reentry_distance * ca, c.reentry_distance * sa, 0.0])
+        stage = goal - np.array([c.reentry_distance * np.cos(goal[2]), c.reentry_distance * np.sin(goal[2]), 0.0])
         self._staging = (stage, t + c.reentry_timeout)
         self._events.append({"kind": "reentry_start", "step": obs.step, "staging": stage.round(3).tolist(),
-                             "position_error_m": round(float(np.hypot(dx, dy)), 3), "cause": cause})
+                             "position_error_m": round(dist, 3), "cause": cause})
         return stage
 
     def act(self, obs: Observation) -> Action:
