@@ -43,6 +43,8 @@ VARIANTS = {
     "fewer candidates (32 prior, 24 local)": {"n_prior": 32, "n_local": 24},
     "no two-phase manoeuvres": {"two_phase": False},
     "10 steps x 0.4 s (requery 2)": {"horizon": 10, "plan_step": 4, "requery": 2},
+    "horizon 16, 24 prior, 16 local": {"horizon": 16, "n_prior": 24, "n_local": 16},
+    "the last, no two-phase manoeuvres": {"horizon": 16, "n_prior": 24, "n_local": 16, "two_phase": False},
 }
 """Cheaper AIF settings for ``--variants`` (AIFConfig fields); docs/performance.md says why none is the default."""
 

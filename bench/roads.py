@@ -4,6 +4,7 @@
     python bench/roads.py --seeds 3 --controllers reference sumo --out runs/roads
     python bench/roads.py --seeds 1 --controllers aif --budget-min 20 --out runs/roads
     python bench/roads.py --report runs/roads                                 # table + plots from finished runs
+    python bench/roads.py --report runs/roads --with docs/roads-runs.json     # ... and the runs recorded in docs
 
 Cells: every built-in road except `unmarked-road-long` x total human demand 200 / 600 / 1200 veh/h x 1 or
 3 AVs x controller (aif, reference, and sumo = SUMO's own driver in the AV's place, the baseline for the
@@ -495,10 +496,74 @@ def _median(xs: list) -> float | None:
     return float(np.median(xs)) if xs else None
 
 
-def report(out: Path, img: Path | None) -> dict:
+# what a run did, as opposed to how long it took or where its files were: a run made again from the same
+# seed must give these again (same seed, same result)
+BEHAVIOUR = ("steps", "humans", "collisions", "collisions_by_kind", "segments_completed", "segments_total",
+             "av_speed_mps", "human_speed_mps", "human_hard_brakes", "min_ttc_s", "min_lateral_clearance_m",
+             "truncated")
+
+
+def merge(recs: list[dict], earlier: list[dict]) -> tuple[list[dict], dict]:
+    """The run folders' records beside records of an earlier report (its roads.json "runs").
+
+    A run in both is taken from its folder and its behaviour compared with the earlier record: the study's
+    runs are deterministic, so a difference means the code changed and the two sets must not be mixed."""
+    mine = {r["run"]: r for r in recs}
+    earlier = list({r["run"]: r for r in reversed(earlier)}.values())  # a run in two reports: the first one's
+    same, differ = [], []
+    for r in earlier:
+        m = mine.get(r["run"])
+        if m is not None:
+            diff = [k for k in BEHAVIOUR if m.get(k) != r.get(k)]
+            (differ if diff else same).append(r["run"] if not diff else f"{r['run']} ({', '.join(diff)})")
+    merged = list(recs) + [r for r in earlier if r["run"] not in mine]
+    merged.sort(key=lambda r: r["run"])
+    return merged, {"from_run_folders": len(recs), "from_earlier_reports": len(merged) - len(recs),
+                    "made_again_identical": len(same), "made_again_differing": differ}
+
+
+def complete_seeds(recs: list[dict]) -> tuple[list[dict], list[int], list[int]]:
+    """Only the seeds that have a run in every (road, demand, AVs, controller) cell present.
+
+    A seed half done would weigh some cells with one more run than others; the study compares cells, so
+    it reports over the same seeds in each. Returns (records kept, seeds kept, seeds left out)."""
+    keys = {(r["road"], r["demand_vph"], r["avs"], r["controller"]) for r in recs}
+    have: dict[int, set] = {}
+    for r in recs:
+        have.setdefault(r["seed"], set()).add((r["road"], r["demand_vph"], r["avs"], r["controller"]))
+    kept = sorted(s for s, k in have.items() if k == keys)
+    out = sorted(set(have) - set(kept))
+    return [r for r in recs if r["seed"] in kept], kept, out
+
+
+def load_earlier(f: Path) -> list[dict]:
+    """The run records of an earlier report; a file that is not one is a user mistake (ValueError, named)."""
+    try:
+        runs = json.loads(Path(f).read_text())["runs"]
+        if not all(isinstance(r, dict) and {"run", "seed", "controller"} <= r.keys() for r in runs):
+            raise ValueError("a run record without run / seed / controller")
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise ValueError(f"--with {f}: {e!r}; expected the roads.json of an earlier `bench/roads.py --report` "
+                         f"(or docs/roads-runs.json), with a list \"runs\" of run records") from None
+    return runs
+
+
+def report(out: Path, img: Path | None, earlier: dict[str, list[dict]] | None = None) -> dict:
+    """Table, targets, plots and roads.json over the runs in `out/runs` and the `earlier` reports' records."""
     recs = collect(out)
+    sources = {}
+    if earlier:
+        recs, sources = merge(recs, [r for rs in earlier.values() for r in rs])
+        sources["earlier_reports"] = list(earlier)
+        if sources["made_again_differing"]:
+            print(f"warning: {len(sources['made_again_differing'])} run(s) made again differ from the earlier "
+                  f"report's record: {' '.join(sources['made_again_differing'])}", file=sys.stderr)
+    recs, kept, left = complete_seeds(recs)
+    sources.update(seeds=kept, seeds_left_out=left)
+    if left:
+        print(f"note: seeds {left} are not complete in every cell and are left out", file=sys.stderr)
     rows = cells(recs)
-    res = {"runs": recs, "cells": rows, "targets": targets(rows),
+    res = {"sources": sources, "runs": recs, "cells": rows, "targets": targets(rows),
            "diagnosis": {c: aif_diagnosis(recs, c) for c in CONTROLLERS}}
     (out / "roads.json").write_text(json.dumps(res, indent=1))
     (out / "roads.md").write_text(markdown(rows) + "\n")
@@ -530,7 +595,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=Path("runs/roads"))
     ap.add_argument("--img", type=Path, default=None, help="plots go here (roads-*.png; default: OUT/img)")
     ap.add_argument("--report", type=Path, default=None, help="only summarise the runs in this folder")
+    ap.add_argument("--with", dest="earlier", type=Path, nargs="+", default=[], metavar="ROADS_JSON",
+                    help="with --report: also the runs recorded in these earlier reports (roads.json, or the "
+                         "committed docs/roads-runs.json); a run also in the folder is taken from the folder "
+                         "and compared")
     args = ap.parse_args(argv)
+    if args.earlier and args.report is None:
+        ap.error("--with goes with --report")
+    try:
+        earlier = {str(f): load_earlier(f) for f in args.earlier}
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     out = args.report or args.out
     out.mkdir(parents=True, exist_ok=True)
     if args.report is None:
@@ -560,7 +636,7 @@ def main(argv: list[str] | None = None) -> int:
             if stop:
                 print(f"budget of {args.budget_min} min used; stopped before seed {seed} was complete", flush=True)
                 break
-    report(out, args.img or out / "img")
+    report(out, args.img or out / "img", earlier)
     return 0
 
 
