@@ -507,15 +507,19 @@ def merge(recs: list[dict], earlier: list[dict]) -> tuple[list[dict], dict]:
     """The run folders' records beside records of an earlier report (its roads.json "runs").
 
     A run in both is taken from its folder and its behaviour compared with the earlier record: the study's
-    runs are deterministic, so a difference means the code changed and the two sets must not be mixed."""
+    runs are deterministic, so a difference means the code changed since the record (the report warns:
+    such sets should not be mixed)."""
     mine = {r["run"]: r for r in recs}
     earlier = list({r["run"]: r for r in reversed(earlier)}.values())  # a run in two reports: the first one's
     same, differ = [], []
     for r in earlier:
-        m = mine.get(r["run"])
-        if m is not None:
-            diff = [k for k in BEHAVIOUR if m.get(k) != r.get(k)]
-            (differ if diff else same).append(r["run"] if not diff else f"{r['run']} ({', '.join(diff)})")
+        if r["run"] not in mine:
+            continue
+        diff = [k for k in BEHAVIOUR if mine[r["run"]].get(k) != r.get(k)]
+        if diff:
+            differ.append(f"{r['run']} ({', '.join(diff)})")
+        else:
+            same.append(r["run"])
     merged = list(recs) + [r for r in earlier if r["run"] not in mine]
     merged.sort(key=lambda r: r["run"])
     return merged, {"from_run_folders": len(recs), "from_earlier_reports": len(merged) - len(recs),
