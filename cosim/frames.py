@@ -89,8 +89,13 @@ def enu_to_road(ref: Any, x: float, y: float, h: float = 0.0) -> tuple[float, fl
     # so that a point road_to_enu put on that piece's normal maps back to it
     clipped = (raw < -1e-9) | (raw > lengths + 1e-9)
     i = int(np.argmin(dist + 1e-9 * clipped))
-    ux, uy = u[i]
     s = starts[i] + t[i]
+    j = int(np.clip(np.searchsorted(starts, s, side="right") - 1, 0, len(lengths) - 1))
+    if j != i and abs(raw[j] - (s - starts[j])) <= 1e-9:
+        # s is the vertex where piece i ends, which road_to_enu reads as the start of piece j, and the point
+        # lies on j's normal there too: measure d and dh against j, so that the pose maps back to itself
+        i = j
+    ux, uy = u[i]
     d = ux * (y - pts[i, 1]) - uy * (x - pts[i, 0])
     along = float(rel[i] @ u[i])
     if (i == 0 and along < 0) or (i == len(lengths) - 1 and along > lengths[i]):

@@ -40,6 +40,7 @@ def test_road_frame_round_trip_on_a_straight_line(s, d, dh):
 @settings(max_examples=200)
 @given(st.floats(0, 159.9), st.floats(-10, 10), headings)
 @example(30.0, -1.0, 0.0)  # on a vertex, outside the bend: found by a CI run (two pieces equally near)
+@example(30.0, -2.947885346015826e-12, 0.0)  # on a vertex, the piece before won the tie (a CI run)
 def test_road_frame_round_trip_on_a_curve(s, d, dh):
     # a point given in the road frame maps back to itself; (s, d) itself may move to the other piece on the
     # inside of a bend, where two pieces' normals cross (documented in enu_to_road)
