@@ -1,11 +1,20 @@
+import os
 import subprocess
 import sys
 import time
 
 import pytest
 import zenoh
+from hypothesis import settings
 
 from cosim import bus
+
+# Property tests draw the same examples on every run (same seed, same result: a CI run cannot go red on a
+# newly drawn case); `HYPOTHESIS_PROFILE=explore make test` draws new ones, and a case it finds becomes an
+# @example (tests/test_segmenter.py has two).
+settings.register_profile("repeatable", derandomize=True)
+settings.register_profile("explore", derandomize=False)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "repeatable"))
 
 
 @pytest.fixture
