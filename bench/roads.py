@@ -271,13 +271,18 @@ def _mean(xs: list) -> float | None:
     return float(np.mean(xs)) if xs else None
 
 
+def _cell(r: dict) -> tuple[str, int, int, str]:
+    """A run record's cell: (road, demand, AV count, controller)."""
+    return r["road"], r["demand_vph"], r["avs"], r["controller"]
+
+
 def cells(recs: list[dict]) -> list[dict]:
     """Aggregate per (road, demand, AV count, controller)."""
-    keys = sorted({(r["road"], r["demand_vph"], r["avs"], r["controller"]) for r in recs},
+    keys = sorted({_cell(r) for r in recs},
                   key=lambda k: (ROADS.index(k[0]) if k[0] in ROADS else 99, k[1], k[2], k[3]))
     rows = []
     for road, dem, n, c in keys:
-        every = [r for r in recs if (r["road"], r["demand_vph"], r["avs"], r["controller"]) == (road, dem, n, c)]
+        every = [r for r in recs if _cell(r) == (road, dem, n, c)]
         rs = [r for r in every if not r["truncated"]]
         if not rs:
             rows.append({"road": road, "demand_vph": dem, "avs": n, "controller": c, "runs": 0,
@@ -531,10 +536,10 @@ def complete_seeds(recs: list[dict]) -> tuple[list[dict], list[int], list[int]]:
 
     A seed half done would weigh some cells with one more run than others; the study compares cells, so
     it reports over the same seeds in each. Returns (records kept, seeds kept, seeds left out)."""
-    keys = {(r["road"], r["demand_vph"], r["avs"], r["controller"]) for r in recs}
+    keys = {_cell(r) for r in recs}
     have: dict[int, set] = {}
     for r in recs:
-        have.setdefault(r["seed"], set()).add((r["road"], r["demand_vph"], r["avs"], r["controller"]))
+        have.setdefault(r["seed"], set()).add(_cell(r))
     kept = sorted(s for s, k in have.items() if k == keys)
     out = sorted(set(have) - set(kept))
     return [r for r in recs if r["seed"] in kept], kept, out

@@ -58,6 +58,11 @@ def _polyline(ref: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
     return pts, seg / lengths[:, None], lengths, starts
 
 
+def _piece_at(starts: np.ndarray, s: float) -> int:
+    """The piece that arc length ``s`` lies on (a vertex belongs to the piece it starts; clamped to the ends)."""
+    return int(np.clip(np.searchsorted(starts, s, side="right") - 1, 0, len(starts) - 1))
+
+
 def road_to_enu(ref: Any, s: float, d: float, dh: float = 0.0) -> tuple[float, float, float]:
     """Road frame ``(s, d, dh)`` against the reference line ``ref`` → ENU ``(x, y, h)``.
 
@@ -65,7 +70,7 @@ def road_to_enu(ref: Any, s: float, d: float, dh: float = 0.0) -> tuple[float, f
     extrapolates along the first/last piece. ``h`` is the line's heading at ``s`` plus ``dh`` [rad].
     """
     pts, u, lengths, starts = _polyline(ref)
-    i = int(np.clip(np.searchsorted(starts, s, side="right") - 1, 0, len(lengths) - 1))
+    i = _piece_at(starts, s)
     t = s - starts[i]
     ux, uy = u[i]
     x = pts[i, 0] + t * ux - d * uy
@@ -90,7 +95,7 @@ def enu_to_road(ref: Any, x: float, y: float, h: float = 0.0) -> tuple[float, fl
     clipped = (raw < -1e-9) | (raw > lengths + 1e-9)
     i = int(np.argmin(dist + 1e-9 * clipped))
     s = starts[i] + t[i]
-    j = int(np.clip(np.searchsorted(starts, s, side="right") - 1, 0, len(lengths) - 1))
+    j = _piece_at(starts, s)
     if j != i and abs(raw[j] - (s - starts[j])) <= 1e-9:
         # s is the vertex where piece i ends, which road_to_enu reads as the start of piece j, and the point
         # lies on j's normal there too: measure d and dh against j, so that the pose maps back to itself
