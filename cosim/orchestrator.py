@@ -25,7 +25,8 @@ import signal
 import subprocess
 import sys
 import time
-from contextlib import ExitStack
+from collections.abc import Iterator
+from contextlib import ExitStack, contextmanager
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
@@ -546,9 +547,10 @@ class Run:
         if self.pending is None:
             return
         k, t, world, kinds = self.pending
-        self.pending = None
-        self._record(k, t, world, kinds)
-        self.recorded = k
+        with INTERRUPTS.held():  # the step's rows on disk and the count of recorded steps go together
+            self.pending = None
+            self._record(k, t, world, kinds)
+            self.recorded = k
         self._traffic(world, kinds, t)
         self._collisions(world, t)
         for vid in self.leaving:
@@ -947,14 +949,15 @@ def run(cfg: RunConfig) -> dict:
                 rec.event("fatal", r.k, float(r.k * r.dt), error=error)
                 raise
             finally:
-                try:
-                    r.flush()  # the last finished step is recorded too
-                except Exception as e:  # never lose the summary to a failing check
-                    rec.event("fatal", r.k, float(r.k * r.dt), error=f"recording the last step: {e}")
-                summary = r.summary(interrupted, time.perf_counter() - t_wall, error)
-                rec.summary(summary)
-                stack.close()  # undeclares the simulator's token: controllers stop
-                _stop_controllers(r.procs)
+                with INTERRUPTS.held():  # a second Ctrl-C waits for the summary and the controllers' stop
+                    try:
+                        r.flush()  # the last finished step is recorded too
+                    except Exception as e:  # never lose the summary to a failing check
+                        rec.event("fatal", r.k, float(r.k * r.dt), error=f"recording the last step: {e}")
+                    summary = r.summary(interrupted, time.perf_counter() - t_wall, error)
+                    rec.summary(summary)
+                    stack.close()  # undeclares the simulator's token: controllers stop
+                    _stop_controllers(r.procs)
         try:
             plot_trajectories(
                 out, r.net.boundary, list(r.net.lot.spots) if r.net.lot else [], list(r.net.segments), list(r.avs)
@@ -1063,15 +1066,48 @@ def _stop_controllers(procs: list[subprocess.Popen]) -> None:
                 p.kill()
 
 
-def main(cfg: RunConfig) -> int:
-    """``cosim run``: returns the exit code; prints where the results are."""
+class Interrupts:
+    """SIGTERM and SIGINT as ``KeyboardInterrupt``, held back while run data is being written.
 
-    def on_term(signum: int, frame: object) -> None:
+    The handler raises wherever the main thread is — waiting for the controllers, inside SUMO's step — so
+    a stop request never waits for a deadline; inside ``held()`` it is noted and raised when the block
+    ends, so a step is never half recorded (its rows on disk but not counted in summary.json's ``steps``:
+    a CI run stopped between the two and wrote 53 for 54 recorded steps).
+    """
+
+    def __init__(self) -> None:
+        self.depth = 0
+        self.pending = False
+
+    def handler(self, signum: int, frame: object) -> None:
+        """The signal handler: raise now, or note it for the end of the held block."""
+        if self.depth:
+            self.pending = True
+            return
         raise KeyboardInterrupt
 
+    @contextmanager
+    def held(self) -> Iterator[None]:
+        """A block no stop request interrupts; one that arrived inside is raised at its (outermost) end."""
+        self.depth += 1
+        try:
+            yield
+        finally:
+            self.depth -= 1
+        if not self.depth and self.pending:
+            self.pending = False
+            raise KeyboardInterrupt
+
+
+INTERRUPTS = Interrupts()
+"""The one handler ``cosim run`` installs; without it (``run`` called from Python) ``held`` only counts."""
+
+
+def main(cfg: RunConfig) -> int:
+    """``cosim run``: returns the exit code; prints where the results are."""
     # SIGINT too, explicitly: a process started with SIGINT ignored (a background job, or a parent that
     # ignores it — seen in the full test suite) would otherwise never get Python's KeyboardInterrupt
-    old = {sig: signal.signal(sig, on_term) for sig in (signal.SIGTERM, signal.SIGINT)}
+    old = {sig: signal.signal(sig, INTERRUPTS.handler) for sig in (signal.SIGTERM, signal.SIGINT)}
     try:
         s = run(cfg)
     finally:

@@ -81,8 +81,7 @@ class Recorder:
     def message(self, kind: str, step: int, av: str, payload: bytes, note: str = "") -> None:
         """Append one bus message to ``bus.log`` (see :func:`read_bus_log`)."""
         rec = _bus_encoder.encode((kind, step, time.time_ns(), av, note, payload))
-        self._bus_f.write(len(rec).to_bytes(4, "little"))
-        self._bus_f.write(rec)
+        self._bus_f.write(len(rec).to_bytes(4, "little") + rec)  # one write: no interrupt splits a record
 
     def summary(self, summary: dict) -> None:
         """Write summary.json atomically."""

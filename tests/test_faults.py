@@ -223,3 +223,33 @@ def test_sigterm_writes_summary_and_keeps_steps(tmp_path):
     s = json.loads((out / "summary.json").read_text())
     assert s["interrupted"] is True and s["steps"] == steps_done(out) >= 50
     assert not list(out.glob("*.tmp"))  # atomic writes leave no temporaries
+
+
+def test_a_stop_request_inside_a_held_block_is_raised_when_it_ends():
+    """The race the SIGTERM test once lost (rows of step 54 on disk, summary saying 53): a signal that
+    arrives while a step is being recorded waits for the block's end; outside one it raises at once."""
+    from cosim.orchestrator import Interrupts
+
+    it, done = Interrupts(), []
+    try:
+        with it.held():
+            with it.held():  # nested: only the outermost end raises
+                it.handler(signal.SIGTERM, None)
+                done.append("rows")
+            done.append("count")
+    except KeyboardInterrupt:
+        done.append("raised")
+    assert done == ["rows", "count", "raised"] and not it.pending and it.depth == 0
+    try:
+        it.handler(signal.SIGINT, None)
+        raise AssertionError("outside a held block the handler must raise")
+    except KeyboardInterrupt:
+        pass
+    with it.held():  # no signal: nothing raised, and a failing block unwinds the count
+        pass
+    try:
+        with it.held():
+            raise ValueError("x")
+    except ValueError:
+        pass
+    assert it.depth == 0
