@@ -26,13 +26,14 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import numpy as np
+from numba import njit
 
-from controllers.base import Action, Controller, params_of, register
+from controllers.base import Action, Controller, params_of, register, warm_up
 from controllers.efe import EFEConfig, EFEResult, action_nll, expected_free_energy, policy_posterior
 from controllers.reward import HOLD_TOL, Heading, PreferenceConfig, Scene, in_spot, road_frame
 from controllers.vfe import VFEConfig, VFEMonitor
 from cosim.bus import MAX_PLAN, Observation
-from cosim.dynamics import braking_action, speed, wrap_angle
+from cosim.dynamics import VehicleParams, braking_action, speed, wrap_angle
 from cosim.frames import enu_to_lot
 
 
@@ -188,18 +189,10 @@ class NumpyPredictor:
         self._log_noise = self.pred.log_noise_std.detach().numpy().astype(np.float64)
 
     def _features(self, s: np.ndarray, g: np.ndarray) -> np.ndarray:
-        pos, spd = self._scales
-        dx, dy = s[:, 0] - g[:, 0], s[:, 1] - g[:, 1]
-        cg, sg = np.cos(g[:, 2]), np.sin(g[:, 2])
-        ch, sh = np.cos(s[:, 4]), np.sin(s[:, 4])
-        rel = s[:, 4] - g[:, 2]
-        dist = np.sqrt(dx * dx + dy * dy + 1e-12)
-        bx, by = -(ch * dx + sh * dy), -(-sh * dx + ch * dy)
-        far = dist > 1e-6
-        safe = np.where(far, dist, 1.0)
-        return np.stack([(cg * dx + sg * dy) / pos, (-sg * dx + cg * dy) / pos, np.cos(rel), np.sin(rel),
-                         (s[:, 2] * ch + s[:, 3] * sh) / spd, (-s[:, 2] * sh + s[:, 3] * ch) / spd,
-                         np.where(far, bx / safe, 1.0), np.where(far, by / safe, 0.0), dist / pos], -1)
+        out = np.empty((len(s), 9), dtype=np.float32)
+        _goal_frame_features(np.ascontiguousarray(s, dtype=float), np.ascontiguousarray(g, dtype=float),
+                             *self._scales, out)
+        return out
 
     def heads(self, states: np.ndarray, goals: np.ndarray,
               noise: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
@@ -210,7 +203,7 @@ class NumpyPredictor:
             import torch
 
             with torch.no_grad():  # the matmuls in torch: its thread count is set, OpenBLAS's is not
-                t = torch.from_numpy(self._features(states, goals).astype(np.float32))
+                t = torch.from_numpy(self._features(states, goals))
                 for i, (w, b) in enumerate(self._layers):
                     t = torch.addmm(b, t, w)
                     if i < len(self._layers) - 1:
@@ -430,9 +423,9 @@ class AIFController(Controller):
         acts = np.zeros((B, T, 2))
         acts[P0:C0, :, 1] = prims[:, :, 1]
         # local candidates: the plan (row K), a hard stop (row K+1), perturbations of the plan
-        w = np.einsum("ts,lsk->ltk", _ar1(T, cfg.local_corr), self.rng.standard_normal((L, T, 2)))
+        w = _correlate(_ar1(T, cfg.local_corr), self.rng.standard_normal((L, T, 2)))
         acts[K] = plan
-        acts[K + 2:K + 2 + L] = np.clip(plan + w * np.asarray(cfg.local_std), low, high)
+        acts[K + 2:K + 2 + L] = np.minimum(np.maximum(plan + w * np.asarray(cfg.local_std), low), high)
         # prior candidates: sampled from p(a | S; φ) block by block, during the rollout
         n_blocks = -(-T // rq)
         xi = self.rng.standard_normal((n_blocks, K, 2)) * cfg.prior_scale
@@ -459,49 +452,26 @@ class AIFController(Controller):
         y = np.full(B, ego[1])
         v = np.full(B, float(speed(ego)))
         h = np.full(B, ego[4])
-        lr = p.wheelbase / 2
-        half_lag = 0.5 * (dt - obs.dt)
-        max_a, max_s = p.max_accel, p.max_steer
-        xs, ys, vs, hs = [], [], [], []
-        for t in range(T):
-            if t % rq == 0:
-                # prior candidates: the predictor on their own states (batch K)
-                if t == 0:
-                    mean, std = mean0, std0
-                else:
-                    vc, vs_ = v[:K] * np.cos(h[:K]), v[:K] * np.sin(h[:K])
-                    mean, std = self.pred.heads(np.stack([x[:K], y[:K], vc, vs_, h[:K]], -1), goals, noise=False)[:2]
-                std = np.maximum(std, 1e-3)
-                blk = slice(t, t + rq)
-                acts[:K, blk] = np.clip(mean + std * xi[t // rq], low, high)[:, None]
-                # every candidate's steering in this block is known now (the cruise ones' is not: below)
-                beta_blk = np.arctan(0.5 * np.tan(np.minimum(np.maximum(acts[:, blk, 1] * gains[1], -max_s), max_s)))
-                sinb_blk = np.sin(beta_blk)
-            acts[K + 1, t] = (min(max(-v[K + 1] / dt, -max_a), max_a), 0.0)  # stop, then stay
-            # manoeuvres track their target speed (closed loop inside the rollout)
-            track = (prims[:, t, 0] - v[P0:C0]) / max(dt, 0.5)
-            acts[P0:C0, t, 0] = np.minimum(np.maximum(track, -max_a), max_a)
-            thr = np.minimum(np.maximum(acts[:, t, 0] * gains[0], -max_a), max_a)
-            beta, sinb = beta_blk[:, t % rq], sinb_blk[:, t % rq]
-            if len(cruise):
-                acts[C0:, t] = _cruise_action(x[C0:], y[C0:], v[C0:], h[C0:], cruise, scene, p, dt)
-                thr[C0:] = np.minimum(np.maximum(acts[C0:, t, 0] * gains[0], -max_a), max_a)
-                beta = beta.copy()
-                beta[C0:] = np.arctan(0.5 * np.tan(np.minimum(np.maximum(acts[C0:, t, 1] * gains[1], -max_s), max_s)))
-                sinb = np.sin(beta)
-            hb = h + beta
-            # k control periods of explicit Euler travel k·dt_c·v + dt_c²·thr·k(k−1)/2 on a straight line:
-            # the speed at the middle of the period, so a coarse step brakes (and reaches) as far as the plant
-            vm = v + thr * half_lag if k > 1 else v
-            x = x + vm * np.cos(hb) * dt
-            y = y + vm * np.sin(hb) * dt
-            h = wrap_angle(h + vm * sinb / lr * dt)
-            v = np.minimum(np.maximum(v + thr * dt, -p.max_reverse_speed), p.max_speed)
-            xs.append(x)
-            ys.append(y)
-            vs.append(v)
-            hs.append(h)
-        states[..., 0], states[..., 1], states[..., 2], states[..., 4] = (np.stack(q, 1) for q in (xs, ys, vs, hs))
+        # the rollout's constants, in the order _advance takes them
+        model = (*map(float, (gains[0], gains[1], p.max_accel, p.max_steer, p.wheelbase / 2, dt, 0.5 * (dt - obs.dt))),
+                 k > 1, *map(float, (p.max_reverse_speed, p.max_speed, max(dt, 0.5))))
+        prim_v = np.ascontiguousarray(prims[:, :, 0])
+        for t0 in range(0, T, rq):
+            t1 = min(T, t0 + rq)
+            # prior candidates: the predictor on their own states (batch K), its action held for the block
+            if t0 == 0:
+                mean, std = mean0, std0
+            else:
+                vc, vs_ = v[:K] * np.cos(h[:K]), v[:K] * np.sin(h[:K])
+                mean, std = self.pred.heads(np.stack([x[:K], y[:K], vc, vs_, h[:K]], -1), goals, noise=False)[:2]
+            std = np.maximum(std, 1e-3)
+            acts[:K, t0:t1] = np.minimum(np.maximum(mean + std * xi[t0 // rq], low), high)[:, None]
+            # every candidate but the cruise ones knows its actions (or its closed loop) for the block
+            _advance(x, y, v, h, acts, states, 0, C0, t0, t1, K + 1, P0, prim_v, *model)
+            for t in range(t0, t1):  # the cruise candidates steer by where they are: one step at a time
+                if len(cruise):
+                    acts[C0:, t] = _cruise_action(x[C0:], y[C0:], v[C0:], h[C0:], cruise, scene, p, dt)
+                    _advance(x, y, v, h, acts, states, C0, B, t, t + 1, -1, B, prim_v, *model)
         prior_nll = action_nll(acts[:, 0], mean0, std0)  # −log p(a_0 | S_0; φ)
         vv = states[..., 2].copy()
         ch, sh = np.cos(states[..., 4]), np.sin(states[..., 4])
@@ -534,6 +504,71 @@ class AIFController(Controller):
         return Action(float(a[0]), float(a[1]), path, dt if path else 0.0)
 
 
+@njit(cache=True)
+def _goal_frame_features(s, g, pos, spd, out):  # pragma: no cover
+    """The ``goal-frame/1`` features of states ``s`` ``[B, 5]`` toward goals ``g`` ``[B, 3]``, compiled.
+
+    Written into ``out`` ``[B, 9]`` (float32): the predictor's features, computed in float64 in the
+    operations and order of the numpy version this replaced and rounded once, as its ``astype`` did.
+    """
+    for b in range(s.shape[0]):
+        dx, dy = s[b, 0] - g[b, 0], s[b, 1] - g[b, 1]
+        cg, sg = math.cos(g[b, 2]), math.sin(g[b, 2])
+        ch, sh = math.cos(s[b, 4]), math.sin(s[b, 4])
+        rel = s[b, 4] - g[b, 2]
+        dist = math.sqrt(dx * dx + dy * dy + 1e-12)
+        bx, by = -(ch * dx + sh * dy), -(-sh * dx + ch * dy)
+        far = dist > 1e-6
+        safe = dist if far else 1.0
+        out[b, 0] = (cg * dx + sg * dy) / pos
+        out[b, 1] = (-sg * dx + cg * dy) / pos
+        out[b, 2] = math.cos(rel)
+        out[b, 3] = math.sin(rel)
+        out[b, 4] = (s[b, 2] * ch + s[b, 3] * sh) / spd
+        out[b, 5] = (-s[b, 2] * sh + s[b, 3] * ch) / spd
+        out[b, 6] = bx / safe if far else 1.0
+        out[b, 7] = by / safe if far else 0.0
+        out[b, 8] = dist / pos
+
+
+@njit(cache=True)
+def _advance(x, y, v, h, acts, states, r0, r1, t0, t1, stop, p0, prim_v,
+             g_thr, g_steer, max_a, max_s, lr, dt, half_lag, coarse, v_rev, v_max, tau):  # pragma: no cover
+    """Roll candidates ``r0:r1`` from planning step ``t0`` to ``t1``: the bicycle model, compiled.
+
+    ``x, y, v, h`` ``[B]`` are each candidate's state now (advanced in place); ``states[b, t]`` gets
+    ``(x, y, v, ·, h)`` after step ``t``. Row ``stop`` brakes to a stand, rows ``p0:`` of ``prim_v`` track
+    their target speed with time constant ``tau``; their throttle is written into ``acts``. The equations
+    are :func:`cosim.dynamics.step`'s on ``(x, y, v, h)`` with the action gains of the VFE monitor, each
+    operation in numpy's order, so the result is numpy's to the bit (``tests/test_aif_run.py``).
+    ``coarse``: a planning step of several control periods, at the speed of its middle (see ``act``).
+    """
+    for b in range(r0, r1):
+        xb, yb, vb, hb = x[b], y[b], v[b], h[b]
+        steer, beta, sin_b = np.nan, 0.0, 0.0
+        for t in range(t0, t1):
+            if b == stop:
+                acts[b, t, 0] = min(max(-vb / dt, -max_a), max_a)
+                acts[b, t, 1] = 0.0
+            elif b >= p0 and b - p0 < prim_v.shape[0]:
+                acts[b, t, 0] = min(max((prim_v[b - p0, t] - vb) / tau, -max_a), max_a)
+            thr = min(max(acts[b, t, 0] * g_thr, -max_a), max_a)
+            if acts[b, t, 1] != steer:  # most candidates hold their steering for a block
+                steer = acts[b, t, 1]
+                beta = math.atan(0.5 * math.tan(min(max(steer * g_steer, -max_s), max_s)))
+                sin_b = math.sin(beta)
+            vm = vb + thr * half_lag if coarse else vb
+            xb = xb + vm * math.cos(hb + beta) * dt
+            yb = yb + vm * math.sin(hb + beta) * dt
+            hb = (hb + vm * sin_b / lr * dt + math.pi) % (2 * math.pi) - math.pi
+            vb = min(max(vb + thr * dt, -v_rev), v_max)
+            states[b, t, 0] = xb
+            states[b, t, 1] = yb
+            states[b, t, 2] = vb
+            states[b, t, 4] = hb
+        x[b], y[b], v[b], h[b] = xb, yb, vb, hb
+
+
 def _cruise_targets(ego: np.ndarray, scene: Scene, p: Any, cfg: AIFConfig) -> np.ndarray:
     """Cruise candidates ``[C, 2]`` for a segment: (target speed [m/s], target lateral offset [m])."""
     v_c = min(p.max_speed, cfg.pref.cruise_speed)
@@ -561,6 +596,24 @@ def _cruise_action(x: np.ndarray, y: np.ndarray, v: np.ndarray, h: np.ndarray, t
     steer = np.clip(np.arctan(2.0 * np.tan(np.arcsin(sin_b))), -p.max_steer, p.max_steer)
     thr = np.clip((targets[:, 0] - v) / max(dt, 0.5), -p.max_accel, p.max_accel)
     return np.stack([thr, steer], -1)
+
+
+@njit(cache=True)
+def _correlate(m, e):  # pragma: no cover
+    """``einsum("ts,lsk->ltk", m, e)``: white noise ``e`` ``[L, T, k]`` through the AR(1) map ``m`` ``[T, T]``.
+
+    Compiled, each sum from 0 over ``s`` in order, as numpy's einsum adds (``tests/test_compiled.py``).
+    """
+    n, T, k = e.shape
+    out = np.empty((n, T, k))
+    for i in range(n):
+        for t in range(T):
+            for j in range(k):
+                acc = 0.0
+                for s in range(T):
+                    acc += m[t, s] * e[i, s, j]
+                out[i, t, j] = acc
+    return out
 
 
 @functools.lru_cache(maxsize=8)
@@ -611,29 +664,6 @@ def default_predictor() -> Any:
     return load_predictor(None)
 
 
-def warm_up(ctrl: Controller, decisions: int = 3) -> None:
-    """A few dummy decisions in a made-up lot (imports, caches, first numpy/torch calls), then reset.
-
-    The controller process declares its liveliness token after construction, so this cost is paid
-    before step 0 instead of in the first step's latency.
-    """
-    from cosim.bus import SCHEMA_VERSION, Vehicle, VehicleSpec
-    from cosim.dynamics import VehicleParams
-
-    p = VehicleParams()
-    spec = VehicleSpec(p.length, p.width, p.wheelbase, p.max_accel, p.max_steer, p.max_speed, p.max_reverse_speed)
-    car = Vehicle("warm", "parked", 7.5, 2.75, 0.0, 0.0, -1.5708, p.length, p.width)
-    obs = Observation(SCHEMA_VERSION, "warm-up", 0, 0.0, 0.1, "warm", (10.0, 9.5, 1.0, 0.0, 0.0),
-                      (10.5, 2.75, -1.5708), "spot", ((0.0, 0.0), (21.0, 0.0), (21.0, 19.0), (0.0, 19.0)),
-                      (car,), spec)
-    ctrl.reset(obs)
-    for _ in range(decisions):
-        ctrl.act(obs)
-    ctrl.reset(obs)
-    if isinstance(ctrl, AIFController):
-        ctrl.vfe.warm_up(p, 0.1)
-
-
 @register("aif", "active inference: predictor-sampled candidates, min expected free energy, VFE refinement")
 def _make(seed: int) -> Controller:
     try:
@@ -644,4 +674,5 @@ def _make(seed: int) -> Controller:
         pass
     ctrl = AIFController(seed)
     warm_up(ctrl)
+    ctrl.vfe.warm_up(VehicleParams(), 0.1)
     return ctrl

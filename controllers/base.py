@@ -93,6 +93,40 @@ def available() -> dict[str, str]:
     return {k: v[0] for k, v in sorted(_REGISTRY.items())}
 
 
+def warm_up(ctrl: Controller, decisions: int = 3) -> None:
+    """A few dummy decisions in a made-up lot (imports, caches, compiled loops, first numpy/torch calls), then reset.
+
+    The controller process declares its liveliness token after construction, so this cost is paid
+    before step 0 instead of in the first step's latency (a first decision that compiles or loads the
+    numba loops takes seconds: past the deadline).
+    """
+    from cosim.bus import SCHEMA_VERSION, Vehicle, VehicleSpec
+
+    p = VehicleParams()
+    spec = VehicleSpec(p.length, p.width, p.wheelbase, p.max_accel, p.max_steer, p.max_speed, p.max_reverse_speed)
+    car = Vehicle("warm", "parked", 7.5, 2.75, 0.0, 0.0, -1.5708, p.length, p.width)
+    obs = Observation(SCHEMA_VERSION, "warm-up", 0, 0.0, 0.1, "warm", (10.0, 9.5, 1.0, 0.0, 0.0),
+                      (10.5, 2.75, -1.5708), "spot", ((0.0, 0.0), (21.0, 0.0), (21.0, 19.0), (0.0, 19.0)),
+                      (car,), spec)
+    ctrl.reset(obs)
+    for _ in range(decisions):
+        ctrl.act(obs)
+    ctrl.reset(obs)
+
+
+def precompile() -> None:
+    """Compile the built-in controllers' numba loops into numba's cache, or load them from it.
+
+    One warmed-up instance of each. ``make install`` and the test session run it, so that controller
+    processes started together do not each compile the same loops (seconds each, the first time).
+    """
+    from controllers.aif import AIFController
+    from controllers.mpc import MPPIController
+
+    for ctrl in (AIFController(0), MPPIController(0)):
+        warm_up(ctrl)
+
+
 def make_controller(name: str, seed: int) -> Controller:
     """Instantiate the controller called ``name``; ``KeyError`` naming the known ones otherwise."""
     _load(name)

@@ -20,8 +20,9 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
-from controllers.reward import Heading, PreferenceConfig, Scene, surprise
+from controllers.reward import Heading, PreferenceConfig, Scene, numpy_sum, rows, surprise
 
 _LOG_2PI_E = math.log(2 * math.pi * math.e)
 
@@ -64,27 +65,71 @@ def propagate_variance(states: np.ndarray, noise_var: np.ndarray, dt: float, whe
         heading: the states' :class:`~controllers.reward.Heading` (computed here if not given).
     """
     T = states.shape[-2]
-    nv = np.broadcast_to(np.asarray(noise_var, dtype=float), (*states.shape[:-2], T, 5))
-    q_v = 0.5 * (nv[..., 2] + nv[..., 3])
-    var_v = np.cumsum(q_v, -1)  # [..., T]
-    var_v_prev = var_v - q_v
-    sin_b = np.sin(np.arctan(0.5 * np.tan(steer)))
-    var_h = np.cumsum(nv[..., 4] + (dt * sin_b / (wheelbase / 2)) ** 2 * var_v_prev, -1)
-    var_h_prev = var_h - nv[..., 4]
+    lead = states.shape[:-1]
+    nv = rows(noise_var, (*lead, 5)).reshape(-1, T, 5)
     heading = Heading.of(states) if heading is None else heading
-    v = heading.speed
-    c2, s2 = heading.cos**2, heading.sin**2
-    lat = (v * dt) ** 2 * var_h_prev
-    var_x = np.cumsum(nv[..., 0] + dt**2 * var_v_prev * c2 + lat * s2, -1)
-    var_y = np.cumsum(nv[..., 1] + dt**2 * var_v_prev * s2 + lat * c2, -1)
-    var_vx = var_v * c2 + v**2 * var_h * s2
-    var_vy = var_v * s2 + v**2 * var_h * c2
-    return np.stack([var_x, var_y, var_vx + 1e-12, var_vy + 1e-12, var_h], -1)
+    out = np.empty((*lead, 5))
+    _propagate(nv, *(rows(q, lead) for q in (steer, heading.speed, heading.cos, heading.sin)),
+               float(dt), float(dt) ** 2, wheelbase / 2, out.reshape(-1, T, 5))
+    return out
+
+
+@njit(cache=True)
+def _propagate(nv, steer, v, cos, sin, dt, dt2, half_wb, out):  # pragma: no cover
+    """:func:`propagate_variance` compiled, per rollout ``[B, T]`` (``nv`` and ``out`` ``[B, T, 5]``).
+
+    In the numpy version's operations and order (its cumulative sums run left to right, as these loops),
+    so the variances are its to the bit (``tests/test_efe.py``)::
+
+        q_v = ½ (σ²_vx + σ²_vy);  var_v = Σ q_v;  var_h = Σ σ²_h + (dt sin β / (L/2))² var_v⁻
+        var_x = Σ σ²_x + dt² var_v⁻ cos² h + (v dt)² var_h⁻ sin² h   (var_y: cos ⇄ sin)
+        var_vx = var_v cos² h + v² var_h sin² h + 1e-12                (var_vy: cos ⇄ sin)
+
+    with ``⁻`` the value before the step's own noise.
+    """
+    for b in range(nv.shape[0]):
+        var_v = var_h = var_x = var_y = 0.0
+        for t in range(nv.shape[1]):
+            q_v = 0.5 * (nv[b, t, 2] + nv[b, t, 3])
+            var_v = q_v if t == 0 else var_v + q_v
+            var_v_prev = var_v - q_v
+            sin_b = math.sin(math.atan(0.5 * math.tan(steer[b, t])))
+            k = dt * sin_b / half_wb
+            dh = nv[b, t, 4] + k * k * var_v_prev
+            var_h = dh if t == 0 else var_h + dh
+            var_h_prev = var_h - nv[b, t, 4]
+            vb = v[b, t]
+            c2, s2 = cos[b, t] * cos[b, t], sin[b, t] * sin[b, t]
+            vdt = vb * dt
+            lat = vdt * vdt * var_h_prev
+            dx = nv[b, t, 0] + dt2 * var_v_prev * c2 + lat * s2
+            dy = nv[b, t, 1] + dt2 * var_v_prev * s2 + lat * c2
+            var_x = dx if t == 0 else var_x + dx
+            var_y = dy if t == 0 else var_y + dy
+            v2 = vb * vb
+            out[b, t, 0] = var_x
+            out[b, t, 1] = var_y
+            out[b, t, 2] = var_v * c2 + v2 * var_h * s2 + 1e-12
+            out[b, t, 3] = var_v * s2 + v2 * var_h * c2 + 1e-12
+            out[b, t, 4] = var_h
 
 
 def ambiguity(var: np.ndarray) -> np.ndarray:
-    """Entropy [nat] of diagonal Gaussians with variances ``[..., 5]``: ``½ Σ_d log(2πe σ²_d)``."""
-    return 0.5 * np.sum(_LOG_2PI_E + np.log(var), -1)
+    """Entropy [nat] of diagonal Gaussians with variances ``[..., D]``: ``½ Σ_d log(2πe σ²_d)``."""
+    var = np.asarray(var, dtype=float)
+    out = np.empty(var.shape[:-1])
+    _entropy(rows(var, var.shape), out.reshape(-1))
+    return out
+
+
+@njit(cache=True)
+def _entropy(var, out):  # pragma: no cover
+    """:func:`ambiguity` of each row of ``var`` ``[N, D]``, compiled (numpy's sum order: bit for bit)."""
+    terms = np.empty(var.shape[1])
+    for i in range(var.shape[0]):
+        for d in range(var.shape[1]):
+            terms[d] = _LOG_2PI_E + math.log(var[i, d])
+        out[i] = 0.5 * numpy_sum(terms, var.shape[1])
 
 
 def risk(states: np.ndarray, actions: np.ndarray, prev_action: np.ndarray, scene: Scene, pref: PreferenceConfig,

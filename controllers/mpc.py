@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from controllers.base import Action, Controller, params_of, register
+from controllers.base import Action, Controller, params_of, register, warm_up
 from controllers.reward import HOLD_TOL, PreferenceConfig, Scene, in_spot, surprise
 from cosim.bus import Observation
 from cosim.dynamics import braking_action, rollout
@@ -100,4 +100,6 @@ class MPPIController(Controller):
 
 @register("mpc", "sampling MPC (MPPI) on the true bicycle model with the AIF reward")
 def _make(seed: int) -> Controller:
-    return MPPIController(seed)
+    ctrl = MPPIController(seed)
+    warm_up(ctrl)
+    return ctrl

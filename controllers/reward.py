@@ -33,6 +33,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from controllers.base import others_array, params_of
 from cosim.bus import Observation, Vehicle
@@ -461,21 +462,66 @@ def vehicle_clearance(
         return np.full((*lead, 0), np.inf)
     o = scene.others
     ox, oy, oh = scene.other_poses(states.shape[-2]) if poses is None else poses  # [T, n]
-    dx = ox - states[..., 0, None]  # [..., T, n] other centre minus ego centre
-    dy = oy - states[..., 1, None]
     p = scene.params
     hl, hw = p.length / 2, p.width / 2
     ohl, ohw = o[:, 5] / 2, o[:, 6] / 2
     heading = Heading.of(states) if heading is None else heading
-    ec, es = heading.cos[..., None], heading.sin[..., None]
-    oc, os_ = np.cos(oh), np.sin(oh)
-    c = np.abs(ec * oc + es * os_)  # |cos| and |sin| of the relative heading
-    s = np.abs(es * oc - ec * os_)
-    g1 = np.abs(ec * dx + es * dy) - hl - ohl * c - ohw * s  # on the ego's axes
-    g2 = np.abs(ec * dy - es * dx) - hw - ohl * s - ohw * c
-    g3 = np.abs(oc * dx + os_ * dy) - ohl - hl * c - hw * s  # on the other's axes
-    g4 = np.abs(oc * dy - os_ * dx) - ohw - hl * s - hw * c
-    return np.maximum(np.maximum(g1, g2), np.maximum(g3, g4))
+    T = states.shape[-2]
+    out = np.empty((*lead, n))
+    _separating_gaps(*(rows(q, lead) for q in (states[..., 0], states[..., 1], heading.cos, heading.sin)),
+                     *(rows(q, (T, n)) for q in (ox, oy, np.cos(oh), np.sin(oh))),
+                     rows(ohl, (n,))[0], rows(ohw, (n,))[0], float(hl), float(hw), out.reshape(-1, T, n))
+    return out
+
+
+def rows(a: np.ndarray | float, shape: tuple[int, ...]) -> np.ndarray:
+    """``a`` broadcast to ``shape`` ``[..., T]`` as a C-contiguous float64 ``[rows, T]`` array for a compiled loop.
+
+    A view where ``a`` already is one; otherwise one copy.
+    """
+    a = np.asarray(a, dtype=float)
+    if a.shape != shape:
+        a = np.broadcast_to(a, shape)
+    return np.ascontiguousarray(a).reshape(math.prod(shape[:-1]), shape[-1])
+
+
+@njit(cache=True)
+def _support_gaps(x, y, ec, es, ax, ay, nx, ny, hl, hw, out):  # pragma: no cover
+    """:func:`boundary_clearance` in a convex boundary, compiled: states ``[B, T]``, edges ``[m]``, ``out`` ``[B, T]``.
+
+    Per state the smallest over the edges of the centre's distance to the edge line minus the rectangle's
+    support along its inward normal; each operation in numpy's order (bit for bit, ``tests/test_efe.py``).
+    """
+    for b in range(x.shape[0]):
+        for t in range(x.shape[1]):
+            xb, yb, c_e, s_e = x[b, t], y[b, t], ec[b, t], es[b, t]
+            best = np.inf
+            for i in range(ax.shape[0]):
+                centre = nx[i] * (xb - ax[i]) + ny[i] * (yb - ay[i])
+                support = hl * abs(nx[i] * c_e + ny[i] * s_e) + hw * abs(ny[i] * c_e - nx[i] * s_e)
+                best = min(best, centre - support)
+            out[b, t] = best
+
+
+@njit(cache=True)
+def _separating_gaps(x, y, ec, es, ox, oy, oc, os_, ohl, ohw, hl, hw, out):  # pragma: no cover
+    """:func:`vehicle_clearance`'s gaps, compiled: states ``[B, T]``, others ``[T, n]``, ``out`` ``[B, T, n]``.
+
+    Each operation in numpy's order, so the gaps are numpy's to the bit (``tests/test_efe.py``).
+    """
+    for b in range(x.shape[0]):
+        for t in range(x.shape[1]):
+            xb, yb, c_e, s_e = x[b, t], y[b, t], ec[b, t], es[b, t]
+            for j in range(ox.shape[1]):
+                dx, dy = ox[t, j] - xb, oy[t, j] - yb  # other centre minus ego centre
+                c_o, s_o = oc[t, j], os_[t, j]
+                c = abs(c_e * c_o + s_e * s_o)  # |cos| and |sin| of the relative heading
+                s = abs(s_e * c_o - c_e * s_o)
+                g1 = abs(c_e * dx + s_e * dy) - hl - ohl[j] * c - ohw[j] * s  # on the ego's axes
+                g2 = abs(c_e * dy - s_e * dx) - hw - ohl[j] * s - ohw[j] * c
+                g3 = abs(c_o * dx + s_o * dy) - ohl[j] - hl * c - hw * s  # on the other's axes
+                g4 = abs(c_o * dy - s_o * dx) - ohw[j] - hl * s - hw * c
+                out[b, t, j] = max(max(g1, g2), max(g3, g4))
 
 
 def _within_reach(
@@ -526,9 +572,12 @@ def boundary_clearance(states: np.ndarray, scene: Scene, heading: Heading | None
     elen = np.hypot(e[:, 0], e[:, 1])
     nx, ny = -e[:, 1] / elen, e[:, 0] / elen  # inward normal of a counter-clockwise polygon
     if scene.convex:
-        centre = nx * (ex - a[:, 0]) + ny * (ey - a[:, 1])  # [..., T, m]
-        support = hl * np.abs(nx * ec + ny * es) + hw * np.abs(ny * ec - nx * es)
-        return (centre - support).min(-1)
+        out = np.empty(lead)
+        m = (len(a),)
+        _support_gaps(*(rows(q, lead) for q in (states[..., 0], states[..., 1], heading.cos, heading.sin)),
+                      *(rows(q, m)[0] for q in (a[:, 0], a[:, 1], nx, ny)), float(hl), float(hw),
+                      out.reshape(-1, lead[-1]))
+        return out
     ax, ay = _RECT_POINTS[:4, 0] * hl, _RECT_POINTS[:4, 1] * hw
     px = (ex + ec * ax - es * ay)[..., None]  # [..., T, 4, 1]
     py = (ey + es * ax + ec * ay)[..., None]
@@ -581,28 +630,10 @@ def reward(
         heading: the states' :class:`Heading` (computed here if not given).
     """
     heading = Heading.of(states) if heading is None else heading
-    d, e_h, v = goal_terms(states, scene, cfg.lateral, heading)
-    if scene.spot:
-        r = -cfg.goal * d - cfg.heading * e_h * np.exp(-d / cfg.heading_radius)
-        r = r - cfg.speed * v * np.exp(-d / cfg.speed_radius)
-        r = r - cfg.lot_overspeed * np.maximum(0.0, v - cfg.lot_speed) ** 2
-    else:
-        # a segment's exit: progress through it at cruise speed, toward the free place near it
-        gx, gy, gh = scene.goal
-        c, s = np.cos(gh), np.sin(gh)
-        dx, dy = states[..., 0] - gx, states[..., 1] - gy
-        u, w = c * dx + s * dy, c * dy - s * dx
-        near = np.exp(-np.abs(u) / cfg.exit_lateral_radius)
-        v_c = min(scene.params.max_speed, cfg.cruise_speed)
-        r = (
-            cfg.progress * u
-            - cfg.exit_lateral * np.abs(w) * near
-            - cfg.heading * e_h * np.exp(-np.abs(u) / cfg.heading_radius)
-            - cfg.overspeed * np.maximum(0.0, v - v_c) ** 2
-        )
     shrink = cfg.kappa * np.asarray(pos_std)
     growth = cfg.other_growth if scene.spot else cfg.exit_other_growth
     T = states.shape[-2]
+    lead = states.shape[:-1]
     mob = np.ones(len(scene.others), dtype=bool) if scene.mobile is None else scene.mobile
     if len(scene.others):
         # only the others a rollout may come within the penalty's reach of (the rest add exactly 0)
@@ -615,45 +646,130 @@ def reward(
     else:
         poses = None
     c_raw = vehicle_clearance(states, scene, poses, heading)
-    c_v = c_raw - (shrink[..., None] if np.ndim(shrink) else shrink)
     grow = growth * np.arange(1, T + 1)[:, None] * scene.dt * mob  # [T, n]: the others' spread by then
-    if growth > 0 and c_v.shape[-1]:
-        c_v = c_v - grow
     c_b_raw = boundary_clearance(states, scene, heading)
-    c_b = c_b_raw - shrink
-    if scene.spot and cfg.infeasible:
-        static = c_b_raw
-        if c_raw.shape[-1] and not mob.all():
-            static = np.minimum(static, c_raw[..., ~mob].min(-1))
-        r = r - cfg.infeasible * (static < cfg.infeasible_gap)
-    if c_v.shape[-1]:
-        r = r - cfg.safety * (np.maximum(0.0, 1.0 - c_v / cfg.margin) ** 2).sum(-1)
-        worst = np.minimum(c_v.min(-1), c_b)
-    else:
-        worst = c_b
-    r = r - cfg.safety * np.maximum(0.0, 1.0 - c_b / cfg.boundary_margin) ** 2
-    if scene.spot:
-        hit = worst < 0
-    else:
-        # a road: the expected collision cost over the other road users' uncertainty, collide · P(overlap)
-        # with P = Φ(-c / growth·t) for vehicles that move (the nominal overlap for the rest and for the
-        # edge). The AV's own predicted spread is open loop — it re-plans every control period — and stays
-        # in the soft safety margins. At 14 m/s the margins are as wide as the room to evade, and the
-        # thresholded ``worst < 0`` counted swerving and braking as the same collision as driving on; the
-        # AV's own spread in P made narrow passages cost more than standing (docs/controllers.md). A 0.2 s
-        # step is ~3 m: a rollout would pass through a car in a step or two, so a collision is absorbing
-        # (it counts at every later step too).
-        p_hit = (c_b_raw < 0).astype(float)
-        if c_v.shape[-1]:
-            p_hit = np.maximum(p_hit, _normal_cdf(-c_raw / np.maximum(grow, 1e-6)).max(-1))
-        hit = np.maximum.accumulate(p_hit, axis=-1)
-    r = r - cfg.collide * hit
     p = scene.params
-    half = np.array([p.max_accel, p.max_steer])
-    prev = np.broadcast_to(np.asarray(prev_action, dtype=float), actions[..., :1, :].shape)
-    da = np.diff(np.concatenate([prev, actions], -2), axis=-2) / half
-    r = r - cfg.smooth * (da**2).sum(-1)
-    return r
+    gx, gy, gh = (float(g) for g in scene.goal)
+    weights = np.array([
+        cfg.goal, cfg.heading, cfg.heading_radius, cfg.speed, cfg.speed_radius, cfg.lot_overspeed, cfg.lot_speed,
+        cfg.lateral, cfg.progress, cfg.exit_lateral, cfg.exit_lateral_radius, cfg.overspeed,
+        min(p.max_speed, cfg.cruise_speed), cfg.margin, cfg.boundary_margin, cfg.safety, cfg.infeasible,
+        cfg.infeasible_gap, cfg.collide, cfg.smooth, p.max_accel, p.max_steer, gx, gy, gh, np.cos(gh), np.sin(gh),
+    ], dtype=float)
+    n = c_raw.shape[-1]
+    out = np.empty(lead)
+    _reward_rows(
+        *(rows(q, lead) for q in (states[..., 0], states[..., 1], states[..., 4], heading.speed,
+                                  actions[..., 0], actions[..., 1], shrink, c_b_raw)),
+        rows(prev_action, (*lead[:-1], 2)), np.ascontiguousarray(c_raw).reshape(math.prod(lead[:-1]), T, n),
+        rows(grow, (T, n)), np.ascontiguousarray(mob, dtype=np.bool_),
+        scene.spot, bool(cfg.infeasible), growth > 0, weights, out.reshape(-1, T),
+    )
+    return out
+
+
+@njit(cache=True)
+def numpy_sum(a, n):  # pragma: no cover
+    """``a[:n].sum()`` in numpy's order (pairwise, 8 accumulators; ``tests/test_compiled.py``)."""
+    if n < 8:
+        res = 0.0
+        for i in range(n):
+            res += a[i]
+        return res
+    if n > 128:
+        m = n // 2
+        m -= m % 8
+        return numpy_sum(a, m) + numpy_sum(a[m:], n - m)
+    r0, r1, r2, r3, r4, r5, r6, r7 = a[0], a[1], a[2], a[3], a[4], a[5], a[6], a[7]
+    i = 8
+    while i < n - n % 8:
+        r0, r1, r2, r3 = r0 + a[i], r1 + a[i + 1], r2 + a[i + 2], r3 + a[i + 3]
+        r4, r5, r6, r7 = r4 + a[i + 4], r5 + a[i + 5], r6 + a[i + 6], r7 + a[i + 7]
+        i += 8
+    res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    while i < n:
+        res += a[i]
+        i += 1
+    return res
+
+
+@njit(cache=True)
+def _normal_cdf_one(x):  # pragma: no cover
+    """:func:`_normal_cdf` of one number, the same operations."""
+    z = abs(x) / math.sqrt(2.0)
+    t = 1.0 / (1.0 + 0.3275911 * z)
+    poly = t * (0.254829592 + t * (-0.284496736 + t * (1.421413741 + t * (-1.453152027 + t * 1.061405429))))
+    erf = 1.0 - poly * math.exp(-z * z)
+    sign = 1.0 if x > 0 else (-1.0 if x < 0 else (0.0 if x == 0 else x))
+    return 0.5 * (1.0 + sign * erf)
+
+
+@njit(cache=True)
+def _reward_rows(x, y, h, v, thr, steer, shrink, c_b_raw, prev, c_raw, grow, mob, spot, infeasible, grows, w,
+                 out):  # pragma: no cover
+    """:func:`reward` of rollouts ``[B, T]`` from their clearances (``c_raw`` ``[B, T, n]``), compiled.
+
+    The terms of the module docstring in the numpy version's operations and order, so ``R`` is its to the
+    bit (``tests/test_compiled.py``); ``w`` holds the weights in the order :func:`reward` lists them.
+    """
+    (goal, k_head, r_head, k_speed, r_speed, k_lot, v_lot, lateral, progress, k_exit, r_exit, k_over, v_c,
+     margin, b_margin, safety, k_inf, inf_gap, collide, smooth, max_a, max_s, gx, gy, gh, cg, sg) = w
+    n = c_raw.shape[2]
+    hinge = np.empty(n)
+    for b in range(x.shape[0]):
+        hit_so_far = 0.0
+        for t in range(x.shape[1]):
+            dx, dy = x[b, t] - gx, y[b, t] - gy
+            dh = (h[b, t] - gh + math.pi) % (2 * math.pi) - math.pi
+            vb = abs(v[b, t])
+            if spot:
+                d = math.hypot(cg * dx + sg * dy, lateral * (cg * dy - sg * dx))
+                e_h = abs(math.sin(dh))
+                r = -goal * d - k_head * e_h * math.exp(-d / r_head)
+                r = r - k_speed * vb * math.exp(-d / r_speed)
+                over = max(0.0, vb - v_lot)
+                r = r - k_lot * (over * over)
+            else:  # a segment's exit: progress through it at cruise speed, toward the free place near it
+                e_h = 0.5 * (1.0 - math.cos(dh))
+                u, lat = cg * dx + sg * dy, cg * dy - sg * dx
+                near = math.exp(-abs(u) / r_exit)
+                over = max(0.0, vb - v_c)
+                r = progress * u - k_exit * abs(lat) * near - k_head * e_h * math.exp(-abs(u) / r_head) \
+                    - k_over * (over * over)
+            sh = shrink[b, t]
+            cb_raw = c_b_raw[b, t]
+            c_b = cb_raw - sh
+            if spot and infeasible:
+                static = cb_raw
+                for j in range(n):
+                    if not mob[j]:
+                        static = min(static, c_raw[b, t, j])
+                r = r - k_inf * (1.0 if static < inf_gap else 0.0)
+            worst = c_b
+            for j in range(n):
+                c_v = c_raw[b, t, j] - sh
+                if grows:
+                    c_v = c_v - grow[t, j]
+                q = max(0.0, 1.0 - c_v / margin)
+                hinge[j] = q * q
+                worst = min(worst, c_v)
+            if n:
+                r = r - safety * numpy_sum(hinge, n)
+            q = max(0.0, 1.0 - c_b / b_margin)
+            r = r - safety * (q * q)
+            if spot:
+                hit = 1.0 if worst < 0 else 0.0
+            else:  # a road: collide · P(overlap) over the others' uncertainty, absorbing (see reward)
+                p_hit = 1.0 if cb_raw < 0 else 0.0
+                for j in range(n):
+                    p_hit = max(p_hit, _normal_cdf_one(-c_raw[b, t, j] / max(grow[t, j], 1e-6)))
+                hit_so_far = max(hit_so_far, p_hit)
+                hit = hit_so_far
+            r = r - collide * hit
+            a0 = prev[b, 0] if t == 0 else thr[b, t - 1]
+            a1 = prev[b, 1] if t == 0 else steer[b, t - 1]
+            d0, d1 = (thr[b, t] - a0) / max_a, (steer[b, t] - a1) / max_s
+            out[b, t] = r - smooth * (d0 * d0 + d1 * d1)
 
 
 def _normal_cdf(x: np.ndarray) -> np.ndarray:

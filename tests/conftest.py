@@ -17,6 +17,13 @@ settings.register_profile("explore", derandomize=False)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "repeatable"))
 
 
+def pytest_sessionstart(session):
+    """The controllers' compiled loops into numba's cache before any test starts controller processes."""
+    from controllers.base import precompile
+
+    precompile()
+
+
 @pytest.fixture
 def endpoint():
     """A free loopback TCP endpoint."""

@@ -1,0 +1,195 @@
+"""The controllers' compiled loops (numba) against the numpy code they replaced: equal to the bit.
+
+Each reference below is the numpy version as it was before the loop was compiled. A compiled loop performs
+the same IEEE operations in the same order, so its results are numpy's exactly, and the controllers'
+decisions did not change (docs/performance.md, "Controllers"). Where the loop calls sin, cos, tan or atan,
+that holds where numpy's float64 versions are the C library's, as on this project's machines (numpy's
+AVX-512 builds have their own): ``LIBM`` checks it, and elsewhere the test asks for 1e-12.
+"""
+
+import math
+
+import numpy as np
+import pytest
+
+from controllers import efe, reward
+from controllers.aif import NumpyPredictor, _goal_frame_features
+from cosim.dynamics import VehicleParams
+
+P = VehicleParams()
+_x = np.random.default_rng(0).uniform(-10, 10, 20000)
+LIBM = all(np.array_equal(f(_x), [g(v) for v in _x.tolist()])
+           for f, g in ((np.sin, math.sin), (np.cos, math.cos), (np.tan, math.tan), (np.arctan, math.atan)))
+
+
+def same(a, b, trig: bool = False):
+    if trig and not LIBM:
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
+    else:
+        assert np.array_equal(a, b), np.max(np.abs(np.asarray(a, float) - np.asarray(b, float)))
+
+
+def np_vehicle_clearance(states, scene, poses):
+    ox, oy, oh = poses
+    dx, dy = ox - states[..., 0, None], oy - states[..., 1, None]
+    hl, hw = scene.params.length / 2, scene.params.width / 2
+    ohl, ohw = scene.others[:, 5] / 2, scene.others[:, 6] / 2
+    h = states[..., 4]
+    ec, es = np.cos(h)[..., None], np.sin(h)[..., None]
+    oc, os_ = np.cos(oh), np.sin(oh)
+    c = np.abs(ec * oc + es * os_)
+    s = np.abs(es * oc - ec * os_)
+    g1 = np.abs(ec * dx + es * dy) - hl - ohl * c - ohw * s
+    g2 = np.abs(ec * dy - es * dx) - hw - ohl * s - ohw * c
+    g3 = np.abs(oc * dx + os_ * dy) - ohl - hl * c - hw * s
+    g4 = np.abs(oc * dy - os_ * dx) - ohw - hl * s - hw * c
+    return np.maximum(np.maximum(g1, g2), np.maximum(g3, g4))
+
+
+def np_convex_boundary(states, a, b):
+    e = b - a
+    elen = np.hypot(e[:, 0], e[:, 1])
+    nx, ny = -e[:, 1] / elen, e[:, 0] / elen
+    ex, ey = states[..., 0, None], states[..., 1, None]
+    ec, es = np.cos(states[..., 4])[..., None], np.sin(states[..., 4])[..., None]
+    centre = nx * (ex - a[:, 0]) + ny * (ey - a[:, 1])
+    support = P.length / 2 * np.abs(nx * ec + ny * es) + P.width / 2 * np.abs(ny * ec - nx * es)
+    return (centre - support).min(-1)
+
+
+def np_propagate_variance(states, nv, dt, wheelbase, steer):
+    T = states.shape[-2]
+    nv = np.broadcast_to(np.asarray(nv, dtype=float), (*states.shape[:-2], T, 5))
+    q_v = 0.5 * (nv[..., 2] + nv[..., 3])
+    var_v = np.cumsum(q_v, -1)
+    var_v_prev = var_v - q_v
+    sin_b = np.sin(np.arctan(0.5 * np.tan(steer)))
+    var_h = np.cumsum(nv[..., 4] + (dt * sin_b / (wheelbase / 2)) ** 2 * var_v_prev, -1)
+    var_h_prev = var_h - nv[..., 4]
+    c, s = np.cos(states[..., 4]), np.sin(states[..., 4])
+    v = states[..., 2] * c + states[..., 3] * s
+    c2, s2 = c**2, s**2
+    lat = (v * dt) ** 2 * var_h_prev
+    var_x = np.cumsum(nv[..., 0] + dt**2 * var_v_prev * c2 + lat * s2, -1)
+    var_y = np.cumsum(nv[..., 1] + dt**2 * var_v_prev * s2 + lat * c2, -1)
+    var_vx = var_v * c2 + v**2 * var_h * s2
+    var_vy = var_v * s2 + v**2 * var_h * c2
+    return np.stack([var_x, var_y, var_vx + 1e-12, var_vy + 1e-12, var_h], -1)
+
+
+def np_features(s, g, pos, spd):
+    dx, dy = s[:, 0] - g[:, 0], s[:, 1] - g[:, 1]
+    cg, sg = np.cos(g[:, 2]), np.sin(g[:, 2])
+    ch, sh = np.cos(s[:, 4]), np.sin(s[:, 4])
+    rel = s[:, 4] - g[:, 2]
+    dist = np.sqrt(dx * dx + dy * dy + 1e-12)
+    bx, by = -(ch * dx + sh * dy), -(-sh * dx + ch * dy)
+    far = dist > 1e-6
+    safe = np.where(far, dist, 1.0)
+    return np.stack([(cg * dx + sg * dy) / pos, (-sg * dx + cg * dy) / pos, np.cos(rel), np.sin(rel),
+                     (s[:, 2] * ch + s[:, 3] * sh) / spd, (-s[:, 2] * sh + s[:, 3] * ch) / spd,
+                     np.where(far, bx / safe, 1.0), np.where(far, by / safe, 0.0), dist / pos], -1).astype(np.float32)
+
+
+def _scene(others=None, a=None, b=None, convex=True):
+    z = np.zeros((0, 2))
+    return reward.Scene(np.zeros(3), True, P, 0.2, np.zeros((0, 7)) if others is None else others,
+                        z if a is None else a, z if b is None else b, convex)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_vehicle_clearance_is_numpy_bit_for_bit(seed):
+    rng = np.random.default_rng(seed)
+    for _ in range(50):
+        B, T, n = rng.integers(1, 40), rng.integers(1, 25), rng.integers(1, 9)
+        states = rng.normal(0, 5, (B, T, 5))
+        others = np.column_stack([rng.normal(0, 5, (n, 5)), rng.uniform(1, 8, n), rng.uniform(0.5, 3, n)])
+        scene = _scene(others)
+        poses = scene.other_poses(T)
+        for s in (states, states[0], states[:, ::-1]):  # a [T, 5] rollout, and a non-contiguous view
+            # the cosines of the headings are numpy's in both (Heading.of): the loop has no trigonometry
+            same(reward.vehicle_clearance(s, scene, poses), np_vehicle_clearance(s, scene, poses))
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_convex_boundary_clearance_is_numpy_bit_for_bit(seed):
+    rng = np.random.default_rng(seed)
+    for _ in range(50):
+        m = rng.integers(3, 9)
+        ang = np.sort(rng.uniform(0, 2 * np.pi, m))
+        r = rng.uniform(5, 30)
+        a, b, convex = reward.boundary_edges(np.column_stack([r * np.cos(ang), r * np.sin(ang)]) + rng.normal(0, 3, 2))
+        assert convex
+        states = rng.normal(0, 8, (rng.integers(1, 40), rng.integers(1, 25), 5))
+        for s in (states, states[0], states[:, ::-1]):
+            same(reward.boundary_clearance(s, _scene(a=a, b=b)), np_convex_boundary(s, a, b))
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_variance_propagation_is_numpy_bit_for_bit(seed):
+    rng = np.random.default_rng(seed)
+    for i in range(50):
+        B, T = rng.integers(1, 40), rng.integers(1, 25)
+        states, steer = rng.normal(0, 5, (B, T, 5)), rng.uniform(-0.8, 0.8, (B, T))
+        nv = rng.uniform(0, 0.1, (B, T, 5)) if i % 2 else rng.uniform(0, 0.1, 5)
+        dt = float(rng.uniform(0.05, 0.5))
+        got = efe.propagate_variance(states, nv, dt, 2.7, steer)
+        same(got, np_propagate_variance(states, nv, dt, 2.7, steer), trig=True)
+        one = efe.propagate_variance(states[0], nv[0] if nv.ndim == 3 else nv, dt, 2.7, steer[0])
+        same(one, got[0])  # a single rollout is row 0 of the batch
+        assert np.all(np.diff(got[..., [0, 1, 4]], axis=-2) >= 0)  # variances only grow along a rollout
+
+
+def test_predictor_features_are_numpy_bit_for_bit():
+    rng = np.random.default_rng(5)
+    s = rng.normal(size=(300, 5)) * np.array([5, 5, 2, 2, 3])
+    g = rng.normal(size=(300, 3)) * np.array([5, 5, 3])
+    g[:20, :2] = s[:20, :2]  # at the goal: the bearing features take their defaults
+    out = np.empty((300, 9), dtype=np.float32)
+    _goal_frame_features(s, g, 10.0, 5.0, out)
+    same(out, np_features(s, g, 10.0, 5.0), trig=True)
+    assert np.all(out[:20, 6] == 1.0) and np.all(out[:20, 7] == 0.0)
+
+
+def test_fast_predictor_uses_the_compiled_features():
+    torch = pytest.importorskip("torch")
+    from controllers.predictor import ModelConfig, MotionPredictor
+    from controllers.predictor.model import POS_SCALE, SPEED_SCALE
+
+    pred = NumpyPredictor(MotionPredictor(P, 0.1, ModelConfig(hidden=16)).eval())
+    rng = np.random.default_rng(6)
+    s, g = rng.normal(size=(40, 5)), rng.normal(size=(40, 3))
+    same(pred._features(s, g), np_features(s, g, float(POS_SCALE), float(SPEED_SCALE)), trig=True)
+    assert torch.from_numpy(pred._features(s, g)).dtype == torch.float32
+
+
+@pytest.mark.parametrize("n", [0, 1, 2, 5, 7, 8, 9, 16, 17, 40, 129, 300])
+def test_sum_in_numpys_order(n):
+    """The compiled loops' sums over others or dimensions add in numpy's (pairwise) order: equal to the bit."""
+    a = np.random.default_rng(n).normal(0, 1, n) ** 2
+    assert reward.numpy_sum(a, n) == np.sum(a)
+
+
+def np_ambiguity(var):
+    return 0.5 * np.sum(efe._LOG_2PI_E + np.log(var), -1)
+
+
+def test_ambiguity_is_numpy_bit_for_bit():
+    rng = np.random.default_rng(8)
+    for shape in [(5,), (7, 5), (30, 20, 5), (3, 4, 9)]:
+        var = rng.uniform(1e-6, 4.0, shape)
+        same(efe.ambiguity(var), np_ambiguity(var))
+    wide, narrow = efe.ambiguity(np.full(5, 2.0)), efe.ambiguity(np.full(5, 1.0))
+    assert wide - narrow == pytest.approx(2.5 * math.log(2.0))  # ½ Σ log 2 over five dimensions
+
+
+def test_plan_perturbations_are_numpys_einsum_bit_for_bit():
+    from controllers.aif import _ar1, _correlate
+
+    rng = np.random.default_rng(9)
+    for T, rho in ((20, 0.8), (16, 0.5), (7, 0.95), (1, 0.8)):
+        e = rng.standard_normal((40, T, 2))
+        same(_correlate(_ar1(T, rho), e), np.einsum("ts,lsk->ltk", _ar1(T, rho), e))
+    w = _correlate(_ar1(200, 0.8), rng.standard_normal((400, 200, 1)))
+    assert abs(np.std(w) - 1.0) < 0.05  # an AR(1) sequence of unit variance
+    assert abs(np.mean(w[:, 1:] * w[:, :-1]) - 0.8) < 0.05  # and lag-one correlation rho
