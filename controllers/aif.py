@@ -208,13 +208,14 @@ class NumpyPredictor:
                     t = torch.addmm(b, t, w)
                     if i < len(self._layers) - 1:
                         t = self._act(t)
-            h = t.numpy().astype(float)
-            lo, span = self._frac
-            std = (lo + span / (1.0 + np.exp(-h[:, 2:4]))) * self._half
+            out = t.numpy()
+            mean, std = np.empty((len(out), 2)), np.empty((len(out), 2))
+            _action_heads(out, self._half, *self._frac, mean, std)
             if not noise:
-                return h[:, :2] * self._half, std, None
-            log_n = self._log_noise + (self._hetero * np.tanh(h[:, 4:9] / self._hetero) if self._hetero else 0.0)
-            return h[:, :2] * self._half, std, np.exp(log_n)
+                return mean, std, None
+            h = out[:, 4:9].astype(float)
+            log_n = self._log_noise + (self._hetero * np.tanh(h / self._hetero) if self._hetero else 0.0)
+            return mean, std, np.exp(log_n)
         m, s = self.action_distribution(states, goals)
         if not noise:
             return m, s, None
@@ -502,6 +503,19 @@ class AIFController(Controller):
         # the intended path goes out with the command: the other AVs plan around it (cosim.bus.Vehicle.plan)
         path = tuple(map(tuple, states[idx, :MAX_PLAN][:, (0, 1, 4)].tolist())) if cfg.share_plan else ()
         return Action(float(a[0]), float(a[1]), path, dt if path else 0.0)
+
+
+@njit(cache=True)
+def _action_heads(h, half, lo, span, mean, std):  # pragma: no cover
+    """The action heads from the encoder's output ``h`` ``[B, ≥4]`` (float32), compiled.
+
+    ``mean = h[:, :2] · half`` and ``std = (lo + span · sigmoid(h[:, 2:4])) · half``, in float64 after an
+    exact widening, in the operations and order of the numpy version this replaced.
+    """
+    for b in range(h.shape[0]):
+        for j in range(2):
+            mean[b, j] = np.float64(h[b, j]) * half[j]
+            std[b, j] = (lo + span / (1.0 + math.exp(-np.float64(h[b, 2 + j])))) * half[j]
 
 
 @njit(cache=True)

@@ -89,12 +89,14 @@ def _propagate(nv, steer, v, cos, sin, dt, dt2, half_wb, out):  # pragma: no cov
     """
     for b in range(nv.shape[0]):
         var_v = var_h = var_x = var_y = 0.0
+        last, k = np.nan, 0.0
         for t in range(nv.shape[1]):
             q_v = 0.5 * (nv[b, t, 2] + nv[b, t, 3])
             var_v = q_v if t == 0 else var_v + q_v
             var_v_prev = var_v - q_v
-            sin_b = math.sin(math.atan(0.5 * math.tan(steer[b, t])))
-            k = dt * sin_b / half_wb
+            if steer[b, t] != last:  # most candidates hold their steering for a block
+                last = steer[b, t]
+                k = dt * math.sin(math.atan(0.5 * math.tan(last))) / half_wb
             dh = nv[b, t, 4] + k * k * var_v_prev
             var_h = dh if t == 0 else var_h + dh
             var_h_prev = var_h - nv[b, t, 4]

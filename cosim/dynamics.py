@@ -26,6 +26,7 @@ angle δ where the heading h belongs; docs/dynamics.md gives the mapping and the
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -203,14 +204,54 @@ def _euler(
 
 
 def rollout(state: Any, actions: Any, p: VehicleParams, dt: float) -> Any:
-    """Roll ``actions`` ``[..., T, 2]`` forward from ``state`` ``[..., 5]``; returns ``[..., T, 5]``."""
+    """Roll ``actions`` ``[..., T, 2]`` forward from ``state`` ``[..., 5]``; returns ``[..., T, 5]``.
+
+    On numpy arrays a compiled loop (numba) makes :func:`step`'s operations in its order: the same states
+    to the bit (``tests/test_compiled.py``) without some twenty numpy calls per step.
+    """
     xp = _xp(state)
+    if xp is np:
+        actions = np.asarray(actions, dtype=float)
+        lead = np.broadcast_shapes(np.shape(state)[:-1], actions.shape[:-2])
+        T = actions.shape[-2]
+        s0 = np.ascontiguousarray(np.broadcast_to(np.asarray(state, dtype=float), (*lead, 5))).reshape(-1, 5)
+        a = np.ascontiguousarray(np.broadcast_to(actions, (*lead, T, 2))).reshape(-1, T, 2)
+        out = np.empty((len(s0), T, 5))
+        _compiled_rollout()(s0, a, float(p.max_accel), float(p.max_steer), float(p.wheelbase / 2),
+                            float(p.max_reverse_speed), float(p.max_speed), float(dt), out)
+        return out.reshape(*lead, T, 5)
     out = []
     s = state
     for t in range(actions.shape[-2]):
         s = step(s, actions[..., t, :], p, dt)
         out.append(s)
     return xp.stack(out, -2)
+
+
+def _rollout_loop(s0, a, max_a, max_s, lr, v_rev, v_max, dt, out):  # pragma: no cover - compiled
+    """:func:`rollout` on ``[N, 5]`` starts and ``[N, T, 2]`` actions: :func:`_euler`'s operations, per state."""
+    for n in range(s0.shape[0]):
+        x, y, vx, vy, h = s0[n, 0], s0[n, 1], s0[n, 2], s0[n, 3], s0[n, 4]
+        for t in range(a.shape[1]):
+            v = vx * math.cos(h) + vy * math.sin(h)
+            thr = min(max(a[n, t, 0], -max_a), max_a)
+            delta = min(max(a[n, t, 1], -max_s), max_s)
+            beta = math.atan(0.5 * math.tan(delta))
+            x = x + v * math.cos(h + beta) * dt
+            y = y + v * math.sin(h + beta) * dt
+            h2 = h + v * math.sin(beta) / lr * dt
+            v2 = min(max(v + thr * dt, -v_rev), v_max)
+            vx, vy = v2 * math.cos(h2), v2 * math.sin(h2)
+            h = (h2 + math.pi) % (2 * math.pi) - math.pi
+            out[n, t, 0], out[n, t, 1], out[n, t, 2], out[n, t, 3], out[n, t, 4] = x, y, vx, vy, h
+
+
+@functools.cache
+def _compiled_rollout() -> Any:
+    """:func:`_rollout_loop` compiled by numba on first use (the simulator never rolls out: no numba import)."""
+    from numba import njit
+
+    return njit(cache=True)(_rollout_loop)
 
 
 def turning_radius(steer: float, p: VehicleParams) -> float:

@@ -193,3 +193,35 @@ def test_plan_perturbations_are_numpys_einsum_bit_for_bit():
     w = _correlate(_ar1(200, 0.8), rng.standard_normal((400, 200, 1)))
     assert abs(np.std(w) - 1.0) < 0.05  # an AR(1) sequence of unit variance
     assert abs(np.mean(w[:, 1:] * w[:, :-1]) - 0.8) < 0.05  # and lag-one correlation rho
+
+
+def test_action_heads_are_numpy_bit_for_bit():
+    from controllers.aif import _action_heads
+
+    rng = np.random.default_rng(10)
+    h = rng.normal(0, 3, (50, 9)).astype(np.float32)
+    half, lo, span = np.array([5.0, 0.785]), 0.05, 0.9
+    mean, std = np.empty((50, 2)), np.empty((50, 2))
+    _action_heads(h, half, lo, span, mean, std)
+    hf = h.astype(float)
+    same(mean, hf[:, :2] * half)
+    same(std, (lo + span / (1.0 + np.exp(-hf[:, 2:4]))) * half)
+    assert np.all((std > lo * half) & (std < (lo + span) * half))  # a sigmoid between the floor and the top
+
+
+def test_rollout_is_the_numpy_step_bit_for_bit():
+    """cosim.dynamics.rollout on numpy arrays (compiled) == step after step (numpy), for MPPI's batches."""
+    from cosim import dynamics as d
+
+    rng = np.random.default_rng(11)
+    for p in (P, d.VehicleParams(wheelbase=3.5, max_speed=8.0, max_reverse_speed=0.0)):
+        N, T = 64, 20
+        s0 = np.column_stack([rng.normal(0, 20, (N, 2)), rng.normal(0, 5, (N, 2)), rng.uniform(-4, 4, N)])
+        acts = np.stack([rng.normal(0, 8, (N, T)), rng.normal(0, 1.5, (N, T))], -1)  # beyond the bounds too
+        for start in (s0, np.broadcast_to(s0[0], (N, 5))):  # one start for every sample, as MPPI's
+            s, ref = start, []
+            for t in range(T):
+                s = d.step(s, acts[:, t], p, 0.1)
+                ref.append(s)
+            same(d.rollout(start, acts, p, 0.1), np.stack(ref, -2), trig=True)
+        same(d.rollout(s0[0], acts[0], p, 0.1), d.rollout(s0[:1], acts[:1], p, 0.1)[0])
