@@ -100,6 +100,7 @@ class MPPIController(Controller):
 
 @register("mpc", "sampling MPC (MPPI) on the true bicycle model with the AIF reward")
 def _make(seed: int) -> Controller:
-    ctrl = MPPIController(seed)
-    warm_up(ctrl)
-    return ctrl
+    # the warm-up (compiled loops, first numpy calls) on a spare instance: the one returned has drawn
+    # nothing from its generator yet, as before there was a warm-up (recorded runs re-decide the same)
+    warm_up(MPPIController(seed))
+    return MPPIController(seed)
