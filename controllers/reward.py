@@ -270,8 +270,24 @@ def _plan_track(v: Vehicle, now: float) -> tuple[np.ndarray, np.ndarray] | None:
     if not keep.any():
         return None
     poses = np.concatenate([[(v.x, v.y, v.h)], np.asarray(v.plan, dtype=float)[keep]])
-    poses[:, 2] = np.unwrap(poses[:, 2])
+    poses[:, 2] = _unwrap(np.ascontiguousarray(poses[:, 2]))
     return np.concatenate([[0.0], ts[keep]]), poses
+
+
+@njit(cache=True)
+def _unwrap(p):  # pragma: no cover
+    """``np.unwrap`` of angles ``p`` ``[m]`` [rad], compiled: its operations in its order (bit for bit)."""
+    out = p.copy()
+    corr = 0.0
+    for i in range(1, len(p)):
+        dd = p[i] - p[i - 1]
+        ddmod = (dd - -math.pi) % (2 * math.pi) + -math.pi
+        if ddmod == -math.pi and dd > 0:
+            ddmod = math.pi
+        fix = 0.0 if abs(dd) < math.pi else ddmod - dd
+        corr = fix if i == 1 else corr + fix
+        out[i] = p[i] + corr
+    return out
 
 
 @functools.lru_cache(maxsize=16)

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -43,6 +44,10 @@ class Redecision:
     remade: Decision
     kind: str
     """How the run recorded the command: ``cmd`` (applied), ``dropped`` (late) or a reject reason."""
+    ms: float = 0.0
+    """Wall time of the re-made decision [ms] (this process, alone on its core unless the machine is busy)."""
+    recorded_ms: float = 0.0
+    """The recorded command's ``compute_ms``: the same decision's time in the run."""
 
     @property
     def identical(self) -> bool:
@@ -141,6 +146,7 @@ def _redecide(run: RunInfo, controller: str | None, first: int | None, last: int
             obs = run.observations[step]
             if i == 0:
                 ctrl.reset(obs)
+            t0 = time.perf_counter()
             try:
                 a = ctrl.act(obs)
             except Exception as e:  # the run's controller answered this step: a re-made one must too
@@ -149,9 +155,17 @@ def _redecide(run: RunInfo, controller: str | None, first: int | None, last: int
             if step >= lo:
                 kind, cmd = run.commands[step]
                 yield Redecision(step, _decision(cmd.throttle, cmd.steer, cmd.plan, cmd.plan_dt),
-                                 _decision(a.throttle, a.steer, a.plan, a.plan_dt), kind)
+                                 _decision(a.throttle, a.steer, a.plan, a.plan_dt), kind,
+                                 (time.perf_counter() - t0) * 1e3, cmd.compute_ms)
 
     return feed()
+
+
+def _pct(xs: list[float], q: float) -> float:
+    """The ``q``-th percentile (numpy's linear interpolation), NaN for none."""
+    import numpy as np
+
+    return float(np.percentile(xs, q)) if xs else float("nan")
 
 
 def _bits(x: object) -> bytes:
@@ -172,8 +186,11 @@ def main(args: argparse.Namespace) -> int:
               f"of {run.controller}; differences are expected")
     n = same = 0
     first_diff: int | None = None
+    ms, recorded_ms = [], []
     for r in decisions:
         n += 1
+        ms.append(r.ms)
+        recorded_ms.append(r.recorded_ms)
         same += r.identical
         if not r.identical and first_diff is None:
             first_diff = r.step
@@ -185,5 +202,8 @@ def main(args: argparse.Namespace) -> int:
             print(f"step {r.step:5d}  recorded {r.recorded[0]:+.6f} {r.recorded[1]:+.6f}  "
                   f"re-made {r.remade[0]:+.6f} {r.remade[1]:+.6f}  {verdict}{note}", flush=True)
     tail = "" if first_diff is None else f", first difference at step {first_diff}"
+    # the decision's own cost (here, one process) beside what it took in the run (processes sharing cores)
+    print(f"{args.av}: decision time p50 / p99: re-made here {_pct(ms, 50):.2f} / {_pct(ms, 99):.2f} ms, "
+          f"in the run {_pct(recorded_ms, 50):.2f} / {_pct(recorded_ms, 99):.2f} ms")
     print(f"{args.av}: {n} decisions re-made, {same} identical to the recorded commands{tail}")
     return 0 if experiment or first_diff is None else 1

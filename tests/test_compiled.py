@@ -225,3 +225,14 @@ def test_rollout_is_the_numpy_step_bit_for_bit():
                 ref.append(s)
             same(d.rollout(start, acts, p, 0.1), np.stack(ref, -2), trig=True)
         same(d.rollout(s0[0], acts[0], p, 0.1), d.rollout(s0[:1], acts[:1], p, 0.1)[0])
+
+
+def test_unwrap_is_numpys_bit_for_bit():
+    rng = np.random.default_rng(12)
+    for m in (1, 2, 5, 21):
+        for _ in range(200):
+            p = np.cumsum(rng.normal(0, 2.5, m)) % (2 * np.pi) - np.pi  # jumps of either sign across ±π
+            same(reward._unwrap(p), np.unwrap(p))
+    p = np.array([3.0, -3.0, 3.0, np.pi, -np.pi])  # the ±π boundary case of np.unwrap
+    same(reward._unwrap(p), np.unwrap(p))
+    assert np.all(np.abs(np.diff(reward._unwrap(p))) <= np.pi)

@@ -9,6 +9,7 @@ import sys
 from collections import Counter
 
 import msgspec
+import numpy as np
 import pytest
 
 pytest.importorskip("torch")
@@ -54,6 +55,12 @@ def test_the_run_controller_reproduces_every_recorded_command(run_dir, av):
     assert r.returncode == 0, r.stdout + r.stderr
     assert r.stdout.splitlines()[-1] == f"{av}: {len(steps)} decisions re-made, {len(steps)} identical to the " \
                                         "recorded commands"
+    # the decisions' cost re-made here beside their compute_ms in the run (the commands' median)
+    timing = r.stdout.splitlines()[-2]
+    here, run = (part.split(" ms")[0].split(" / ") for part in timing.split("re-made here ")[1].split(", in the run "))
+    recorded = sorted(decode(p, Command).compute_ms for k, _, _, a, _, p in read_bus_log(run_dir / "bus.log")
+                      if a == av and k == "cmd")
+    assert 0 < float(here[0]) <= float(here[1]) and float(run[0]) == pytest.approx(np.median(recorded), abs=0.01)
 
 
 def test_the_function_compares_only_the_window_but_feeds_the_history(run_dir):
