@@ -19,7 +19,7 @@ import argparse
 import json
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import msgspec
@@ -44,9 +44,9 @@ class Redecision:
     remade: Decision
     kind: str
     """How the run recorded the command: ``cmd`` (applied), ``dropped`` (late) or a reject reason."""
-    ms: float = 0.0
+    ms: float = field(default=0.0, compare=False)
     """Wall time of the re-made decision [ms] (this process, alone on its core unless the machine is busy)."""
-    recorded_ms: float = 0.0
+    recorded_ms: float = field(default=0.0, compare=False)
     """The recorded command's ``compute_ms``: the same decision's time in the run."""
 
     @property
