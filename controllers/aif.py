@@ -461,12 +461,10 @@ class AIFController(Controller):
             t1 = min(T, t0 + rq)
             # prior candidates: the predictor on their own states (batch K), its action held for the block
             if t0 == 0:
-                mean, std = mean0, std0
+                mean, std = (np.repeat(q, K, axis=0) for q in (mean0, std0))
             else:
-                vc, vs_ = v[:K] * np.cos(h[:K]), v[:K] * np.sin(h[:K])
-                mean, std = self.pred.heads(np.stack([x[:K], y[:K], vc, vs_, h[:K]], -1), goals, noise=False)[:2]
-            std = np.maximum(std, 1e-3)
-            acts[:K, t0:t1] = np.minimum(np.maximum(mean + std * xi[t0 // rq], low), high)[:, None]
+                mean, std = self.pred.heads(_as_states(x, y, v, h, K), goals, noise=False)[:2]
+            _sample_block(mean, std, xi[t0 // rq], low, high, acts, t0, t1)
             # every candidate but the cruise ones knows its actions (or its closed loop) for the block
             _advance(x, y, v, h, acts, states, 0, C0, t0, t1, K + 1, P0, prim_v, *model)
             for t in range(t0, t1):  # the cruise candidates steer by where they are: one step at a time
@@ -474,10 +472,7 @@ class AIFController(Controller):
                     acts[C0:, t] = _cruise_action(x[C0:], y[C0:], v[C0:], h[C0:], cruise, scene, p, dt)
                     _advance(x, y, v, h, acts, states, C0, B, t, t + 1, -1, B, prim_v, *model)
         prior_nll = action_nll(acts[:, 0], mean0, std0)  # −log p(a_0 | S_0; φ)
-        vv = states[..., 2].copy()
-        ch, sh = np.cos(states[..., 4]), np.sin(states[..., 4])
-        states[..., 2] = vv * ch
-        states[..., 3] = vv * sh
+        ch, sh = _velocities(states)  # the speeds in states[..., 2] become (vx, vy)
         res = expected_free_energy(states, acts, self.prev_action, scene, pref, cfg.efe,
                                    noise_var, prior_nll, float(gains[1]), Heading.of(states, ch, sh))
         self.last = res
@@ -543,6 +538,40 @@ def _goal_frame_features(s, g, pos, spd, out):  # pragma: no cover
         out[b, 6] = bx / safe if far else 1.0
         out[b, 7] = by / safe if far else 0.0
         out[b, 8] = dist / pos
+
+
+@njit(cache=True)
+def _as_states(x, y, v, h, n):  # pragma: no cover
+    """The first ``n`` rollouts' states now as ``[n, 5]`` ``[x, y, v cos h, v sin h, h]``, compiled."""
+    out = np.empty((n, 5))
+    for b in range(n):
+        out[b, 0], out[b, 1], out[b, 4] = x[b], y[b], h[b]
+        out[b, 2], out[b, 3] = v[b] * math.cos(h[b]), v[b] * math.sin(h[b])
+    return out
+
+
+@njit(cache=True)
+def _sample_block(mean, std, xi, low, high, acts, t0, t1):  # pragma: no cover
+    """Prior candidates' actions for planning steps ``t0:t1``: ``clip(mean + max(std, 1e-3) · ξ)``, held."""
+    for b in range(mean.shape[0]):
+        for j in range(2):
+            a = min(max(mean[b, j] + max(std[b, j], 1e-3) * xi[b, j], low[j]), high[j])
+            for t in range(t0, t1):
+                acts[b, t, j] = a
+
+
+@njit(cache=True)
+def _velocities(states):  # pragma: no cover
+    """Speeds ``states[..., 2]`` → ``(vx, vy)`` in place; returns ``cos h``, ``sin h`` ``[B, T]``."""
+    B, T = states.shape[0], states.shape[1]
+    ch, sh = np.empty((B, T)), np.empty((B, T))
+    for b in range(B):
+        for t in range(T):
+            c, s = math.cos(states[b, t, 4]), math.sin(states[b, t, 4])
+            v = states[b, t, 2]
+            ch[b, t], sh[b, t] = c, s
+            states[b, t, 2], states[b, t, 3] = v * c, v * s
+    return ch, sh
 
 
 @njit(cache=True)

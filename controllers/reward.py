@@ -484,10 +484,15 @@ def vehicle_clearance(
     heading = Heading.of(states) if heading is None else heading
     T = states.shape[-2]
     out = np.empty((*lead, n))
-    _separating_gaps(*(rows(q, lead) for q in (states[..., 0], states[..., 1], heading.cos, heading.sin)),
+    _separating_gaps(_rollouts(states), rows(heading.cos, lead), rows(heading.sin, lead),
                      *(rows(q, (T, n)) for q in (ox, oy, np.cos(oh), np.sin(oh))),
                      rows(ohl, (n,))[0], rows(ohw, (n,))[0], float(hl), float(hw), out.reshape(-1, T, n))
     return out
+
+
+def _rollouts(states: np.ndarray) -> np.ndarray:
+    """States ``[..., T, 5]`` as a C-contiguous ``[B, T, 5]`` float64 array (a view where they already are)."""
+    return rows(states, states.shape).reshape(-1, *states.shape[-2:])
 
 
 def rows(a: np.ndarray | float, shape: tuple[int, ...]) -> np.ndarray:
@@ -502,15 +507,15 @@ def rows(a: np.ndarray | float, shape: tuple[int, ...]) -> np.ndarray:
 
 
 @njit(cache=True)
-def _support_gaps(x, y, ec, es, ax, ay, nx, ny, hl, hw, out):  # pragma: no cover
-    """:func:`boundary_clearance` in a convex boundary, compiled: states ``[B, T]``, edges ``[m]``, ``out`` ``[B, T]``.
+def _support_gaps(st, ec, es, ax, ay, nx, ny, hl, hw, out):  # pragma: no cover
+    """:func:`boundary_clearance` in a convex boundary, compiled: states ``[B, T, 5]``, edges ``[m]``, out ``[B, T]``.
 
     Per state the smallest over the edges of the centre's distance to the edge line minus the rectangle's
     support along its inward normal; each operation in numpy's order (bit for bit, ``tests/test_efe.py``).
     """
-    for b in range(x.shape[0]):
-        for t in range(x.shape[1]):
-            xb, yb, c_e, s_e = x[b, t], y[b, t], ec[b, t], es[b, t]
+    for b in range(st.shape[0]):
+        for t in range(st.shape[1]):
+            xb, yb, c_e, s_e = st[b, t, 0], st[b, t, 1], ec[b, t], es[b, t]
             best = np.inf
             for i in range(ax.shape[0]):
                 centre = nx[i] * (xb - ax[i]) + ny[i] * (yb - ay[i])
@@ -520,14 +525,14 @@ def _support_gaps(x, y, ec, es, ax, ay, nx, ny, hl, hw, out):  # pragma: no cove
 
 
 @njit(cache=True)
-def _separating_gaps(x, y, ec, es, ox, oy, oc, os_, ohl, ohw, hl, hw, out):  # pragma: no cover
-    """:func:`vehicle_clearance`'s gaps, compiled: states ``[B, T]``, others ``[T, n]``, ``out`` ``[B, T, n]``.
+def _separating_gaps(st, ec, es, ox, oy, oc, os_, ohl, ohw, hl, hw, out):  # pragma: no cover
+    """:func:`vehicle_clearance`'s gaps, compiled: states ``[B, T, 5]``, others ``[T, n]``, ``out`` ``[B, T, n]``.
 
     Each operation in numpy's order, so the gaps are numpy's to the bit (``tests/test_efe.py``).
     """
-    for b in range(x.shape[0]):
-        for t in range(x.shape[1]):
-            xb, yb, c_e, s_e = x[b, t], y[b, t], ec[b, t], es[b, t]
+    for b in range(st.shape[0]):
+        for t in range(st.shape[1]):
+            xb, yb, c_e, s_e = st[b, t, 0], st[b, t, 1], ec[b, t], es[b, t]
             for j in range(ox.shape[1]):
                 dx, dy = ox[t, j] - xb, oy[t, j] - yb  # other centre minus ego centre
                 c_o, s_o = oc[t, j], os_[t, j]
@@ -590,7 +595,7 @@ def boundary_clearance(states: np.ndarray, scene: Scene, heading: Heading | None
     if scene.convex:
         out = np.empty(lead)
         m = (len(a),)
-        _support_gaps(*(rows(q, lead) for q in (states[..., 0], states[..., 1], heading.cos, heading.sin)),
+        _support_gaps(_rollouts(states), rows(heading.cos, lead), rows(heading.sin, lead),
                       *(rows(q, m)[0] for q in (a[:, 0], a[:, 1], nx, ny)), float(hl), float(hw),
                       out.reshape(-1, lead[-1]))
         return out
@@ -675,8 +680,8 @@ def reward(
     n = c_raw.shape[-1]
     out = np.empty(lead)
     _reward_rows(
-        *(rows(q, lead) for q in (states[..., 0], states[..., 1], states[..., 4], heading.speed,
-                                  actions[..., 0], actions[..., 1], shrink, c_b_raw)),
+        _rollouts(states), rows(actions, actions.shape).reshape(-1, T, 2),
+        *(rows(q, lead) for q in (heading.speed, shrink, c_b_raw)),
         rows(prev_action, (*lead[:-1], 2)), np.ascontiguousarray(c_raw).reshape(math.prod(lead[:-1]), T, n),
         rows(grow, (T, n)), np.ascontiguousarray(mob, dtype=np.bool_),
         scene.spot, bool(cfg.infeasible), growth > 0, weights, out.reshape(-1, T),
@@ -721,7 +726,7 @@ def _normal_cdf_one(x):  # pragma: no cover
 
 
 @njit(cache=True)
-def _reward_rows(x, y, h, v, thr, steer, shrink, c_b_raw, prev, c_raw, grow, mob, spot, infeasible, grows, w,
+def _reward_rows(st, act, v, shrink, c_b_raw, prev, c_raw, grow, mob, spot, infeasible, grows, w,
                  out):  # pragma: no cover
     """:func:`reward` of rollouts ``[B, T]`` from their clearances (``c_raw`` ``[B, T, n]``), compiled.
 
@@ -732,11 +737,11 @@ def _reward_rows(x, y, h, v, thr, steer, shrink, c_b_raw, prev, c_raw, grow, mob
      margin, b_margin, safety, k_inf, inf_gap, collide, smooth, max_a, max_s, gx, gy, gh, cg, sg) = w
     n = c_raw.shape[2]
     hinge = np.empty(n)
-    for b in range(x.shape[0]):
+    for b in range(st.shape[0]):
         hit_so_far = 0.0
-        for t in range(x.shape[1]):
-            dx, dy = x[b, t] - gx, y[b, t] - gy
-            dh = (h[b, t] - gh + math.pi) % (2 * math.pi) - math.pi
+        for t in range(st.shape[1]):
+            dx, dy = st[b, t, 0] - gx, st[b, t, 1] - gy
+            dh = (st[b, t, 4] - gh + math.pi) % (2 * math.pi) - math.pi
             vb = abs(v[b, t])
             if spot:
                 d = math.hypot(cg * dx + sg * dy, lateral * (cg * dy - sg * dx))
@@ -782,9 +787,9 @@ def _reward_rows(x, y, h, v, thr, steer, shrink, c_b_raw, prev, c_raw, grow, mob
                 hit_so_far = max(hit_so_far, p_hit)
                 hit = hit_so_far
             r = r - collide * hit
-            a0 = prev[b, 0] if t == 0 else thr[b, t - 1]
-            a1 = prev[b, 1] if t == 0 else steer[b, t - 1]
-            d0, d1 = (thr[b, t] - a0) / max_a, (steer[b, t] - a1) / max_s
+            a0 = prev[b, 0] if t == 0 else act[b, t - 1, 0]
+            a1 = prev[b, 1] if t == 0 else act[b, t - 1, 1]
+            d0, d1 = (act[b, t, 0] - a0) / max_a, (act[b, t, 1] - a1) / max_s
             out[b, t] = r - smooth * (d0 * d0 + d1 * d1)
 
 

@@ -236,3 +236,30 @@ def test_unwrap_is_numpys_bit_for_bit():
     p = np.array([3.0, -3.0, 3.0, np.pi, -np.pi])  # the ±π boundary case of np.unwrap
     same(reward._unwrap(p), np.unwrap(p))
     assert np.all(np.abs(np.diff(reward._unwrap(p))) <= np.pi)
+
+
+def test_rollout_glue_is_numpy_bit_for_bit():
+    """The AIF's per-block glue: the prior candidates' states for the predictor, their sampled actions,
+    and the planned speeds turned into velocities — each against the numpy lines it replaced."""
+    from controllers.aif import _as_states, _sample_block, _velocities
+
+    rng = np.random.default_rng(13)
+    x, y, v, h = (rng.normal(0, 5, 60) for _ in range(4))
+    same(_as_states(x, y, v, h, 48), np.stack([x[:48], y[:48], v[:48] * np.cos(h[:48]),
+                                               v[:48] * np.sin(h[:48]), h[:48]], -1), trig=True)
+    mean, std, xi = rng.normal(0, 3, (48, 2)), rng.uniform(-1e-3, 2, (48, 2)), rng.normal(0, 1, (48, 2))
+    low, high = P.action_low, P.action_high
+    acts = np.zeros((60, 20, 2))
+    _sample_block(mean, std, xi, low, high, acts, 4, 8)
+    ref = np.minimum(np.maximum(mean + np.maximum(std, 1e-3) * xi, low), high)
+    same(acts[:48, 4:8], np.broadcast_to(ref[:, None], (48, 4, 2)))
+    assert not acts[:48, :4].any() and not acts[:48, 8:].any() and not acts[48:].any()  # only that block
+    states = rng.normal(0, 3, (60, 20, 5))
+    want = states.copy()
+    ch, sh = np.cos(want[..., 4]), np.sin(want[..., 4])
+    vv = want[..., 2].copy()
+    want[..., 2], want[..., 3] = vv * ch, vv * sh
+    c, s = _velocities(states)
+    same(states, want, trig=True)
+    same(c, ch, trig=True)
+    same(s, sh, trig=True)
