@@ -467,8 +467,8 @@ class AIFController(Controller):
             _sample_block(mean, std, xi[t0 // rq], low, high, acts, t0, t1)
             # every candidate but the cruise ones knows its actions (or its closed loop) for the block
             _advance(x, y, v, h, acts, states, 0, C0, t0, t1, K + 1, P0, prim_v, *model)
-            for t in range(t0, t1):  # the cruise candidates steer by where they are: one step at a time
-                if len(cruise):
+            if len(cruise):  # the cruise candidates steer by where they are: one step at a time
+                for t in range(t0, t1):
                     acts[C0:, t] = _cruise_action(x[C0:], y[C0:], v[C0:], h[C0:], cruise, scene, p, dt)
                     _advance(x, y, v, h, acts, states, C0, B, t, t + 1, -1, B, prim_v, *model)
         prior_nll = action_nll(acts[:, 0], mean0, std0)  # −log p(a_0 | S_0; φ)
@@ -582,9 +582,13 @@ def _advance(x, y, v, h, acts, states, r0, r1, t0, t1, stop, p0, prim_v,
     ``x, y, v, h`` ``[B]`` are each candidate's state now (advanced in place); ``states[b, t]`` gets
     ``(x, y, v, ·, h)`` after step ``t``. Row ``stop`` brakes to a stand, rows ``p0:`` of ``prim_v`` track
     their target speed with time constant ``tau``; their throttle is written into ``acts``. The equations
-    are :func:`cosim.dynamics.step`'s on ``(x, y, v, h)`` with the action gains of the VFE monitor, each
-    operation in numpy's order, so the result is numpy's to the bit (``tests/test_aif_run.py``).
-    ``coarse``: a planning step of several control periods, at the speed of its middle (see ``act``).
+    are :func:`cosim.dynamics.step`'s on ``(x, y, v, h)`` with the action gains of the VFE monitor
+    (``tests/test_aif_run.py`` compares the rollouts with :func:`cosim.dynamics.rollout`), each operation
+    in the order of the numpy loop this replaced: recorded runs re-decide bit for bit (``cosim redecide``,
+    docs/performance.md). ``coarse``: a planning step of ``k`` control periods. Explicit Euler over them
+    travels ``k·dt_c·v + dt_c²·thr·k(k−1)/2`` on a straight line, so the step moves at the speed of its
+    middle, ``v + thr·half_lag`` (``half_lag = (dt − dt_c) / 2``): a coarse step brakes, and reaches, as
+    far as the plant does.
     """
     for b in range(r0, r1):
         xb, yb, vb, hb = x[b], y[b], v[b], h[b]

@@ -79,7 +79,7 @@ def _propagate(nv, steer, v, cos, sin, dt, dt2, half_wb, out):  # pragma: no cov
     """:func:`propagate_variance` compiled, per rollout ``[B, T]`` (``nv`` and ``out`` ``[B, T, 5]``).
 
     In the numpy version's operations and order (its cumulative sums run left to right, as these loops),
-    so the variances are its to the bit (``tests/test_efe.py``)::
+    so the variances are its to the bit (``tests/test_compiled.py``)::
 
         q_v = ½ (σ²_vx + σ²_vy);  var_v = Σ q_v;  var_h = Σ σ²_h + (dt sin β / (L/2))² var_v⁻
         var_x = Σ σ²_x + dt² var_v⁻ cos² h + (v dt)² var_h⁻ sin² h   (var_y: cos ⇄ sin)

@@ -22,7 +22,8 @@ signed distance of the ego's rectangle to the boundary polygon. The paper's
 ``+λ_safety Σ‖S' - S^v‖`` rewards being far from everyone without bound; a hinge keeps the safety term
 local. docs/controllers.md lists every choice.
 
-Everything is vectorised in numpy over ``[B, T]`` candidate rollouts; no shapely in the hot path.
+Everything runs over ``[B, T]`` candidate rollouts at once — numpy around compiled loops (numba) that make
+the numpy version's operations in its order (``tests/test_compiled.py``); no shapely in the hot path.
 """
 
 from __future__ import annotations
@@ -511,7 +512,7 @@ def _support_gaps(st, ec, es, ax, ay, nx, ny, hl, hw, out):  # pragma: no cover
     """:func:`boundary_clearance` in a convex boundary, compiled: states ``[B, T, 5]``, edges ``[m]``, out ``[B, T]``.
 
     Per state the smallest over the edges of the centre's distance to the edge line minus the rectangle's
-    support along its inward normal; each operation in numpy's order (bit for bit, ``tests/test_efe.py``).
+    support along its inward normal; each operation in numpy's order (bit for bit, ``tests/test_compiled.py``).
     """
     for b in range(st.shape[0]):
         for t in range(st.shape[1]):
@@ -528,7 +529,7 @@ def _support_gaps(st, ec, es, ax, ay, nx, ny, hl, hw, out):  # pragma: no cover
 def _separating_gaps(st, ec, es, ox, oy, oc, os_, ohl, ohw, hl, hw, out):  # pragma: no cover
     """:func:`vehicle_clearance`'s gaps, compiled: states ``[B, T, 5]``, others ``[T, n]``, ``out`` ``[B, T, n]``.
 
-    Each operation in numpy's order, so the gaps are numpy's to the bit (``tests/test_efe.py``).
+    Each operation in numpy's order, so the gaps are numpy's to the bit (``tests/test_compiled.py``).
     """
     for b in range(st.shape[0]):
         for t in range(st.shape[1]):
@@ -716,7 +717,7 @@ def numpy_sum(a, n):  # pragma: no cover
 
 @njit(cache=True)
 def _normal_cdf_one(x):  # pragma: no cover
-    """:func:`_normal_cdf` of one number, the same operations."""
+    """Standard normal CDF Φ(x) of one number (Abramowitz & Stegun 7.1.26 for erf: |error| < 1.5e-7)."""
     z = abs(x) / math.sqrt(2.0)
     t = 1.0 / (1.0 + 0.3275911 * z)
     poly = t * (0.254829592 + t * (-0.284496736 + t * (1.421413741 + t * (-1.453152027 + t * 1.061405429))))
@@ -780,7 +781,15 @@ def _reward_rows(st, act, v, shrink, c_b_raw, prev, c_raw, grow, mob, spot, infe
             r = r - safety * (q * q)
             if spot:
                 hit = 1.0 if worst < 0 else 0.0
-            else:  # a road: collide · P(overlap) over the others' uncertainty, absorbing (see reward)
+            else:
+                # a road: the expected collision cost over the other road users' uncertainty, collide ·
+                # P(overlap) with P = Φ(-c / growth·t) for vehicles that move (the nominal overlap for the
+                # rest and for the edge). The AV's own predicted spread is open loop — it re-plans every
+                # control period — and stays in the soft safety margins. At 14 m/s the margins are as wide
+                # as the room to evade, and the thresholded ``worst < 0`` counted swerving and braking as the
+                # same collision as driving on; the AV's own spread in P made narrow passages cost more than
+                # standing (docs/controllers.md). A 0.2 s step is ~3 m: a rollout would pass through a car
+                # in a step or two, so a collision is absorbing (it counts at every later step too).
                 p_hit = 1.0 if cb_raw < 0 else 0.0
                 for j in range(n):
                     p_hit = max(p_hit, _normal_cdf_one(-c_raw[b, t, j] / max(grow[t, j], 1e-6)))
@@ -791,15 +800,6 @@ def _reward_rows(st, act, v, shrink, c_b_raw, prev, c_raw, grow, mob, spot, infe
             a1 = prev[b, 1] if t == 0 else act[b, t - 1, 1]
             d0, d1 = (act[b, t, 0] - a0) / max_a, (act[b, t, 1] - a1) / max_s
             out[b, t] = r - smooth * (d0 * d0 + d1 * d1)
-
-
-def _normal_cdf(x: np.ndarray) -> np.ndarray:
-    """Standard normal CDF Φ(x), vectorised (Abramowitz & Stegun 7.1.26 for erf: |error| < 1.5e-7)."""
-    z = np.abs(x) / math.sqrt(2.0)
-    t = 1.0 / (1.0 + 0.3275911 * z)
-    poly = t * (0.254829592 + t * (-0.284496736 + t * (1.421413741 + t * (-1.453152027 + t * 1.061405429))))
-    erf = 1.0 - poly * np.exp(-z * z)
-    return 0.5 * (1.0 + np.sign(x) * erf)
 
 
 def surprise(

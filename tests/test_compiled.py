@@ -263,3 +263,36 @@ def test_rollout_glue_is_numpy_bit_for_bit():
     same(states, want, trig=True)
     same(c, ch, trig=True)
     same(s, sh, trig=True)
+
+
+def test_reward_terms_match_the_numpy_helpers():
+    """The reward loop's goal terms are :func:`reward.goal_terms` and its road collision probability is the
+    numpy Φ it replaced: with one weight on, R is that term alone, to the bit."""
+    import dataclasses
+
+    from controllers.reward import PreferenceConfig, _normal_cdf_one, goal_terms
+
+    rng = np.random.default_rng(14)
+    states = rng.normal(0, 6, (30, 12, 5))
+    acts = np.zeros((30, 12, 2))
+    zero = {f.name: 0.0 for f in dataclasses.fields(PreferenceConfig) if f.name in (
+        "goal", "heading", "speed", "lot_overspeed", "safety", "infeasible", "collide", "smooth", "progress",
+        "exit_lateral", "overspeed")}
+    for spot in (True, False):
+        scene = dataclasses.replace(_scene(), goal=np.array([3.0, -2.0, 0.7]), spot=spot)
+        d, e_h, _ = goal_terms(states, scene, PreferenceConfig().lateral)
+        only = PreferenceConfig(**{**zero, "goal": 1.0, "heading": 0.0}) if spot else None
+        if spot:
+            same(reward.reward(states, acts, np.zeros(2), scene, only), -d, trig=True)
+        hd = PreferenceConfig(**{**zero, "heading": 2.0})
+        u = np.cos(0.7) * (states[..., 0] - 3.0) + np.sin(0.7) * (states[..., 1] + 2.0)
+        fade = np.exp(-d / hd.heading_radius) if spot else np.exp(-np.abs(u) / hd.heading_radius)
+        same(reward.reward(states, acts, np.zeros(2), scene, hd), -0.0 - 2.0 * e_h * fade if spot
+             else 0.0 * u - 0.0 - 2.0 * e_h * fade - 0.0, trig=True)
+    x = np.concatenate([rng.normal(0, 3, 500), [0.0, -0.0, 40.0, -40.0]])
+    z = np.abs(x) / math.sqrt(2.0)
+    t = 1.0 / (1.0 + 0.3275911 * z)
+    poly = t * (0.254829592 + t * (-0.284496736 + t * (1.421413741 + t * (-1.453152027 + t * 1.061405429))))
+    phi = 0.5 * (1.0 + np.sign(x) * (1.0 - poly * np.exp(-z * z)))
+    same(np.array([_normal_cdf_one(v) for v in x]), phi)
+    assert abs(_normal_cdf_one(1.0) - 0.8413447) < 2e-7 and _normal_cdf_one(0.0) == 0.5
