@@ -105,9 +105,13 @@ def warm_up(ctrl: Controller, decisions: int = 3) -> None:
     p = VehicleParams()
     spec = VehicleSpec(p.length, p.width, p.wheelbase, p.max_accel, p.max_steer, p.max_speed, p.max_reverse_speed)
     car = Vehicle("warm", "parked", 7.5, 2.75, 0.0, 0.0, -1.5708, p.length, p.width)
+    # another AV with a plan: the loops that read other AVs' plans compile here too, not in a run's first
+    # steps (where they once cost three steps of fallback in the first episode of a fresh cache)
+    path = tuple((16.0 - 0.2 * i, 14.0, 3.1416 - 0.01 * i) for i in range(10))
+    av = Vehicle("warm-av", "av", 16.0, 14.0, -1.0, 0.0, 3.1416, p.length, p.width, path, 0.2, 0.2)
     obs = Observation(SCHEMA_VERSION, "warm-up", 0, 0.0, 0.1, "warm", (10.0, 9.5, 1.0, 0.0, 0.0),
                       (10.5, 2.75, -1.5708), "spot", ((0.0, 0.0), (21.0, 0.0), (21.0, 19.0), (0.0, 19.0)),
-                      (car,), spec)
+                      (car, av), spec)
     ctrl.reset(obs)
     for _ in range(decisions):
         ctrl.act(obs)
