@@ -542,7 +542,7 @@ def _goal_frame_features(s, g, pos, spd, out):  # pragma: no cover
 
 @njit(cache=True)
 def _as_states(x, y, v, h, n):  # pragma: no cover
-    """The first ``n`` rollouts' states now as ``[n, 5]`` ``[x, y, v cos h, v sin h, h]``, compiled."""
+    """:func:`cosim.dynamics.make_state` of the first ``n`` rollouts' ``(x, y, v, h)`` now, compiled: ``[n, 5]``."""
     out = np.empty((n, 5))
     for b in range(n):
         out[b, 0], out[b, 1], out[b, 4] = x[b], y[b], h[b]

@@ -118,9 +118,8 @@ def _propagate(nv, steer, v, cos, sin, dt, dt2, half_wb, out):  # pragma: no cov
 
 def ambiguity(var: np.ndarray) -> np.ndarray:
     """Entropy [nat] of diagonal Gaussians with variances ``[..., D]``: ``½ Σ_d log(2πe σ²_d)``."""
-    var = np.asarray(var, dtype=float)
-    out = np.empty(var.shape[:-1])
-    _entropy(rows(var, var.shape), out.reshape(-1))
+    out = np.empty(np.shape(var)[:-1])
+    _entropy(rows(var, np.shape(var)), out.reshape(-1))
     return out
 
 

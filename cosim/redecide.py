@@ -161,13 +161,6 @@ def _redecide(run: RunInfo, controller: str | None, first: int | None, last: int
     return feed()
 
 
-def _pct(xs: list[float], q: float) -> float:
-    """The ``q``-th percentile (numpy's linear interpolation), NaN for none."""
-    import numpy as np
-
-    return float(np.percentile(xs, q)) if xs else float("nan")
-
-
 def _bits(x: object) -> bytes:
     return msgspec.msgpack.encode(x)
 
@@ -202,7 +195,10 @@ def main(args: argparse.Namespace) -> int:
             print(f"step {r.step:5d}  recorded {r.recorded[0]:+.6f} {r.recorded[1]:+.6f}  "
                   f"re-made {r.remade[0]:+.6f} {r.remade[1]:+.6f}  {verdict}{note}", flush=True)
     tail = "" if first_diff is None else f", first difference at step {first_diff}"
-    # the decision's own cost (here, one process) beside what it took in the run (processes sharing cores)
+    # the decision's own cost (here, one process) beside what it took in the run (processes sharing cores),
+    # both as summary.json's decision_ms computes them
+    from cosim.orchestrator import _pct
+
     print(f"{args.av}: decision time p50 / p99: re-made here {_pct(ms, 50):.2f} / {_pct(ms, 99):.2f} ms, "
           f"in the run {_pct(recorded_ms, 50):.2f} / {_pct(recorded_ms, 99):.2f} ms")
     print(f"{args.av}: {n} decisions re-made, {same} identical to the recorded commands{tail}")
