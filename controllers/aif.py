@@ -167,6 +167,7 @@ class NumpyPredictor:
         """Copy the torch module's weights into the numpy fast path (or disable it if it does not fit)."""
         self._layers = None
         try:
+            import torch
             from torch import nn
 
             from controllers.predictor.model import FEATURES, POS_SCALE, SPEED_SCALE
@@ -175,7 +176,8 @@ class NumpyPredictor:
         mods = list(getattr(self.pred, "encoder", []))
         lin = [m for m in mods if isinstance(m, nn.Linear)]
         acts = {type(m) for m in mods[1::2]}
-        fns = {nn.SiLU: nn.functional.silu, nn.ReLU: nn.functional.relu}
+        # in place: each layer's output is a fresh tensor
+        fns = {nn.SiLU: functools.partial(nn.functional.silu, inplace=True), nn.ReLU: torch.relu_}
         if (FEATURES != "goal-frame/1" or not lin or len(mods) != 2 * len(lin) - 1
                 or len(acts) > 1 or not acts <= fns.keys()):
             return
@@ -202,12 +204,13 @@ class NumpyPredictor:
         if self._layers is not None:
             import torch
 
-            with torch.no_grad():  # the matmuls in torch: its thread count is set, OpenBLAS's is not
-                t = torch.from_numpy(self._features(states, goals))
-                for i, (w, b) in enumerate(self._layers):
-                    t = torch.addmm(b, t, w)
-                    if i < len(self._layers) - 1:
-                        t = self._act(t)
+            # the matmuls in torch: its thread count is set, OpenBLAS's is not. No autograd to switch off:
+            # the weights are detached copies and the features come from numpy
+            t = torch.from_numpy(self._features(states, goals))
+            for i, (w, b) in enumerate(self._layers):
+                t = torch.addmm(b, t, w)
+                if i < len(self._layers) - 1:
+                    self._act(t)
             out = t.numpy()
             mean, std = np.empty((len(out), 2)), np.empty((len(out), 2))
             _action_heads(out, self._half, *self._frac, mean, std)
@@ -392,7 +395,7 @@ class AIFController(Controller):
         """One decision: VFE update, candidate rollouts, argmin/softmax of G."""
         cfg = self.cfg
         ego = np.asarray(obs.ego, dtype=float)
-        if not np.all(np.isfinite(ego)):
+        if not all(map(math.isfinite, obs.ego)):
             raise ValueError(f"non-finite ego state {obs.ego}")
         p = params_of(obs)
         goal = np.asarray(obs.goal, dtype=float)
@@ -407,12 +410,11 @@ class AIFController(Controller):
         T, k, rq = cfg.horizon, cfg.plan_step, cfg.requery
         dt = k * obs.dt
         pref = self.preference(ego, obs)
-        scene = Scene.from_observation(obs, pref.max_others)
         sub = self.subgoal(ego, goal, obs)
         if sub is not goal:  # a staging pose out in the aisle, not the space
             pref = dataclasses.replace(pref, lateral=cfg.reentry_lateral)
         goal = sub
-        scene = dataclasses.replace(scene, dt=dt, goal=goal)
+        scene = Scene.from_observation(obs, pref.max_others, dt, goal)
         low, high = p.action_low, p.action_high
         K, L = cfg.n_prior, cfg.n_local
         prims = _primitives(p.max_steer, T, cfg.primitive_speeds, cfg.two_phase)  # [M, T, 2]: target speed, steer
@@ -424,9 +426,9 @@ class AIFController(Controller):
         acts = np.zeros((B, T, 2))
         acts[P0:C0, :, 1] = prims[:, :, 1]
         # local candidates: the plan (row K), a hard stop (row K+1), perturbations of the plan
-        w = _correlate(_ar1(T, cfg.local_corr), self.rng.standard_normal((L, T, 2)))
         acts[K] = plan
-        acts[K + 2:K + 2 + L] = np.minimum(np.maximum(plan + w * np.asarray(cfg.local_std), low), high)
+        _perturb(_ar1(T, cfg.local_corr), self.rng.standard_normal((L, T, 2)), plan, np.asarray(cfg.local_std),
+                 low, high, acts, K + 2)
         # prior candidates: sampled from p(a | S; φ) block by block, during the rollout
         n_blocks = -(-T // rq)
         xi = self.rng.standard_normal((n_blocks, K, 2)) * cfg.prior_scale
@@ -436,7 +438,6 @@ class AIFController(Controller):
         # step the variance of k control periods
         noise_scale2 = (self.vfe.noise_std / np.maximum(self.vfe.noise_std0, 1e-9)) ** 2 * k
         states = np.empty((B, T, 5))
-        noise_var = np.empty((B, T, 5))
         # the predictor at the current state (batch 1): the first action's prior for every candidate and
         # Σ(S_0) along every rollout (see docs/controllers.md)
         mean0, std0, n0 = self.pred.heads(ego[None], goal[None])
@@ -445,8 +446,8 @@ class AIFController(Controller):
             # a road segment: the lot-trained Σ(S) extrapolates (it grows with the distance to the goal,
             # ×5 on v_y from 50 to 95 m at 13 m/s); use its base level, which the VFE monitor still scales
             n0 = np.minimum(n0, self.pred.state_noise_std)
-        noise_var[:] = n0**2 * noise_scale2
-        goals = np.broadcast_to(goal, (K, 3))
+        noise_var = (n0**2 * noise_scale2)[0]  # [5]: the same at every state of every rollout
+        goals = np.tile(goal, (K, 1))  # contiguous: the predictor's features take it as it is
         # the bicycle model of cosim.dynamics.step, kept as (x, y, v, h) along the rollout (the same
         # arithmetic without rebuilding [vx, vy] every step; tests/test_aif_run.py compares the two)
         x = np.full(B, ego[0])
@@ -661,6 +662,19 @@ def _correlate(m, e):  # pragma: no cover
                     acc += m[t, s] * e[i, s, j]
                 out[i, t, j] = acc
     return out
+
+
+@njit(cache=True)
+def _perturb(m, e, plan, std, low, high, acts, r0):  # pragma: no cover
+    """Rows ``r0:r0+L`` of ``acts``: ``clip(plan + w · std, low, high)`` with ``w`` :func:`_correlate` of ``e``.
+
+    Per element the numpy expression's operations in its order (``tests/test_compiled.py``).
+    """
+    w = _correlate(m, e)
+    for i in range(w.shape[0]):
+        for t in range(w.shape[1]):
+            for j in range(w.shape[2]):
+                acts[r0 + i, t, j] = min(max(plan[t, j] + w[i, t, j] * std[j], low[j]), high[j])
 
 
 @functools.lru_cache(maxsize=8)

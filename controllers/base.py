@@ -6,6 +6,7 @@ AV's state, its goal, the drivable area and the other vehicles, all in the ENU c
 
 from __future__ import annotations
 
+import functools
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -48,7 +49,13 @@ class Controller(ABC):
 def params_of(obs: Observation) -> VehicleParams:
     """The AV's :class:`VehicleParams` from an observation."""
     v = obs.vehicle
-    return VehicleParams(v.length, v.width, v.wheelbase, v.max_accel, v.max_steer, v.max_speed, v.max_reverse_speed)
+    return _params(v.length, v.width, v.wheelbase, v.max_accel, v.max_steer, v.max_speed, v.max_reverse_speed)
+
+
+@functools.lru_cache(maxsize=64)
+def _params(*fields: float) -> VehicleParams:
+    """One (immutable) :class:`VehicleParams` per vehicle type: its checks run once, not every decision."""
+    return VehicleParams(*fields)
 
 
 def others_array(obs: Observation) -> np.ndarray:

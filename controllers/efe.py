@@ -66,7 +66,9 @@ def propagate_variance(states: np.ndarray, noise_var: np.ndarray, dt: float, whe
     """
     T = states.shape[-2]
     lead = states.shape[:-1]
-    nv = rows(noise_var, (*lead, 5)).reshape(-1, T, 5)
+    nv = np.asarray(noise_var, dtype=float)
+    # one level for every state is read as it is; per-state levels as [B, T, 5]
+    nv = nv.reshape(1, 1, 5) if nv.shape == (5,) else rows(nv, (*lead, 5)).reshape(-1, T, 5)
     heading = Heading.of(states) if heading is None else heading
     out = np.empty((*lead, 5))
     _propagate(nv, *(rows(q, lead) for q in (steer, heading.speed, heading.cos, heading.sin)),
@@ -76,7 +78,7 @@ def propagate_variance(states: np.ndarray, noise_var: np.ndarray, dt: float, whe
 
 @njit(cache=True)
 def _propagate(nv, steer, v, cos, sin, dt, dt2, half_wb, out):  # pragma: no cover
-    """:func:`propagate_variance` compiled, per rollout ``[B, T]`` (``nv`` and ``out`` ``[B, T, 5]``).
+    """:func:`propagate_variance` compiled, per rollout ``[B, T]`` (``out`` ``[B, T, 5]``, ``nv`` too or ``[1, 1, 5]``).
 
     In the numpy version's operations and order (its cumulative sums run left to right, as these loops),
     so the variances are its to the bit (``tests/test_compiled.py``)::
@@ -87,25 +89,28 @@ def _propagate(nv, steer, v, cos, sin, dt, dt2, half_wb, out):  # pragma: no cov
 
     with ``⁻`` the value before the step's own noise.
     """
-    for b in range(nv.shape[0]):
+    one = nv.shape[0] == 1 and nv.shape[1] == 1
+    for b in range(out.shape[0]):
         var_v = var_h = var_x = var_y = 0.0
         last, k = np.nan, 0.0
-        for t in range(nv.shape[1]):
-            q_v = 0.5 * (nv[b, t, 2] + nv[b, t, 3])
+        for t in range(out.shape[1]):
+            bb, tt = (0, 0) if one else (b, t)
+            n_x, n_y, n_vx, n_vy, n_h = nv[bb, tt, 0], nv[bb, tt, 1], nv[bb, tt, 2], nv[bb, tt, 3], nv[bb, tt, 4]
+            q_v = 0.5 * (n_vx + n_vy)
             var_v = q_v if t == 0 else var_v + q_v
             var_v_prev = var_v - q_v
             if steer[b, t] != last:  # most candidates hold their steering for a block
                 last = steer[b, t]
                 k = dt * math.sin(math.atan(0.5 * math.tan(last))) / half_wb
-            dh = nv[b, t, 4] + k * k * var_v_prev
+            dh = n_h + k * k * var_v_prev
             var_h = dh if t == 0 else var_h + dh
-            var_h_prev = var_h - nv[b, t, 4]
+            var_h_prev = var_h - n_h
             vb = v[b, t]
             c2, s2 = cos[b, t] * cos[b, t], sin[b, t] * sin[b, t]
             vdt = vb * dt
             lat = vdt * vdt * var_h_prev
-            dx = nv[b, t, 0] + dt2 * var_v_prev * c2 + lat * s2
-            dy = nv[b, t, 1] + dt2 * var_v_prev * s2 + lat * c2
+            dx = n_x + dt2 * var_v_prev * c2 + lat * s2
+            dy = n_y + dt2 * var_v_prev * s2 + lat * c2
             var_x = dx if t == 0 else var_x + dx
             var_y = dy if t == 0 else var_y + dy
             v2 = vb * vb

@@ -28,7 +28,6 @@ the numpy version's operations in its order (``tests/test_compiled.py``); no sha
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import math
 from dataclasses import dataclass
@@ -187,8 +186,12 @@ class Scene:
     (:func:`road_walls`): a segment is a lot whose far side is the way on."""
 
     @classmethod
-    def from_observation(cls, obs: Observation, max_others: int = 8) -> Scene:
-        """Build the scene of ``obs``: goal, neighbours (nearest first; on a road :func:`followers` held), edges."""
+    def from_observation(cls, obs: Observation, max_others: int = 8, dt: float | None = None,
+                         goal: np.ndarray | None = None) -> Scene:
+        """Build the scene of ``obs``: goal, neighbours (nearest first; on a road :func:`followers` held), edges.
+
+        ``dt`` and ``goal`` replace the observation's (a planning step, a staging pose).
+        """
         p = params_of(obs)
         others = others_array(obs)
         mobile = np.array([o.kind != "parked" for o in obs.others], dtype=bool)
@@ -209,9 +212,10 @@ class Scene:
                 others, mobile = np.concatenate([others, others[twice]]), np.concatenate([mobile, mobile[twice]])
         bnd = tuple(map(tuple, obs.boundary))
         a, b, convex = _boundary(bnd)
-        goal = np.asarray(obs.goal, dtype=float)
         walls = _walls(bnd, tuple(obs.goal)) if obs.goal_kind == "exit" else None
-        return cls(goal, obs.goal_kind == "spot", p, float(obs.dt), others, a, b, convex, mobile, plans, walls)
+        goal = np.asarray(obs.goal if goal is None else goal, dtype=float)
+        dt = float(obs.dt if dt is None else dt)
+        return cls(goal, obs.goal_kind == "spot", p, dt, others, a, b, convex, mobile, plans, walls)
 
     def other_poses(self, T: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The others' centres and headings at ``τ dt``, τ = 1..T: ``x, y, h``, each ``[T, n]``.
@@ -222,9 +226,9 @@ class Scene:
         o = self.others
         tau = np.arange(1, T + 1)[:, None] * self.dt  # [T, 1]
         x, y = o[:, 0] + o[:, 2] * tau, o[:, 1] + o[:, 3] * tau
-        h = np.broadcast_to(o[:, 4], x.shape)
+        h = np.empty_like(x)
+        h[:] = o[:, 4]
         if self.plans:
-            h = h.copy()
             for j, pl in enumerate(self.plans):
                 if pl is not None:
                     ts, poses = pl
@@ -266,13 +270,31 @@ def _plan_track(v: Vehicle, now: float) -> tuple[np.ndarray, np.ndarray] | None:
     """``(times [m], poses [m, 3])`` from ``v``'s pose now through the future poses of its plan, or ``None``."""
     if not v.plan:
         return None
-    ts = v.plan_t0 - now + v.plan_dt * np.arange(len(v.plan))
-    keep = ts > 1e-9
-    if not keep.any():
-        return None
-    poses = np.concatenate([[(v.x, v.y, v.h)], np.asarray(v.plan, dtype=float)[keep]])
-    poses[:, 2] = _unwrap(np.ascontiguousarray(poses[:, 2]))
-    return np.concatenate([[0.0], ts[keep]]), poses
+    ts, poses = _track(np.asarray(v.plan, dtype=float).reshape(-1, 3), float(v.plan_t0 - now), float(v.plan_dt),
+                       float(v.x), float(v.y), float(v.h))
+    return None if len(ts) == 1 else (ts, poses)
+
+
+@njit(cache=True)
+def _track(plan, t_first, plan_dt, x, y, h):  # pragma: no cover
+    """:func:`_plan_track`'s arrays, compiled: the pose now at time 0, then the plan's poses still ahead.
+
+    The plan's pose ``i`` is at ``t_first + plan_dt · i`` [s] from now; headings unwrapped (:func:`_unwrap`).
+    """
+    n = 0
+    for i in range(plan.shape[0]):
+        if t_first + plan_dt * i > 1e-9:
+            n += 1
+    ts, poses = np.empty(n + 1), np.empty((n + 1, 3))
+    ts[0], poses[0, 0], poses[0, 1], poses[0, 2] = 0.0, x, y, h
+    k = 1
+    for i in range(plan.shape[0]):
+        t = t_first + plan_dt * i
+        if t > 1e-9:
+            ts[k], poses[k, 0], poses[k, 1], poses[k, 2] = t, plan[i, 0], plan[i, 1], plan[i, 2]
+            k += 1
+    poses[:, 2] = _unwrap(poses[:, 2].copy())
+    return ts, poses
 
 
 @njit(cache=True)
@@ -473,16 +495,22 @@ def vehicle_clearance(
     side-by-side cars, and a lower bound of the Euclidean distance when the nearest features are two
     corners (conservative).
     """
-    n = len(scene.others)
+    if len(scene.others) == 0:
+        return np.full((*states.shape[:-1], 0), np.inf)
+    poses = scene.other_poses(states.shape[-2]) if poses is None else poses
+    return _clearances(states, scene.others, scene.params, poses, Heading.of(states) if heading is None else heading)
+
+
+def _clearances(states: np.ndarray, o: np.ndarray, p: VehicleParams, poses: tuple[np.ndarray, np.ndarray, np.ndarray],
+                heading: Heading) -> np.ndarray:
+    """:func:`vehicle_clearance` from the others ``o`` ``[n, 7]`` and their poses ``[T, n]`` each."""
+    n = len(o)
     lead = states.shape[:-1]
     if n == 0:
         return np.full((*lead, 0), np.inf)
-    o = scene.others
-    ox, oy, oh = scene.other_poses(states.shape[-2]) if poses is None else poses  # [T, n]
-    p = scene.params
+    ox, oy, oh = poses
     hl, hw = p.length / 2, p.width / 2
     ohl, ohw = o[:, 5] / 2, o[:, 6] / 2
-    heading = Heading.of(states) if heading is None else heading
     T = states.shape[-2]
     out = np.empty((*lead, n))
     _separating_gaps(_rollouts(states), rows(heading.cos, lead), rows(heading.sin, lead),
@@ -557,16 +585,37 @@ def _within_reach(
     from the other's centre to the box around all rollouts' centres at that step. The others left out
     have a gap ≥ ``reach`` at every step, so they add nothing to a penalty that is zero beyond it.
     """
-    T = states.shape[-2]
-    xy = states[..., :2].reshape(-1, T, 2)
-    lo, hi = xy.min(0), xy.max(0)  # [T, 2]
     ox, oy, _ = poses
-    ddx = np.maximum(np.maximum(lo[:, :1] - ox, ox - hi[:, :1]), 0.0)  # [T, n]
-    ddy = np.maximum(np.maximum(lo[:, 1:] - oy, oy - hi[:, 1:]), 0.0)
     p = scene.params
     o = scene.others
-    bound = np.hypot(ddx, ddy).min(0) / math.sqrt(2) - max(p.length, p.width) / 2 - np.hypot(o[:, 5], o[:, 6]) / 2
+    bound = np.empty(len(o))
+    _reach_bounds(_rollouts(states), rows(ox, ox.shape), rows(oy, oy.shape), rows(o[:, 5], (len(o),))[0],
+                  rows(o[:, 6], (len(o),))[0], max(p.length, p.width) / 2, bound)
     return np.flatnonzero(bound < reach)
+
+
+@njit(cache=True)
+def _reach_bounds(st, ox, oy, ol, ow, half_ext, out):  # pragma: no cover
+    """:func:`_within_reach`'s lower bounds ``[n]``, compiled: states ``[B, T, 5]``, others ``[T, n]``.
+
+    Per step the box around all rollouts' centres, the others' distances to it, their smallest over the
+    steps; in the numpy version's operations (``tests/test_compiled.py``).
+    """
+    n = ox.shape[1]
+    for j in range(n):
+        out[j] = np.inf
+    for t in range(st.shape[1]):
+        lox = hix = st[0, t, 0]
+        loy = hiy = st[0, t, 1]
+        for b in range(1, st.shape[0]):
+            lox, hix = min(lox, st[b, t, 0]), max(hix, st[b, t, 0])
+            loy, hiy = min(loy, st[b, t, 1]), max(hiy, st[b, t, 1])
+        for j in range(n):
+            ddx = max(max(lox - ox[t, j], ox[t, j] - hix), 0.0)
+            ddy = max(max(loy - oy[t, j], oy[t, j] - hiy), 0.0)
+            out[j] = min(out[j], np.hypot(ddx, ddy))
+    for j in range(n):
+        out[j] = out[j] / math.sqrt(2) - half_ext - np.hypot(ol[j], ow[j]) / 2
 
 
 def boundary_clearance(states: np.ndarray, scene: Scene, heading: Heading | None = None) -> np.ndarray:
@@ -662,12 +711,10 @@ def reward(
         poses = scene.other_poses(T)
         reach = cfg.margin + growth * T * scene.dt + float(np.max(shrink))
         near = _within_reach(states, scene, poses, reach)
-        scene = dataclasses.replace(scene, others=scene.others[near], mobile=mob[near],
-                                    plans=tuple(scene.plans[j] for j in near) if scene.plans else ())
-        poses, mob = tuple(q[:, near] for q in poses), mob[near]
+        c_raw = _clearances(states, scene.others[near], scene.params, tuple(q[:, near] for q in poses), heading)
+        mob = mob[near]
     else:
-        poses = None
-    c_raw = vehicle_clearance(states, scene, poses, heading)
+        c_raw = np.full((*states.shape[:-1], 0), np.inf)
     grow = growth * np.arange(1, T + 1)[:, None] * scene.dt * mob  # [T, n]: the others' spread by then
     c_b_raw = boundary_clearance(states, scene, heading)
     p = scene.params
@@ -680,10 +727,11 @@ def reward(
     ], dtype=float)
     n = c_raw.shape[-1]
     out = np.empty(lead)
+    prev = rows(prev_action, (2,) if np.ndim(prev_action) == 1 else (*lead[:-1], 2))  # [1, 2] or [B, 2]
     _reward_rows(
         _rollouts(states), rows(actions, actions.shape).reshape(-1, T, 2),
         *(rows(q, lead) for q in (heading.speed, shrink, c_b_raw)),
-        rows(prev_action, (*lead[:-1], 2)), np.ascontiguousarray(c_raw).reshape(math.prod(lead[:-1]), T, n),
+        prev, np.ascontiguousarray(c_raw).reshape(math.prod(lead[:-1]), T, n),
         rows(grow, (T, n)), np.ascontiguousarray(mob, dtype=np.bool_),
         scene.spot, bool(cfg.infeasible), growth > 0, weights, out.reshape(-1, T),
     )
@@ -739,6 +787,7 @@ def _reward_rows(st, act, v, shrink, c_b_raw, prev, c_raw, grow, mob, spot, infe
     n = c_raw.shape[2]
     hinge = np.empty(n)
     for b in range(st.shape[0]):
+        pb = b if prev.shape[0] > 1 else 0  # one previous action for all rows, or one per row
         hit_so_far = 0.0
         for t in range(st.shape[1]):
             dx, dy = st[b, t, 0] - gx, st[b, t, 1] - gy
@@ -796,8 +845,8 @@ def _reward_rows(st, act, v, shrink, c_b_raw, prev, c_raw, grow, mob, spot, infe
                 hit_so_far = max(hit_so_far, p_hit)
                 hit = hit_so_far
             r = r - collide * hit
-            a0 = prev[b, 0] if t == 0 else act[b, t - 1, 0]
-            a1 = prev[b, 1] if t == 0 else act[b, t - 1, 1]
+            a0 = prev[pb, 0] if t == 0 else act[b, t - 1, 0]
+            a1 = prev[pb, 1] if t == 0 else act[b, t - 1, 1]
             d0, d1 = (act[b, t, 0] - a0) / max_a, (act[b, t, 1] - a1) / max_s
             out[b, t] = r - smooth * (d0 * d0 + d1 * d1)
 

@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from cosim.dynamics import VehicleParams, step, wrap_angle
+from cosim.dynamics import VehicleParams, step, step_one, wrap_angle
 
 
 @dataclass(frozen=True)
@@ -145,8 +145,11 @@ class VFEMonitor:
         return self._iters_left > 0
 
     def predict(self, state: np.ndarray, action: np.ndarray, p: VehicleParams, dt: float) -> np.ndarray:
-        """Mean next state under the generative model."""
-        return step(np.asarray(state, dtype=float), np.asarray(action, dtype=float) * self.gains, p, dt)
+        """Mean next state under the generative model (one state: :func:`~cosim.dynamics.step_one`, same numbers)."""
+        state, action = np.asarray(state, dtype=float), np.asarray(action, dtype=float) * self.gains
+        if state.ndim == 1:
+            return np.array(step_one(state, action, p, dt))
+        return step(state, action, p, dt)
 
     def standardized_error(self, state: np.ndarray, action: np.ndarray, nxt: np.ndarray, p: VehicleParams,
                            dt: float) -> float:

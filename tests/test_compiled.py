@@ -296,3 +296,113 @@ def test_reward_terms_match_the_numpy_helpers():
     phi = 0.5 * (1.0 + np.sign(x) * (1.0 - poly * np.exp(-z * z)))
     same(np.array([_normal_cdf_one(v) for v in x]), phi)
     assert abs(_normal_cdf_one(1.0) - 0.8413447) < 2e-7 and _normal_cdf_one(0.0) == 0.5
+
+
+def np_within_reach(states, scene, poses, reach):
+    T = states.shape[-2]
+    xy = states[..., :2].reshape(-1, T, 2)
+    lo, hi = xy.min(0), xy.max(0)
+    ox, oy, _ = poses
+    ddx = np.maximum(np.maximum(lo[:, :1] - ox, ox - hi[:, :1]), 0.0)
+    ddy = np.maximum(np.maximum(lo[:, 1:] - oy, oy - hi[:, 1:]), 0.0)
+    o = scene.others
+    bound = (np.hypot(ddx, ddy).min(0) / math.sqrt(2) - max(P.length, P.width) / 2
+             - np.hypot(o[:, 5], o[:, 6]) / 2)
+    return bound, np.flatnonzero(bound < reach)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_reach_filter_is_numpys_bit_for_bit(seed):
+    rng = np.random.default_rng(20 + seed)
+    for _ in range(50):
+        B, T, n = rng.integers(1, 40), rng.integers(1, 25), rng.integers(1, 9)
+        states = rng.normal(0, 6, (B, T, 5))
+        others = np.column_stack([rng.normal(0, 15, (n, 5)), rng.uniform(1, 8, n), rng.uniform(0.5, 3, n)])
+        scene = _scene(others)
+        poses = scene.other_poses(T)
+        want, idx = np_within_reach(states, scene, poses, 2.0)
+        got = np.empty(n)
+        reward._reach_bounds(states, *(np.ascontiguousarray(q) for q in poses[:2]), others[:, 5].copy(),
+                             others[:, 6].copy(), max(P.length, P.width) / 2, got)
+        same(got, want)
+        same(reward._within_reach(states, scene, poses, 2.0), idx)
+        same(reward._within_reach(states[:, ::-1], scene, poses, 2.0),
+             np_within_reach(states[:, ::-1], scene, poses, 2.0)[1])  # a non-contiguous view
+
+
+def np_plan_track(v, now):
+    ts = v.plan_t0 - now + v.plan_dt * np.arange(len(v.plan))
+    keep = ts > 1e-9
+    if not keep.any():
+        return None
+    poses = np.concatenate([[(v.x, v.y, v.h)], np.asarray(v.plan, dtype=float)[keep]])
+    poses[:, 2] = np.unwrap(poses[:, 2])
+    return np.concatenate([[0.0], ts[keep]]), poses
+
+
+def test_plan_track_is_numpys_bit_for_bit():
+    from cosim.bus import Vehicle
+
+    rng = np.random.default_rng(23)
+    for m in (1, 2, 7, 20):
+        for _ in range(50):
+            plan = tuple(map(tuple, np.column_stack([rng.normal(0, 20, (m, 2)), rng.uniform(-np.pi, np.pi, m)])))
+            v = Vehicle("av1", "av", *rng.normal(0, 10, 4), float(rng.uniform(-np.pi, np.pi)), 4.5, 1.8,
+                        plan=plan, plan_t0=float(rng.uniform(0, 2)), plan_dt=0.2)
+            now = float(rng.uniform(0, 2 + 0.2 * m))
+            got, want = reward._plan_track(v, now), np_plan_track(v, now)
+            assert (got is None) == (want is None)
+            if want is not None:
+                same(got[0], want[0])
+                same(got[1], want[1])
+
+
+def test_local_candidates_are_numpys_bit_for_bit():
+    from controllers.aif import _ar1, _perturb
+
+    rng = np.random.default_rng(24)
+    m, e = _ar1(20, 0.8), rng.standard_normal((40, 20, 2))
+    plan = rng.normal(0, 2, (40, 2))[::2]  # a strided view, as the plan at the planning step is
+    std, low, high = np.array([2.0, 0.35]), P.action_low, P.action_high
+    acts = np.zeros((100, 20, 2))
+    _perturb(m, e, plan, std, low, high, acts, 50)
+    same(acts[50:90], np.minimum(np.maximum(plan + np.einsum("ts,lsk->ltk", m, e) * std, low), high))
+    assert not acts[:50].any() and not acts[90:].any()
+
+
+def test_one_noise_level_is_the_same_as_it_broadcast():
+    """Σ given once ``[5]`` (the AIF's) is read in place; the variances are those of it repeated per state."""
+    rng = np.random.default_rng(25)
+    states, steer, nv = rng.normal(0, 3, (30, 20, 5)), rng.normal(0, 0.4, (30, 20)), rng.uniform(1e-4, 0.1, 5)
+    full = np.ascontiguousarray(np.broadcast_to(nv, (30, 20, 5)))
+    same(efe.propagate_variance(states, nv, 0.2, 2.7, steer), efe.propagate_variance(states, full, 0.2, 2.7, steer))
+    same(efe.propagate_variance(states, nv, 0.2, 2.7, steer), np_propagate_variance(states, nv, 0.2, 2.7, steer),
+         trig=True)
+
+
+def test_one_previous_action_is_the_same_as_it_broadcast():
+    from controllers.reward import PreferenceConfig
+
+    rng = np.random.default_rng(26)
+    states, acts, prev = rng.normal(0, 5, (20, 10, 5)), rng.normal(0, 1, (20, 10, 2)), np.array([0.7, -0.2])
+    scene = _scene(np.column_stack([rng.normal(0, 5, (3, 5)), np.full(3, 4.5), np.full(3, 1.8)]))
+    cfg = PreferenceConfig()
+    same(reward.reward(states, acts, prev, scene, cfg),
+         reward.reward(states, acts, np.broadcast_to(prev, (20, 2)), scene, cfg))
+    assert not np.array_equal(reward.reward(states, acts, prev, scene, cfg),
+                              reward.reward(states, acts, prev + 1.0, scene, cfg))  # prev is read
+
+
+def test_the_vfe_one_step_prediction_is_the_numpy_step():
+    from controllers.vfe import VFEConfig, VFEMonitor
+    from cosim.dynamics import step
+
+    rng = np.random.default_rng(27)
+    mon = VFEMonitor(np.full(5, 0.05), VFEConfig())
+    mon.theta[:2] = [0.1, -0.05]  # gains other than one
+    for _ in range(200):
+        s = np.concatenate([rng.normal(0, 10, 2), rng.normal(0, 3, 2), rng.uniform(-4, 4, 1)])
+        a = rng.normal(0, 3, 2)
+        same(mon.predict(s, a, P, 0.1), step(s, a * mon.gains, P, 0.1), trig=True)
+    batch = rng.normal(0, 3, (7, 5))
+    same(mon.predict(batch, np.zeros((7, 2)), P, 0.1), step(batch, np.zeros((7, 2)) * mon.gains, P, 0.1))
