@@ -33,7 +33,7 @@ from controllers.efe import EFEConfig, EFEResult, action_nll, expected_free_ener
 from controllers.reward import HOLD_TOL, Heading, PreferenceConfig, Scene, in_spot, road_frame
 from controllers.vfe import VFEConfig, VFEMonitor
 from cosim.bus import MAX_PLAN, Observation
-from cosim.dynamics import VehicleParams, braking_action, speed, wrap_angle
+from cosim.dynamics import VehicleParams, braking_action, speed_one, wrap_angle
 from cosim.frames import enu_to_lot
 
 
@@ -452,7 +452,7 @@ class AIFController(Controller):
         # arithmetic without rebuilding [vx, vy] every step; tests/test_aif_run.py compares the two)
         x = np.full(B, ego[0])
         y = np.full(B, ego[1])
-        v = np.full(B, float(speed(ego)))
+        v = np.full(B, speed_one(ego))
         h = np.full(B, ego[4])
         # the rollout's constants, in the order _advance takes them
         model = (*map(float, (gains[0], gains[1], p.max_accel, p.max_steer, p.wheelbase / 2, dt, 0.5 * (dt - obs.dt))),

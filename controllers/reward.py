@@ -199,14 +199,16 @@ class Scene:
         if len(others):
             d = np.hypot(others[:, 0] - obs.ego[0], others[:, 1] - obs.ego[1])
             # on a road a follower keeps its gap: held where it is (braking does not run it over, reversing does)
-            held = followers(obs.ego, others, p) if obs.goal_kind == "exit" else np.zeros(len(others), bool)
-            others[held, 2:4] = 0.0
+            held = followers(obs.ego, others, p) if obs.goal_kind == "exit" else None
+            if held is not None:
+                others[held, 2:4] = 0.0
             order = np.argsort(d)[:max_others]
             others, mobile = others[order], mobile[order]
             if any(o.plan for o in obs.others):
                 # an AV with a plan counts twice: along its plan, and at constant velocity (it may replan,
                 # as this AV does every step); the penalty is the sum, a collision either one
-                tracks = [None if held[j] else _plan_track(obs.others[j], obs.t) for j in order]
+                tracks = [None if held is not None and held[j] else _plan_track(obs.others[j], obs.t)
+                          for j in order.tolist()]
                 twice = [i for i, tr in enumerate(tracks) if tr is not None]
                 plans = tuple(tracks) + (None,) * len(twice)
                 others, mobile = np.concatenate([others, others[twice]]), np.concatenate([mobile, mobile[twice]])
@@ -224,19 +226,60 @@ class Scene:
         observed pose now through the plan's poses, linear in between, held after the plan's end.
         """
         o = self.others
-        tau = np.arange(1, T + 1)[:, None] * self.dt  # [T, 1]
-        x, y = o[:, 0] + o[:, 2] * tau, o[:, 1] + o[:, 3] * tau
-        h = np.empty_like(x)
-        h[:] = o[:, 4]
-        if self.plans:
-            for j, pl in enumerate(self.plans):
-                if pl is not None:
-                    ts, poses = pl
-                    t = tau[:, 0]
-                    x[:, j] = np.interp(t, ts, poses[:, 0])
-                    y[:, j] = np.interp(t, ts, poses[:, 1])
-                    h[:, j] = np.interp(t, ts, poses[:, 2])
+        x, y, h = (np.empty((T, len(o))) for _ in range(3))
+        dt = float(self.dt)
+        _constant_velocity(rows(o, o.shape), dt, x, y, h)
+        for j, pl in enumerate(self.plans):
+            if pl is not None:
+                _along_plan(dt, *pl, x, y, h, j)
         return x, y, h
+
+
+@njit(cache=True)
+def _constant_velocity(o, dt, x, y, h):  # pragma: no cover
+    """:meth:`Scene.other_poses` at constant velocity, compiled: ``o`` ``[n, 7]`` at ``τ dt`` into ``[T, n]``."""
+    for t in range(x.shape[0]):
+        tau = (t + 1) * dt
+        for j in range(o.shape[0]):
+            x[t, j] = o[j, 0] + o[j, 2] * tau
+            y[t, j] = o[j, 1] + o[j, 3] * tau
+            h[t, j] = o[j, 4]
+
+
+@njit(cache=True)
+def _along_plan(dt, ts, poses, x, y, h, j):  # pragma: no cover
+    """Column ``j`` of :meth:`Scene.other_poses` along a plan ``(ts [m], poses [m, 3])``: ``np.interp`` at ``τ dt``."""
+    for t in range(x.shape[0]):
+        tau = (t + 1) * dt
+        x[t, j] = _interp(tau, ts, poses[:, 0])
+        y[t, j] = _interp(tau, ts, poses[:, 1])
+        h[t, j] = _interp(tau, ts, poses[:, 2])
+
+
+@njit(cache=True)
+def _interp(v, xp, fp):  # pragma: no cover
+    """``np.interp(v, xp, fp)`` of one number, increasing ``xp``: numpy's cases and operations (bit for bit)."""
+    m = xp.shape[0]
+    if m == 1:
+        return fp[0]
+    if math.isnan(v):
+        return v
+    if v < xp[0]:
+        return fp[0]
+    if v > xp[m - 1]:
+        return fp[m - 1]
+    j = 0
+    while j + 1 < m and xp[j + 1] <= v:
+        j += 1
+    if j == m - 1 or xp[j] == v:
+        return fp[j]
+    slope = (fp[j + 1] - fp[j]) / (xp[j + 1] - xp[j])
+    res = slope * (v - xp[j]) + fp[j]
+    if math.isnan(res):
+        res = slope * (v - xp[j + 1]) + fp[j + 1]
+        if math.isnan(res) and fp[j] == fp[j + 1]:
+            res = fp[j]
+    return res
 
 
 FOLLOWER_HEADING = math.radians(30.0)

@@ -153,14 +153,21 @@ class VFEMonitor:
 
     def standardized_error(self, state: np.ndarray, action: np.ndarray, nxt: np.ndarray, p: VehicleParams,
                            dt: float) -> float:
-        """z² of one transition (mean over the 5 dimensions)."""
-        r = np.asarray(nxt, dtype=float) - self.predict(state, action, p, dt)
-        r[..., 4] = wrap_angle(r[..., 4])
-        return float(np.mean((r / self.noise_std) ** 2))
+        """z² of one transition (mean over the 5 dimensions).
+
+        On floats, in numpy's operations and order (the mean of five: their sum left to right, over five).
+        """
+        pred = step_one(state, (np.asarray(action, dtype=float) * self.gains).tolist(), p, dt)
+        z2 = 0.0
+        for i, (n, m, sig) in enumerate(zip(np.asarray(nxt, dtype=float).tolist(), pred, self.noise_std.tolist(),
+                                            strict=True)):
+            q = (wrap_angle(n - m) if i == 4 else n - m) / sig
+            z2 += q * q
+        return z2 / 5
 
     def windowed_error(self) -> float:
         """Mean z² over the last ``window`` transitions (0 before any)."""
-        return float(np.mean(self.z2)) if self.z2 else 0.0
+        return float(np.fromiter(self.z2, float, len(self.z2)).mean()) if self.z2 else 0.0
 
     def observe(self, state: np.ndarray, action: np.ndarray, nxt: np.ndarray, goal: np.ndarray,
                 p: VehicleParams, dt: float, step_index: int) -> None:

@@ -7,6 +7,7 @@ that holds where numpy's float64 versions are the C library's, as on this projec
 AVX-512 builds have their own): ``LIBM`` checks it, and elsewhere the test asks for 1e-12.
 """
 
+import dataclasses
 import math
 
 import numpy as np
@@ -406,3 +407,54 @@ def test_the_vfe_one_step_prediction_is_the_numpy_step():
         same(mon.predict(s, a, P, 0.1), step(s, a * mon.gains, P, 0.1), trig=True)
     batch = rng.normal(0, 3, (7, 5))
     same(mon.predict(batch, np.zeros((7, 2)), P, 0.1), step(batch, np.zeros((7, 2)) * mon.gains, P, 0.1))
+
+
+def test_the_vfe_error_on_floats_is_numpys_bit_for_bit():
+    from controllers.vfe import VFEConfig, VFEMonitor
+    from cosim.dynamics import step, wrap_angle
+
+    rng = np.random.default_rng(28)
+    mon = VFEMonitor(rng.uniform(0.01, 0.2, 5), VFEConfig())
+    mon.theta[:] += rng.normal(0, 0.1, 7)  # gains and noise levels other than the trained ones
+    for _ in range(300):
+        s = np.concatenate([rng.normal(0, 10, 2), rng.normal(0, 3, 2), rng.uniform(-4, 4, 1)])
+        a, nxt = rng.normal(0, 3, 2), s + rng.normal(0, 0.3, 5)
+        nxt[4] = rng.uniform(-4, 4)  # headings across ±π
+        r = nxt - step(s, a * mon.gains, P, 0.1)
+        r[4] = wrap_angle(r[4])
+        same(mon.standardized_error(s, a, nxt, P, 0.1), float(np.mean((r / mon.noise_std) ** 2)), trig=True)
+        mon.z2.append(mon.standardized_error(s, a, nxt, P, 0.1))
+        same(mon.windowed_error(), float(np.mean(mon.z2)))
+
+
+def test_interpolation_is_numpys_bit_for_bit():
+    rng = np.random.default_rng(29)
+    for m in (1, 2, 3, 8, 21):
+        for _ in range(200):
+            xp = np.cumsum(rng.uniform(1e-3, 0.5, m)) - rng.uniform(0, 1)
+            fp = rng.normal(0, 10, m)
+            vs = np.concatenate([rng.uniform(xp[0] - 1, xp[-1] + 1, 20), xp, [np.nan]])  # the knots themselves too
+            got, want = np.array([reward._interp(v, xp, fp) for v in vs]), np.interp(vs, xp, fp)
+            assert np.array_equal(got, want, equal_nan=True), (m, got - want)
+
+
+def test_other_poses_along_plans_are_numpys_bit_for_bit():
+    rng = np.random.default_rng(30)
+    for _ in range(100):
+        n, T = rng.integers(1, 8), rng.integers(1, 25)
+        others = np.column_stack([rng.normal(0, 5, (n, 5)), rng.uniform(1, 8, n), rng.uniform(0.5, 3, n)])
+        plans = []
+        for _ in range(n):
+            m = rng.integers(1, 20)
+            ts = np.concatenate([[0.0], np.cumsum(rng.uniform(0.05, 0.3, m - 1))]) if m > 1 else np.zeros(1)
+            plans.append((ts, rng.normal(0, 5, (m, 3))) if rng.random() < 0.6 else None)
+        scene = dataclasses.replace(_scene(others), dt=float(rng.uniform(0.05, 0.3)), plans=tuple(plans))
+        tau = np.arange(1, T + 1)[:, None] * scene.dt
+        want = [others[:, 0] + others[:, 2] * tau, others[:, 1] + others[:, 3] * tau,
+                np.broadcast_to(others[:, 4], (T, n)).copy()]
+        for j, pl in enumerate(plans):
+            if pl is not None:
+                for k in range(3):
+                    want[k][:, j] = np.interp(tau[:, 0], pl[0], pl[1][:, k])
+        for got, ref in zip(scene.other_poses(T), want, strict=True):
+            same(got, ref)
