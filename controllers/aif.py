@@ -166,6 +166,7 @@ class NumpyPredictor:
     def sync(self) -> None:
         """Copy the torch module's weights into the numpy fast path (or disable it if it does not fit)."""
         self._layers = None
+        self._bufs: dict[int, tuple[Any, np.ndarray, list[Any], np.ndarray]] = {}
         try:
             import torch
             from torch import nn
@@ -190,11 +191,21 @@ class NumpyPredictor:
         self._hetero = float(c.noise_log_range) if c.heteroscedastic else 0.0
         self._log_noise = self.pred.log_noise_std.detach().numpy().astype(np.float64)
 
-    def _features(self, s: np.ndarray, g: np.ndarray) -> np.ndarray:
-        out = np.empty((len(s), 9), dtype=np.float32)
-        _goal_frame_features(np.ascontiguousarray(s, dtype=float), np.ascontiguousarray(g, dtype=float),
-                             *self._scales, out)
-        return out
+    def _buffers(self, n: int) -> tuple[Any, np.ndarray, list[Any], np.ndarray]:
+        """The tensors of one batch size ``n``, allocated once: features, each layer's output, numpy views.
+
+        :meth:`heads` copies its results out of them; :meth:`sync` drops them.
+        """
+        bufs = self._bufs.get(n)
+        if bufs is None:
+            import torch
+
+            if len(self._bufs) >= 8:
+                self._bufs.clear()
+            feat = torch.empty((n, 9), dtype=torch.float32)
+            outs = [torch.empty((n, w.shape[1]), dtype=torch.float32) for w, _ in self._layers or ()]
+            bufs = self._bufs[n] = (feat, feat.numpy(), outs, outs[-1].numpy())
+        return bufs
 
     def heads(self, states: np.ndarray, goals: np.ndarray,
               noise: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
@@ -206,12 +217,13 @@ class NumpyPredictor:
 
             # the matmuls in torch: its thread count is set, OpenBLAS's is not. No autograd to switch off:
             # the weights are detached copies and the features come from numpy
-            t = torch.from_numpy(self._features(states, goals))
-            for i, (w, b) in enumerate(self._layers):
-                t = torch.addmm(b, t, w)
-                if i < len(self._layers) - 1:
-                    self._act(t)
-            out = t.numpy()
+            t, feat, outs, out = self._buffers(len(states))
+            _goal_frame_features(np.ascontiguousarray(states), np.ascontiguousarray(goals), *self._scales, feat)
+            for (w, b), o in zip(self._layers, outs, strict=True):
+                torch.addmm(b, t, w, out=o)
+                if o is not outs[-1]:
+                    self._act(o)
+                t = o
             mean, std = np.empty((len(out), 2)), np.empty((len(out), 2))
             _action_heads(out, self._half, *self._frac, mean, std)
             if not noise:
@@ -447,13 +459,11 @@ class AIFController(Controller):
             # ×5 on v_y from 50 to 95 m at 13 m/s); use its base level, which the VFE monitor still scales
             n0 = np.minimum(n0, self.pred.state_noise_std)
         noise_var = (n0**2 * noise_scale2)[0]  # [5]: the same at every state of every rollout
-        goals = np.tile(goal, (K, 1))  # contiguous: the predictor's features take it as it is
+        goals = np.repeat(goal[None], K, 0)  # contiguous: the predictor's features take it as it is
         # the bicycle model of cosim.dynamics.step, kept as (x, y, v, h) along the rollout (the same
         # arithmetic without rebuilding [vx, vy] every step; tests/test_aif_run.py compares the two)
-        x = np.full(B, ego[0])
-        y = np.full(B, ego[1])
-        v = np.full(B, speed_one(ego))
-        h = np.full(B, ego[4])
+        x, y, v, h = xyvh = np.empty((4, B))
+        xyvh.T[:] = ego[0], ego[1], speed_one(ego), ego[4]
         # the rollout's constants, in the order _advance takes them
         model = (*map(float, (gains[0], gains[1], p.max_accel, p.max_steer, p.wheelbase / 2, dt, 0.5 * (dt - obs.dt))),
                  k > 1, *map(float, (p.max_reverse_speed, p.max_speed, max(dt, 0.5))))

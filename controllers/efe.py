@@ -146,9 +146,27 @@ def risk(states: np.ndarray, actions: np.ndarray, prev_action: np.ndarray, scene
 
 
 def action_nll(actions: np.ndarray, mean: np.ndarray, std: np.ndarray) -> np.ndarray:
-    """−log N(a; mean, diag std²) summed over the action dimensions ``[...]``."""
-    z = (actions - mean) / std
-    return np.sum(0.5 * z**2 + np.log(std) + 0.5 * math.log(2 * math.pi), -1)
+    """−log N(a; mean, diag std²) summed over the action dimensions: ``[B]`` of actions ``[B, D]``.
+
+    ``mean`` and ``std`` are ``[D]``, ``[1, D]`` (one distribution for all) or ``[B, D]``.
+    """
+    a = rows(actions, np.shape(actions))
+    m, s = (rows(q, np.shape(q)) for q in (mean, std))
+    out = np.empty(len(a))
+    _nll(a, m, s, np.log(s), 0.5 * math.log(2 * math.pi), out)
+    return out
+
+
+@njit(cache=True)
+def _nll(a, m, s, log_s, c, out):  # pragma: no cover
+    """:func:`action_nll`, compiled: ``Σ_d ½ z_d² + log s_d + c`` with ``z = (a − m) / s``, in numpy's order."""
+    terms = np.empty(a.shape[1])
+    for b in range(a.shape[0]):
+        mb, sb = (b if m.shape[0] > 1 else 0), (b if s.shape[0] > 1 else 0)
+        for d in range(a.shape[1]):
+            z = (a[b, d] - m[mb, d]) / s[sb, d]
+            terms[d] = 0.5 * (z * z) + log_s[sb, d] + c
+        out[b] = numpy_sum(terms, a.shape[1])
 
 
 @dataclass(frozen=True)

@@ -152,16 +152,38 @@ def test_predictor_features_are_numpy_bit_for_bit():
     assert np.all(out[:20, 6] == 1.0) and np.all(out[:20, 7] == 0.0)
 
 
-def test_fast_predictor_uses_the_compiled_features():
+def test_fast_predictor_heads_are_the_functional_torch_path_bit_for_bit():
+    """The heads' features written into a reused tensor and each matmul into a reused output (``out=``, in-place
+    activation) are the allocating torch calls they replaced, to the bit, for any batch size and after a sync."""
     torch = pytest.importorskip("torch")
     from controllers.predictor import ModelConfig, MotionPredictor
     from controllers.predictor.model import POS_SCALE, SPEED_SCALE
 
-    pred = NumpyPredictor(MotionPredictor(P, 0.1, ModelConfig(hidden=16)).eval())
+    module = MotionPredictor(P, 0.1, ModelConfig(hidden=16)).eval()
+    pred = NumpyPredictor(module)
+    lin = [m for m in module.encoder if isinstance(m, torch.nn.Linear)]
+    act = type(module.encoder[1])
     rng = np.random.default_rng(6)
-    s, g = rng.normal(size=(40, 5)), rng.normal(size=(40, 3))
-    same(pred._features(s, g), np_features(s, g, float(POS_SCALE), float(SPEED_SCALE)), trig=True)
-    assert torch.from_numpy(pred._features(s, g)).dtype == torch.float32
+    for n in (1, 40, 1, 7, 40):
+        s, g = rng.normal(0, 4, (n, 5)), rng.normal(0, 4, (n, 3))
+        with torch.no_grad():
+            t = torch.from_numpy(np_features(s, g, float(POS_SCALE), float(SPEED_SCALE)))
+            for i, m in enumerate(lin):
+                t = torch.addmm(m.bias, t, m.weight.T.contiguous())
+                t = act()(t) if i < len(lin) - 1 else t
+        h = t.numpy().astype(float)
+        c = module.config
+        mean, std, noise = pred.heads(s, g)
+        same(mean, h[:, :2] * pred._half, trig=True)
+        lo, span = c.sigma_floor, 1.0 - 2 * c.reg_eps - c.sigma_floor
+        same(std, (lo + span / (1.0 + np.exp(-h[:, 2:4]))) * pred._half, trig=True)
+        assert noise.shape == (n, 5) and np.all(noise > 0)
+        m2 = pred.heads(s, g, noise=False)[0]
+        same(m2, mean)  # the buffers are reused: the earlier results are copies, not views
+    with torch.no_grad():
+        lin[-1].bias += 0.5  # a refinement changed the model: sync() re-reads it
+    pred.sync()
+    assert not np.array_equal(pred.heads(s, g)[0], mean)
 
 
 @pytest.mark.parametrize("n", [0, 1, 2, 5, 7, 8, 9, 16, 17, 40, 129, 300])
@@ -458,3 +480,15 @@ def test_other_poses_along_plans_are_numpys_bit_for_bit():
                     want[k][:, j] = np.interp(tau[:, 0], pl[0], pl[1][:, k])
         for got, ref in zip(scene.other_poses(T), want, strict=True):
             same(got, ref)
+
+
+def test_action_nll_is_numpys_bit_for_bit():
+    rng = np.random.default_rng(31)
+    a = rng.normal(0, 3, (60, 2))
+    for mean, std in ((rng.normal(0, 1, (1, 2)), rng.uniform(1e-3, 2, (1, 2))),
+                      (rng.normal(0, 1, 2), rng.uniform(1e-3, 2, 2)),
+                      (rng.normal(0, 1, (60, 2)), rng.uniform(1e-3, 2, (60, 2)))):
+        z = (a - mean) / std
+        want = np.sum(0.5 * z**2 + np.log(std) + 0.5 * math.log(2 * math.pi), -1)
+        for acts in (a, np.ascontiguousarray(np.stack([a, a], 1))[:, 0]):  # and a strided view, as the AIF's
+            same(efe.action_nll(acts, mean, std), want)
