@@ -53,7 +53,7 @@ _PARTS = [("Scene", "from_observation", "scene"),
           ("pred", "heads", "predictor heads (1 + re-queries)"),
           ("aif", "expected_free_energy", "EFE (the parts below)"),
           ("efe", "surprise", "  reward"),
-          ("reward", "vehicle_clearance", "    vehicle clearance"),
+          ("reward", "_clearances", "    vehicle clearance"),
           ("reward", "boundary_clearance", "    boundary clearance"),
           ("efe", "propagate_variance", "  variance propagation"),
           ("efe", "ambiguity", "  ambiguity")]

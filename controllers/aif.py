@@ -177,7 +177,7 @@ class NumpyPredictor:
         mods = list(getattr(self.pred, "encoder", []))
         lin = [m for m in mods if isinstance(m, nn.Linear)]
         acts = {type(m) for m in mods[1::2]}
-        # in place: each layer's output is a fresh tensor
+        # in place, on the layer's own output tensor (NumpyPredictor._buffers)
         fns = {nn.SiLU: functools.partial(nn.functional.silu, inplace=True), nn.ReLU: torch.relu_}
         if (FEATURES != "goal-frame/1" or not lin or len(mods) != 2 * len(lin) - 1
                 or len(acts) > 1 or not acts <= fns.keys()):

@@ -258,7 +258,7 @@ def _along_plan(dt, ts, poses, x, y, h, j):  # pragma: no cover
 
 @njit(cache=True)
 def _interp(v, xp, fp):  # pragma: no cover
-    """``np.interp(v, xp, fp)`` of one number, increasing ``xp``: numpy's cases and operations (bit for bit)."""
+    """``np.interp(v, xp, fp)`` of one number, non-decreasing ``xp``: numpy's cases and operations (bit for bit)."""
     m = xp.shape[0]
     if m == 1:
         return fp[0]
@@ -538,8 +538,6 @@ def vehicle_clearance(
     side-by-side cars, and a lower bound of the Euclidean distance when the nearest features are two
     corners (conservative).
     """
-    if len(scene.others) == 0:
-        return np.full((*states.shape[:-1], 0), np.inf)
     poses = scene.other_poses(states.shape[-2]) if poses is None else poses
     return _clearances(states, scene.others, scene.params, poses, Heading.of(states) if heading is None else heading)
 

@@ -145,17 +145,15 @@ class VFEMonitor:
         return self._iters_left > 0
 
     def predict(self, state: np.ndarray, action: np.ndarray, p: VehicleParams, dt: float) -> np.ndarray:
-        """Mean next state under the generative model (one state: :func:`~cosim.dynamics.step_one`, same numbers)."""
-        state, action = np.asarray(state, dtype=float), np.asarray(action, dtype=float) * self.gains
-        if state.ndim == 1:
-            return np.array(step_one(state, action, p, dt))
-        return step(state, action, p, dt)
+        """Mean next state under the generative model."""
+        return step(np.asarray(state, dtype=float), np.asarray(action, dtype=float) * self.gains, p, dt)
 
     def standardized_error(self, state: np.ndarray, action: np.ndarray, nxt: np.ndarray, p: VehicleParams,
                            dt: float) -> float:
         """z² of one transition (mean over the 5 dimensions).
 
-        On floats, in numpy's operations and order (the mean of five: their sum left to right, over five).
+        :meth:`predict` of one state on floats (:func:`~cosim.dynamics.step_one`), in numpy's operations and
+        order (the mean of five: their sum left to right, over five).
         """
         pred = step_one(state, (np.asarray(action, dtype=float) * self.gains).tolist(), p, dt)
         z2 = 0.0
