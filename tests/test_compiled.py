@@ -98,15 +98,20 @@ def _scene(others=None, a=None, b=None, convex=True):
                         z if a is None else a, z if b is None else b, convex)
 
 
+def _random_scene(rng, spread: float, others_spread: float):
+    """Rollouts ``[B, T, 5]``, a scene with 1-8 others of random sizes, and the others' poses ``[T, n]``."""
+    B, T, n = rng.integers(1, 40), rng.integers(1, 25), rng.integers(1, 9)
+    states = rng.normal(0, spread, (B, T, 5))
+    others = np.column_stack([rng.normal(0, others_spread, (n, 5)), rng.uniform(1, 8, n), rng.uniform(0.5, 3, n)])
+    scene = _scene(others)
+    return states, scene, scene.other_poses(T)
+
+
 @pytest.mark.parametrize("seed", range(4))
 def test_vehicle_clearance_is_numpy_bit_for_bit(seed):
     rng = np.random.default_rng(seed)
     for _ in range(50):
-        B, T, n = rng.integers(1, 40), rng.integers(1, 25), rng.integers(1, 9)
-        states = rng.normal(0, 5, (B, T, 5))
-        others = np.column_stack([rng.normal(0, 5, (n, 5)), rng.uniform(1, 8, n), rng.uniform(0.5, 3, n)])
-        scene = _scene(others)
-        poses = scene.other_poses(T)
+        states, scene, poses = _random_scene(rng, 5.0, 5.0)
         for s in (states, states[0], states[:, ::-1]):  # a [T, 5] rollout, and a non-contiguous view
             # the cosines of the headings are numpy's in both (Heading.of): the loop has no trigonometry
             same(reward.vehicle_clearance(s, scene, poses), np_vehicle_clearance(s, scene, poses))
@@ -338,11 +343,8 @@ def np_within_reach(states, scene, poses, reach):
 def test_reach_filter_is_numpys_bit_for_bit(seed):
     rng = np.random.default_rng(20 + seed)
     for _ in range(50):
-        B, T, n = rng.integers(1, 40), rng.integers(1, 25), rng.integers(1, 9)
-        states = rng.normal(0, 6, (B, T, 5))
-        others = np.column_stack([rng.normal(0, 15, (n, 5)), rng.uniform(1, 8, n), rng.uniform(0.5, 3, n)])
-        scene = _scene(others)
-        poses = scene.other_poses(T)
+        states, scene, poses = _random_scene(rng, 6.0, 15.0)
+        others, n = scene.others, len(scene.others)
         want, idx = np_within_reach(states, scene, poses, 2.0)
         got = np.empty(n)
         reward._reach_bounds(states, *(np.ascontiguousarray(q) for q in poses[:2]), others[:, 5].copy(),
