@@ -28,7 +28,7 @@ from typing import Any, Literal
 import numpy as np
 from numba import njit
 
-from controllers.base import Action, Controller, params_of, register, warm_up
+from controllers.base import Action, Controller, ego_of, params_of, register, warm_up
 from controllers.efe import EFEConfig, EFEResult, action_nll, expected_free_energy, policy_posterior
 from controllers.reward import HOLD_TOL, Heading, PreferenceConfig, Scene, in_spot, road_frame
 from controllers.vfe import VFEConfig, VFEMonitor
@@ -203,7 +203,7 @@ class NumpyPredictor:
             if len(self._bufs) >= 8:
                 self._bufs.clear()
             feat = torch.empty((n, 9), dtype=torch.float32)
-            outs = [torch.empty((n, w.shape[1]), dtype=torch.float32) for w, _ in self._layers or ()]
+            outs = [torch.empty((n, w.shape[1]), dtype=torch.float32) for w, _ in self._layers]
             bufs = self._bufs[n] = (feat, feat.numpy(), outs, outs[-1].numpy())
         return bufs
 
@@ -406,9 +406,7 @@ class AIFController(Controller):
     def act(self, obs: Observation) -> Action:
         """One decision: VFE update, candidate rollouts, argmin/softmax of G."""
         cfg = self.cfg
-        ego = np.asarray(obs.ego, dtype=float)
-        if not all(map(math.isfinite, obs.ego)):
-            raise ValueError(f"non-finite ego state {obs.ego}")
+        ego = ego_of(obs)
         p = params_of(obs)
         goal = np.asarray(obs.goal, dtype=float)
         if self.prev_ego is not None:

@@ -7,6 +7,7 @@ AV's state, its goal, the drivable area and the other vehicles, all in the ENU c
 from __future__ import annotations
 
 import functools
+import math
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -44,6 +45,13 @@ class Controller(ABC):
     def take_events(self) -> list[dict]:
         """Events since the last call (JSON-serialisable dicts); the process sends them with the command."""
         return []
+
+
+def ego_of(obs: Observation) -> np.ndarray:
+    """The AV's state ``[x, y, vx, vy, h]`` from an observation; ``ValueError`` if any of it is not finite."""
+    if not all(map(math.isfinite, obs.ego)):
+        raise ValueError(f"non-finite ego state {obs.ego}")
+    return np.asarray(obs.ego, dtype=float)
 
 
 def params_of(obs: Observation) -> VehicleParams:

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from controllers.reward import Heading, PreferenceConfig, Scene, numpy_sum, rows, surprise
+from controllers.reward import Heading, PreferenceConfig, Scene, numpy_sum, row, rows, surprise
 
 _LOG_2PI_E = math.log(2 * math.pi * math.e)
 
@@ -66,9 +66,8 @@ def propagate_variance(states: np.ndarray, noise_var: np.ndarray, dt: float, whe
     """
     T = states.shape[-2]
     lead = states.shape[:-1]
-    nv = np.asarray(noise_var, dtype=float)
-    # one level for every state is read as it is; per-state levels as [B, T, 5]
-    nv = nv.reshape(1, 1, 5) if nv.shape == (5,) else rows(nv, (*lead, 5)).reshape(-1, T, 5)
+    # one level [5] for every state is read as it is (one row); per-state levels as a row per state
+    nv = rows(noise_var, (5,) if np.shape(noise_var) == (5,) else (*lead, 5))
     heading = Heading.of(states) if heading is None else heading
     out = np.empty((*lead, 5))
     _propagate(nv, *(rows(q, lead) for q in (steer, heading.speed, heading.cos, heading.sin)),
@@ -78,7 +77,7 @@ def propagate_variance(states: np.ndarray, noise_var: np.ndarray, dt: float, whe
 
 @njit(cache=True)
 def _propagate(nv, steer, v, cos, sin, dt, dt2, half_wb, out):  # pragma: no cover
-    """:func:`propagate_variance` compiled, per rollout ``[B, T]`` (``out`` ``[B, T, 5]``, ``nv`` too or ``[1, 1, 5]``).
+    """:func:`propagate_variance` compiled: ``out`` ``[B, T, 5]``, noise ``nv`` ``[B·T, 5]`` (per state) or ``[1, 5]``.
 
     In the numpy version's operations and order (its cumulative sums run left to right, as these loops),
     so the variances are its to the bit (``tests/test_compiled.py``)::
@@ -89,13 +88,13 @@ def _propagate(nv, steer, v, cos, sin, dt, dt2, half_wb, out):  # pragma: no cov
 
     with ``⁻`` the value before the step's own noise.
     """
-    one = nv.shape[0] == 1 and nv.shape[1] == 1
+    T = out.shape[1]
     for b in range(out.shape[0]):
         var_v = var_h = var_x = var_y = 0.0
         last, k = np.nan, 0.0
-        for t in range(out.shape[1]):
-            bb, tt = (0, 0) if one else (b, t)
-            n_x, n_y, n_vx, n_vy, n_h = nv[bb, tt, 0], nv[bb, tt, 1], nv[bb, tt, 2], nv[bb, tt, 3], nv[bb, tt, 4]
+        for t in range(T):
+            i = row(nv, b * T + t)
+            n_x, n_y, n_vx, n_vy, n_h = nv[i, 0], nv[i, 1], nv[i, 2], nv[i, 3], nv[i, 4]
             q_v = 0.5 * (n_vx + n_vy)
             var_v = q_v if t == 0 else var_v + q_v
             var_v_prev = var_v - q_v
@@ -162,7 +161,7 @@ def _nll(a, m, s, log_s, c, out):  # pragma: no cover
     """:func:`action_nll`, compiled: ``Σ_d ½ z_d² + log s_d + c`` with ``z = (a − m) / s``, in numpy's order."""
     terms = np.empty(a.shape[1])
     for b in range(a.shape[0]):
-        mb, sb = (b if m.shape[0] > 1 else 0), (b if s.shape[0] > 1 else 0)
+        mb, sb = row(m, b), row(s, b)
         for d in range(a.shape[1]):
             z = (a[b, d] - m[mb, d]) / s[sb, d]
             terms[d] = 0.5 * (z * z) + log_s[sb, d] + c

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from controllers.base import Action, Controller, params_of, register, warm_up
+from controllers.base import Action, Controller, ego_of, params_of, register, warm_up
 from controllers.reward import HOLD_TOL, PreferenceConfig, Scene, in_spot, surprise
 from cosim.bus import Observation
 from cosim.dynamics import braking_action, rollout
@@ -60,9 +60,7 @@ class MPPIController(Controller):
     def act(self, obs: Observation) -> Action:
         """One MPPI decision."""
         cfg = self.cfg
-        ego = np.asarray(obs.ego, dtype=float)
-        if not np.all(np.isfinite(ego)):
-            raise ValueError(f"non-finite ego state {obs.ego}")
+        ego = ego_of(obs)
         p = params_of(obs)
         if self.plan is None:
             self.reset(obs)

@@ -577,6 +577,12 @@ def rows(a: np.ndarray | float, shape: tuple[int, ...]) -> np.ndarray:
 
 
 @njit(cache=True)
+def row(a, i):  # pragma: no cover
+    """Row ``i`` of a compiled loop's input ``a``, or its only row: one ``[1, D]`` stands for every row."""
+    return i if a.shape[0] > 1 else 0
+
+
+@njit(cache=True)
 def _support_gaps(st, ec, es, ax, ay, nx, ny, hl, hw, out):  # pragma: no cover
     """:func:`boundary_clearance` in a convex boundary, compiled: states ``[B, T, 5]``, edges ``[m]``, out ``[B, T]``.
 
@@ -768,7 +774,7 @@ def reward(
     ], dtype=float)
     n = c_raw.shape[-1]
     out = np.empty(lead)
-    prev = rows(prev_action, (2,) if np.ndim(prev_action) == 1 else (*lead[:-1], 2))  # [1, 2] or [B, 2]
+    prev = rows(prev_action, np.shape(prev_action))  # one [1, 2] for all rollouts, or one per rollout
     _reward_rows(
         _rollouts(states), rows(actions, actions.shape).reshape(-1, T, 2),
         *(rows(q, lead) for q in (heading.speed, shrink, c_b_raw)),
@@ -828,7 +834,7 @@ def _reward_rows(st, act, v, shrink, c_b_raw, prev, c_raw, grow, mob, spot, infe
     n = c_raw.shape[2]
     hinge = np.empty(n)
     for b in range(st.shape[0]):
-        pb = b if prev.shape[0] > 1 else 0  # one previous action for all rows, or one per row
+        pb = row(prev, b)
         hit_so_far = 0.0
         for t in range(st.shape[1]):
             dx, dy = st[b, t, 0] - gx, st[b, t, 1] - gy
