@@ -19,7 +19,7 @@ from controllers.aif import AIFConfig, AIFController
 from controllers.mpc import MPCConfig, MPPIController
 from controllers.testing import GoalSeekingPredictor, make_observation, parked_cars
 from controllers.vfe import VFEConfig
-from cosim.dynamics import VehicleParams, make_state
+from cosim.core.dynamics import VehicleParams, make_state
 from networks.geometry import parking_lot
 
 

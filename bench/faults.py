@@ -19,7 +19,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from cosim import bus
+from cosim.core import bus
 from cosim.recorder import read_bus_log
 
 ROAD_2AV = """

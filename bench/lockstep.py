@@ -69,7 +69,7 @@ def sumo_alone(scenario: Path, steps: int) -> dict:
     """Worker: the scenario in libsumo with the AV placed each step, no bus; per-step SUMO time."""
     import math
 
-    from cosim import dynamics
+    from cosim.core import dynamics
     from cosim.scenario import load
     from cosim.sumo import start
     from networks.demand import write_routes
@@ -102,7 +102,7 @@ def sumo_alone(scenario: Path, steps: int) -> dict:
 
 def zenoh_pingpong(n: int = 2000) -> dict:
     """Worker: Python zenoh ping-pong between this process and a child on loopback; RTT percentiles."""
-    from cosim import bus
+    from cosim.core import bus
 
     ep = f"tcp/127.0.0.1:{bus.free_tcp_port()}"
     child = subprocess.Popen([sys.executable, __file__, "--worker", "pong", "--endpoint", ep])
@@ -129,7 +129,7 @@ def zenoh_pingpong(n: int = 2000) -> dict:
 
 
 def pong(endpoint: str) -> None:
-    from cosim import bus
+    from cosim.core import bus
 
     with bus.open_session(bus.BusConfig(connect=(endpoint,))) as s:
         pub = s.declare_publisher("bench/pong")

@@ -23,7 +23,7 @@ import torch
 
 from controllers.predictor import ModelConfig, MotionPredictor, SamplerConfig, collect, load_predictor
 from controllers.predictor.model import goal_features
-from cosim.dynamics import VehicleParams
+from cosim.core.dynamics import VehicleParams
 
 
 def bench_sampler(episodes: int, seed: int = 0) -> dict:
@@ -97,7 +97,7 @@ def bench_ablation(batch: int = 1024, reps: int = 300) -> dict:
 def analysis(seed: int = 1, episodes: int = 1000) -> dict:
     """Reversal replay error (noise-free) at two dt, and the persistence analysis quoted in docs/predictor.md."""
     from controllers.predictor import reverse_dataset
-    from cosim import dynamics as dyn
+    from cosim.core import dynamics as dyn
 
     out = {}
     for dt in (0.1, 0.05):

@@ -164,7 +164,7 @@ def _other_kind(other: str, avs: set[str]) -> str:
 def diagnose(run_dir: Path, summary: dict, road: str) -> dict:
     """Per AV: where it ended (road frame s, d, heading error), how long it stood, first collision."""
     import networks
-    from cosim.frames import enu_to_road
+    from cosim.core.frames import enu_to_road
 
     net = networks.get(road)
     ref = net.reference_line

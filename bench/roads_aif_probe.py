@@ -2,7 +2,7 @@
 
     python bench/roads_aif_probe.py --steps 600 --out runs/roads/aif-probe.json
 
-No SUMO, no bus, no traffic: the AV's bicycle model (cosim.dynamics, as in the simulator) and
+No SUMO, no bus, no traffic: the AV's bicycle model (cosim.core.dynamics, as in the simulator) and
 `controllers.aif.AIFController` (unchanged) with the observation built as `cosim run` builds it (goal =
 the current segment's exit pose, the middle of the exit edge when the road is empty; boundary = the
 current segment's polygon; handover when the AV's centre crosses the exit). Variants change only the
@@ -35,8 +35,8 @@ def probe(variant: str, steps: int, seed: int = 0, start_speed: float = 5.0) -> 
 
     import networks
     from controllers.base import make_controller
-    from cosim import dynamics
-    from cosim.bus import SCHEMA_VERSION, Observation, VehicleSpec
+    from cosim.core import dynamics
+    from cosim.core.bus import SCHEMA_VERSION, Observation, VehicleSpec
 
     net = networks.get("unmarked-road")
     segs = net.segments

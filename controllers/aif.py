@@ -9,7 +9,7 @@ Each decision:
    ``⌈T / requery⌉`` times per decision, batched over all candidates), plus ``n_local`` perturbations of
    the previous plan (receding horizon warm start), the plan itself, a hard stop, and six held
    full-lock/straight creeping manoeuvres (so that multi-point turns can start).
-3. **Rollouts** through the bicycle model (:func:`cosim.dynamics.step`, the AV's parameters, the
+3. **Rollouts** through the bicycle model (:func:`cosim.core.dynamics.step`, the AV's parameters, the
    VFE-refined action gains), state noise Σ propagated as diagonal variances.
 4. **EFE** (eq. 32–34, :mod:`controllers.efe`): ``G = Σ_τ risk + λ_amb ambiguity + λ_prior (−log p(a|S;φ))``.
 5. **Action**: the policy posterior ``q(π) = softmax(−γ G)``; act on its argmin, a sample, or its mean
@@ -32,9 +32,9 @@ from controllers.base import Action, Controller, ego_of, params_of, register, wa
 from controllers.efe import EFEConfig, EFEResult, action_nll, expected_free_energy, policy_posterior
 from controllers.reward import HOLD_TOL, Heading, PreferenceConfig, Scene, in_spot, road_frame
 from controllers.vfe import VFEConfig, VFEMonitor
-from cosim.bus import MAX_PLAN, Observation
-from cosim.dynamics import VehicleParams, braking_action, speed_one, wrap_angle
-from cosim.frames import enu_to_lot
+from cosim.core.bus import MAX_PLAN, Observation
+from cosim.core.dynamics import VehicleParams, braking_action, speed_one, wrap_angle
+from cosim.core.frames import enu_to_lot
 
 
 @dataclass(frozen=True)
@@ -458,7 +458,7 @@ class AIFController(Controller):
             n0 = np.minimum(n0, self.pred.state_noise_std)
         noise_var = (n0**2 * noise_scale2)[0]  # [5]: the same at every state of every rollout
         goals = np.repeat(goal[None], K, 0)  # contiguous: the predictor's features take it as it is
-        # the bicycle model of cosim.dynamics.step, kept as (x, y, v, h) along the rollout (the same
+        # the bicycle model of cosim.core.dynamics.step, kept as (x, y, v, h) along the rollout (the same
         # arithmetic without rebuilding [vx, vy] every step; tests/test_aif_run.py compares the two)
         x, y, v, h = xyvh = np.empty((4, B))
         xyvh.T[:] = ego[0], ego[1], speed_one(ego), ego[4]
@@ -504,7 +504,7 @@ class AIFController(Controller):
         fine = np.repeat(seq, k, axis=0)
         self.plan = np.concatenate([fine[1:], fine[-1:]], 0)
         self.prev_action = a
-        # the intended path goes out with the command: the other AVs plan around it (cosim.bus.Vehicle.plan)
+        # the intended path goes out with the command: the other AVs plan around it (cosim.core.bus.Vehicle.plan)
         path = tuple(map(tuple, states[idx, :MAX_PLAN][:, (0, 1, 4)].tolist())) if cfg.share_plan else ()
         return Action(float(a[0]), float(a[1]), path, dt if path else 0.0)
 
@@ -551,7 +551,7 @@ def _goal_frame_features(s, g, pos, spd, out):  # pragma: no cover
 
 @njit(cache=True)
 def _as_states(x, y, v, h, n):  # pragma: no cover
-    """:func:`cosim.dynamics.make_state` of the first ``n`` rollouts' ``(x, y, v, h)`` now, compiled: ``[n, 5]``."""
+    """:func:`cosim.core.dynamics.make_state` of the first ``n`` rollouts' ``(x, y, v, h)``, compiled: ``[n, 5]``."""
     out = np.empty((n, 5))
     for b in range(n):
         out[b, 0], out[b, 1], out[b, 4] = x[b], y[b], h[b]
@@ -591,8 +591,8 @@ def _advance(x, y, v, h, acts, states, r0, r1, t0, t1, stop, p0, prim_v,
     ``x, y, v, h`` ``[B]`` are each candidate's state now (advanced in place); ``states[b, t]`` gets
     ``(x, y, v, ·, h)`` after step ``t``. Row ``stop`` brakes to a stand, rows ``p0:`` of ``prim_v`` track
     their target speed with time constant ``tau``; their throttle is written into ``acts``. The equations
-    are :func:`cosim.dynamics.step`'s on ``(x, y, v, h)`` with the action gains of the VFE monitor
-    (``tests/test_aif_run.py`` compares the rollouts with :func:`cosim.dynamics.rollout`), each operation
+    are :func:`cosim.core.dynamics.step`'s on ``(x, y, v, h)`` with the action gains of the VFE monitor
+    (``tests/test_aif_run.py`` compares the rollouts with :func:`cosim.core.dynamics.rollout`), each operation
     in the order of the numpy loop this replaced: recorded runs re-decide bit for bit (``cosim redecide``,
     docs/performance.md). ``coarse``: a planning step of ``k`` control periods. Explicit Euler over them
     travels ``k·dt_c·v + dt_c²·thr·k(k−1)/2`` on a straight line, so the step moves at the speed of its

@@ -14,8 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cosim.bus import Observation
-from cosim.dynamics import VehicleParams
+from cosim.core.bus import Observation
+from cosim.core.dynamics import VehicleParams
 
 
 @dataclass(frozen=True)
@@ -26,7 +26,7 @@ class Action:
     steer: float
     plan: tuple[tuple[float, float, float], ...] = ()
     """Optional: the intended path, centre poses ``(x, y, h)`` at ``plan_dt``, ``2 plan_dt``, ... after now
-    (sent with the command; the other AVs' controllers see it, ``cosim.bus.Vehicle.plan``)."""
+    (sent with the command; the other AVs' controllers see it, ``cosim.core.bus.Vehicle.plan``)."""
     plan_dt: float = 0.0
 
 
@@ -115,7 +115,7 @@ def warm_up(ctrl: Controller, decisions: int = 3) -> None:
     before step 0 instead of in the first step's latency (a first decision that compiles or loads the
     numba loops takes seconds: past the deadline).
     """
-    from cosim.bus import SCHEMA_VERSION, Vehicle, VehicleSpec
+    from cosim.core.bus import SCHEMA_VERSION, Vehicle, VehicleSpec
 
     p = VehicleParams()
     spec = VehicleSpec(p.length, p.width, p.wheelbase, p.max_accel, p.max_steer, p.max_speed, p.max_reverse_speed)

@@ -12,7 +12,7 @@ import time
 
 from controllers.base import Action, Controller, register
 from controllers.reference import ReferenceController
-from cosim.bus import Observation
+from cosim.core.bus import Observation
 
 
 class SlowController(ReferenceController):

@@ -1,7 +1,7 @@
 """Sampling MPC baseline (MPPI) with the true bicycle model and the AIF controller's reward.
 
 No learned model: ``samples`` action sequences, temporally correlated Gaussian perturbations of the
-previous (shifted) plan, are rolled out through :func:`cosim.dynamics.rollout` with the AV's own
+previous (shifted) plan, are rolled out through :func:`cosim.core.dynamics.rollout` with the AV's own
 parameters; the cost of a sequence is ``Σ_τ −log C_β(S_τ)`` (controllers.reward, the same preference
 as the AIF controller); the plan becomes the softmax(−cost / temperature)-weighted mean of the samples
 (MPPI), refined ``iterations`` times; the first action is applied (receding horizon).
@@ -15,8 +15,8 @@ import numpy as np
 
 from controllers.base import Action, Controller, ego_of, params_of, register, warm_up
 from controllers.reward import HOLD_TOL, PreferenceConfig, Scene, in_spot, surprise
-from cosim.bus import Observation
-from cosim.dynamics import braking_action, rollout
+from cosim.core.bus import Observation
+from cosim.core.dynamics import braking_action, rollout
 
 
 @dataclass(frozen=True)

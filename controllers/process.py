@@ -16,7 +16,7 @@ import time
 from dataclasses import dataclass, field
 
 from controllers.base import make_controller
-from cosim.bus import (
+from cosim.core.bus import (
     SCHEMA_VERSION,
     BusConfig,
     Command,
@@ -29,7 +29,7 @@ from cosim.bus import (
     key_sim,
     open_session,
 )
-from cosim.errors import BadMessage, UserError
+from cosim.core.errors import BadMessage, UserError
 
 
 @dataclass(frozen=True)

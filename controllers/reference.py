@@ -12,8 +12,8 @@ import math
 import numpy as np
 
 from controllers.base import Action, Controller, others_array, params_of, register
-from cosim.bus import Observation
-from cosim.dynamics import speed, wrap_angle
+from cosim.core.bus import Observation
+from cosim.core.dynamics import speed, wrap_angle
 
 LOOKAHEAD_MIN = 2.0
 """Smallest pure-pursuit look-ahead distance [m]."""

@@ -36,8 +36,8 @@ import numpy as np
 from numba import njit
 
 from controllers.base import others_array, params_of
-from cosim.bus import Observation, Vehicle
-from cosim.dynamics import VehicleParams, speed, wrap_angle
+from cosim.core.bus import Observation, Vehicle
+from cosim.core.dynamics import VehicleParams, speed, wrap_angle
 from networks.geometry import PARK_HEADING_TOL, PARK_POSITION_TOL, PARK_SPEED_TOL, goal_errors
 
 
@@ -505,7 +505,7 @@ class Heading:
     cos: np.ndarray
     sin: np.ndarray
     speed: np.ndarray
-    """``vx cos h + vy sin h`` (:func:`cosim.dynamics.speed`)."""
+    """``vx cos h + vy sin h`` (:func:`cosim.core.dynamics.speed`)."""
 
     @classmethod
     def of(cls, states: np.ndarray, cos: np.ndarray | None = None, sin: np.ndarray | None = None) -> Heading:

@@ -3,7 +3,7 @@
 :class:`GoalSeekingPredictor` has the predictor's API (issue 3: ``action_distribution``,
 ``state_noise_std``, ``params``, ``dt``) with a hand-written action distribution that points toward
 the goal, so the AIF controller can be tested without a trained model. :func:`run_episode` drives one
-controller in a walled lot with parked cars, using :func:`cosim.dynamics.step` as the plant and shapely
+controller in a walled lot with parked cars, using :func:`cosim.core.dynamics.step` as the plant and shapely
 for the (independent) collision check; no SUMO, no bus.
 """
 
@@ -17,8 +17,8 @@ import numpy as np
 
 from controllers.base import Controller
 from controllers.reward import in_spot
-from cosim.bus import SCHEMA_VERSION, Observation, Vehicle, VehicleSpec
-from cosim.dynamics import VehicleParams, speed, step, wrap_angle
+from cosim.core.bus import SCHEMA_VERSION, Observation, Vehicle, VehicleSpec
+from cosim.core.dynamics import VehicleParams, speed, step, wrap_angle
 from networks.geometry import Lot, Spot, boundary_coords, vehicle_polygon
 
 

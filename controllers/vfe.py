@@ -1,7 +1,7 @@
 """Variational free energy monitor and bounded online refinement (paper eq. 28, Algorithm 1 lines 14–15).
 
 The AIF controller's one-step generative model of the plant is ``N(S'; f_θ(S, a), diag σ_θ²)`` with
-``f_θ`` the bicycle model (:func:`cosim.dynamics.step`, the AV's declared parameters) driven by the
+``f_θ`` the bicycle model (:func:`cosim.core.dynamics.step`, the AV's declared parameters) driven by the
 action scaled by learned gains ``g = (g_throttle, g_steer)``, and ``σ_θ`` the learned state noise
 (initially the predictor's Σ). ``θ = (log g, log σ)``. Each step the monitor compares the prediction for
 the transition that just happened with the observed state::
@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from cosim.dynamics import VehicleParams, step, step_one, wrap_angle
+from cosim.core.dynamics import VehicleParams, step, step_one, wrap_angle
 
 
 @dataclass(frozen=True)
@@ -152,7 +152,7 @@ class VFEMonitor:
                            dt: float) -> float:
         """z² of one transition (mean over the 5 dimensions).
 
-        :meth:`predict` of one state on floats (:func:`~cosim.dynamics.step_one`), in numpy's operations and
+        :meth:`predict` of one state on floats (:func:`~cosim.core.dynamics.step_one`), in numpy's operations and
         order (the mean of five: their sum left to right, over five).
         """
         pred = step_one(state, (np.asarray(action, dtype=float) * self.gains).tolist(), p, dt)

@@ -1,6 +1,6 @@
 """The ``cosim`` command: it only parses arguments and calls each subsystem's ``main(config) -> int``.
 
-User mistakes (:class:`~cosim.errors.UserError`) print one line naming what is wrong and exit with 2,
+User mistakes (:class:`~cosim.core.errors.UserError`) print one line naming what is wrong and exit with 2,
 without a traceback.
 """
 
@@ -11,8 +11,8 @@ import os
 import sys
 from pathlib import Path
 
-from cosim.bus import add_bus_arguments, bus_config_from_args
-from cosim.errors import FatalError, UserError
+from cosim.core.bus import add_bus_arguments, bus_config_from_args
+from cosim.core.errors import FatalError, UserError
 
 
 def _scenarios(args: argparse.Namespace) -> int:

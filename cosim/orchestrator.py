@@ -35,10 +35,10 @@ import numpy as np
 import shapely
 
 import networks
-from cosim import bus as busmod
-from cosim import dynamics, sumo
-from cosim.bus import SCHEMA_VERSION, BusConfig, Command, Observation, Vehicle, VehicleSpec
-from cosim.errors import BadMessage, FatalError, UserError
+from cosim.core import bus as busmod
+from cosim.core import dynamics, sumo
+from cosim.core.bus import SCHEMA_VERSION, BusConfig, Command, Observation, Vehicle, VehicleSpec
+from cosim.core.errors import BadMessage, FatalError, UserError
 from cosim.recorder import Recorder, plot_trajectories
 from cosim.scenario import Scenario
 from cosim.scenario import load as load_scenario

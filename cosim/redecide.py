@@ -24,8 +24,8 @@ from pathlib import Path
 
 import msgspec
 
-from cosim.bus import Command, Observation, decode
-from cosim.errors import BadMessage, FatalError, UserError
+from cosim.core.bus import Command, Observation, decode
+from cosim.core.errors import BadMessage, FatalError, UserError
 from cosim.recorder import read_bus_log
 
 OWN_REJECTS = ("out_of_range", "oversized")

@@ -35,8 +35,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from cosim.dynamics import VehicleParams
-from cosim.errors import UserError
+from cosim.core.dynamics import VehicleParams
+from cosim.core.errors import UserError
 from networks.demand import Flow, Parked
 
 if sys.version_info >= (3, 11):

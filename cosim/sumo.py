@@ -1,7 +1,7 @@
 """The one SUMO adapter: libsumo in-process by default, TraCI + sumo-gui with ``gui=True``.
 
 This is the only module that imports libsumo or traci, and it does so inside :func:`start`: nothing
-happens at import time. Results leave this module in the ENU centre frame (:mod:`cosim.frames`): the
+happens at import time. Results leave this module in the ENU centre frame (:mod:`cosim.core.frames`): the
 whole network as one columnar :class:`World` per step (what the simulator reads), or
 :class:`SumoVehicle` records of it.
 """
@@ -14,8 +14,8 @@ from typing import Any
 
 import numpy as np
 
-from cosim.errors import FatalError
-from cosim.frames import centre_to_sumo, sumo_to_centre
+from cosim.core.errors import FatalError
+from cosim.core.frames import centre_to_sumo, sumo_to_centre
 
 # TraCI variable ids (traci/constants.py); libsumo uses the same numbers.
 _VAR_SPEED = 0x40

@@ -16,7 +16,7 @@ from numpy.typing import ArrayLike
 from shapely.geometry import Polygon, box
 from shapely.geometry.base import BaseGeometry
 
-from cosim.dynamics import wrap_angle
+from cosim.core.dynamics import wrap_angle
 
 
 @dataclass(frozen=True)

@@ -228,7 +228,7 @@ class Network:
     source: NetSource = field(repr=False)
     """The SUMO source this network is built from."""
     reference_line: LineString | None = field(default=None, repr=False)
-    """Roads: the line the road frame ``(s, d)`` is measured against (:mod:`cosim.frames`), in the AV's
+    """Roads: the line the road frame ``(s, d)`` is measured against (:mod:`cosim.core.frames`), in the AV's
     direction of travel; ``None`` for lots."""
     roadside: tuple[RoadsideSpot, ...] = ()
     """Roads: shoulder places for ``Parked`` cars (ids ``P0, P1, ...``)."""

@@ -1,7 +1,7 @@
 """Roads without lane markings from parameters: length, curvature, width, layout, narrowing, shoulder parking.
 
 Frame: ENU metres. Every road has a reference line (``Network.reference_line``) in the AV's direction of
-travel ("eastbound" below, whatever its heading); the road frame ``(s, d)`` of :mod:`cosim.frames` is
+travel ("eastbound" below, whatever its heading); the road frame ``(s, d)`` of :mod:`cosim.core.frames` is
 measured against it, ``d`` positive to the left. Layouts:
 
 - ``two-lane``: one wide lane per direction, the AV's on ``d`` in ``[-w, 0]``, the oncoming one on
@@ -23,7 +23,7 @@ from typing import Literal
 import numpy as np
 from shapely.geometry import LineString
 
-from cosim import frames
+from cosim.core import frames
 from networks.geometry import Spot
 from networks.network import NetSource, Network, PlainEdge, PlainNode, RoadsideSpot
 from networks.segmenter import segment_road

@@ -1,6 +1,6 @@
 """Cut a road into segments and present the AV's current segment as a parking lot (pure, no SUMO).
 
-Frames (:mod:`cosim.frames`): ENU metres; the road frame ``(s, d)`` against the road's reference line
+Frames (:mod:`cosim.core.frames`): ENU metres; the road frame ``(s, d)`` against the road's reference line
 (``s`` arc length, ``d`` positive left of the direction of travel); the lot frame with the segment's entry
 pose as origin.
 
@@ -22,8 +22,8 @@ import numpy as np
 import shapely
 from shapely.geometry import LineString, Polygon
 
-from cosim import frames
-from cosim.bus import Vehicle
+from cosim.core import frames
+from cosim.core.bus import Vehicle
 from networks.geometry import Pose, Segment, footprints
 from networks.vtypes import AV_PARAMS
 
@@ -153,10 +153,10 @@ def _pose_at(coords: np.ndarray, vertex_s: np.ndarray, s: float, d: float) -> Po
     if len(k) and 0 < k[0] < len(coords) - 1:
         j = int(k[0])
         a, b = coords[j] - coords[j - 1], coords[j + 1] - coords[j]
-        turn = frames._wrap(math.atan2(b[1], b[0]) - math.atan2(a[1], a[0]))
+        turn = frames.wrap(math.atan2(b[1], b[0]) - math.atan2(a[1], a[0]))
         h = math.atan2(a[1], a[0]) + 0.5 * turn
         m = d / math.cos(turn / 2)
-        return Pose(float(coords[j, 0] - m * math.sin(h)), float(coords[j, 1] + m * math.cos(h)), frames._wrap(h))
+        return Pose(float(coords[j, 0] - m * math.sin(h)), float(coords[j, 1] + m * math.cos(h)), frames.wrap(h))
     return Pose(*frames.road_to_enu(coords, s, d))
 
 
@@ -193,7 +193,7 @@ class LotView:
     boundary: Polygon
     """Drivable area: the segment's polygon [m]."""
     origin: Pose
-    """The segment's entry pose: origin of the lot frame (:func:`cosim.frames.enu_to_lot`)."""
+    """The segment's entry pose: origin of the lot frame (:func:`cosim.core.frames.enu_to_lot`)."""
     goal: Pose
     """Goal pose on the exit edge, heading along the road there [m, rad]."""
     goal_offset: float
@@ -218,7 +218,7 @@ def lot_view(
     """Build the lot of ``segment`` for an AV in state ``av_state = [x, y, vx, vy, h]`` (ENU centre).
 
     ``others`` are objects with ``id, x, y, vx, vy, h, length, width`` (and optionally ``kind``), e.g.
-    :class:`cosim.bus.Vehicle`. The goal: ``samples`` lateral offsets across the exit edge (keeping the AV
+    :class:`cosim.core.bus.Vehicle`. The goal: ``samples`` lateral offsets across the exit edge (keeping the AV
     ``margin`` [m] inside it); an offset is free when an AV footprint there, grown by ``margin``, touches
     no neighbour's footprint now nor at the AV's arrival (constant-velocity prediction over the AV's
     distance to the exit at its current speed, at least 1 m/s, at most 10 s); the free offset closest to

@@ -2,14 +2,14 @@
 
 Sizes are body length x width [m]; SUMO reports a vehicle's position at its front bumper, so whoever
 converts to a centre frame reads ``length`` from here (humans) or from
-:class:`cosim.dynamics.VehicleParams` (the AV).
+:class:`cosim.core.dynamics.VehicleParams` (the AV).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-from cosim.dynamics import VehicleParams
+from cosim.core.dynamics import VehicleParams
 
 
 @dataclass(frozen=True)

@@ -7,7 +7,7 @@ import pytest
 import zenoh
 from hypothesis import settings
 
-from cosim import bus
+from cosim.core import bus
 
 # Property tests draw the same examples on every run (same seed, same result: a CI run cannot go red on a
 # newly drawn case); `HYPOTHESIS_PROFILE=explore make test` draws new ones, and a case it finds becomes an

@@ -7,7 +7,7 @@ import pytest
 
 from controllers.aif import AIFConfig, AIFController
 from controllers.testing import GoalSeekingPredictor, make_observation, run_episode
-from cosim.dynamics import VehicleParams, make_state
+from cosim.core.dynamics import VehicleParams, make_state
 from networks.geometry import parking_lot
 
 LOT = parking_lot("t", 3)
@@ -50,8 +50,8 @@ def test_predictor_is_queried_a_bounded_number_of_times():
 def test_avoids_a_car_close_ahead():
     # 3 m/s toward a parked car 1.2 m ahead: the controller must brake (and may swerve), never hit it
     from controllers.reward import Scene, vehicle_clearance
-    from cosim.bus import Vehicle
-    from cosim.dynamics import step
+    from cosim.core.bus import Vehicle
+    from cosim.core.dynamics import step
 
     p = VehicleParams()
     s = make_state(8.0, 9.5, 3.0, 0.0)
@@ -109,7 +109,7 @@ def test_reentry_subgoal_state_machine():
 
 
 def test_unstick_state_machine():
-    from cosim.bus import Vehicle
+    from cosim.core.bus import Vehicle
 
     p = VehicleParams()
     spot = SPOTS["B1"]
@@ -148,7 +148,7 @@ def test_non_finite_observation_is_rejected():
 
 def test_the_shared_path_fits_the_bus():
     # the chosen rollout goes out with the command; a horizon longer than the bus takes is cut to MAX_PLAN
-    from cosim.bus import MAX_PLAN, SCHEMA_VERSION, Command, decode, encode
+    from cosim.core.bus import MAX_PLAN, SCHEMA_VERSION, Command, decode, encode
 
     p = VehicleParams()
     for horizon in (20, MAX_PLAN + 6):

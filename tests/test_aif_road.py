@@ -16,8 +16,8 @@ from shapely.ops import unary_union
 
 import networks
 from controllers.reward import _chain_nearest, boundary_edges, road_walls
-from cosim.bus import SCHEMA_VERSION, Observation, Vehicle, VehicleSpec
-from cosim.dynamics import VehicleParams, make_state, step, wrap_angle
+from cosim.core.bus import SCHEMA_VERSION, Observation, Vehicle, VehicleSpec
+from cosim.core.dynamics import VehicleParams, make_state, step, wrap_angle
 from networks.geometry import vehicle_polygon
 
 

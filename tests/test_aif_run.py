@@ -13,8 +13,8 @@ torch = pytest.importorskip("torch")
 from controllers.aif import AIFConfig, AIFController, NumpyPredictor  # noqa: E402
 from controllers.predictor import ModelConfig, MotionPredictor, load_predictor  # noqa: E402
 from controllers.testing import make_observation, parked_cars, run_avs, run_episode  # noqa: E402
-from cosim.bus import Command, Observation, decode  # noqa: E402
-from cosim.dynamics import VehicleParams, make_state, rollout  # noqa: E402
+from cosim.core.bus import Command, Observation, decode  # noqa: E402
+from cosim.core.dynamics import VehicleParams, make_state, rollout  # noqa: E402
 from cosim.recorder import read_bus_log  # noqa: E402
 from networks.geometry import parking_lot  # noqa: E402
 

@@ -7,7 +7,7 @@ import numpy as np
 from controllers.aif import AIFConfig, AIFController
 from controllers.testing import GoalSeekingPredictor, run_episode
 from controllers.vfe import VFEConfig, VFEMonitor, threshold_from_validation
-from cosim.dynamics import VehicleParams, make_state, step
+from cosim.core.dynamics import VehicleParams, make_state, step
 from networks.geometry import parking_lot
 
 NOISE = np.array([0.02, 0.02, 0.05, 0.05, 0.01])

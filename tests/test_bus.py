@@ -6,8 +6,8 @@ import pytest
 import zenoh
 from conftest import spawn_controller, wait_alive
 
-from cosim import bus
-from cosim.errors import BadMessage
+from cosim.core import bus
+from cosim.core.errors import BadMessage
 
 SPEC = bus.VehicleSpec(4.5, 1.8, 2.7, 5.0, 0.78, 15.0, 5.0)
 

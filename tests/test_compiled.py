@@ -15,7 +15,7 @@ import pytest
 
 from controllers import efe, reward
 from controllers.aif import NumpyPredictor, _goal_frame_features
-from cosim.dynamics import VehicleParams
+from cosim.core.dynamics import VehicleParams
 
 P = VehicleParams()
 _x = np.random.default_rng(0).uniform(-10, 10, 20000)
@@ -238,8 +238,8 @@ def test_action_heads_are_numpy_bit_for_bit():
 
 
 def test_rollout_is_the_numpy_step_bit_for_bit():
-    """cosim.dynamics.rollout on numpy arrays (compiled) == step after step (numpy), for MPPI's batches."""
-    from cosim import dynamics as d
+    """cosim.core.dynamics.rollout on numpy arrays (compiled) == step after step (numpy), for MPPI's batches."""
+    from cosim.core import dynamics as d
 
     rng = np.random.default_rng(11)
     for p in (P, d.VehicleParams(wheelbase=3.5, max_speed=8.0, max_reverse_speed=0.0)):
@@ -366,7 +366,7 @@ def np_plan_track(v, now):
 
 
 def test_plan_track_is_numpys_bit_for_bit():
-    from cosim.bus import Vehicle
+    from cosim.core.bus import Vehicle
 
     rng = np.random.default_rng(23)
     for m in (1, 2, 7, 20):
@@ -420,7 +420,7 @@ def test_one_previous_action_is_the_same_as_it_broadcast():
 
 def test_the_vfe_error_on_floats_is_numpys_bit_for_bit():
     from controllers.vfe import VFEConfig, VFEMonitor
-    from cosim.dynamics import wrap_angle
+    from cosim.core.dynamics import wrap_angle
 
     rng = np.random.default_rng(28)
     mon = VFEMonitor(rng.uniform(0.01, 0.2, 5), VFEConfig())

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from cosim import bus
+from cosim.core import bus
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "docs" / "examples"
 CONFIGS = sorted(EXAMPLES.glob("*.json5"))

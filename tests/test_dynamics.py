@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from cosim import dynamics as d
+from cosim.core import dynamics as d
 
 P = d.VehicleParams()
 DT = 0.05

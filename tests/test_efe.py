@@ -19,8 +19,8 @@ from controllers.reward import (
     vehicle_clearance,
 )
 from controllers.testing import make_observation, parked_cars
-from cosim.bus import Vehicle
-from cosim.dynamics import VehicleParams, make_state, rollout
+from cosim.core.bus import Vehicle
+from cosim.core.dynamics import VehicleParams, make_state, rollout
 from networks.geometry import parking_lot
 
 P = VehicleParams()
@@ -206,7 +206,7 @@ ROAD = ((600.0, 0.0), (800.0, 0.0), (800.0, -4.5), (600.0, -4.5))
 
 
 def road_obs(others, ego=(700.0, -2.25, 13.0, 0.0), kind="exit"):
-    from cosim.bus import SCHEMA_VERSION, Observation, VehicleSpec
+    from cosim.core.bus import SCHEMA_VERSION, Observation, VehicleSpec
 
     spec = VehicleSpec(P.length, P.width, P.wheelbase, P.max_accel, P.max_steer, P.max_speed, P.max_reverse_speed)
     return Observation(SCHEMA_VERSION, "t", 0, 0.0, 0.1, "av0", tuple(map(float, make_state(*ego))),
@@ -267,7 +267,7 @@ def test_a_shared_heading_gives_the_terms_bit_for_bit():
     # expected_free_energy computes cos h, sin h and the speed once (reward.Heading) for every term; each term
     # alone computes them itself: the two must agree exactly, in a lot (convex boundary) and on a road (walls)
     from controllers.reward import Heading
-    from cosim.dynamics import speed
+    from cosim.core.dynamics import speed
 
     rng = np.random.default_rng(7)
     others = [Vehicle("h0", "car", 712.0, -1.0, 11.0, 0.5, 0.05, 4.5, 1.8),

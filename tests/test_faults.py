@@ -7,7 +7,7 @@ import subprocess
 import sys
 import time
 
-from cosim import bus
+from cosim.core import bus
 
 ROAD_2AV = """
 network = "unmarked-road"

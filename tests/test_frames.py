@@ -4,7 +4,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from cosim import frames
+from cosim.core import frames
 
 angles = st.floats(-720, 720, allow_nan=False)
 coords = st.floats(-1e4, 1e4, allow_nan=False)

@@ -1,4 +1,4 @@
-"""Property-based tests over every bus decoder (``cosim.bus.decode`` for Observation and Command).
+"""Property-based tests over every bus decoder (``cosim.core.bus.decode`` for Observation and Command).
 
 The contract: whatever bytes arrive, ``decode`` returns a valid message (right type, current schema
 version, step >= 0, every number finite) or raises ``BadMessage`` with a reason from a fixed set. Any
@@ -12,8 +12,8 @@ import pytest
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
-from cosim import bus
-from cosim.errors import BadMessage
+from cosim.core import bus
+from cosim.core.errors import BadMessage
 
 REASONS = {"malformed", "version", "non_finite", "bad_step"}
 KINDS = [bus.Observation, bus.Command]

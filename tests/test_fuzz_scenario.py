@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 
 import networks
 from cosim import scenario
-from cosim.errors import UserError
+from cosim.core.errors import UserError
 
 FUZZ = settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 SOURCE = "fuzz/scenario.toml"

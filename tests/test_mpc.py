@@ -7,7 +7,7 @@ import numpy as np
 from controllers.base import make_controller
 from controllers.mpc import MPPIController
 from controllers.testing import run_episode
-from cosim.dynamics import make_state
+from cosim.core.dynamics import make_state
 from networks.geometry import parking_lot
 
 LOT = parking_lot("t", 3)

@@ -12,7 +12,7 @@ import libsumo
 import pytest
 
 import networks
-from cosim import frames
+from cosim.core import frames
 from networks.demand import BACKLOG_WARN, HUMAN_TYPES, Flow, Parked, insertion_backlog, write_routes
 from networks.network import sumo_binary
 from networks.road import unmarked_road

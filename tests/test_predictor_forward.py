@@ -16,7 +16,7 @@ from controllers.predictor.forward import (
     outside_wall,
     save_dataset,
 )
-from cosim import dynamics as dyn
+from cosim.core import dynamics as dyn
 from networks.geometry import parking_lot, vehicle_polygon
 
 P = dyn.VehicleParams()

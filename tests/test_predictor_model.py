@@ -23,7 +23,7 @@ from controllers.predictor import (
 from controllers.predictor.evaluate import coverage, evaluate, variance_scale
 from controllers.predictor.model import censored_gaussian_nll
 from controllers.predictor.reverse import Transitions
-from cosim import dynamics as dyn
+from cosim.core import dynamics as dyn
 
 P = dyn.VehicleParams()
 

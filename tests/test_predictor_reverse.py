@@ -4,7 +4,7 @@ import numpy as np
 
 from controllers.predictor.forward import SamplerConfig, collect
 from controllers.predictor.reverse import reverse_dataset, reverse_state
-from cosim import dynamics as dyn
+from cosim.core import dynamics as dyn
 
 P = dyn.VehicleParams()
 

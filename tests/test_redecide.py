@@ -15,7 +15,7 @@ import pytest
 pytest.importorskip("torch")
 
 from cosim import cli  # noqa: E402
-from cosim.bus import Command, decode, encode  # noqa: E402
+from cosim.core.bus import Command, decode, encode  # noqa: E402
 from cosim.recorder import read_bus_log  # noqa: E402
 from cosim.redecide import redecide  # noqa: E402
 

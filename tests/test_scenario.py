@@ -5,7 +5,7 @@ import pytest
 
 import networks
 from cosim import scenario
-from cosim.errors import UserError
+from cosim.core.errors import UserError
 
 GOOD = """
 network = "parking-6x4"

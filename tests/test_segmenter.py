@@ -1,4 +1,4 @@
-"""networks.segmenter and the road/lot frames of cosim.frames: pure, no SUMO."""
+"""networks.segmenter and the road/lot frames of cosim.core.frames: pure, no SUMO."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 from shapely.geometry import LineString, Point
 
 import networks
-from cosim import frames
+from cosim.core import frames
 from networks.road import reference_line, road_network
 from networks.segmenter import lot_view, segment_road
 

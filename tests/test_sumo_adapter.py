@@ -3,7 +3,7 @@ import sys
 
 import pytest
 
-from cosim.errors import FatalError
+from cosim.core.errors import FatalError
 
 
 def test_importing_the_adapter_starts_nothing():
@@ -41,11 +41,11 @@ def test_round_trip_of_a_placed_vehicle(tmp_path):
 
 
 def test_columnar_world_equals_what_sumo_reports_per_vehicle(tmp_path):
-    """world(): one row per vehicle, equal to SUMO's own per-vehicle getters converted by cosim.frames."""
+    """world(): one row per vehicle, equal to SUMO's own per-vehicle getters converted by cosim.core.frames."""
     import math
 
     import networks
-    from cosim.frames import sumo_to_centre
+    from cosim.core.frames import sumo_to_centre
     from cosim.scenario import load
     from cosim.sumo import COLUMNS, start
     from networks.demand import write_routes

@@ -1,6 +1,6 @@
 """zenoh TLS, mTLS and access control through ``--config``, on loopback, with certificates made here.
 
-Every side gets a zenoh JSON5 file, opened through ``cosim.bus.BusConfig(config_file=...)`` exactly as
+Every side gets a zenoh JSON5 file, opened through ``cosim.core.bus.BusConfig(config_file=...)`` exactly as
 ``cosim run --config`` and ``cosim controller --config`` open theirs. Keys are zenoh 1.10's
 (``transport/link/tls/{root_ca_certificate, listen_certificate, listen_private_key, enable_mtls,
 connect_certificate, connect_private_key}``; unknown keys are rejected by zenoh, so a typo fails here).
@@ -17,7 +17,7 @@ import zenoh
 from conftest import spawn_controller, wait_alive
 from test_bus import make_cmd, make_obs
 
-from cosim import bus
+from cosim.core import bus
 
 x509 = pytest.importorskip("cryptography.x509")
 from cryptography.hazmat.primitives import hashes, serialization  # noqa: E402

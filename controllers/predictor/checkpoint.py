@@ -7,7 +7,7 @@ from pathlib import Path
 
 import torch
 
-from cosim.dynamics import VehicleParams
+from cosim.core.dynamics import VehicleParams
 
 from .errors import PredictorError
 from .model import FEATURE_DIM, FEATURES, ModelConfig, MotionPredictor

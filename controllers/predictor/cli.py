@@ -8,7 +8,7 @@ import sys
 import time
 from pathlib import Path
 
-from cosim.errors import UserError
+from cosim.core.errors import UserError
 
 from .errors import PredictorError
 

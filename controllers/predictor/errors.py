@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from cosim.errors import UserError
+from cosim.core.errors import UserError
 
 
 class PredictorError(UserError):

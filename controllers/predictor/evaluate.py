@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from cosim import dynamics as dyn
+from cosim.core import dynamics as dyn
 
 from .model import MotionPredictor, wrapped_error
 from .reverse import Transitions

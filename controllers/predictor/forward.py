@@ -11,7 +11,7 @@ against shapely).
 
 Mirrored speed bounds: the sampler drives with forward and reverse speed bounds swapped (forward up to
 ``v_rev``, reversing up to ``v_max``), so that the time-reversed drive, whose signed speed is the negated
-forward speed, stays inside the real bounds ``[-v_rev, v_max]`` of :class:`cosim.dynamics.VehicleParams`
+forward speed, stays inside the real bounds ``[-v_rev, v_max]`` of :class:`cosim.core.dynamics.VehicleParams`
 (docs/predictor.md, "Speed bounds").
 """
 
@@ -29,8 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
-from cosim import dynamics as dyn
-from cosim.dynamics import VehicleParams
+from cosim.core import dynamics as dyn
+from cosim.core.dynamics import VehicleParams
 from networks.geometry import Lot, parking_lot
 
 from .errors import PredictorError

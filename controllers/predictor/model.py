@@ -3,7 +3,7 @@
 - Encoder ``p(a'_{t-1} | S'_t, θ', l'; φ)``: an MLP on goal-relative features (:func:`goal_features`) giving
   a Gaussian over ``[throttle, steer]`` (mean, std).
 - Reparameterised sample ``z = μ + σ ξ``.
-- Decoder: :func:`cosim.dynamics.step` (the project's one bicycle model, which clips ``z`` to the bounds)
+- Decoder: :func:`cosim.core.dynamics.step` (the project's one bicycle model, which clips ``z`` to the bounds)
   plus learned plant noise ``ε ~ N(0, diag(Σ))``, ``Σ^{1/2} =`` :attr:`MotionPredictor.state_noise_std`.
 
 The predictive next-state distribution is the action distribution pushed through the decoder by Monte
@@ -20,8 +20,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from cosim import dynamics as dyn
-from cosim.dynamics import VehicleParams
+from cosim.core import dynamics as dyn
+from cosim.core.dynamics import VehicleParams
 
 FEATURES = "goal-frame/1"
 """Name and version of :func:`goal_features`; a checkpoint with another value is refused."""

@@ -23,8 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cosim import dynamics as dyn
-from cosim.dynamics import VehicleParams
+from cosim.core import dynamics as dyn
+from cosim.core.dynamics import VehicleParams
 
 from .forward import Dataset
 

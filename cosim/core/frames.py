@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from cosim.dynamics import wrap_angle
+from cosim.core.dynamics import wrap_angle
 
 
 def compass_to_heading(angle_deg: float) -> float:
@@ -75,7 +75,7 @@ def road_to_enu(ref: Any, s: float, d: float, dh: float = 0.0) -> tuple[float, f
     ux, uy = u[i]
     x = pts[i, 0] + t * ux - d * uy
     y = pts[i, 1] + t * uy + d * ux
-    return float(x), float(y), _wrap(math.atan2(uy, ux) + dh)
+    return float(x), float(y), wrap(math.atan2(uy, ux) + dh)
 
 
 def enu_to_road(ref: Any, x: float, y: float, h: float = 0.0) -> tuple[float, float, float]:
@@ -105,7 +105,7 @@ def enu_to_road(ref: Any, x: float, y: float, h: float = 0.0) -> tuple[float, fl
     along = float(rel[i] @ u[i])
     if (i == 0 and along < 0) or (i == len(lengths) - 1 and along > lengths[i]):
         s = starts[i] + along  # beyond the ends: extrapolate, as road_to_enu does
-    return float(s), float(d), _wrap(h - math.atan2(uy, ux))
+    return float(s), float(d), wrap(h - math.atan2(uy, ux))
 
 
 def enu_to_lot(origin: tuple[float, float, float], x: float, y: float, h: float) -> tuple[float, float, float]:
@@ -113,14 +113,14 @@ def enu_to_lot(origin: tuple[float, float, float], x: float, y: float, h: float)
     x0, y0, h0 = origin
     c, s = math.cos(h0), math.sin(h0)
     dx, dy = x - x0, y - y0
-    return c * dx + s * dy, -s * dx + c * dy, _wrap(h - h0)
+    return c * dx + s * dy, -s * dx + c * dy, wrap(h - h0)
 
 
 def lot_to_enu(origin: tuple[float, float, float], xl: float, yl: float, hl: float) -> tuple[float, float, float]:
     """Lot-frame pose → ENU; inverse of :func:`enu_to_lot`."""
     x0, y0, h0 = origin
     c, s = math.cos(h0), math.sin(h0)
-    return x0 + c * xl - s * yl, y0 + s * xl + c * yl, _wrap(hl + h0)
+    return x0 + c * xl - s * yl, y0 + s * xl + c * yl, wrap(hl + h0)
 
 
 def velocity_enu_to_lot(origin: tuple[float, float, float], vx: float, vy: float) -> tuple[float, float]:
@@ -135,5 +135,6 @@ def velocity_lot_to_enu(origin: tuple[float, float, float], vx: float, vy: float
     return c * vx - s * vy, s * vx + c * vy
 
 
-def _wrap(h: float) -> float:
+def wrap(h: float) -> float:
+    """Wrap an angle [rad] into ``[-pi, pi)`` as a Python float."""
     return float(wrap_angle(h))

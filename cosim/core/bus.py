@@ -25,7 +25,7 @@ from typing import Any
 
 import msgspec
 
-from cosim.errors import BadMessage, UserError
+from cosim.core.errors import BadMessage, UserError
 
 SCHEMA_VERSION = 2
 """Bumped on every incompatible change of a message struct (2: intended paths, ``plan``)."""
@@ -57,7 +57,7 @@ class Vehicle(msgspec.Struct, array_like=True, frozen=True):
 
 
 class VehicleSpec(msgspec.Struct, array_like=True, frozen=True):
-    """The AV's physical parameters (``cosim.dynamics.VehicleParams`` on the wire)."""
+    """The AV's physical parameters (``cosim.core.dynamics.VehicleParams`` on the wire)."""
 
     length: float
     width: float
