@@ -67,12 +67,12 @@ def load_predictor(path: str | Path | None = None) -> MotionPredictor:
     try:
         mc = dict(blob["model_config"])
         mc["init_noise_std"] = tuple(mc["init_noise_std"])
-        mc.setdefault("activation", "silu")  # checkpoints from before ModelConfig.activation were SiLU
+        mc.setdefault("activation", "silu")  # a checkpoint without ModelConfig.activation is SiLU
         config = ModelConfig(**mc)
         params = VehicleParams(**blob["params"])
         pred = MotionPredictor(params, float(blob["dt"]), config)
         state = dict(blob["state_dict"])
-        state.setdefault("std_scale", torch.ones(5))  # checkpoints from before the calibration: uncalibrated
+        state.setdefault("std_scale", torch.ones(5))  # a checkpoint without std_scale is uncalibrated
         pred.load_state_dict(state)
     except (KeyError, TypeError, ValueError, RuntimeError) as e:
         raise PredictorError(path, f"checkpoint config does not match this code: {e}") from None

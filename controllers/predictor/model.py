@@ -83,7 +83,7 @@ class ModelConfig:
     layers: int = 2
     """Number of hidden layers."""
     activation: str = "relu"
-    """Hidden-layer nonlinearity, a key of :data:`ACTIVATIONS` (checkpoints written before this field: SiLU)."""
+    """Hidden-layer nonlinearity, a key of :data:`ACTIVATIONS` (SiLU for a checkpoint without this field)."""
     sigma_floor: float = 1e-3
     """Smallest action std, as a fraction of the half-range (keeps eq. 23's log finite)."""
     reg_eps: float = 1e-3
