@@ -7,7 +7,7 @@ TORCH  ?= torch==2.13.0
 BIN     = $(VENV)/bin
 OUT    ?= runs/demo
 
-.PHONY: demo test lint bench install clean
+.PHONY: demo test test-fast lint bench install clean
 
 $(BIN)/.installed: pyproject.toml Makefile
 	$(PYTHON) -m venv $(VENV)
@@ -26,6 +26,9 @@ test: $(BIN)/.installed
 	$(BIN)/ruff check cosim networks controllers tests bench
 	$(BIN)/lint-imports
 	$(BIN)/python -m pytest -q
+
+test-fast: $(BIN)/.installed  # the unit tier: every test not marked slow
+	$(BIN)/python -m pytest -m "not slow" -q
 
 bench: $(BIN)/.installed
 	$(BIN)/python bench/lockstep.py

@@ -40,6 +40,7 @@ def test_road_walls_leave_both_ends_open(name, joined):
                 assert d > 1.0, (name, i, joined, p, d)
 
 
+@pytest.mark.slow
 def test_aif_drives_through_road_segments(tmp_path):
     out = tmp_path / "run"
     r = subprocess.run([sys.executable, "-m", "cosim", "run", "unmarked-road", "--controller", "aif", "--seed", "1",

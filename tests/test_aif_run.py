@@ -111,6 +111,7 @@ def test_staging_pose_is_planned_with_a_plain_distance(pred):
     assert out.parked and not out.collided and out.states[:, 1].max() > 7.5
 
 
+@pytest.mark.slow
 def test_unstick_breaks_a_standoff(pred):
     # parking-10x6 seed 2 at 10 s before the unstick existed: av0 parked in B1; av1 (to T3) and av2 (to B4)
     # face each other in the aisle, each padding the other by the growing margin, and fidget in place for
@@ -137,6 +138,7 @@ def test_unstick_breaks_a_standoff(pred):
     assert first[1] is not None and (first[2] is None or first[2] > first[1])
 
 
+@pytest.mark.slow
 def test_parks_one_av_in_an_empty_lot(tmp_path):
     scen = tmp_path / "one.toml"
     scen.write_text('name = "aif-one"\nnetwork = "parking-6x4"\nseed = 1\nsteps = 300\n\n'
@@ -149,6 +151,7 @@ def test_parks_one_av_in_an_empty_lot(tmp_path):
     assert av["decision_ms"]["p50"] < 50  # a loose bound: the machine is shared
 
 
+@pytest.mark.slow
 def test_two_avs_park_without_collisions(tmp_path):
     s, _ = cosim_run(tmp_path, "parking-6x4", "--seed", "3", "--steps", "400")
     assert s["collisions"] == 0 and s["fallback_steps"] == 0
@@ -168,6 +171,7 @@ def test_two_avs_park_without_collisions(tmp_path):
     assert cmds > 10 and relayed > 10
 
 
+@pytest.mark.slow
 def test_refinement_events_reach_the_run_log(tmp_path):
     # process noise well above the predictor's Σ: the VFE monitor triggers and refines; both are logged
     scen = tmp_path / "noisy.toml"
@@ -191,6 +195,7 @@ def test_refinement_events_reach_the_run_log(tmp_path):
     assert len(same) > 50 and all(same), same.count(False)
 
 
+@pytest.mark.slow
 def test_a_spot_is_approached_via_the_aisle(pred):
     # parking-10x6 seed 5 at 4 s (session 5's code): av0, bound for B1, comes from the right down into the
     # free space B4 at 2.2 m/s, heading for B1 along the row. Without the approach rule it wedges itself in B3

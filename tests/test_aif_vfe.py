@@ -3,6 +3,7 @@
 import math
 
 import numpy as np
+import pytest
 
 from controllers.aif import AIFConfig, AIFController
 from controllers.testing import GoalSeekingPredictor, run_episode
@@ -39,6 +40,7 @@ def test_calibrated_plant_never_triggers():
     assert mon.events == []
 
 
+@pytest.mark.slow
 def test_refinement_lowers_error_with_process_noise():
     p = VehicleParams()
     mon = VFEMonitor(NOISE, VFEConfig(budget_ms=50.0, iters_per_step=60, iterations=60, cooldown=1000))

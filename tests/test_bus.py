@@ -111,6 +111,7 @@ def test_key_expressions():
     assert bus.av_from_key(bus.key_alive("r", "av7")) == "av7"
 
 
+@pytest.mark.slow
 def test_two_peers_on_loopback(sim_session, endpoint):
     """A real controller process answers real observations over zenoh, one command per step."""
     run = "t-peers"
@@ -140,6 +141,7 @@ def test_two_peers_on_loopback(sim_session, endpoint):
     assert rc == 0, proc.stderr.read()
 
 
+@pytest.mark.slow
 def test_controller_skips_malformed_observation(sim_session, endpoint):
     run = "t-bad"
     token = sim_session.liveliness().declare_token(bus.key_sim(run))

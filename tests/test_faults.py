@@ -7,6 +7,8 @@ import subprocess
 import sys
 import time
 
+import pytest
+
 from cosim.core import bus
 
 ROAD_2AV = """
@@ -86,6 +88,7 @@ def finish(proc, out):
     return s, events
 
 
+@pytest.mark.slow
 def test_killed_controller_gets_fallback_and_restart_takes_over(tmp_path):
     rid = f"kill{os.getpid()}"
     proc, out = start_run(tmp_path, steps=5000, run_id=rid)
@@ -142,6 +145,7 @@ def env_connect(out):
     return cfg["bus"]["listen"][0]
 
 
+@pytest.mark.slow
 def test_hung_controller_falls_back_within_one_deadline(tmp_path):
     rid = f"hang{os.getpid()}"
     # enough steps that the run is still going when the controller is stopped, however fast it steps
@@ -162,6 +166,7 @@ def test_hung_controller_falls_back_within_one_deadline(tmp_path):
     assert s["avs"][0]["fallback_steps"] == 0
 
 
+@pytest.mark.slow
 def test_intruder_without_token_is_rejected(tmp_path):
     ep = f"tcp/127.0.0.1:{bus.free_tcp_port()}"
     proc, out = start_run(tmp_path, "--listen", ep, steps=200, deadline=500, run_id="intr")
@@ -183,6 +188,7 @@ def test_intruder_without_token_is_rejected(tmp_path):
     assert s["avs"][0]["decision_ms"]["p50"] is not None
 
 
+@pytest.mark.slow
 def test_fallback_sumo_hands_the_av_to_sumos_driver(tmp_path):
     """With --fallback sumo, an AV whose controller died keeps driving the road under SUMO's own model."""
     rid = f"sumofb{os.getpid()}"
@@ -199,6 +205,7 @@ def test_fallback_sumo_hands_the_av_to_sumos_driver(tmp_path):
     assert av0[-1][1] - av0[0][1] > 150  # and it kept going along the road
 
 
+@pytest.mark.slow
 def test_sumo_failing_mid_run_keeps_steps_and_summary(tmp_path):
     (tmp_path / "bad.rou.xml").write_text(
         '<routes><vehicle id="late" depart="3" departLane="5"><route edges="e0 e1"/></vehicle></routes>\n'
@@ -215,6 +222,7 @@ def test_sumo_failing_mid_run_keeps_steps_and_summary(tmp_path):
     assert json.loads((out / "events.jsonl").read_text().splitlines()[-1])["event"] == "fatal"
 
 
+@pytest.mark.slow
 def test_sigterm_writes_summary_and_keeps_steps(tmp_path):
     proc, out = start_run(tmp_path, steps=100000)
     wait_steps(out, proc, 50)

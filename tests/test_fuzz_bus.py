@@ -140,6 +140,7 @@ def test_arbitrary_bytes(kind, data):
     check(data, kind)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", KINDS, ids=lambda k: k.__name__)
 @FUZZ
 @given(value=msgpack_value)

@@ -1,9 +1,12 @@
 import argparse
 import json
 
+import pytest
+
 from controllers.predictor.cli import add_predictor_commands, main
 
 
+@pytest.mark.slow
 def test_collect_train_evaluate(tmp_path, capsys):
     train_npz, held, model, out = tmp_path / "t.npz", tmp_path / "h.npz", tmp_path / "m.pt", tmp_path / "ev"
     assert main(["collect", "--out", str(train_npz), "--seed", "1", "--episodes", "30"]) == 0

@@ -130,6 +130,7 @@ def test_metrics_known_answer():
                       "baseline_mse", "n", "definition"}
 
 
+@pytest.mark.slow
 def test_tiny_training_loss_falls_and_refine_improves(tmp_path):
     ds = collect(SamplerConfig(episodes=60, horizon=60), 11)
     pred, info = train(ds, ModelConfig(hidden=32), TrainConfig(epochs=4, batch_size=256))

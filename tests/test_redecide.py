@@ -47,6 +47,7 @@ def command_steps(run_dir, av):
     return sorted(steps), kinds
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("av", ["av0", "av1"])
 def test_the_run_controller_reproduces_every_recorded_command(run_dir, av):
     steps, kinds = command_steps(run_dir, av)
@@ -63,6 +64,7 @@ def test_the_run_controller_reproduces_every_recorded_command(run_dir, av):
     assert 0 < float(here[0]) <= float(here[1]) and float(run[0]) == pytest.approx(np.median(recorded), abs=0.01)
 
 
+@pytest.mark.slow
 def test_the_function_compares_only_the_window_but_feeds_the_history(run_dir):
     steps, _ = command_steps(run_dir, "av0")
     full = list(redecide(run_dir, "av0"))
@@ -75,6 +77,7 @@ def test_the_function_compares_only_the_window_but_feeds_the_history(run_dir):
     assert window == [d for d in full if 10 <= d.step <= 20]  # the steps before 10 were fed: same decisions
 
 
+@pytest.mark.slow
 def test_another_controller_is_an_experiment(run_dir):
     steps, _ = command_steps(run_dir, "av0")
     r = cosim("redecide", run_dir, "--av", "av0", "--controller", "reference", "--print", "--first", 5, "--last", 15)
@@ -89,6 +92,7 @@ def test_another_controller_is_an_experiment(run_dir):
                         rf"first difference at step \d+", lines[-1])
 
 
+@pytest.mark.slow
 def test_a_command_one_ulp_off_is_a_determinism_failure(run_dir, tmp_path):
     # the run's own controller, one recorded throttle moved by one ulp: exit code 1 and the step named
     bad = tmp_path / "bad"
@@ -107,6 +111,7 @@ def test_a_command_one_ulp_off_is_a_determinism_failure(run_dir, tmp_path):
     assert r.stdout.splitlines()[-1].endswith(", first difference at step 8")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", ["no config.json", "unknown AV"])
 def test_bad_input_is_one_line_and_exit_code_2(run_dir, tmp_path, case):
     args, named = {
@@ -119,6 +124,7 @@ def test_bad_input_is_one_line_and_exit_code_2(run_dir, tmp_path, case):
     assert "Traceback" not in r.stderr and all(n in r.stderr for n in named), r.stderr
 
 
+@pytest.mark.slow
 def test_more_bad_input_in_process(run_dir, tmp_path, capsys):
     steps, _ = command_steps(run_dir, "av0")
     no_log = tmp_path / "no-log"

@@ -4,6 +4,8 @@ import json
 import subprocess
 import sys
 
+import pytest
+
 import networks
 
 AV_LENGTH = 4.5
@@ -47,6 +49,7 @@ def av_and_flow(network, steps, route):
             f'[[flow]]\ntype = "car"\nroute = "{route}"\nvehs_per_hour = 1800\n')
 
 
+@pytest.mark.slow
 def test_av_alone_completes_every_segment_and_has_no_traffic_metrics(tmp_path):
     s, events = run(tmp_path, header("unmarked-road", 1200) + '[[av]]\nid = "av0"\ngoal = "exit"\n')
     assert s["segments_total"] == len(networks.get("unmarked-road").segments) == 10
@@ -76,6 +79,7 @@ def test_av_alone_completes_every_segment_and_has_no_traffic_metrics(tmp_path):
         assert s["avs"][0][k] == s[k]
 
 
+@pytest.mark.slow
 def test_avs_leave_the_road_one_by_one_and_the_run_goes_on(tmp_path):
     avs = "".join(f'[[av]]\nid = "av{i}"\ngoal = "exit"\n' for i in range(2))
     s, events = run(tmp_path, header("unmarked-road", 1400) + avs)
@@ -85,6 +89,7 @@ def test_avs_leave_the_road_one_by_one_and_the_run_goes_on(tmp_path):
     assert s["collisions"] == 0 and not any(e["event"] == "fatal" for e in events)
 
 
+@pytest.mark.slow
 def test_parked_car_ahead_in_the_corridor_gives_a_small_ttc(tmp_path):
     """AV at 10 m/s, 20 m behind the centre of a parked car in its corridor: TTC at step 0 = 15.5 m / 10 m/s."""
     p = networks.get("unmarked-bottleneck").roadside_spot("P0").spot
@@ -102,6 +107,7 @@ def test_parked_car_ahead_in_the_corridor_gives_a_small_ttc(tmp_path):
     assert s["segments_completed"] == 1  # s0 (0-100 m) crossed, no more in 0.8 s
 
 
+@pytest.mark.slow
 def test_flow_in_the_avs_direction_gives_a_human_speed(tmp_path):
     s, _ = run(tmp_path, av_and_flow("unmarked-road", 300, "east"))
     assert s["humans"] > 0
@@ -109,6 +115,7 @@ def test_flow_in_the_avs_direction_gives_a_human_speed(tmp_path):
     assert s["av_speed_mps"] > 1.0
 
 
+@pytest.mark.slow
 def test_oncoming_flow_on_a_shared_carriageway_gives_lateral_clearance_but_no_human_speed(tmp_path):
     """Oncoming humans pass beside the AV (finite lateral clearance) but are not on its stretch (opposite way)."""
     s, _ = run(tmp_path, av_and_flow("unmarked-two-way", 400, "west"))

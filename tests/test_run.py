@@ -87,6 +87,7 @@ def check_common(out, s, n_avs):
     return events
 
 
+@pytest.mark.slow
 def test_parking_6x4_two_avs_in_separate_processes(tmp_path):
     out, s = run_scenario(tmp_path, "parking-6x4")
     check_common(out, s, 2)
@@ -106,12 +107,14 @@ def test_parking_6x4_two_avs_in_separate_processes(tmp_path):
     assert abs(float(av0[-1]["x"]) - float(av0[0]["x"])) + abs(float(av0[-1]["y"]) - float(av0[0]["y"])) > 1.0
 
 
+@pytest.mark.slow
 def test_parking_10x6_three_avs(tmp_path):
     out, s = run_scenario(tmp_path, "parking-10x6", steps=200)
     check_common(out, s, 3)
     assert {a["goal"] for a in s["avs"]} == {"B1", "T3", "B4"}
 
 
+@pytest.mark.slow
 def test_unmarked_road_mixed_traffic(tmp_path):
     out, s = run_scenario(tmp_path, "unmarked-road", steps=400)
     events = check_common(out, s, 1)
@@ -123,6 +126,7 @@ def test_unmarked_road_mixed_traffic(tmp_path):
     assert float(av[-1]["x"]) - float(av[0]["x"]) > 100
 
 
+@pytest.mark.slow
 def test_same_seed_same_trajectories(tmp_path):
     a, _ = run_scenario(tmp_path / "a", "parking-6x4", steps=150, seed=4)
     b, _ = run_scenario(tmp_path / "b", "parking-6x4", steps=150, seed=4)
@@ -132,6 +136,7 @@ def test_same_seed_same_trajectories(tmp_path):
     assert ta != tc
 
 
+@pytest.mark.slow
 def test_external_controllers_started_by_hand(tmp_path):
     out = tmp_path / "ext"
     sim = subprocess.Popen(
@@ -178,6 +183,7 @@ def test_external_controllers_started_by_hand(tmp_path):
     assert all(c.returncode == 0 for c in ctls)  # they stop by themselves when the simulator leaves
 
 
+@pytest.mark.slow
 def test_ctrl_c_keeps_finished_steps(tmp_path):
     # a run that does not end by itself before the signal: the AV needs minutes of sim time for the 5 km
     # road (an AV leaves a road at its end, and then the run ends)
@@ -215,6 +221,7 @@ def test_ctrl_c_keeps_finished_steps(tmp_path):
     assert "interrupted" in (out / "events.jsonl").read_text()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("bad", ["--deadline-ms=0", "--steps=-3"])
 def test_bad_flags_exit_2(tmp_path, bad):
     r = subprocess.run(
@@ -226,6 +233,7 @@ def test_bad_flags_exit_2(tmp_path, bad):
     assert r.returncode == 2 and "Traceback" not in r.stderr
 
 
+@pytest.mark.slow
 def test_replay_reproduces_trajectories_byte_for_byte(tmp_path):
     out, s = run_scenario(tmp_path, "parking-6x4", steps=120, seed=7)
     rep = tmp_path / "replayed"
@@ -240,6 +248,7 @@ def test_replay_reproduces_trajectories_byte_for_byte(tmp_path):
     assert kinds.count("obs") == kinds.count("cmd") >= s["steps"]  # every observation answered and recorded
 
 
+@pytest.mark.slow
 def test_replay_of_a_non_run_folder_is_a_user_error(tmp_path):
     r = subprocess.run(
         [sys.executable, "-m", "cosim", "replay", str(tmp_path), "--out", str(tmp_path / "x")],
@@ -250,6 +259,7 @@ def test_replay_of_a_non_run_folder_is_a_user_error(tmp_path):
     assert r.returncode == 2 and "not a run folder" in r.stderr and "Traceback" not in r.stderr
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "name", ["unmarked-curve", "unmarked-bottleneck", "unmarked-two-way", "parking-busy", "unmarked-road-long"]
 )
@@ -267,6 +277,7 @@ def test_every_other_builtin_scenario_runs(tmp_path, name):
         assert s["av_speed_mps"] > 0
 
 
+@pytest.mark.slow
 def test_process_noise_is_seeded(tmp_path):
     """'Slippery' runs: the plant's noise changes the trajectory, and the same seed reproduces it."""
     base = tmp_path / "n.toml"
@@ -282,6 +293,7 @@ def test_process_noise_is_seeded(tmp_path):
     assert tb != (a / "trajectories.csv").read_bytes()
 
 
+@pytest.mark.slow
 def test_sumo_driver_baseline_with_three_avs(tmp_path):
     """--controller sumo: SUMO's driver in every AV's place, no controller processes; AVs that SUMO takes
     off the road's end count as arrived and leave no ghost behind."""

@@ -81,6 +81,7 @@ def run_cli(*args):
     return subprocess.run([sys.executable, "-m", "cosim", *args], capture_output=True, text=True, timeout=120)
 
 
+@pytest.mark.slow
 def test_cli_bad_input_exits_2_without_traceback(tmp_path):
     bad = write(tmp_path, GOOD.replace('goal = "B1"', 'goal = "Z9"'))
     r = run_cli("run", str(bad), "--out", str(tmp_path / "out"))
@@ -91,6 +92,7 @@ def test_cli_bad_input_exits_2_without_traceback(tmp_path):
     assert r.returncode == 2 and "Traceback" not in r.stderr and "nope" in r.stderr
 
 
+@pytest.mark.slow
 def test_cli_lists_scenarios():
     r = run_cli("scenarios")
     assert r.returncode == 0

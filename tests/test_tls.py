@@ -217,6 +217,7 @@ def test_put_over_tls_arrives(tmp_path, certs, tls_endpoint, mtls):
             assert str(s.key_expr) == "cosim/tls/av/av0/cmd"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("who", ["no-certificate", "other-ca", "plain-tcp"])
 def test_mtls_rejects_clients_without_a_valid_certificate(tmp_path, certs, tls_endpoint, who):
     """mTLS: a client with no certificate, or one of another CA, or plain TCP, delivers nothing in 3 s."""
@@ -243,6 +244,7 @@ def test_mtls_rejects_clients_without_a_valid_certificate(tmp_path, certs, tls_e
             assert not list(sim.info.peers_zid())  # no zenoh session was established at all
 
 
+@pytest.mark.slow
 def test_controller_process_over_mtls(tmp_path, certs, tls_endpoint):
     """A real ``cosim controller --config ctl.json5`` answers observations over mTLS."""
     server = tls_config(tmp_path / "sim.json5", certs, listen=tls_endpoint, cert="sim", mtls=True)
@@ -266,6 +268,7 @@ def test_controller_process_over_mtls(tmp_path, certs, tls_endpoint):
     assert rc == 0, proc.stderr.read()
 
 
+@pytest.mark.slow
 def test_access_control_denies_commands_of_an_untrusted_certificate(tmp_path, certs, tls_endpoint):
     """The simulator's ACL denies ``put`` on command keys to certificate CN ``intruder``.
 
