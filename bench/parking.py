@@ -9,7 +9,7 @@ process per AV), run one after another (the machine has 2 cores). Seeds 1..N; th
 the random starts (positions, headings, speeds in the aisle, Fig. 8), so every controller sees the same
 starts. A finished episode (its summary.json exists) is not run again, so the command resumes.
 
-Success of an AV (cosim/orchestrator.py): before the time limit, centre within 0.75 m of its spot's
+Success of an AV (cosim/run/goals.py): before the time limit, centre within 0.75 m of its spot's
 centre, heading within 15 deg of the spot axis either way, speed at most 0.5 m/s.
 """
 

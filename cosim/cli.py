@@ -25,7 +25,8 @@ def _scenarios(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from cosim.orchestrator import RunConfig, main
+    from cosim.run.config import RunConfig
+    from cosim.run.session import main
 
     if args.deadline_ms <= 0:
         raise UserError(f"--deadline-ms {args.deadline_ms}: expected a positive number of milliseconds")
@@ -51,7 +52,8 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _replay(args: argparse.Namespace) -> int:
-    from cosim.orchestrator import RunConfig, main
+    from cosim.run.config import RunConfig
+    from cosim.run.session import main
 
     run_dir = Path(args.run_dir)
     if not (run_dir / "config.json").is_file():

@@ -1,7 +1,7 @@
 """Re-make an AV's decisions from a recorded run's observations, and compare them with the recorded commands.
 
 ``cosim redecide RUN_DIR --av AV`` builds a fresh controller the way the run's controller process built it
-(same registered factory, the seed of :func:`cosim.orchestrator.controller_seed`), feeds it the
+(same registered factory, the seed of :func:`cosim.run.procs.controller_seed`), feeds it the
 recorded observations for which the run's controller answered, in step order (``reset`` before the first),
 and compares each re-made action with the command the controller sent: throttle, steer and plan, bit for bit.
 With the run's own controller every decision must be reproduced (determinism); with ``--controller NAME``
@@ -109,7 +109,7 @@ def open_run(run_dir: Path, av: str) -> RunInfo:
     missing = sorted(set(commands) - set(observations))
     if missing:
         raise UserError(f"{log_path}: commands of {av} for steps without a recorded observation: {missing[:5]}")
-    from cosim.orchestrator import controller_seed
+    from cosim.run.procs import controller_seed
 
     seed = controller_seed(run_seed, av_ids.index(av))
     return RunInfo(controller.removeprefix("replay:"), seed, commands, observations)
@@ -197,7 +197,7 @@ def main(args: argparse.Namespace) -> int:
     tail = "" if first_diff is None else f", first difference at step {first_diff}"
     # the decision's own cost (here, one process) beside what it took in the run (processes sharing cores),
     # both as summary.json's decision_ms computes them
-    from cosim.orchestrator import _pct
+    from cosim.run.summary import pct as _pct
 
     print(f"{args.av}: decision time p50 / p99: re-made here {_pct(ms, 50):.2f} / {_pct(ms, 99):.2f} ms, "
           f"in the run {_pct(recorded_ms, 50):.2f} / {_pct(recorded_ms, 99):.2f} ms")

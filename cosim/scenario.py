@@ -307,3 +307,40 @@ def parse(raw: dict, source: str, network_names: list[str] | None = None) -> Sce
         process_noise=tuple(float(v) for v in noise),
         source=source,
     )
+
+
+def validate(scen: Scenario, net: Any) -> None:
+    """Check a scenario against its network: goals, parked cars and flows exist and do not clash."""
+    src = scen.source
+    if net.kind == "lot":
+        spot_ids = {s.id for s in net.lot.spots}
+        visitor = {v for visit in getattr(net, "visits", {}).values() for v in visit.areas}
+        used: dict[str, str] = {}
+        for i, a in enumerate(scen.avs):
+            if a.goal not in spot_ids:
+                raise UserError(
+                    f"{src}: field 'av[{i}].goal' = {a.goal!r}: expected a spot of "
+                    f"{net.name}: {', '.join(sorted(spot_ids))}"
+                )
+            if net.parking_area(a.goal) in visitor:
+                raise UserError(
+                    f"{src}: field 'av[{i}].goal' = {a.goal!r}: expected a spot human visitors do not use "
+                    f"(visitors park in {', '.join(sorted(v.removeprefix('pa_') for v in visitor))})"
+                )
+            used.setdefault(a.goal, f"av[{i}].goal")
+        for i, p in enumerate(scen.parked):
+            if p.spot not in spot_ids or p.spot in used:
+                raise UserError(
+                    f"{src}: field 'parked[{i}].spot' = {p.spot!r}: expected a free spot of "
+                    f"{net.name} (not {', '.join(sorted(used)) or 'any goal'})"
+                )
+            used[p.spot] = f"parked[{i}]"
+    else:
+        for i, a in enumerate(scen.avs):
+            if a.goal != "exit":
+                raise UserError(f"{src}: field 'av[{i}].goal' = {a.goal!r}: expected \"exit\" on road {net.name}")
+        for i, f in enumerate(scen.flows):
+            if f.route not in net.flows_from_to:
+                raise UserError(
+                    f"{src}: field 'flow[{i}].route' = {f.route!r}: expected one of {', '.join(net.flows_from_to)}"
+                )

@@ -1,4 +1,4 @@
-"""The simulator's per-step collision and clearance checks (cosim.orchestrator.Run._collisions): the
+"""The simulator's per-step collision and clearance checks (cosim.run.metrics.Collisions): the
 bounding-circle prefilter gives what the exact footprint test against every candidate gives. Pure: no SUMO."""
 
 import math
@@ -7,7 +7,9 @@ import numpy as np
 import shapely
 
 import networks
-from cosim.orchestrator import AV, CLEARANCE_REACH, Run, RunConfig
+from cosim.run.area import Area
+from cosim.run.metrics import CLEARANCE_REACH, Collisions
+from cosim.run.vehicles import AV
 from cosim.scenario import load
 from cosim.sumo import COLUMNS, World
 from networks.geometry import footprints, vehicle_polygon
@@ -21,28 +23,23 @@ class Recorder:
         self.events.append((step, kind, fields))
 
 
-class NoSumoCollisions:
-    def collisions(self):
-        return []
-
-
-def exact(run, world, avs, prev):
+def exact(area, world, avs, prev):
     """Min clearance and contacts per AV: every vehicle within CLEARANCE_REACH and every other AV, exactly."""
     out = {}
     for av in avs:
-        x, y, h = av.state[[0, 1, 4]]
-        me = vehicle_polygon(x, y, h, av.params.length, av.params.width)
+        x, y, h = av.plant.state[[0, 1, 4]]
+        me = vehicle_polygon(x, y, h, av.plant.params.length, av.plant.params.width)
         d = world.data
         near = np.flatnonzero(np.hypot(d[:, 0] - x, d[:, 1] - y) < CLEARANCE_REACH)
         ids = [world.ids[j] for j in near] + [o.id for o in avs if o is not av]
         rows = [d[j, [0, 1, 2, 5, 6]] for j in near]
-        rows += [(*o.state[[0, 1, 4]], o.params.length, o.params.width) for o in avs if o is not av]
+        rows += [(*o.plant.state[[0, 1, 4]], o.plant.params.length, o.plant.params.width) for o in avs if o is not av]
         clearance, contacts = prev[av.id], set()
         if rows:
             dist = shapely.distance(me, footprints(*np.array(rows).T))
             clearance = min(clearance, float(dist.min()))
             contacts = {ids[j] for j in np.flatnonzero(dist <= 0)}
-        if not run.drivable.contains(me):
+        if not area.drivable.contains(me):
             contacts.add("boundary")
         out[av.id] = (clearance, contacts)
     return out
@@ -54,20 +51,17 @@ def test_prefiltered_collision_checks_equal_the_exact_ones(tmp_path):
         'network = "unmarked-road"\n' + "".join(f'[[av]]\nid = "av{i}"\ngoal = "exit"\n' for i in range(3))
     )
     scen = load(str(scen_file), networks.names())
-    run = Run(RunConfig(scenario=str(scen_file), out=tmp_path / "o"), scen)
-    run.rec, run.sim = Recorder(), NoSumoCollisions()
+    area, rec = Area(networks.get(scen.network)), Recorder()
+    checks = Collisions(area, rec)
     rng = np.random.default_rng(7)
     starts = [(150.0, -3.0), (158.0, -2.5), (190.0, 3.0)]
-    for i, (x, y) in enumerate(starts):
-        st = np.array([x, y, 5.0, 0.0, 0.0])
-        run.avs[f"av{i}"] = AV(f"av{i}", "exit", st, scen.vehicle)
-    run.in_sumo = set(run.avs)
-    contacts = {a: set() for a in run.avs}
-    clearance = dict.fromkeys(run.avs, math.inf)
-    collisions = dict.fromkeys(run.avs, 0)
+    avs = [AV.at(f"av{i}", "exit", np.array([x, y, 5.0, 0.0, 0.0]), scen.vehicle) for i, (x, y) in enumerate(starts)]
+    contacts = {a.id: set() for a in avs}
+    clearance = {a.id: math.inf for a in avs}
+    collisions = {a.id: 0 for a in avs}
     for k in range(200):
-        for av in run.avs.values():  # the AVs wander, sometimes into each other and off the road
-            av.state = av.state + np.array([*rng.normal(0, 0.6, 2), 0.0, 0.0, rng.normal(0, 0.05)])
+        for av in avs:  # the AVs wander, sometimes into each other and off the road
+            av.plant.state = av.plant.state + np.array([*rng.normal(0, 0.6, 2), 0.0, 0.0, rng.normal(0, 0.05)])
         n = int(rng.integers(0, 12))
         data = np.zeros((n, len(COLUMNS)))
         data[:, 0] = rng.uniform(120, 220, n)
@@ -75,16 +69,16 @@ def test_prefiltered_collision_checks_equal_the_exact_ones(tmp_path):
         data[:, 2] = rng.uniform(-math.pi, math.pi, n)
         data[:, 5], data[:, 6] = rng.uniform(2, 12, n), rng.uniform(0.8, 2.6, n)
         world = World(tuple(f"h{k}_{j % 4}" for j in range(n)), ("car",) * n, data)
-        expected = exact(run, world, list(run.avs.values()), clearance)
-        run.k = k
-        run._collisions(world, k * 0.1)
-        for av in run.avs.values():
+        expected = exact(area, world, avs, clearance)
+        checks.check(k, k * 0.1, world, avs)
+        for av in avs:
             c, touching = expected[av.id]
             collisions[av.id] += len(touching - contacts[av.id])
             clearance[av.id], contacts[av.id] = c, touching
-            assert av.min_clearance == c and av.contacts == touching and av.collisions == collisions[av.id]
+            t = av.tally
+            assert t.min_clearance == c and t.contacts == touching and t.collisions == collisions[av.id]
     assert sum(collisions.values()) > 20 and all(0 <= c < 0.5 for c in clearance.values())
-    assert len(run.rec.events) == sum(collisions.values())
+    assert len(rec.events) == sum(collisions.values())
 
 
 def test_a_centre_deep_inside_means_a_footprint_inside(tmp_path):
@@ -93,10 +87,10 @@ def test_a_centre_deep_inside_means_a_footprint_inside(tmp_path):
     rng = np.random.default_rng(8)
     for name in ("parking-6x4", "unmarked-curve", "unmarked-bottleneck"):
         scen = load(name, networks.names())
-        run = Run(RunConfig(scenario=name, out=tmp_path / name), scen)
+        area = Area(networks.get(scen.network))
         length, width = scen.vehicle.length, scen.vehicle.width
         r = 0.5 * math.hypot(length, width)
-        inner = run._deep_inside(r)
+        inner = area.deep_inside(r)
         # centres on and near the shrunk edge, where the shortcut is tightest
         ring = inner.boundary
         pts = shapely.line_interpolate_point(ring, rng.uniform(0, ring.length, 4000))
@@ -105,4 +99,4 @@ def test_a_centre_deep_inside_means_a_footprint_inside(tmp_path):
         deep = shapely.contains_xy(inner, xy[:, 0], xy[:, 1])
         assert 1000 < deep.sum() < 3000
         fps = footprints(xy[deep, 0], xy[deep, 1], h[deep], length, width)
-        assert shapely.contains(run.drivable, fps).all()
+        assert shapely.contains(area.drivable, fps).all()

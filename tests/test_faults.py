@@ -228,7 +228,7 @@ def test_sigterm_writes_summary_and_keeps_steps(tmp_path):
 def test_a_stop_request_inside_a_held_block_is_raised_when_it_ends():
     """The race the SIGTERM test once lost (rows of step 54 on disk, summary saying 53): a signal that
     arrives while a step is being recorded waits for the block's end; outside one it raises at once."""
-    from cosim.orchestrator import Interrupts
+    from cosim.run.signals import Interrupts
 
     it, done = Interrupts(), []
     try:

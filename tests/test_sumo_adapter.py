@@ -7,7 +7,7 @@ from cosim.core.errors import FatalError
 
 
 def test_importing_the_adapter_starts_nothing():
-    code = "import sys, cosim.sumo, cosim.orchestrator; print('libsumo' in sys.modules, 'traci' in sys.modules)"
+    code = "import sys, cosim.sumo, cosim.run.session; print('libsumo' in sys.modules, 'traci' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
     assert out == ["False", "False"]
 

@@ -1,0 +1,73 @@
+"""Where the AVs may drive: the drivable area (for boundary contacts) and each AV's observed boundary."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import shapely
+
+from networks.geometry import vehicle_polygon
+
+DEEP_MARGIN = 0.1
+"""More than GEOS's error in a shrinking buffer (arcs as chords, input simplified by 1 % of the distance) [m]."""
+
+
+class Area:
+    """The network's drivable area, its shrunk copies and the per-segment boundaries an AV observes."""
+
+    def __init__(self, net: Any) -> None:
+        self.net = net
+        self.drivable = self._drivable()
+        """Where a footprint is not a wall contact (prepared: ``contains`` runs every step)."""
+        shapely.prepare(self.drivable)
+        self._inside: dict[float, Any] = {}
+        self._bnd_cache: dict[int, tuple] = {}
+
+    def _drivable(self) -> Any:
+        """The lot, or the road with its open ends.
+
+        An AV leaving the last segment, or still behind the first one, is off the road's polygon but has hit
+        nothing.
+        """
+        net = self.net
+        if net.kind != "road" or not net.segments:
+            return net.boundary
+        ends = []
+        for pose, sign in ((net.segments[-1].exit_pose, 1.0), (net.segments[0].entry, -1.0)):
+            c, s = math.cos(pose.h), math.sin(pose.h)
+            ends.append(vehicle_polygon(pose.x + sign * 15 * c, pose.y + sign * 15 * s, pose.h, 30.0, 60.0))
+        return net.boundary.union(ends[0]).union(ends[1])
+
+    def deep_inside(self, radius: float) -> Any:
+        """The drivable area shrunk by ``radius`` [m] plus DEEP_MARGIN (prepared, cached per radius).
+
+        A vehicle whose footprint fits a circle of ``radius`` around a centre in there cannot touch the edge.
+        """
+        if radius not in self._inside:
+            inner = self.drivable.buffer(-(radius + DEEP_MARGIN))
+            shapely.prepare(inner)
+            self._inside[radius] = inner
+        return self._inside[radius]
+
+    def boundary(self, segment: int) -> Any:
+        """The lot an AV on ``segment`` sees: the lot itself, or its segment plus the next one.
+
+        On a road the lot is segment i plus its overlap into i+1, so the exit edge is a passage, not a wall.
+        """
+        if self.net.kind == "lot":
+            return self.net.boundary
+        segs = self.net.segments
+        i = min(segment, len(segs) - 1)
+        if i + 1 >= len(segs):
+            return segs[i].polygon
+        merged = segs[i].polygon.union(segs[i + 1].polygon)
+        return merged if merged.geom_type == "Polygon" else segs[i].polygon
+
+    def boundary_tuple(self, segment: int) -> tuple:
+        """:meth:`boundary`'s exterior vertices, as an observation carries them (cached)."""
+        key = segment if self.net.kind == "road" else -1
+        if key not in self._bnd_cache:
+            coords = list(self.boundary(segment).exterior.coords)[:-1]
+            self._bnd_cache[key] = tuple((float(x), float(y)) for x, y in coords)
+        return self._bnd_cache[key]

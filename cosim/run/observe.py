@@ -1,0 +1,74 @@
+"""Observation building (sumo → bus): what one AV sees of the world after the last step."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from cosim import sumo
+from cosim.core.bus import SCHEMA_VERSION, Observation, Vehicle, VehicleSpec
+from cosim.run.area import Area
+from cosim.run.goals import Goals
+from cosim.run.vehicles import AV
+from cosim.run.world import WorldView
+from networks.segmenter import lot_view
+
+REACH = 60.0
+"""Other vehicles farther than this from an AV are left out of its observation [m]."""
+
+
+def vehicle_spec(v: Any) -> VehicleSpec:
+    """The AVs' parameters as an observation carries them (every AV of a scenario shares them)."""
+    return VehicleSpec(v.length, v.width, v.wheelbase, v.max_accel, v.max_steer, v.max_speed, v.max_reverse_speed)
+
+
+class Observer:
+    """Builds each AV's :class:`Observation`: its state, goal, boundary and the vehicles within REACH."""
+
+    def __init__(self, net: Any, area: Area, goals: Goals, spec: VehicleSpec, run_id: str, dt: float) -> None:
+        self.net = net
+        self.area = area
+        self.goals = goals
+        self.spec = spec
+        self.run_id = run_id
+        self.dt = dt
+
+    def build(self, av: AV, k: int, view: WorldView, avs: dict[str, AV]) -> Observation:
+        """What ``av`` sees at step ``k``: the world of ``view`` plus the other AVs SUMO has, with their plans."""
+        goal, kind = self.goals.pose(av)
+        state = av.plant.state
+        world, kinds = view.world, view.kinds
+        others: list[Vehicle] = []
+        if len(world):
+            d = world.data
+            near = np.flatnonzero(np.hypot(d[:, sumo.X] - state[0], d[:, sumo.Y] - state[1]) < REACH)
+            for j, (x, y, h, _, _, length, width, vx, vy) in zip(near.tolist(), d[near].tolist(), strict=True):
+                others.append(Vehicle(world.ids[j], kinds[j], x, y, vx, vy, h, length, width))
+        for o in avs.values():
+            if o.id != av.id and o.id in view.in_sumo:
+                p, link = o.plant, o.link
+                others.append(Vehicle(o.id, "av", *map(float, p.state), p.params.length, p.params.width,
+                                      link.plan, link.plan_t0, link.plan_dt))
+        bnd = self.area.boundary_tuple(av.segment)
+        if kind == "exit":
+            # the segment as a lot: its "spot" is the free place on the exit edge closest to its middle
+            seg = self.net.segments[min(av.segment, len(self.net.segments) - 1)]
+            lv = lot_view(seg, state, others, REACH, av_length=av.plant.params.length,
+                          av_width=av.plant.params.width)
+            goal = (lv.goal.x, lv.goal.y, lv.goal.h)
+        return Observation(
+            SCHEMA_VERSION,
+            self.run_id,
+            k,
+            view.t,
+            self.dt,
+            av.id,
+            tuple(state.tolist()),
+            goal,
+            kind,
+            bnd,
+            tuple(others),
+            self.spec,
+            av.segment,
+        )

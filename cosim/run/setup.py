@@ -1,0 +1,164 @@
+"""Run setup: the resolved options, the SUMO command line and demand, start poses, inserting the AVs."""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+import networks
+from cosim.core import bus as busmod
+from cosim.core import dynamics
+from cosim.core.bus import SCHEMA_VERSION, BusConfig
+from cosim.core.errors import FatalError, UserError
+from cosim.run.config import RunConfig
+from cosim.run.vehicles import AV
+from cosim.scenario import Scenario
+from networks.geometry import vehicle_polygon
+
+WARMUP_STEPS = 2
+"""SUMO steps before step 0: the AVs are inserted, then placed at their start poses."""
+INSERT_RETRY_STEPS = 50
+"""More steps SUMO may take to find room to insert an AV in dense traffic before the run gives up."""
+
+
+def read_text(path: str) -> str | None:
+    """A file's text, or None if it cannot be read."""
+    try:
+        return Path(path).read_text(encoding="utf-8")
+    except (OSError, ValueError):
+        return None
+
+
+def bus_config(cfg: BusConfig) -> tuple[BusConfig, tuple[str, ...]]:
+    """The simulator's bus settings and the endpoints its controllers connect to.
+
+    The simulator listens on a free loopback port unless told otherwise.
+    """
+    listen = list(cfg.listen) or ([] if cfg.connect or cfg.config_file else [f"tcp/127.0.0.1:{busmod.free_tcp_port()}"])
+    endpoints = list(cfg.connect) or [e for e in listen if not e.endswith(":0")]
+    return BusConfig(cfg.connect, tuple(listen), cfg.config_file), tuple(endpoints)
+
+
+def resolved_config(cfg: RunConfig, scen: Scenario, run_id: str, seed: int, steps: int, bus: BusConfig,
+                    scenario_text: str | None) -> dict:
+    """Everything needed to rerun this run (``config.json``)."""
+    return {
+        "run_id": run_id,
+        "scenario": asdict(scen),
+        "controller": cfg.controller,
+        "seed": seed,
+        "steps": steps,
+        "deadline_ms": cfg.deadline_ms,
+        "external": cfg.external,
+        "gui": cfg.gui,
+        "bus": asdict(bus),
+        "schema_version": SCHEMA_VERSION,
+        "scenario_toml": scenario_text,
+    }
+
+
+def sumo_argv(built: Any, routes: Path, scen: Scenario, dt: float, seed: int) -> list[str]:
+    """SUMO's command line: the built network, the generated demand plus the scenario's route files."""
+    return [
+        *built.sumo_args(),
+        "-r",
+        ",".join([str(routes), *scen.route_files]),
+        "--step-length",
+        str(dt),
+        "--seed",
+        str(seed),
+        "--collision.action",
+        "warn",
+        "--collision.mingap-factor",
+        "0",
+        "--no-step-log",
+        "true",
+        "--no-warnings",
+        "true",
+        "--duration-log.disable",
+        "true",
+    ]
+
+
+def sample_starts(scen: Scenario, net: Any, rng: np.random.Generator, parked_polys: list) -> dict[str, np.ndarray]:
+    """Start states: given poses, or random inside the lot (paper Fig. 8), or the road's entry."""
+    p = scen.vehicle
+    placed = list(parked_polys)
+    starts: dict[str, np.ndarray] = {}
+    for i, a in enumerate(scen.avs):
+        if a.start is not None:
+            st = dynamics.make_state(a.start.x, a.start.y, a.start.speed, a.start.h)
+        elif net.kind == "lot":
+            lot = net.lot
+            minx, _, maxx, _ = lot.boundary.bounds
+            for _ in range(10_000):
+                x = rng.uniform(minx + 3.0, maxx - 3.0)
+                y = rng.uniform(lot.aisle_y - lot.aisle_width / 2 + 1.2, lot.aisle_y + lot.aisle_width / 2 - 1.2)
+                h = rng.uniform(-math.pi, math.pi)
+                poly = vehicle_polygon(x, y, h, p.length, p.width)
+                if lot.boundary.buffer(-0.5).contains(poly) and all(poly.distance(q) > 1.5 for q in placed):
+                    break
+            else:
+                raise UserError(f"{scen.source}: cannot place av[{i}] at random without overlap")
+            st = dynamics.make_state(x, y, rng.uniform(0.0, 1.5), h)
+        else:
+            e = net.segments[0].entry
+            d = 5.0 + 20.0 * i
+            st = dynamics.make_state(e.x + d * math.cos(e.h), e.y + d * math.sin(e.h), 5.0, e.h)
+        placed.append(vehicle_polygon(st[0], st[1], st[4], p.length, p.width))
+        starts[a.id] = np.asarray(st, dtype=float)
+    return starts
+
+
+def insert_avs(sim: Any, scen: Scenario, net: Any, rng: np.random.Generator) -> dict[str, AV]:
+    """Let parked cars depart, insert the AVs on ``av_route`` and put them at their start poses."""
+    sim.step()  # parked cars and early flows depart
+    parked_polys = [net.lot.spot(p.spot).polygon() for p in scen.parked] if net.lot else []
+    starts = sample_starts(scen, net, rng, parked_polys)
+    avs: dict[str, AV] = {}
+    for i, a in enumerate(scen.avs):
+        sim.add_vehicle(a.id, "av_route", "av", depart_pos=5.0 + 5.5 * i)
+        avs[a.id] = AV.at(a.id, a.goal, starts[a.id], scen.vehicle)
+    for k in range(WARMUP_STEPS + INSERT_RETRY_STEPS):
+        if k >= WARMUP_STEPS and all(a in sim.ids() for a in avs):
+            break
+        sim.step()
+        for av in avs.values():
+            if av.id in sim.ids():
+                s = av.plant.state
+                sim.place(av.id, s[0], s[1], s[4], dynamics.speed_one(s), av.plant.params.length)
+    return avs
+
+
+def check_inserted(sim: Any, avs: dict[str, AV]) -> None:
+    """FatalError if SUMO has not inserted every AV."""
+    missing = [a for a in avs if a not in sim.ids()]
+    if missing:
+        raise FatalError(f"SUMO could not insert the AVs {missing} on route av_route")
+
+
+def replay_source(run_dir: Path) -> tuple[Scenario, dict, dict[int, list[bytes]]]:
+    """The scenario, config and per-step applied commands of a recorded run folder."""
+    from cosim.recorder import read_bus_log
+    from cosim.scenario import parse, tomllib
+
+    cfg_path = run_dir / "config.json"
+    try:
+        cfg = json.loads(cfg_path.read_text(encoding="utf-8"))
+        text, source = cfg["scenario_toml"], cfg["scenario"]["source"]
+        scen = parse(tomllib.loads(text), source, networks.names())
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise UserError(f"{cfg_path}: not the config.json of a cosim run ({e})") from None
+    replay: dict[int, list[bytes]] = {}
+    try:
+        for kind, step, _t, _av, _note, payload in read_bus_log(run_dir / "bus.log"):
+            if kind == "cmd":
+                replay.setdefault(step, []).append(payload)
+    except (OSError, ValueError) as e:
+        raise UserError(f"{run_dir / 'bus.log'}: cannot read the recorded bus messages ({e})") from None
+    return scen, cfg, replay
