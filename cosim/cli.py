@@ -13,6 +13,7 @@ from pathlib import Path
 
 from cosim.core.bus import add_bus_arguments, bus_config_from_args
 from cosim.core.errors import FatalError, UserError
+from cosim.viz.cli import add_commands as add_viz_commands
 
 
 def _scenarios(args: argparse.Namespace) -> int:
@@ -58,7 +59,7 @@ def _replay(args: argparse.Namespace) -> int:
         raise UserError(f"{run_dir}: not a run folder (no config.json)")
     if args.out.resolve() == run_dir.resolve():
         raise UserError(f"--out {args.out}: must differ from the recorded run folder")
-    return main(RunConfig(str(run_dir), Path(args.out), replay_from=run_dir))
+    return main(RunConfig(str(run_dir), Path(args.out), gui=args.gui, replay_from=run_dir))
 
 
 def _redecide(args: argparse.Namespace) -> int:
@@ -128,6 +129,7 @@ def build_parser() -> argparse.ArgumentParser:
     rp = sub.add_parser("replay", help="re-run a recorded run from its bus.log, without controllers")
     rp.add_argument("run_dir", type=Path, help="a run folder written by cosim run")
     rp.add_argument("--out", type=Path, required=True, help="folder for the replayed run")
+    rp.add_argument("--gui", action="store_true", help="show the replay in sumo-gui (TraCI) instead of libsumo")
     rp.set_defaults(func=_replay)
 
     rd = sub.add_parser("redecide", help="re-make an AV's decisions from a run's observations and compare them")
@@ -143,6 +145,8 @@ def build_parser() -> argparse.ArgumentParser:
     rd.add_argument("--last", type=int, default=None, help="compare up to this step (inclusive)")
     rd.add_argument("--print", action="store_true", help="one line per compared step")
     rd.set_defaults(func=_redecide)
+
+    add_viz_commands(sub)  # render, export
 
     c = sub.add_parser("controller", help="start one controller process")
     c.add_argument("--run", required=True, help="run id printed by cosim run")

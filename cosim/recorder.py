@@ -6,7 +6,7 @@
   ``events.jsonl``       one JSON object per event (collision, fallback, goal reached, ...); flushed
   ``bus.log``            every bus message (observations, commands, rejects) with step and wall time
   ``summary.json``       written atomically at the end, also after Ctrl-C (``"interrupted": true``)
-  ``trajectories.png``   the paths of every AV and the lot/road geometry (like the paper's Fig. 10)
+  ``trajectories.png``   every vehicle's footprint over the lot/road geometry (:mod:`cosim.viz.plot`)
 
 CSV rather than parquet: a row-appending text file survives a crash with every finished step intact and
 needs no extra dependency; a 500-vehicle, 10 000-step run is ~300 MB, which tools read in seconds.
@@ -14,7 +14,6 @@ needs no extra dependency; a 500-vehicle, 10 000-step run is ~300 MB, which tool
 
 from __future__ import annotations
 
-import csv
 import json
 import os
 import time
@@ -23,6 +22,10 @@ from pathlib import Path
 from typing import Any
 
 import msgspec
+
+from cosim.viz.plot import plot_trajectories
+
+__all__ = ["Recorder", "plot_trajectories", "read_bus_log", "write_json_atomic"]
 
 TRAJECTORY_COLUMNS = ("step", "t", "id", "kind", "x", "y", "vx", "vy", "h", "speed")
 
@@ -117,51 +120,3 @@ def read_bus_log(path: Path) -> Iterator[tuple[str, int, int, str, str, bytes]]:
         kind, step, t_ns, av, note, payload = msgspec.msgpack.decode(data[i + 4 : i + 4 + n])
         yield kind, step, t_ns, av, note, payload
         i += 4 + n
-
-
-def plot_trajectories(out: Path, boundary: Any, spots: list[Any], segments: list[Any], av_ids: list[str]) -> Path:
-    """Draw ``trajectories.png`` from ``trajectories.csv``: AV paths over the lot or road geometry."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    paths: dict[str, list[tuple[float, float]]] = {}
-    others: list[tuple[float, float]] = []
-    with open(out / "trajectories.csv", newline="", encoding="utf-8") as f:
-        for row in csv.DictReader(f):
-            xy = (float(row["x"]), float(row["y"]))
-            if row["kind"] == "av":
-                paths.setdefault(row["id"], []).append(xy)
-            elif len(others) < 200_000:
-                others.append(xy)
-    bx, by = boundary.exterior.xy
-    w, h = max(bx) - min(bx), max(by) - min(by)
-    aspect = max(0.15, min(1.0, h / max(w, 1e-6)))
-    fig, ax = plt.subplots(figsize=(10, max(2.5, 10 * aspect)))
-    ax.plot(bx, by, color="goldenrod", lw=2, label="boundary")
-    for seg in segments:
-        sx, sy = seg.polygon.exterior.xy
-        ax.plot(sx, sy, color="lightgray", lw=0.6)
-    for s in spots:
-        px, py = s.polygon().exterior.xy
-        ax.plot(px, py, color="gray", lw=0.8)
-    if others:
-        ox, oy = zip(*others, strict=True)
-        ax.scatter(ox, oy, s=0.5, color="tab:orange", alpha=0.3, label="other vehicles")
-    for i, av in enumerate(av_ids):
-        if av in paths:
-            xs, ys = zip(*paths[av], strict=True)
-            ax.plot(xs, ys, lw=1.8, color=f"C{(i + 2) % 10}", label=av)
-            ax.plot(xs[0], ys[0], "o", color=f"C{(i + 2) % 10}")
-            ax.plot(xs[-1], ys[-1], "s", color=f"C{(i + 2) % 10}")
-    ax.set_aspect("equal")
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
-    ax.legend(loc="upper right", fontsize=7)
-    ax.set_title("AV trajectories (o start, ■ end)")
-    fig.tight_layout()
-    path = out / "trajectories.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
