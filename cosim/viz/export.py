@@ -78,7 +78,7 @@ def write_fcd(run: RunFolder, path: Path) -> None:
     step, t = c["step"], c["t"]
     with open(path, "w", encoding="utf-8") as f:
         f.write('<?xml version="1.0" encoding="UTF-8"?>\n')
-        f.write(f"<!-- cosim export --format fcd of {run.path} -->\n")
+        f.write("<!-- cosim export: the recorded states of a cosim run, SUMO FCD frame -->\n")
         f.write('<fcd-export xmlns:xsi="http://www.w3.org/2001/XMLSchema-instance" '
                 'xsi:noNamespaceSchemaLocation="http://sumo.dlr.de/xsd/fcd_file.xsd">\n')  # fmt: skip
         current = None

@@ -84,6 +84,9 @@ def read_trajectories(path: Path) -> dict[str, np.ndarray]:
 
     types = {c: pa.float64() for c in COLUMNS}
     types.update(step=pa.int64(), id=pa.string(), kind=pa.string())
+    if path.stat().st_size == 0 or len(path.read_bytes()[:4096].splitlines()) < 2:  # no step recorded yet
+        return {c: np.array([], dtype=np.int64 if c == "step" else object if c in ("id", "kind") else float)
+                for c in COLUMNS}  # fmt: skip
     try:
         table = pcsv.read_csv(path, convert_options=pcsv.ConvertOptions(column_types=types))
     except (OSError, pa.ArrowInvalid) as e:
