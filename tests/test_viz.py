@@ -3,6 +3,7 @@
 import csv
 import json
 import math
+import shutil
 import subprocess
 import sys
 
@@ -273,3 +274,14 @@ def test_replay_gui_flag_reaches_the_run(monkeypatch, run_dir, tmp_path):
     args = build_parser().parse_args(["replay", str(run_dir), "--out", str(tmp_path / "r")])
     args.func(args)
     assert seen[1].gui is False
+
+
+@pytest.mark.skipif(shutil.which("xvfb-run") is None, reason="needs xvfb-run (apt-get install xvfb) for sumo-gui")
+def test_replay_in_sumo_gui_under_xvfb(contact_dir, tmp_path):
+    """The real thing: sumo-gui through TraCI on a virtual display replays the run to the same trajectories."""
+    out = tmp_path / "gui"
+    r = subprocess.run(["xvfb-run", "-a", sys.executable, "-m", "cosim", "replay", str(contact_dir), "--out", str(out),
+                        "--gui"], capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    assert json.loads((out / "config.json").read_text())["gui"] is True
+    assert (out / "trajectories.csv").read_bytes() == (contact_dir / "trajectories.csv").read_bytes()

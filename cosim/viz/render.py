@@ -115,7 +115,7 @@ def render(
     from tqdm import tqdm
 
     if out.suffix.lower() == ".gif":
-        writer = imageio.get_writer(out, mode="I", duration=1000.0 / writer_fps, loop=0)
+        writer = _GifWriter(out, writer_fps)
     else:
         writer = imageio.get_writer(
             out, format="FFMPEG", fps=writer_fps, codec="libx264", pixelformat="yuv420p", macro_block_size=2,
@@ -135,6 +135,41 @@ def render(
     writer.close()
     frames.close()
     return Rendered(out, len(which), fps, time.perf_counter() - t0)
+
+
+class _GifWriter:
+    """GIF frames through pillow, all mapped onto one palette (from the first frame and the vehicle colours).
+
+    Pillow's own palette per frame costs ~15x the drawing. The frames are kept until ``close``: about
+    1 MB each; MP4 streams instead.
+    """
+
+    def __init__(self, path: Path, fps: float) -> None:
+        self.path, self.fps, self.frames, self.palette = path, fps, [], None
+
+    def append_data(self, rgb: np.ndarray) -> None:
+        """Add one RGB frame."""
+        from PIL import Image
+
+        im = Image.fromarray(rgb)
+        if self.palette is None:
+            from matplotlib.colors import to_rgb
+
+            colors = [*plot.AV_COLORS, plot.HUMAN_COLOR, plot.PARKED_COLOR, "red", "black", "white", "0.93"]
+            swatch = np.array([[to_rgb(c) for c in colors]]) * 255
+            strip = np.repeat(np.repeat(swatch, 16, axis=0), 64, axis=1).astype(np.uint8)
+            both = np.zeros((rgb.shape[0] + strip.shape[0], max(rgb.shape[1], strip.shape[1]), 3), np.uint8)
+            both[: rgb.shape[0], : rgb.shape[1]], both[rgb.shape[0] :, : strip.shape[1]] = rgb, strip
+            self.palette = Image.fromarray(both).quantize(colors=255, method=Image.Quantize.MEDIANCUT)
+        self.frames.append(im.quantize(palette=self.palette, dither=Image.Dither.NONE))
+
+    def close(self) -> None:
+        """Write the file."""
+        if self.frames:
+            first, *rest = self.frames
+            first.save(self.path, format="GIF", save_all=True, append_images=rest, duration=round(1000 / self.fps),
+                       loop=0)  # fmt: skip
+        self.frames = []
 
 
 class _Frames:
@@ -192,11 +227,13 @@ class _Frames:
         }  # fmt: skip
         for a in (self.others, self.avs, self.heads, self.plan_lines, *self.seg_patches.values()):
             ax.add_artist(a) if not isinstance(a, MplPolygon) else ax.add_patch(a)
-        self.text = ax.text(
-            0.01, 0.99, "", transform=ax.transAxes, va="top", ha="left", fontsize=9, family="monospace",
-            animated=True, zorder=6, bbox={"fc": "white", "alpha": 0.75, "ec": "none"},
-        )  # fmt: skip
-        self.animated = [*self.seg_patches.values(), self.others, self.avs, self.heads, self.plan_lines, self.text]
+        # the text is drawn with pillow onto the finished frame: matplotlib's glyph rendering per frame
+        # would cost more than all the rest of the frame
+        from matplotlib import font_manager
+        from PIL import ImageFont
+
+        self.font = ImageFont.truetype(font_manager.findfont("DejaVu Sans Mono"), 14)
+        self.animated = [*self.seg_patches.values(), self.others, self.avs, self.heads, self.plan_lines]
         self.av_colors = [plot.AV_COLORS[i % len(plot.AV_COLORS)] for i in range(len(run.av_ids))]
         self.canvas = fig.canvas
         self.background = None
@@ -264,7 +301,6 @@ class _Frames:
                 patch.set_visible(False)
         self.plan_lines.set_segments(lines)
         self.plan_lines.set_color(colors)
-        self.text.set_text("\n".join(lines_txt))
         if self.background is None:
             if centre is not None:
                 w, hh = self.view[1] - self.view[0], self.view[3] - self.view[2]
@@ -275,7 +311,18 @@ class _Frames:
             self.canvas.restore_region(self.background)
         for a in self.animated:
             self.ax.draw_artist(a)
-        return np.asarray(self.canvas.buffer_rgba())[:, :, :3].copy()
+        return self._caption(np.asarray(self.canvas.buffer_rgba())[:, :, :3], "\n".join(lines_txt))
+
+    def _caption(self, rgb: np.ndarray, text: str) -> np.ndarray:
+        """``rgb`` (copied) with ``text`` in a white box at the top left."""
+        from PIL import Image, ImageDraw
+
+        im = Image.fromarray(rgb)
+        d = ImageDraw.Draw(im)
+        box = d.multiline_textbbox((8, 6), text, font=self.font)
+        d.rectangle((box[0] - 4, box[1] - 3, box[2] + 4, box[3] + 3), fill=(255, 255, 255))
+        d.multiline_text((8, 6), text, font=self.font, fill=(0, 0, 0))
+        return np.asarray(im)
 
     def close(self) -> None:
         """Release the figure."""
