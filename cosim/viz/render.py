@@ -219,7 +219,7 @@ class _Frames:
         self.others = PolyCollection([], fc=plot.HUMAN_COLOR, ec="k", lw=0.4, animated=True, zorder=3)
         self.avs = PolyCollection([], ec="k", lw=0.8, animated=True, zorder=4)
         self.heads = LineCollection([], colors="k", lw=1.0, animated=True, zorder=5)
-        self.plan_lines = LineCollection([], lw=1.5, linestyles=":", animated=True, zorder=5)
+        self.plan_lines = LineCollection([], lw=2.0, alpha=0.7, animated=True, zorder=5)
         self.seg_patches = {
             av: MplPolygon(np.zeros((3, 2)), closed=True, fc=plot.AV_COLORS[i % len(plot.AV_COLORS)], alpha=0.12,
                            ec="none", animated=True, visible=False, zorder=1)
