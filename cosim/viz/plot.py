@@ -105,9 +105,11 @@ def outcome(run: RunFolder, av: str) -> str:
 
 
 def _row_at(run: RunFolder, vid: str, step: int) -> int | None:
+    """The row of ``vid`` at ``step`` (rows are in step order: only that step's rows are searched)."""
     c = run.columns
-    rows = np.flatnonzero((c["id"] == vid) & (c["step"] == step))
-    return int(rows[0]) if len(rows) else None
+    lo, hi = np.searchsorted(c["step"], [step, step + 1])
+    rows = np.flatnonzero(c["id"][lo:hi] == vid)
+    return int(lo + rows[0]) if len(rows) else None
 
 
 def draw_run(ax: Any, run: RunFolder) -> dict[str, list[Any]]:
