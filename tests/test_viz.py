@@ -133,13 +133,21 @@ def test_render_follow_and_plan_line(run_dir, tmp_path):
 
     out = render.render(run_dir, tmp_path / "f.gif", fps=2, follow="av1", progress=False)
     assert out.frames == round(STEPS * DT * 2)
+    # the 21 m lot is narrower than the 40 m view: the view stays on the lot's middle
     frames = render._Frames(*_frames_args(run_dir, render, follow="av1"))
     frames.draw(10)
-    k = int(frames.steps[10])
-    row = next(r for r in csv_rows(run_dir) if r["id"] == "av1" and int(r["step"]) == k)
     x0, x1 = frames.ax.get_xlim()
-    assert math.isclose((x0 + x1) / 2, float(row["x"]), abs_tol=1e-6)
+    assert math.isclose((x0 + x1) / 2, 10.5, abs_tol=1e-6)
     frames.close()
+
+
+def test_follow_view_centres_on_the_av_within_the_network():
+    from cosim.viz.render import _clamp
+
+    assert _clamp(500.0, -2.0, 1002.0, 40.0) == 500.0  # along a road: on the AV
+    assert _clamp(5.0, -2.0, 1002.0, 40.0) == 18.0  # at its start: the view starts at the road's start
+    assert _clamp(1000.0, -2.0, 1002.0, 40.0) == 982.0
+    assert _clamp(3.0, -8.0, 8.0, 24.0) == 0.0  # across it (narrower than the view): the road's middle
 
 
 def _frames_args(run_dir, render, follow=None, plans=None):

@@ -137,6 +137,13 @@ def render(
     return Rendered(out, len(which), fps, time.perf_counter() - t0)
 
 
+def _clamp(centre: float, lo: float, hi: float, size: float) -> float:
+    """A view's centre on one axis: on ``centre``, but within ``[lo, hi]`` (in its middle if it is narrower)."""
+    if hi - lo <= size:
+        return 0.5 * (lo + hi)
+    return min(max(centre, lo + 0.5 * size), hi - 0.5 * size)
+
+
 class _GifWriter:
     """GIF frames through pillow, all mapped onto one palette (from the first frame and the vehicle colours).
 
@@ -200,6 +207,7 @@ class _Frames:
         self.seg_at = _segment_index(run)
         minx, miny, maxx, maxy = boundary.bounds
         pad = 2.0
+        self.lo, self.hi = (minx - pad, miny - pad), (maxx + pad, maxy + pad)
         if follow is None:
             self.view = (minx - pad, maxx + pad, miny - pad, maxy + pad)
         else:
@@ -304,20 +312,23 @@ class _Frames:
         if self.background is None:
             if centre is not None:
                 w, hh = self.view[1] - self.view[0], self.view[3] - self.view[2]
-                self.ax.set_xlim(centre[0] - w / 2, centre[0] + w / 2)
-                self.ax.set_ylim(centre[1] - hh / 2, centre[1] + hh / 2)
+                cx = _clamp(centre[0], self.lo[0], self.hi[0], w)
+                cy = _clamp(centre[1], self.lo[1], self.hi[1], hh)
+                self.ax.set_xlim(cx - w / 2, cx + w / 2)
+                self.ax.set_ylim(cy - hh / 2, cy + hh / 2)
             self.canvas.draw()
         else:
             self.canvas.restore_region(self.background)
         for a in self.animated:
             self.ax.draw_artist(a)
-        return self._caption(np.asarray(self.canvas.buffer_rgba())[:, :, :3], "\n".join(lines_txt))
+        return self._caption("\n".join(lines_txt))
 
-    def _caption(self, rgb: np.ndarray, text: str) -> np.ndarray:
-        """``rgb`` (copied) with ``text`` in a white box at the top left."""
+    def _caption(self, text: str) -> np.ndarray:
+        """The canvas as an RGB array with ``text`` in a white box at the top left, drawn by pillow."""
         from PIL import Image, ImageDraw
 
-        im = Image.fromarray(rgb)
+        w, h = self.canvas.get_width_height()
+        im = Image.frombuffer("RGBA", (w, h), self.canvas.buffer_rgba(), "raw", "RGBA", 0, 1).convert("RGB")
         d = ImageDraw.Draw(im)
         box = d.multiline_textbbox((8, 6), text, font=self.font)
         d.rectangle((box[0] - 4, box[1] - 3, box[2] + 4, box[3] + 3), fill=(255, 255, 255))
