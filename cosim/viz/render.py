@@ -119,8 +119,8 @@ def render(
     else:
         writer = imageio.get_writer(
             out, format="FFMPEG", fps=writer_fps, codec="libx264", pixelformat="yuv420p", macro_block_size=2,
-            ffmpeg_log_level="error",
-        )  # fmt: skip
+            ffmpeg_log_level="error", output_params=["-preset", "veryfast"],
+        )  # fmt: skip  (x264's veryfast: half the encoding time of its default, files as small)
     try:
         last, image = -1, None
         for j in tqdm(which, desc=f"render {out.name}", unit="frame", disable=not progress, leave=False):
