@@ -14,7 +14,7 @@ $(BIN)/.installed: pyproject.toml Makefile
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q "$(TORCH)"
 	$(BIN)/pip install -q -e ".[dev]"
-	$(BIN)/python -c "from controllers.base import precompile; precompile()"  # numba's cache of the controllers' loops
+	$(BIN)/python -c "from controllers.registry import precompile; precompile()"  # numba's cache of the controllers' loops
 	touch $@
 
 install: $(BIN)/.installed

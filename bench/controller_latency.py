@@ -16,9 +16,9 @@ import time
 import numpy as np
 
 from controllers.aif import AIFConfig, AIFController
+from controllers.aif.vfe import VFEConfig
 from controllers.mpc import MPCConfig, MPPIController
 from controllers.testing import GoalSeekingPredictor, make_observation, parked_cars
-from controllers.vfe import VFEConfig
 from cosim.core.dynamics import VehicleParams, make_state
 from networks.geometry import parking_lot
 
@@ -53,7 +53,7 @@ _PARTS = [("Scene", "from_observation", "scene"),
           ("pred", "heads", "predictor heads (1 + re-queries)"),
           ("aif", "expected_free_energy", "EFE (the parts below)"),
           ("efe", "surprise", "  reward"),
-          ("reward", "_clearances", "    vehicle clearance"),
+          ("reward", "clearances", "    vehicle clearance"),
           ("reward", "boundary_clearance", "    boundary clearance"),
           ("efe", "propagate_variance", "  variance propagation"),
           ("efe", "ambiguity", "  ambiguity")]
@@ -62,9 +62,10 @@ _PARTS = [("Scene", "from_observation", "scene"),
 
 def breakdown(ctrl: AIFController, obs, n: int) -> dict[str, float]:
     """CPU [ms] per decision spent in each part of an AIF decision (the parts nest: the EFE holds the reward)."""
-    import controllers.aif as aif_mod
-    import controllers.efe as efe_mod
-    import controllers.reward as reward_mod
+    import controllers.aif.controller as aif_mod
+    import controllers.aif.efe as efe_mod
+    import controllers.preference.objective as reward_mod
+    from controllers.preference import Scene
 
     acc: dict[str, float] = {}
     patched = []
@@ -82,7 +83,7 @@ def breakdown(ctrl: AIFController, obs, n: int) -> dict[str, float]:
         patched.append((owner, name, f))
         setattr(owner, name, timed)
 
-    owners = {"aif": aif_mod, "efe": efe_mod, "reward": reward_mod, "pred": ctrl.pred, "Scene": aif_mod.Scene}
+    owners = {"aif": aif_mod, "efe": efe_mod, "reward": reward_mod, "pred": ctrl.pred, "Scene": Scene}
     for owner, name, label in _PARTS:
         wrap(owners[owner], name, label)
     try:

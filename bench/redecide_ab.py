@@ -9,7 +9,8 @@ machine's drift hits both alike. Prints the decisions' wall time p50 per version
 rounds of each ``re-made here`` p50), their ratio, and whether every decision was re-made identically
 (``cosim redecide``'s own check against the recorded commands) by both. Real scenes of a run — the other
 AVs' plans, the VFE monitor on — unlike the single made-up observation of ``bench/controller_latency.py``.
-Each version is compiled once first (``controllers.base.precompile``) so that no run pays numba's compilation.
+Each version is compiled once first (``controllers.registry.precompile``; ``controllers.base.precompile`` in
+older versions) so that no run pays numba's compilation.
 """
 
 from __future__ import annotations
@@ -40,6 +41,10 @@ def redecide(code: Path, run: Path, av: str) -> tuple[float, bool, int]:
     return float(t.group(1)), s.group(1) == s.group(2), int(s.group(1))
 
 
+_PRECOMPILE = ("try:\n from controllers.registry import precompile\n"
+               "except ImportError:  # older versions\n from controllers.base import precompile\nprecompile()")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("runs", nargs="+", type=Path, help="run folders written by cosim run")
@@ -51,7 +56,7 @@ def main() -> int:
     for name, code in versions.items():
         if not (code / "cosim" / "redecide.py").is_file():
             raise SystemExit(f"redecide_ab: --{name} {code}: not a checkout of this project (no cosim/redecide.py)")
-        subprocess.run([sys.executable, "-c", "from controllers.base import precompile; precompile()"], cwd=code,
+        subprocess.run([sys.executable, "-c", _PRECOMPILE], cwd=code,
                        env={**os.environ, "PYTHONPATH": str(code)}, check=True)
     ratios, all_same = [], True
     print(f"{'run':34s} {'AV':4s} {'decisions':>9s} {'before p50':>10s} {'after p50':>9s} {'ratio':>6s}  identical")

@@ -34,7 +34,7 @@ def probe(variant: str, steps: int, seed: int = 0, start_speed: float = 5.0) -> 
     import math
 
     import networks
-    from controllers.base import make_controller
+    from controllers.registry import make_controller
     from cosim.core import dynamics
     from cosim.core.bus import SCHEMA_VERSION, Observation, VehicleSpec
 
@@ -45,7 +45,7 @@ def probe(variant: str, steps: int, seed: int = 0, start_speed: float = 5.0) -> 
     state = np.array([e0.x + 5.0, e0.y, start_speed * math.cos(e0.h), start_speed * math.sin(e0.h), e0.h])
     if variant.endswith("road-speeds"):
         from controllers.aif import AIFConfig, AIFController
-        from controllers.base import warm_up
+        from controllers.warmup import warm_up
 
         ctrl = AIFController(seed, config=AIFConfig(primitive_speeds=(0.4, 1.2, 6.0, 14.0)))
         warm_up(ctrl)

@@ -10,8 +10,9 @@ from __future__ import annotations
 import os
 import time
 
-from controllers.base import Action, Controller, register
+from controllers.base import Action, Controller
 from controllers.reference import ReferenceController
+from controllers.registry import register
 from cosim.core.bus import Observation
 
 

@@ -2,7 +2,7 @@
 
 No learned model: ``samples`` action sequences, temporally correlated Gaussian perturbations of the
 previous (shifted) plan, are rolled out through :func:`cosim.core.dynamics.rollout` with the AV's own
-parameters; the cost of a sequence is ``Σ_τ −log C_β(S_τ)`` (controllers.reward, the same preference
+parameters; the cost of a sequence is ``Σ_τ −log C_β(S_τ)`` (:mod:`controllers.preference`, the same preference
 as the AIF controller); the plan becomes the softmax(−cost / temperature)-weighted mean of the samples
 (MPPI), refined ``iterations`` times; the first action is applied (receding horizon).
 """
@@ -13,8 +13,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from controllers.base import Action, Controller, ego_of, params_of, register, warm_up
-from controllers.reward import HOLD_TOL, PreferenceConfig, Scene, in_spot, surprise
+from controllers.base import Action, Controller, ego_of, params_of
+from controllers.planning import ar1_recursion, hold
+from controllers.preference import PreferenceConfig, Scene, surprise
+from controllers.registry import register
+from controllers.warmup import warm_up
 from cosim.core.bus import Observation
 from cosim.core.dynamics import braking_action, rollout
 
@@ -36,7 +39,7 @@ class MPCConfig:
     temperature: float = 2.0
     """MPPI temperature: weights ∝ exp(−(cost − min) / temperature) [-]."""
     hold_when_parked: bool = True
-    """Once in the spot (issue 4's test) brake and stay there instead of replanning."""
+    """Once in the spot (:data:`~controllers.preference.HOLD_TOL`) brake and stay there instead of replanning."""
     pref: PreferenceConfig = field(default_factory=PreferenceConfig)
     """Preference C_β (shared with the AIF controller)."""
 
@@ -64,8 +67,7 @@ class MPPIController(Controller):
         p = params_of(obs)
         if self.plan is None:
             self.reset(obs)
-        if cfg.hold_when_parked and obs.goal_kind == "spot" and in_spot(ego, np.asarray(obs.goal), *HOLD_TOL):
-            a = braking_action(ego, p, obs.dt)
+        if cfg.hold_when_parked and (a := hold(obs, ego, p)) is not None:
             self.prev_action = a
             return Action(float(a[0]), float(a[1]))
         scene = Scene.from_observation(obs, cfg.pref.max_others)
@@ -75,12 +77,7 @@ class MPPIController(Controller):
         T, N = cfg.horizon, cfg.samples
         s0 = np.broadcast_to(ego, (N, 5))
         for _ in range(cfg.iterations):
-            w = self.rng.standard_normal((N, T, 2))
-            eps = np.empty_like(w)
-            eps[:, 0] = w[:, 0]
-            c = cfg.noise_corr
-            for t in range(1, T):
-                eps[:, t] = c * eps[:, t - 1] + np.sqrt(1 - c * c) * w[:, t]
+            eps = ar1_recursion(self.rng.standard_normal((N, T, 2)), cfg.noise_corr)
             eps *= std
             eps[0] = 0.0  # the current plan itself
             acts = np.clip(plan + eps, low, high)
@@ -96,9 +93,13 @@ class MPPIController(Controller):
         return Action(float(a[0]), float(a[1]))
 
 
-@register("mpc", "sampling MPC (MPPI) on the true bicycle model with the AIF reward")
+def _precompile() -> None:
+    warm_up(MPPIController(0))
+
+
+@register("mpc", "sampling MPC (MPPI) on the true bicycle model with the AIF reward", precompile=_precompile)
 def _make(seed: int) -> Controller:
     # the warm-up (compiled loops, first numpy calls) on a spare instance: the one returned has drawn
-    # nothing from its generator yet, as before there was a warm-up (recorded runs re-decide the same)
+    # nothing from its generator yet, so a run's decisions depend on its seed alone
     warm_up(MPPIController(seed))
     return MPPIController(seed)

@@ -15,7 +15,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 
-from controllers.base import make_controller
+from controllers.registry import make_controller
 from cosim.core.bus import (
     SCHEMA_VERSION,
     BusConfig,

@@ -11,7 +11,8 @@ import math
 
 import numpy as np
 
-from controllers.base import Action, Controller, others_array, params_of, register
+from controllers.base import Action, Controller, others_array, params_of
+from controllers.registry import register
 from cosim.core.bus import Observation
 from cosim.core.dynamics import speed, wrap_angle
 

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from controllers.base import Controller
-from controllers.reward import in_spot
+from controllers.preference import in_spot
 from cosim.core.bus import SCHEMA_VERSION, Observation, Vehicle, VehicleSpec
 from cosim.core.dynamics import VehicleParams, speed, step, wrap_angle
 from networks.geometry import Lot, Spot, boundary_coords, vehicle_polygon

@@ -86,7 +86,7 @@ def _controller(args: argparse.Namespace) -> int:
 
 
 def _check_controller(name: str, sumo_ok: bool = False) -> None:
-    from controllers.base import known_names
+    from controllers.registry import known_names
 
     known = [*known_names(), *(["sumo"] if sumo_ok else [])]
     if name not in known:

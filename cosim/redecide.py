@@ -128,7 +128,7 @@ def redecide(
 
 
 def _redecide(run: RunInfo, controller: str | None, first: int | None, last: int | None) -> Iterator[Redecision]:
-    from controllers.base import known_names, make_controller
+    from controllers.registry import known_names, make_controller
 
     lo, hi = -1 if first is None else first, float("inf") if last is None else last
     steps = sorted(s for s in run.commands if s <= hi)

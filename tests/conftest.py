@@ -19,7 +19,7 @@ settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "repeatable"))
 
 def pytest_sessionstart(session):
     """The controllers' compiled loops into numba's cache before any test starts controller processes."""
-    from controllers.base import precompile
+    from controllers.registry import precompile
 
     precompile()
 

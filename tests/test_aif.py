@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from controllers.aif import AIFConfig, AIFController
+from controllers.aif.behaviour import SPOT
 from controllers.testing import GoalSeekingPredictor, make_observation, run_episode
 from cosim.core.dynamics import VehicleParams, make_state
 from networks.geometry import parking_lot
@@ -49,7 +50,7 @@ def test_predictor_is_queried_a_bounded_number_of_times():
 
 def test_avoids_a_car_close_ahead():
     # 3 m/s toward a parked car 1.2 m ahead: the controller must brake (and may swerve), never hit it
-    from controllers.reward import Scene, vehicle_clearance
+    from controllers.preference import Scene, vehicle_clearance
     from cosim.core.bus import Vehicle
     from cosim.core.dynamics import step
 
@@ -74,7 +75,7 @@ def test_reentry_subgoal_state_machine():
     stage = goal - np.array([6.0 * math.cos(spot.h), 6.0 * math.sin(spot.h), 0.0])
 
     def sub(state, k, kind="spot"):
-        return c.subgoal(np.asarray(state, float), goal, make_observation(LOT, state, spot, [], k, 0.1, p, kind))
+        return c.behaviour.subgoal(np.asarray(state, float), goal, make_observation(LOT, state, spot, [], k, 0.1, p, kind))
 
     askew = make_state(spot.x + 0.6, spot.y, 0.0, spot.h + 0.6)
     assert all(sub(askew, k) is goal for k in range(10))  # at rest for 0.9 s: not yet
@@ -105,7 +106,7 @@ def test_reentry_subgoal_state_machine():
     # exits (road segments) never re-enter
     assert all(sub(askew, k, "exit") is goal for k in range(200, 240))
     c.reset(make_observation(LOT, askew, spot, [], 0, 0.1, p))
-    assert c._staging is None and all(sub(askew, k) is goal for k in range(300, 310))  # the timer starts again
+    assert c.behaviour.target == SPOT and all(sub(askew, k) is goal for k in range(300, 310))  # the timer starts again
 
 
 def test_unstick_state_machine():
@@ -118,7 +119,7 @@ def test_unstick_state_machine():
 
     def pref(c, state, k, others=(), av="av1", kind="spot"):
         obs = make_observation(LOT, state, spot, list(others), k, 0.1, p, kind, av)
-        return c.preference(np.asarray(state, float), obs)
+        return c.behaviour.preference(np.asarray(state, float), obs)
 
     c = aif()
     fidget = [make_state(8.0 + 0.2 * (k % 2), 9.5, 0.3 * (-1) ** k, 0.0) for k in range(200)]
@@ -172,7 +173,7 @@ def test_approach_via_the_aisle():
 
     def first(c, s, kind="spot"):
         state = make_state(s.x, s.y, 1.0, s.h) if hasattr(s, "h") else s
-        out = c.subgoal(np.asarray(state, float), goal, make_observation(lot, state, spot, [], 0, 0.1, p, kind))
+        out = c.behaviour.subgoal(np.asarray(state, float), goal, make_observation(lot, state, spot, [], 0, 0.1, p, kind))
         return out, c.take_events()
 
     for where in (sp["B3"], sp["B4"], sp["T1"], sp["T4"]):  # in the row two spaces away or more, or across

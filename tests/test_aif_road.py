@@ -15,7 +15,8 @@ from shapely.geometry import Polygon
 from shapely.ops import unary_union
 
 import networks
-from controllers.reward import _chain_nearest, boundary_edges, road_walls
+from controllers.preference import boundary_edges, road_walls
+from controllers.preference.geometry import chain_nearest as _chain_nearest
 from cosim.core.bus import SCHEMA_VERSION, Observation, Vehicle, VehicleSpec
 from cosim.core.dynamics import VehicleParams, make_state, step, wrap_angle
 from networks.geometry import vehicle_polygon

@@ -180,7 +180,7 @@ def test_refinement_events_reach_the_run_log(tmp_path):
     assert s["collisions"] == 0 and s["fallback_steps"] == 0  # the first refinement was warmed up
     # same seed, same result through a refinement, whatever the machine's speed: re-made from the recorded
     # observations with the refinement's clock running 3× slow, every decision is the recorded one
-    import controllers.vfe as vfe_mod
+    import controllers.aif.vfe as vfe_mod
     from cosim.redecide import redecide
 
     real = vfe_mod.time.perf_counter

@@ -5,8 +5,8 @@ import math
 import numpy as np
 
 from controllers.aif import AIFConfig, AIFController
+from controllers.aif.vfe import VFEConfig, VFEMonitor, threshold_from_validation
 from controllers.testing import GoalSeekingPredictor, run_episode
-from controllers.vfe import VFEConfig, VFEMonitor, threshold_from_validation
 from cosim.core.dynamics import VehicleParams, make_state, step
 from networks.geometry import parking_lot
 

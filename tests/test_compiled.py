@@ -13,8 +13,11 @@ import math
 import numpy as np
 import pytest
 
-from controllers import efe, reward
-from controllers.aif import NumpyPredictor, _goal_frame_features
+import controllers.preference as reward
+from controllers import kernels
+from controllers.aif import efe
+from controllers.aif.adapter import NumpyPredictor, _goal_frame_features
+from controllers.preference import clearance, scene
 from cosim.core.dynamics import VehicleParams
 
 P = VehicleParams()
@@ -195,7 +198,7 @@ def test_fast_predictor_heads_are_the_functional_torch_path_bit_for_bit():
 def test_sum_in_numpys_order(n):
     """The compiled loops' sums over others or dimensions add in numpy's (pairwise) order: equal to the bit."""
     a = np.random.default_rng(n).normal(0, 1, n) ** 2
-    assert reward.numpy_sum(a, n) == np.sum(a)
+    assert kernels.numpy_sum(a, n) == np.sum(a)
 
 
 def np_ambiguity(var):
@@ -212,7 +215,8 @@ def test_ambiguity_is_numpy_bit_for_bit():
 
 
 def test_plan_perturbations_are_numpys_einsum_bit_for_bit():
-    from controllers.aif import _ar1, _correlate
+    from controllers.planning import ar1_map as _ar1
+    from controllers.planning import correlate as _correlate
 
     rng = np.random.default_rng(9)
     for T, rho in ((20, 0.8), (16, 0.5), (7, 0.95), (1, 0.8)):
@@ -224,7 +228,7 @@ def test_plan_perturbations_are_numpys_einsum_bit_for_bit():
 
 
 def test_action_heads_are_numpy_bit_for_bit():
-    from controllers.aif import _action_heads
+    from controllers.aif.adapter import _action_heads
 
     rng = np.random.default_rng(10)
     h = rng.normal(0, 3, (50, 9)).astype(np.float32)
@@ -260,16 +264,16 @@ def test_unwrap_is_numpys_bit_for_bit():
     for m in (1, 2, 5, 21):
         for _ in range(200):
             p = np.cumsum(rng.normal(0, 2.5, m)) % (2 * np.pi) - np.pi  # jumps of either sign across ±π
-            same(reward._unwrap(p), np.unwrap(p))
+            same(kernels.unwrap(p), np.unwrap(p))
     p = np.array([3.0, -3.0, 3.0, np.pi, -np.pi])  # the ±π boundary case of np.unwrap
-    same(reward._unwrap(p), np.unwrap(p))
-    assert np.all(np.abs(np.diff(reward._unwrap(p))) <= np.pi)
+    same(kernels.unwrap(p), np.unwrap(p))
+    assert np.all(np.abs(np.diff(kernels.unwrap(p))) <= np.pi)
 
 
 def test_rollout_glue_is_numpy_bit_for_bit():
     """The AIF's per-block glue: the prior candidates' states for the predictor, their sampled actions,
     and the planned speeds turned into velocities — each against the numpy lines it replaced."""
-    from controllers.aif import _as_states, _sample_block, _velocities
+    from controllers.aif.candidates import _as_states, _sample_block, _velocities
 
     rng = np.random.default_rng(13)
     x, y, v, h = (rng.normal(0, 5, 60) for _ in range(4))
@@ -294,11 +298,14 @@ def test_rollout_glue_is_numpy_bit_for_bit():
 
 
 def test_reward_terms_match_the_numpy_helpers():
-    """The reward loop's goal terms are :func:`reward.goal_terms` and its road collision probability is the
+    """The reward loop's goal terms are :func:`references.goal_terms` and its road collision probability is the
     numpy Φ it replaced: with one weight on, R is that term alone, to the bit."""
     import dataclasses
 
-    from controllers.reward import PreferenceConfig, _normal_cdf_one, goal_terms
+    from references import goal_terms
+
+    from controllers.preference import PreferenceConfig
+    from controllers.preference.objective import _normal_cdf_one
 
     rng = np.random.default_rng(14)
     states = rng.normal(0, 6, (30, 12, 5))
@@ -347,11 +354,11 @@ def test_reach_filter_is_numpys_bit_for_bit(seed):
         others, n = scene.others, len(scene.others)
         want, idx = np_within_reach(states, scene, poses, 2.0)
         got = np.empty(n)
-        reward._reach_bounds(states, *(np.ascontiguousarray(q) for q in poses[:2]), others[:, 5].copy(),
+        clearance._reach_bounds(states, *(np.ascontiguousarray(q) for q in poses[:2]), others[:, 5].copy(),
                              others[:, 6].copy(), max(P.length, P.width) / 2, got)
         same(got, want)
-        same(reward._within_reach(states, scene, poses, 2.0), idx)
-        same(reward._within_reach(states[:, ::-1], scene, poses, 2.0),
+        same(clearance.within_reach(states, scene, poses, 2.0), idx)
+        same(clearance.within_reach(states[:, ::-1], scene, poses, 2.0),
              np_within_reach(states[:, ::-1], scene, poses, 2.0)[1])  # a non-contiguous view
 
 
@@ -375,7 +382,7 @@ def test_plan_track_is_numpys_bit_for_bit():
             v = Vehicle("av1", "av", *rng.normal(0, 10, 4), float(rng.uniform(-np.pi, np.pi)), 4.5, 1.8,
                         plan=plan, plan_t0=float(rng.uniform(0, 2)), plan_dt=0.2)
             now = float(rng.uniform(0, 2 + 0.2 * m))
-            got, want = reward._plan_track(v, now), np_plan_track(v, now)
+            got, want = scene._plan_track(v, now), np_plan_track(v, now)
             assert (got is None) == (want is None)
             if want is not None:
                 same(got[0], want[0])
@@ -383,7 +390,8 @@ def test_plan_track_is_numpys_bit_for_bit():
 
 
 def test_local_candidates_are_numpys_bit_for_bit():
-    from controllers.aif import _ar1, _perturb
+    from controllers.planning import ar1_map as _ar1
+    from controllers.planning import perturb as _perturb
 
     rng = np.random.default_rng(24)
     m, e = _ar1(20, 0.8), rng.standard_normal((40, 20, 2))
@@ -406,7 +414,7 @@ def test_one_noise_level_is_the_same_as_it_broadcast():
 
 
 def test_one_previous_action_is_the_same_as_it_broadcast():
-    from controllers.reward import PreferenceConfig
+    from controllers.preference import PreferenceConfig
 
     rng = np.random.default_rng(26)
     states, acts, prev = rng.normal(0, 5, (20, 10, 5)), rng.normal(0, 1, (20, 10, 2)), np.array([0.7, -0.2])
@@ -420,6 +428,7 @@ def test_one_previous_action_is_the_same_as_it_broadcast():
 
 def test_the_vfe_error_on_floats_is_numpys_bit_for_bit():
     from controllers.vfe import VFEConfig, VFEMonitor
+
     from cosim.core.dynamics import wrap_angle
 
     rng = np.random.default_rng(28)
@@ -445,7 +454,7 @@ def test_interpolation_is_numpys_bit_for_bit():
                 xp[1] = xp[2]  # a repeated knot: non-decreasing is enough
             fp = rng.normal(0, 10, m)
             vs = np.concatenate([rng.uniform(xp[0] - 1, xp[-1] + 1, 20), xp, [np.nan]])  # the knots themselves too
-            got, want = np.array([reward._interp(v, xp, fp) for v in vs]), np.interp(vs, xp, fp)
+            got, want = np.array([kernels.interp(v, xp, fp) for v in vs]), np.interp(vs, xp, fp)
             assert np.array_equal(got, want, equal_nan=True), (m, got - want)
 
 

@@ -6,15 +6,18 @@ from unittest import mock
 
 import numpy as np
 import pytest
+from references import goal_terms
 
-import controllers.reward as reward_mod
-from controllers.efe import EFEConfig, ambiguity, expected_free_energy, policy_posterior, propagate_variance, risk
-from controllers.reward import (
+import controllers.preference.clearance as clearance_mod
+import controllers.preference.objective as reward_mod
+import controllers.preference.scene as scene_mod
+from controllers.aif.efe import EFEConfig, ambiguity, expected_free_energy, policy_posterior, propagate_variance, risk
+from controllers.base import others_array
+from controllers.preference import (
     PreferenceConfig,
     Scene,
     boundary_clearance,
     boundary_edges,
-    goal_terms,
     in_spot,
     vehicle_clearance,
 )
@@ -156,8 +159,8 @@ def test_far_vehicles_are_left_out_exactly():
         st = np.c_[rng.uniform(x0, x0 + 4, (60, 2)), rng.normal(0, 1, (60, 2)), rng.uniform(-3, 3, 60)]
         st = st.reshape(6, 10, 5)
         a, pos_std = rng.normal(0, 1, (6, 10, 2)), rng.uniform(0, 0.4, (6, 10))
-        kept = reward_mod._within_reach(st, sc, sc.other_poses(10), 1.0)
-        with mock.patch.object(reward_mod, "_within_reach", lambda s, c, p, r: np.arange(len(c.others))):
+        kept = clearance_mod.within_reach(st, sc, sc.other_poses(10), 1.0)
+        with mock.patch.object(reward_mod, "within_reach", lambda s, c, p, r: np.arange(len(c.others))):
             full = reward_mod.reward(st, a, np.zeros(2), sc, cfg, pos_std)
         assert np.array_equal(reward_mod.reward(st, a, np.zeros(2), sc, cfg, pos_std), full)
         assert len(kept) < 4 or x0 == 8.0  # at the edges of the lot the far row is left out
@@ -225,7 +228,7 @@ def test_followers_are_behind_the_av_its_way_in_its_corridor():
             car(5, 680.0, -2.25, math.pi),  # behind but facing the AV
             car(6, 680.0, -2.25, 0.6)]  # behind, 34° off the AV's heading
     obs = road_obs(cars)
-    f = reward_mod.followers(np.asarray(obs.ego), reward_mod.others_array(obs), P)
+    f = scene_mod.followers(np.asarray(obs.ego), others_array(obs), P)
     assert f.tolist() == [True, True, False, False, False, False, False]
     # a road's scene holds them where they are (the follower keeps the gap), the rest move; a lot's moves all
     def speeds(kind):
@@ -266,7 +269,7 @@ def test_road_collision_cost_is_the_expected_one():
 def test_a_shared_heading_gives_the_terms_bit_for_bit():
     # expected_free_energy computes cos h, sin h and the speed once (reward.Heading) for every term; each term
     # alone computes them itself: the two must agree exactly, in a lot (convex boundary) and on a road (walls)
-    from controllers.reward import Heading
+    from controllers.preference import Heading
     from cosim.core.dynamics import speed
 
     rng = np.random.default_rng(7)

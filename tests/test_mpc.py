@@ -4,8 +4,8 @@ import math
 
 import numpy as np
 
-from controllers.base import make_controller
 from controllers.mpc import MPPIController
+from controllers.registry import make_controller
 from controllers.testing import run_episode
 from cosim.core.dynamics import make_state
 from networks.geometry import parking_lot

@@ -28,6 +28,8 @@ from __future__ import annotations
 
 import functools
 import math
+import types
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -81,6 +83,131 @@ class VehicleParams:
         return np.array([self.max_accel, self.max_steer])
 
 
+class _Floats:
+    """The array-namespace functions the model uses, on Python floats: the one-vehicle fast path.
+
+    Each numpy call has a fixed cost whatever the array's size, and :func:`step` makes some twenty: for the
+    simulator's handful of AVs the same equations on floats (:func:`step_one`) are several times faster.
+    Where numpy's float64 ufuncs call the C library, as :mod:`math` does, the results are the same.
+    """
+
+    cos = staticmethod(math.cos)
+    sin = staticmethod(math.sin)
+    tan = staticmethod(math.tan)
+    arctan = staticmethod(math.atan)
+
+    @staticmethod
+    def clip(a: float, low: float, high: float) -> float:
+        return min(max(a, low), high)
+
+
+@dataclass(frozen=True)
+class Kernel:
+    """The bicycle model's equations on one array namespace (:func:`kernel`): the only place they are written.
+
+    ``slip``, ``advance`` and ``euler`` are the equations of the module docstring; :func:`step`,
+    :func:`step_one`, :func:`rollout` and the AIF's planner (``controllers.aif.candidates``) call them, so a
+    change of the vehicle model is one edit here.
+    """
+
+    slip: Callable
+    """``slip(steer, max_steer)``: β = arctan(½ tan δ) of the clipped wheel angle δ [rad]."""
+    advance: Callable
+    """``advance(x, y, v, h, throttle, beta, sin_beta, max_accel, lr, v_rev, v_max, dt, half_lag)``: one step of
+    ``(x, y, v, h)`` with the throttle clipped; ``h'`` is returned unwrapped. Positions and heading move at
+    ``v + throttle · half_lag`` when ``half_lag`` is not 0 (a planning step of several control periods)."""
+    euler: Callable
+    """``euler(x, y, vx, vy, h, throttle, steer, max_accel, max_steer, lr, v_rev, v_max, dt)``: one step of
+    ``[x, y, vx, vy, h]`` (speed from the velocity, :attr:`slip`, :attr:`advance`, velocity from the speed, wrap)."""
+    speed: Callable
+    """``speed(vx, vy, h)``: ``vx cos h + vy sin h`` [m/s]."""
+    wrap: Callable
+    """``wrap(h)``: :func:`wrap_angle`."""
+
+
+# The equations, written once on the names _cos, _sin, _tan, _arctan, _clip: kernel() binds them to a
+# namespace's functions (math's below, numpy's, torch's, numba-compiled ones) and each function to the others.
+_cos, _sin, _tan, _arctan, _clip = math.cos, math.sin, math.tan, math.atan, _Floats.clip
+
+
+def _k_speed(vx, vy, h):
+    return vx * _cos(h) + vy * _sin(h)
+
+
+def _k_wrap(h):
+    return (h + math.pi) % (2 * math.pi) - math.pi
+
+
+def _k_slip(steer, max_steer):
+    return _arctan(0.5 * _tan(_clip(steer, -max_steer, max_steer)))
+
+
+def _k_advance(x, y, v, h, throttle, beta, sin_beta, max_accel, lr, v_rev, v_max, dt, half_lag):
+    thr = _clip(throttle, -max_accel, max_accel)
+    vm = v + thr * half_lag if half_lag != 0 else v
+    x2 = x + vm * _cos(h + beta) * dt
+    y2 = y + vm * _sin(h + beta) * dt
+    h2 = h + vm * sin_beta / lr * dt
+    v2 = _clip(v + thr * dt, -v_rev, v_max)
+    return x2, y2, v2, h2
+
+
+def _k_euler(x, y, vx, vy, h, throttle, steer, max_accel, max_steer, lr, v_rev, v_max, dt):
+    v = _k_speed(vx, vy, h)
+    beta = _k_slip(steer, max_steer)
+    x2, y2, v2, h2 = _k_advance(x, y, v, h, throttle, beta, _sin(beta), max_accel, lr, v_rev, v_max, dt, 0.0)
+    return x2, y2, v2 * _cos(h2), v2 * _sin(h2), _k_wrap(h2)
+
+
+def kernel(cos: Callable, sin: Callable, tan: Callable, arctan: Callable, clip: Callable,
+           jit: Callable | None = None) -> Kernel:
+    """The model's equations bound to the given functions (numpy's, torch's, :mod:`math`'s), each through ``jit``.
+
+    ``jit`` compiles each function (numba's ``njit``: :func:`compiled`); bound, they call each other. The
+    functions are copies of one source (``_k_*``) with their own globals, so every namespace runs the same
+    operations in the same order.
+    """
+    j = jit or (lambda f: f)
+    g = dict(globals(), _cos=cos, _sin=sin, _tan=tan, _arctan=arctan, _clip=clip)
+    for name in ("_k_speed", "_k_wrap", "_k_slip", "_k_advance", "_k_euler"):  # each after the ones it calls
+        f = globals()[name]
+        g[name] = j(types.FunctionType(f.__code__, g, name))
+    return Kernel(g["_k_slip"], g["_k_advance"], g["_k_euler"], g["_k_speed"], g["_k_wrap"])
+
+
+_FLOATS = kernel(math.cos, math.sin, math.tan, math.atan, _Floats.clip)
+_NUMPY = kernel(np.cos, np.sin, np.tan, np.arctan, np.clip)
+
+
+@functools.cache
+def _torch() -> Kernel:
+    import torch
+
+    return kernel(torch.cos, torch.sin, torch.tan, torch.arctan, torch.clip)
+
+
+def _kernel_of(a: Any) -> Kernel:
+    """The kernel for ``a``'s namespace: torch's for tensors (torch is never imported here otherwise), numpy's."""
+    return _torch() if type(a).__module__.startswith("torch") else _NUMPY
+
+
+@functools.cache
+def compiled() -> Kernel:
+    """The kernel compiled by numba (``njit(cache=True)``), for compiled rollout loops; numba is imported here.
+
+    numba's cache keys a compiled caller on its own file: after editing the equations, delete the
+    ``__pycache__/*.nbi`` files or a caller keeps the old ones; ``tests/test_compiled.py`` compares the
+    compiled rollouts with :func:`step` and fails on a stale cache.
+    """
+    from numba import njit
+
+    return kernel(math.cos, math.sin, math.tan, math.atan, njit(cache=True)(_clip_float), jit=njit(cache=True))
+
+
+def _clip_float(a, low, high):
+    return min(max(a, low), high)
+
+
 def _xp(a: Any) -> Any:
     """Array namespace of ``a``: torch for tensors, numpy otherwise (torch is never imported here)."""
     if type(a).__module__.startswith("torch"):
@@ -95,37 +222,15 @@ def wrap_angle(h: Any) -> Any:
     return (h + math.pi) % (2 * math.pi) - math.pi
 
 
-class _Floats:
-    """The array-namespace functions the model uses, on Python floats: the one-vehicle fast path.
-
-    Each numpy call has a fixed cost whatever the array's size, and :func:`step` makes some twenty: for the
-    simulator's handful of AVs the same equations on floats (:func:`step_one`) are several times faster.
-    Where numpy's float64 ufuncs call the C library, as :mod:`math` does, the results are bit-identical.
-    """
-
-    cos = staticmethod(math.cos)
-    sin = staticmethod(math.sin)
-    tan = staticmethod(math.tan)
-    arctan = staticmethod(math.atan)
-
-    @staticmethod
-    def clip(a: float, low: float, high: float) -> float:
-        return min(max(a, low), high)
-
-
-def _speed(xp: Any, vx: Any, vy: Any, h: Any) -> Any:
-    return vx * xp.cos(h) + vy * xp.sin(h)
-
-
 def speed(state: Any) -> Any:
     """Signed speed along the body axis [m/s]: ``v = vx cos h + vy sin h``."""
-    return _speed(_xp(state), state[..., VX], state[..., VY], state[..., H])
+    return _kernel_of(state).speed(state[..., VX], state[..., VY], state[..., H])
 
 
 def speed_one(state: Any) -> float:
     """:func:`speed` of one state ``[x, y, vx, vy, h]`` as a Python float (no numpy call)."""
     _, _, vx, vy, h = _floats(state)
-    return _speed(_Floats, vx, vy, h)
+    return _FLOATS.speed(vx, vy, h)
 
 
 def _floats(v: Any) -> list[float]:
@@ -148,6 +253,11 @@ def make_state(x: Any, y: Any, v: Any, h: Any) -> Any:
     return xp.stack([x, y, v * xp.cos(h), v * xp.sin(h), h], -1)
 
 
+def _bounds(p: VehicleParams) -> tuple[float, float, float, float, float]:
+    """``max_accel, max_steer, lr, v_rev, v_max`` of ``p``, in the order :attr:`Kernel.euler` takes them."""
+    return p.max_accel, p.max_steer, p.wheelbase / 2, p.max_reverse_speed, p.max_speed
+
+
 def step(state: Any, action: Any, p: VehicleParams, dt: float, noise: Any = None) -> Any:
     """Advance the bicycle model one step of ``dt`` [s].
 
@@ -163,9 +273,8 @@ def step(state: Any, action: Any, p: VehicleParams, dt: float, noise: Any = None
     """
     xp = _xp(state)
     s, a = state, action
-    out = xp.stack(
-        _euler(xp, s[..., X], s[..., Y], s[..., VX], s[..., VY], s[..., H], a[..., THROTTLE], a[..., STEER], p, dt), -1
-    )
+    out = xp.stack(_kernel_of(state).euler(s[..., X], s[..., Y], s[..., VX], s[..., VY], s[..., H], a[..., THROTTLE],
+                                           a[..., STEER], *_bounds(p), dt), -1)
     if noise is not None:
         out = out + noise
     return out
@@ -181,33 +290,17 @@ def step_one(
     """
     x, y, vx, vy, h = _floats(state)
     throttle, steer = _floats(action)
-    out = _euler(_Floats, x, y, vx, vy, h, throttle, steer, p, dt)
+    out = _FLOATS.euler(x, y, vx, vy, h, throttle, steer, *_bounds(p), dt)
     if noise is not None:
         out = tuple(c + e for c, e in zip(out, _floats(noise), strict=True))
     return out
 
 
-def _euler(
-    xp: Any, x: Any, y: Any, vx: Any, vy: Any, h: Any, throttle: Any, steer: Any, p: VehicleParams, dt: float
-) -> tuple:
-    """The equations of the module docstring on the namespace ``xp`` (numpy, torch or :class:`_Floats`)."""
-    v = _speed(xp, vx, vy, h)
-    thr = xp.clip(throttle, -p.max_accel, p.max_accel)
-    delta = xp.clip(steer, -p.max_steer, p.max_steer)
-    lr = p.wheelbase / 2
-    beta = xp.arctan(0.5 * xp.tan(delta))
-    x2 = x + v * xp.cos(h + beta) * dt
-    y2 = y + v * xp.sin(h + beta) * dt
-    h2 = h + v * xp.sin(beta) / lr * dt
-    v2 = xp.clip(v + thr * dt, -p.max_reverse_speed, p.max_speed)
-    return x2, y2, v2 * xp.cos(h2), v2 * xp.sin(h2), wrap_angle(h2)
-
-
 def rollout(state: Any, actions: Any, p: VehicleParams, dt: float) -> Any:
     """Roll ``actions`` ``[..., T, 2]`` forward from ``state`` ``[..., 5]``; returns ``[..., T, 5]``.
 
-    On numpy arrays a compiled loop (numba) makes :func:`step`'s operations in its order: the same states
-    to the bit (``tests/test_compiled.py``) without some twenty numpy calls per step.
+    On numpy arrays a compiled loop (numba) of :attr:`Kernel.euler`: :func:`step`'s operations in its order,
+    without some twenty numpy calls per step (``tests/test_compiled.py``).
     """
     xp = _xp(state)
     if xp is np:
@@ -217,8 +310,7 @@ def rollout(state: Any, actions: Any, p: VehicleParams, dt: float) -> Any:
         s0 = np.ascontiguousarray(np.broadcast_to(np.asarray(state, dtype=float), (*lead, 5))).reshape(-1, 5)
         a = np.ascontiguousarray(np.broadcast_to(actions, (*lead, T, 2))).reshape(-1, T, 2)
         out = np.empty((len(s0), T, 5))
-        _compiled_rollout()(s0, a, float(p.max_accel), float(p.max_steer), float(p.wheelbase / 2),
-                            float(p.max_reverse_speed), float(p.max_speed), float(dt), out)
+        _compiled_rollout()(s0, a, *map(float, _bounds(p)), float(dt), out)
         return out.reshape(*lead, T, 5)
     out = []
     s = state
@@ -229,28 +321,26 @@ def rollout(state: Any, actions: Any, p: VehicleParams, dt: float) -> Any:
 
 
 def _rollout_loop(s0, a, max_a, max_s, lr, v_rev, v_max, dt, out):  # pragma: no cover - compiled
-    """:func:`rollout` on ``[N, 5]`` starts and ``[N, T, 2]`` actions: :func:`_euler`'s operations, per state."""
+    """:func:`rollout` on ``[N, 5]`` starts and ``[N, T, 2]`` actions: :attr:`Kernel.euler`, state after state."""
     for n in range(s0.shape[0]):
         x, y, vx, vy, h = s0[n, 0], s0[n, 1], s0[n, 2], s0[n, 3], s0[n, 4]
         for t in range(a.shape[1]):
-            v = vx * math.cos(h) + vy * math.sin(h)
-            thr = min(max(a[n, t, 0], -max_a), max_a)
-            delta = min(max(a[n, t, 1], -max_s), max_s)
-            beta = math.atan(0.5 * math.tan(delta))
-            x = x + v * math.cos(h + beta) * dt
-            y = y + v * math.sin(h + beta) * dt
-            h2 = h + v * math.sin(beta) / lr * dt
-            v2 = min(max(v + thr * dt, -v_rev), v_max)
-            vx, vy = v2 * math.cos(h2), v2 * math.sin(h2)
-            h = (h2 + math.pi) % (2 * math.pi) - math.pi
+            x, y, vx, vy, h = _euler_compiled(x, y, vx, vy, h, a[n, t, 0], a[n, t, 1], max_a, max_s, lr, v_rev,
+                                              v_max, dt)
             out[n, t, 0], out[n, t, 1], out[n, t, 2], out[n, t, 3], out[n, t, 4] = x, y, vx, vy, h
+
+
+_euler_compiled: Callable = _FLOATS.euler
+"""The compiled :attr:`Kernel.euler` once :func:`_compiled_rollout` has run (numba reads it as a global)."""
 
 
 @functools.cache
 def _compiled_rollout() -> Any:
     """:func:`_rollout_loop` compiled by numba on first use (the simulator never rolls out: no numba import)."""
+    global _euler_compiled
     from numba import njit
 
+    _euler_compiled = compiled().euler
     return njit(cache=True)(_rollout_loop)
 
 

@@ -22,7 +22,8 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from controllers.reward import Heading, PreferenceConfig, Scene, numpy_sum, row, rows, surprise
+from controllers.kernels import numpy_sum, row, rows
+from controllers.preference import Heading, PreferenceConfig, Scene, surprise
 
 _LOG_2PI_E = math.log(2 * math.pi * math.e)
 
@@ -62,7 +63,7 @@ def propagate_variance(states: np.ndarray, noise_var: np.ndarray, dt: float, whe
         dt: step [s].
         wheelbase: ``L`` [m] (the centre sits at ``L/2``).
         steer: ``[..., T]`` steering of each step [rad].
-        heading: the states' :class:`~controllers.reward.Heading` (computed here if not given).
+        heading: the states' :class:`~controllers.preference.Heading` (computed here if not given).
     """
     T = states.shape[-2]
     lead = states.shape[:-1]
@@ -198,7 +199,7 @@ def expected_free_energy(states: np.ndarray, actions: np.ndarray, prev_action: n
         noise_var: state noise variances of the generative model per step, ``[5]`` or ``[B, T, 5]``.
         prior_nll: ``[B]`` summed −log p(a | S; φ), or ``None`` (no predictor: MPC).
         steer_gain: the generative model's steering gain (VFE-refined), for the variance propagation.
-        heading: the states' :class:`~controllers.reward.Heading` (computed here if not given).
+        heading: the states' :class:`~controllers.preference.Heading` (computed here if not given).
     """
     heading = Heading.of(states) if heading is None else heading
     var = propagate_variance(states, noise_var, scene.dt, scene.params.wheelbase, actions[..., 1] * steer_gain,

@@ -1,0 +1,145 @@
+"""The AIF's behaviour toward a spot beyond its planning horizon: approach via the aisle, re-entry, unsticking.
+
+:class:`SpotBehaviour` decides, each decision, where the planner heads and with which preference. Two
+independent states:
+
+- the target: ``SPOT`` (plan toward the goal) or ``STAGING`` (toward a staging pose on the spot's axis, out
+  in the aisle). It enters ``STAGING`` when the AV is in the spot's row off to the side or in the opposite
+  row (``approach``), or has got nowhere near the spot (``near``) or anywhere else (``far``) for a while;
+  it leaves it when the pose is reached or after a timeout. A pull-out-and-re-enter is longer than the
+  planning horizon: the planner alone does not find it.
+- the margin: ``GROWING`` (the preference's growing margin to vehicles that may move) or ``UNSTUCK`` (without
+  it, for a while, once the AV has got nowhere for long enough; staggered by id so that one AV moves first):
+  two AVs that each pad the other by it can stand facing each other for good.
+
+Every transition is an event (``reentry_start``, ``reentry_end``, ``unstick``) in the run's events.jsonl.
+Settings: :class:`~controllers.aif.config.AIFConfig` (``reentry_*``, ``approach_*``, ``unstick_*``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from controllers.aif.config import AIFConfig
+from controllers.preference import PreferenceConfig, in_spot
+from cosim.core.bus import Observation
+from cosim.core.frames import enu_to_lot
+
+SPOT, STAGING = "spot", "staging"
+"""The target states: the goal itself, or a staging pose."""
+GROWING, UNSTUCK = "growing", "unstuck"
+"""The margin states: the preference's growing margin, or none."""
+
+
+class Dwell:
+    """How long a vehicle has stayed within ``radius`` of one place ("got nowhere"), from its poses over time."""
+
+    def __init__(self, radius: float) -> None:
+        self.radius = radius
+        """The distance [m] that counts as moving on."""
+        self._since: tuple[float, float, float] | None = None
+
+    def update(self, t: float, state: np.ndarray) -> float:
+        """Seconds since the vehicle was last more than ``radius`` from where it has been since then."""
+        s = self._since
+        if s is None or math.hypot(state[0] - s[1], state[1] - s[2]) > self.radius:
+            self.reset(t, state)
+        return t - self._since[0]
+
+    def reset(self, t: float | None = None, state: np.ndarray | None = None) -> None:
+        """Start again (from ``state`` at ``t``, or at the next :meth:`update`)."""
+        self._since = None if t is None else (t, float(state[0]), float(state[1]))
+
+
+class SpotBehaviour:
+    """The target and margin states of one AV (module docstring); spots only, a no-op toward exits."""
+
+    def __init__(self, cfg: AIFConfig) -> None:
+        self.cfg = cfg
+        """The controller's settings."""
+        self.events: list[dict] = []
+        """Transitions since the controller last took them."""
+        self._near_still = Dwell(cfg.reentry_still)
+        self._still = Dwell(cfg.unstick_still)
+        self._staging: tuple[np.ndarray, float] | None = None
+        self._unstuck_until = -math.inf
+        self._pref_unstuck = dataclasses.replace(cfg.pref, other_growth=0.0)
+
+    @property
+    def target(self) -> str:
+        """``SPOT`` or ``STAGING``."""
+        return SPOT if self._staging is None else STAGING
+
+    def margin(self, t: float) -> str:
+        """``GROWING`` or ``UNSTUCK`` at time ``t`` [s]."""
+        return UNSTUCK if t < self._unstuck_until else GROWING
+
+    def reset(self) -> None:
+        """Back to ``SPOT`` and ``GROWING``, nothing dwelt."""
+        self._near_still.reset()
+        self._staging = None
+        self._still.reset()
+        self._unstuck_until = -math.inf
+
+    def plan_for(self, ego: np.ndarray, goal: np.ndarray, obs: Observation) -> tuple[np.ndarray, PreferenceConfig]:
+        """The pose to plan toward now and the preference to plan with, after this decision's transitions.
+
+        ``goal`` itself (the same object) while the target is ``SPOT``; a staging pose is planned toward with
+        ``reentry_lateral`` for the funnel (it lies out in the aisle, not in a space).
+        """
+        pref = self.preference(ego, obs)
+        sub = self.subgoal(ego, goal, obs)
+        if sub is not goal:
+            pref = dataclasses.replace(pref, lateral=self.cfg.reentry_lateral)
+        return sub, pref
+
+    def preference(self, ego: np.ndarray, obs: Observation) -> PreferenceConfig:
+        """``cfg.pref``, or without the growing margin while ``UNSTUCK``."""
+        c = self.cfg
+        if not c.unstick or obs.goal_kind != "spot":
+            return c.pref
+        t = float(obs.t)
+        stuck_for = self._still.update(t, ego)
+        if self.margin(t) == UNSTUCK:
+            return self._pref_unstuck
+        before = sum(1 for o in obs.others if o.kind == "av" and o.id < obs.av)
+        if stuck_for >= c.unstick_after + c.unstick_stagger * before - 1e-9:
+            self._still.reset(t, ego)
+            self._unstuck_until = t + c.unstick_time
+            self.events.append({"kind": "unstick", "step": obs.step, "until": round(self._unstuck_until, 3)})
+            return self._pref_unstuck
+        return c.pref
+
+    def subgoal(self, ego: np.ndarray, goal: np.ndarray, obs: Observation) -> np.ndarray:
+        """``goal``, or the staging pose while ``STAGING``."""
+        c = self.cfg
+        if not c.reentry or obs.goal_kind != "spot":
+            return goal
+        t = float(obs.t)
+        if self._staging is not None:
+            stage, until = self._staging
+            if t < until and not in_spot(ego, stage, c.reentry_reached[0], c.reentry_reached[1], np.inf):
+                return stage
+            self._staging = None
+            self.events.append({"kind": "reentry_end", "step": obs.step, "reached": t < until})
+        ahead, side, _ = enu_to_lot(tuple(goal), ego[0], ego[1], ego[4])  # the AV's centre in the spot's frame
+        in_row = c.approach_row > 0 and (ahead > -c.approach_row and abs(side) > c.approach_lateral
+                                         or ahead < -c.approach_row - c.approach_aisle)
+        dist = float(np.hypot(ego[0] - goal[0], ego[1] - goal[1]))
+        near = dist <= c.reentry_radius
+        still = self._near_still.update(t, ego)
+        if in_row:
+            cause = "row"
+        elif still >= (c.reentry_after if near else c.reentry_far_after) - 1e-9:
+            cause = "near" if near else "far"
+        else:
+            return goal
+        self._near_still.reset()
+        stage = goal - np.array([c.reentry_distance * np.cos(goal[2]), c.reentry_distance * np.sin(goal[2]), 0.0])
+        self._staging = (stage, t + c.reentry_timeout)
+        self.events.append({"kind": "reentry_start", "step": obs.step, "staging": stage.round(3).tolist(),
+                            "position_error_m": round(dist, 3), "cause": cause})
+        return stage

@@ -1,0 +1,268 @@
+"""The AIF's candidate action sequences and their rollouts through the bicycle model (paper eq. 27).
+
+One decision's candidates, in the row blocks of :class:`Blocks`: ``n_prior`` sequences sampled from the
+predictor's action distribution ``p(a | S; φ)``, re-queried along each rollout every ``requery`` planning
+steps (batched over the block); the previous plan; a hard stop; ``n_local`` AR(1) perturbations of the plan
+(:mod:`controllers.planning`); held full-lock/straight creeping manoeuvres, one way or two-phase, so that
+multi-point turns can start; on a road segment, closed-loop cruise candidates (pure pursuit of a lateral
+offset at a target speed). Every candidate is rolled out with the AV's parameters and the VFE monitor's
+action gains through :func:`cosim.core.dynamics.compiled`'s kernel, kept as ``(x, y, v, h)``.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numba import njit
+
+from controllers.aif.config import AIFConfig
+from controllers.planning import ar1_map, perturb
+from controllers.preference import Scene, road_frame
+from cosim.core.dynamics import VehicleParams, compiled, speed_one, wrap_angle
+
+_KERNEL = compiled()
+_slip, _advance_one, _wrap = _KERNEL.slip, _KERNEL.advance, _KERNEL.wrap
+
+
+@dataclass(frozen=True)
+class Blocks:
+    """Where each kind of candidate sits among a decision's ``B`` rows."""
+
+    prior: slice
+    """Sampled from the predictor's action distribution; row ``prior.start`` is its mean sequence."""
+    plan: int
+    """The previous plan, shifted by one control period."""
+    stop: int
+    """A hard stop, held: braking to a stand within the throttle bound."""
+    local: slice
+    """AR(1) perturbations of the previous plan."""
+    manoeuvres: slice
+    """Held creeping manoeuvres (:func:`_primitives`): throttle tracks a target speed, steering held."""
+    cruise: slice
+    """Road segments only: closed-loop cruise candidates (:func:`_cruise_targets`)."""
+    total: int
+    """``B``, the number of candidates."""
+
+    @classmethod
+    def of(cls, n_prior: int, n_local: int, n_manoeuvres: int, n_cruise: int) -> Blocks:
+        """The blocks in row order: prior, plan, stop, local, manoeuvres, cruise."""
+        m0 = n_prior + 2 + n_local
+        c0 = m0 + n_manoeuvres
+        return cls(slice(0, n_prior), n_prior, n_prior + 1, slice(n_prior + 2, m0), slice(m0, c0),
+                   slice(c0, c0 + n_cruise), c0 + n_cruise)
+
+
+@dataclass(frozen=True)
+class Candidates:
+    """One decision's candidates, rolled out."""
+
+    blocks: Blocks
+    """Where each kind sits."""
+    actions: np.ndarray
+    """``[B, T, 2]`` actions at the planning step."""
+    states: np.ndarray
+    """``[B, T, 5]`` predicted means ``[x, y, vx, vy, h]`` after each planning step."""
+    heading: tuple[np.ndarray, np.ndarray]
+    """``cos h``, ``sin h`` of ``states``, ``[B, T]`` each."""
+    prior_mean: np.ndarray
+    """``[1, 2]`` the predictor's action mean at the current state."""
+    prior_std: np.ndarray
+    """``[1, 2]`` its std (at least 1e-3)."""
+    noise_var: np.ndarray
+    """``[5]`` the state noise variance per planning step (the predictor's Σ(S_0), VFE-scaled)."""
+
+
+def generate(ego: np.ndarray, goal: np.ndarray, scene: Scene, p: VehicleParams, control_dt: float,
+             plan: np.ndarray, rng: np.random.Generator, pred: Any, gains: np.ndarray, noise_scale2: np.ndarray,
+             cfg: AIFConfig) -> Candidates:
+    """Sample the candidates toward ``goal`` and roll them out.
+
+    Args:
+        ego: the AV's state ``[5]``.
+        goal: the pose planned toward ``[3]`` (the goal, or a staging pose).
+        scene: the decision's scene (its ``dt`` is the planning step).
+        p: the AV's parameters.
+        control_dt: the control period [s].
+        plan: ``[T, 2]`` the previous plan at the planning step.
+        rng: the controller's generator (local perturbations, then the prior samples).
+        pred: the :class:`~controllers.aif.adapter.NumpyPredictor`.
+        gains: ``[2]`` the VFE monitor's action gains (throttle, steer).
+        noise_scale2: ``[5]`` the VFE monitor's state noise variance scale per planning step.
+        cfg: the controller's settings.
+    """
+    T, rq = cfg.horizon, cfg.requery
+    dt = scene.dt
+    low, high = p.action_low, p.action_high
+    K, L = cfg.n_prior, cfg.n_local
+    prims = _primitives(p.max_steer, T, cfg.primitive_speeds, cfg.two_phase)  # [M, T, 2]: target speed, steer
+    cruise = _cruise_targets(ego, scene, p, cfg) if scene.walls is not None else np.zeros((0, 2))
+    blk = Blocks.of(K, L, len(prims), len(cruise))
+    B, P0, C0 = blk.total, blk.manoeuvres.start, blk.cruise.start
+    acts = np.zeros((B, T, 2))
+    acts[blk.manoeuvres, :, 1] = prims[:, :, 1]
+    acts[blk.plan] = plan
+    perturb(ar1_map(T, cfg.local_corr), rng.standard_normal((L, T, 2)), plan, np.asarray(cfg.local_std),
+            low, high, acts, blk.local.start)
+    # prior candidates: white noise per requery block; row 0 is the predictor's mean action sequence
+    n_blocks = -(-T // rq)
+    xi = rng.standard_normal((n_blocks, K, 2)) * cfg.prior_scale
+    xi[:, 0] = 0.0
+    states = np.empty((B, T, 5))
+    # the predictor at the current state (batch 1): the first action's prior for every candidate and
+    # Σ(S_0) along every rollout (docs/controllers.md)
+    mean0, std0, n0 = pred.heads(ego[None], goal[None])
+    std0 = np.maximum(std0, 1e-3)
+    if scene.walls is not None:
+        # a road segment: the lot-trained Σ(S) grows with the distance to the goal there, which is
+        # extrapolation; its base level is used instead, which the VFE monitor still scales
+        n0 = np.minimum(n0, pred.state_noise_std)
+    noise_var = (n0**2 * noise_scale2)[0]  # [5]: the same at every state of every rollout
+    goals = np.repeat(goal[None], K, 0)  # contiguous: the predictor's features take it as it is
+    x, y, v, h = xyvh = np.empty((4, B))
+    xyvh.T[:] = ego[0], ego[1], speed_one(ego), ego[4]
+    # the rollout's constants, in the order _rollout takes them
+    model = (*map(float, (gains[0], gains[1], p.max_accel, p.max_steer, p.wheelbase / 2, dt,
+                          0.5 * (dt - control_dt), p.max_reverse_speed, p.max_speed, max(dt, 0.5))),)
+    prim_v = np.ascontiguousarray(prims[:, :, 0])
+    for t0 in range(0, T, rq):
+        t1 = min(T, t0 + rq)
+        # prior candidates: the predictor on their own states (batch K), its action held for the block
+        if t0 == 0:
+            mean, std = (np.repeat(q, K, axis=0) for q in (mean0, std0))
+        else:
+            mean, std = pred.heads(_as_states(x, y, v, h, K), goals, noise=False)[:2]
+        _sample_block(mean, std, xi[t0 // rq], low, high, acts, t0, t1)
+        # every candidate but the cruise ones knows its actions (or its closed loop) for the block
+        _rollout(x, y, v, h, acts, states, 0, C0, t0, t1, blk.stop, P0, prim_v, *model)
+        if len(cruise):  # the cruise candidates steer by where they are: one step at a time
+            for t in range(t0, t1):
+                acts[C0:, t] = _cruise_action(x[C0:], y[C0:], v[C0:], h[C0:], cruise, scene, p, dt)
+                _rollout(x, y, v, h, acts, states, C0, B, t, t + 1, -1, B, prim_v, *model)
+    ch, sh = _velocities(states)  # the speeds in states[..., 2] become (vx, vy)
+    return Candidates(blk, acts, states, (ch, sh), mean0, std0, noise_var)
+
+
+@njit(cache=True)
+def _rollout(x, y, v, h, acts, states, r0, r1, t0, t1, stop, p0, prim_v,
+             g_thr, g_steer, max_a, max_s, lr, dt, half_lag, v_rev, v_max, tau):  # pragma: no cover
+    """Roll candidates ``r0:r1`` from planning step ``t0`` to ``t1`` through the bicycle model's kernel.
+
+    ``x, y, v, h`` ``[B]`` are each candidate's state now (advanced in place); ``states[b, t]`` gets
+    ``(x, y, v, ·, h)`` after step ``t``. Row ``stop`` brakes to a stand, rows ``p0:`` of ``prim_v`` track
+    their target speed with time constant ``tau``; their throttle is written into ``acts``. The actions are
+    scaled by the VFE monitor's gains. A planning step of ``k`` control periods moves at the speed of its
+    middle, ``v + thr · half_lag`` (``half_lag = (dt − dt_c) / 2``): explicit Euler over the ``k`` periods
+    travels ``k·dt_c·v + dt_c²·thr·k(k−1)/2`` on a straight line, so a coarse step brakes, and reaches, as
+    far as the plant does. ``tests/test_aif_run.py`` compares the rollouts with
+    :func:`cosim.core.dynamics.rollout`.
+    """
+    for b in range(r0, r1):
+        xb, yb, vb, hb = x[b], y[b], v[b], h[b]
+        steer, beta, sin_b = np.nan, 0.0, 0.0
+        for t in range(t0, t1):
+            if b == stop:
+                acts[b, t, 0] = min(max(-vb / dt, -max_a), max_a)
+                acts[b, t, 1] = 0.0
+            elif b >= p0 and b - p0 < prim_v.shape[0]:
+                acts[b, t, 0] = min(max((prim_v[b - p0, t] - vb) / tau, -max_a), max_a)
+            if acts[b, t, 1] != steer:  # most candidates hold their steering for a block
+                steer = acts[b, t, 1]
+                beta = _slip(steer * g_steer, max_s)
+                sin_b = math.sin(beta)
+            xb, yb, vb, hb = _advance_one(xb, yb, vb, hb, acts[b, t, 0] * g_thr, beta, sin_b, max_a, lr, v_rev,
+                                          v_max, dt, half_lag)
+            hb = _wrap(hb)
+            states[b, t, 0] = xb
+            states[b, t, 1] = yb
+            states[b, t, 2] = vb
+            states[b, t, 4] = hb
+        x[b], y[b], v[b], h[b] = xb, yb, vb, hb
+
+
+@njit(cache=True)
+def _as_states(x, y, v, h, n):  # pragma: no cover
+    """:func:`cosim.core.dynamics.make_state` of the first ``n`` rollouts' ``(x, y, v, h)``, compiled: ``[n, 5]``."""
+    out = np.empty((n, 5))
+    for b in range(n):
+        out[b, 0], out[b, 1], out[b, 4] = x[b], y[b], h[b]
+        out[b, 2], out[b, 3] = v[b] * math.cos(h[b]), v[b] * math.sin(h[b])
+    return out
+
+
+@njit(cache=True)
+def _sample_block(mean, std, xi, low, high, acts, t0, t1):  # pragma: no cover
+    """Prior candidates' actions for planning steps ``t0:t1``: ``clip(mean + max(std, 1e-3) · ξ)``, held."""
+    for b in range(mean.shape[0]):
+        for j in range(2):
+            a = min(max(mean[b, j] + max(std[b, j], 1e-3) * xi[b, j], low[j]), high[j])
+            for t in range(t0, t1):
+                acts[b, t, j] = a
+
+
+@njit(cache=True)
+def _velocities(states):  # pragma: no cover
+    """Speeds ``states[..., 2]`` → ``(vx, vy)`` in place; returns ``cos h``, ``sin h`` ``[B, T]``."""
+    B, T = states.shape[0], states.shape[1]
+    ch, sh = np.empty((B, T)), np.empty((B, T))
+    for b in range(B):
+        for t in range(T):
+            c, s = math.cos(states[b, t, 4]), math.sin(states[b, t, 4])
+            v = states[b, t, 2]
+            ch[b, t], sh[b, t] = c, s
+            states[b, t, 2], states[b, t, 3] = v * c, v * s
+    return ch, sh
+
+
+def _cruise_targets(ego: np.ndarray, scene: Scene, p: VehicleParams, cfg: AIFConfig) -> np.ndarray:
+    """Cruise candidates ``[C, 2]`` for a segment: (target speed [m/s], target lateral offset [m])."""
+    v_c = min(p.max_speed, cfg.pref.cruise_speed)
+    lat, half = road_frame(ego[0:1], ego[1:2], scene)[4:]
+    room = max(0.0, float(half[0]) - p.width / 2 - cfg.pref.boundary_margin)
+    offs = sorted({round(float(np.clip(lat[0] + o, -room, room)), 3) for o in cfg.cruise_offsets} | {0.0})
+    return np.array([(f * v_c, o) for f in cfg.cruise_fractions for o in offs])
+
+
+def _cruise_action(x: np.ndarray, y: np.ndarray, v: np.ndarray, h: np.ndarray, targets: np.ndarray,
+                   scene: Scene, p: VehicleParams, dt: float) -> np.ndarray:
+    """Closed-loop (throttle, steer) ``[C, 2]`` of the cruise candidates.
+
+    Pure pursuit of the point at the target lateral offset a look-ahead ``max(6, 0.8 v)`` ahead along the
+    segment; the throttle tracks the target speed.
+    """
+    cx, cy, nx, ny, _, _ = road_frame(x, y, scene)
+    ld = np.maximum(6.0, 0.8 * np.abs(v))
+    ax, ay = cx + ny * ld, cy - nx * ld  # ahead along the road's tangent (the left normal turned right)
+    cx, cy, nx, ny, _, _ = road_frame(ax, ay, scene)
+    tx, ty = cx + nx * targets[:, 1], cy + ny * targets[:, 1]
+    alpha = wrap_angle(np.arctan2(ty - y, tx - x) - h)
+    dist = np.maximum(np.hypot(tx - x, ty - y), 1e-3)
+    sin_b = np.clip(p.wheelbase * np.sin(alpha) / dist, -0.99, 0.99)  # curvature 2 sin α / d = sin β / (L/2)
+    steer = np.clip(np.arctan(2.0 * np.tan(np.arcsin(sin_b))), -p.max_steer, p.max_steer)
+    thr = np.clip((targets[:, 0] - v) / max(dt, 0.5), -p.max_accel, p.max_accel)
+    return np.stack([thr, steer], -1)
+
+
+@functools.lru_cache(maxsize=8)
+def _primitives(max_steer: float, T: int, speeds: tuple[float, ...], two_phase: bool) -> np.ndarray:
+    """Manoeuvres ``[M, T, 2]`` as (target speed [m/s], steer [rad]) per planning step.
+
+    Per speed ``v``: forward or backward at ``v`` with full lock either way or straight (6), and, with
+    ``two_phase``, the same for the first half of the horizon followed by the other direction with any
+    of the three steerings (18 more): the start of a multi-point turn or of pulling out and re-entering a spot, which
+    random samples rarely find. Their throttle tracks the target speed inside the rollout.
+    """
+    out = []
+    for d in (s * v for v in speeds for s in (1.0, -1.0)):
+        for k1 in (-1.0, 0.0, 1.0):
+            out.append(np.broadcast_to((d, k1 * max_steer), (T, 2)))
+            if two_phase and T >= 2:
+                for k2 in (-1.0, 0.0, 1.0):
+                    seq = np.empty((T, 2))
+                    seq[: T // 2] = (d, k1 * max_steer)
+                    seq[T // 2:] = (-d, k2 * max_steer)
+                    out.append(seq)
+    return np.array(out)

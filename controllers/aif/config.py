@@ -1,0 +1,118 @@
+"""The AIF controller's settings: :class:`AIFConfig`."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+from controllers.aif.efe import EFEConfig
+from controllers.aif.vfe import VFEConfig
+from controllers.preference import PreferenceConfig
+
+
+@dataclass(frozen=True)
+class AIFConfig:
+    """AIF controller settings (docs/controllers.md gives the reasons for the defaults)."""
+
+    horizon: int = 20
+    """Planning horizon T [planning steps] (T · plan_step · dt seconds)."""
+    plan_step: int = 2
+    """Control periods per planning step: rollouts advance ``plan_step · dt`` per step and hold each action
+    that long, so a horizon of T steps looks ``plan_step`` times further for the same cost."""
+    n_prior: int = 48
+    """Candidates sampled from the predictor's action distribution."""
+    n_local: int = 40
+    """Candidates around the previous plan."""
+    requery: int = 4
+    """Query the predictor every this many planning steps along each candidate (its action is held in between)."""
+    local_std: tuple[float, float] = (2.0, 0.35)
+    """Std of the perturbations of the previous plan (throttle [m/s²], steer [rad])."""
+    local_corr: float = 0.8
+    """AR(1) correlation of successive perturbations [-]."""
+    prior_scale: float = 1.0
+    """Scale of the predictor's std when sampling candidates (1: the predictor's own) [-]."""
+    primitive_speeds: tuple[float, ...] = (0.4, 1.2)
+    """Target speeds of the manoeuvre candidates [m/s] (slow ones to creep the last metre)."""
+    two_phase: bool = True
+    """Add the two-phase manoeuvres (one direction, then the other) to the candidates."""
+    selection: Literal["argmin", "sample", "average"] = "argmin"
+    """argmin G, a sample of q(π), or the q(π)-weighted mean sequence."""
+    cruise_fractions: tuple[float, ...] = (1.0, 0.75, 0.5, 0.25)
+    """Exits only: target speeds of the cruise candidates as fractions of the cruise speed ``v_c``
+    (``PreferenceConfig.cruise_speed``, capped by the vehicle's maximum) [-]."""
+    cruise_offsets: tuple[float, ...] = (0.0, 1.2, -1.2, 2.5, -2.5)
+    """Exits only: lateral targets of the cruise candidates [m], relative to the AV's current offset
+    from the segment's centre line (0: keep it; positive: drift left), plus one toward the centre;
+    clipped to the segment's width. Each is tracked closed-loop inside the rollout (pure pursuit)."""
+    share_plan: bool = True
+    """Send the chosen rollout's poses with each command (``Command.plan``, at most ``MAX_PLAN`` of them): the
+    other AVs' controllers then predict this AV along its intended path as well as at constant velocity
+    (docs/controllers.md)."""
+    hold_when_parked: bool = True
+    """Once in the spot (:data:`~controllers.preference.HOLD_TOL`) brake and stay: Algorithm 1 line 13 runs
+    *until* parked."""
+    reentry: bool = True
+    """Spots only: an AV that has got nowhere near its spot without being in it (askew, or off to one side)
+    for ``reentry_after`` seconds, or anywhere else for ``reentry_far_after`` seconds, pulls out to a staging
+    pose on the spot's axis, ``reentry_distance`` out in the aisle, and then enters again
+    (docs/controllers.md): the pull-out-and-re-enter is longer than the planning horizon, so the planner
+    alone does not find it."""
+    reentry_after: float = 3.0
+    """Seconds within ``reentry_still`` of one place, within ``reentry_radius`` of the spot, before re-entering [s]."""
+    reentry_still: float = 0.3
+    """Moving less than this far from where it was counts as getting nowhere for the re-entry trigger [m]:
+    an AV at rest, or one fidgeting back and forth at ±0.25 m/s, but not one creeping in."""
+    reentry_radius: float = 3.0
+    """Distance of the AV's centre from the spot's centre within which getting nowhere triggers a re-entry [m]."""
+    reentry_distance: float = 6.0
+    """Staging pose: this far from the spot's centre toward the aisle, on its axis [m] (with a 5.5 m space and
+    an 8 m aisle a 4.5 m car there is clear of the space and of the opposite row)."""
+    reentry_reached: tuple[float, float] = (0.6, 10.0)
+    """The staging pose counts as reached within this position [m] and axis heading [deg] error (any speed)."""
+    reentry_timeout: float = 10.0
+    """Give up the staging pose after this long and head for the spot again [s]."""
+    reentry_far_after: float = 8.0
+    """Farther than ``reentry_radius`` from the spot: seconds of getting nowhere before heading for the staging
+    pose all the same [s]. An AV wedged in a wrong space or askew in the aisle sits in a local minimum of the
+    spot's funnel (every way out first moves it away from the spot's axis); longer than ``reentry_after``
+    because far from the spot getting nowhere is mostly waiting for another car to pass."""
+    approach_row: float = 2.75
+    """Spots only: an AV whose centre is less than this far in front of its spot's centre along the spot's axis
+    (half the 5.5 m space: in the spot's row of spaces) and farther than ``approach_lateral`` to the side of
+    the axis, or in the opposite row (``approach_aisle``), heads for the staging pose first: out of the row,
+    down the aisle [m] (0: off). Driving along a row through free spaces toward the spot ends against the
+    first parked car in the way (docs/controllers.md)."""
+    approach_lateral: float = 4.5
+    """Farther than this from the spot's axis [m] (one 3 m space and a half) counts as off to the side for
+    ``approach_row``: the AV would have to cross at least one other space to reach its own."""
+    approach_aisle: float = 8.0
+    """The aisle's width [m]: farther than ``approach_row + approach_aisle`` in front of the spot's centre the AV is
+    in the opposite row of spaces and heads for the staging pose first as well."""
+    reentry_lateral: float = 1.0
+    """``PreferenceConfig.lateral`` while heading for a staging pose [-]: a plain distance. The spot's funnel
+    (``lateral`` = 3) lines a car up with the space's sides; a staging pose is out in the aisle, and with the
+    funnel backing out of a space at an angle first moves the car off the staging pose's axis and scores
+    worse than standing still."""
+    unstick: bool = True
+    """Spots only: an AV that has not moved more than ``unstick_still`` for ``unstick_after`` seconds,
+    plus ``unstick_stagger`` for every AV in view with a smaller id, plans for ``unstick_time`` seconds
+    without the growing margin to vehicles that may move (``PreferenceConfig.other_growth``): two AVs
+    that each pad the other by it can stand facing each other for good (docs/controllers.md)."""
+    unstick_still: float = 0.5
+    """Moving less than this far from where it was counts as not getting anywhere [m]."""
+    unstick_after: float = 5.0
+    """Seconds without getting anywhere before the first AV in id order drops the growing margin [s]."""
+    unstick_stagger: float = 2.0
+    """Extra seconds per AV in view with a smaller id, so that one AV moves first [s]."""
+    unstick_time: float = 3.0
+    """How long the growing margin stays off once dropped [s]."""
+    pref: PreferenceConfig = field(default_factory=PreferenceConfig)
+    """Preference C_β (eq. 29–31)."""
+    efe: EFEConfig = field(default_factory=lambda: EFEConfig(gamma=0.5, terminal=10.0))
+    """EFE weights and the policy precision γ."""
+    vfe: VFEConfig = field(default_factory=VFEConfig)
+    """Prediction-error monitor and online refinement."""
+
+    def __post_init__(self) -> None:
+        if self.horizon < 1 or self.n_prior < 1 or self.n_local < 0 or self.requery < 1 or self.plan_step < 1:
+            raise ValueError(f"AIFConfig: horizon, n_prior, requery, plan_step >= 1 and n_local >= 0 required: {self}")

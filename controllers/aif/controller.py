@@ -1,0 +1,129 @@
+"""Active-inference controller (paper §III-C, eq. 26–34, Algorithm 1 lines 13–15).
+
+Each decision:
+
+1. **VFE** (eq. 28): the transition that just happened is scored against the generative model; past a
+   threshold the model is refined online in bounded time (:mod:`controllers.aif.vfe`).
+2. **Target** (:mod:`controllers.aif.behaviour`): the goal, or a staging pose; the preference, with or
+   without the growing margin.
+3. **Candidates** (eq. 27, :mod:`controllers.aif.candidates`): sampled from the predictor's action
+   distribution ``p(a | S; φ)`` along their rollouts, the previous plan and its perturbations, a hard stop,
+   creeping manoeuvres and, on roads, cruise candidates; rolled out through the bicycle model with the
+   VFE-refined action gains.
+4. **EFE** (eq. 32–34, :mod:`controllers.aif.efe`): ``G = Σ_τ risk + λ_amb ambiguity + λ_prior (−log p(a|S;φ))``.
+5. **Action**: the policy posterior ``q(π) = softmax(−γ G)``; act on its argmin, a sample, or its mean
+   sequence (``selection``); the first action is applied, the rest warm-starts the next decision.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from controllers.aif.adapter import NumpyPredictor, default_predictor
+from controllers.aif.behaviour import SpotBehaviour
+from controllers.aif.candidates import Candidates, generate
+from controllers.aif.config import AIFConfig
+from controllers.aif.efe import EFEResult, action_nll, expected_free_energy, policy_posterior
+from controllers.aif.vfe import VFEMonitor
+from controllers.base import Action, Controller, ego_of, params_of
+from controllers.planning import hold
+from controllers.preference import Heading, Scene
+from cosim.core.bus import MAX_PLAN, Observation
+from cosim.core.dynamics import braking_action
+
+
+class AIFController(Controller):
+    """Expected-free-energy planner over predictor-sampled candidates, with VFE refinement."""
+
+    name = "aif"
+
+    def __init__(self, seed: int = 0, predictor: Any = None, config: AIFConfig | None = None) -> None:
+        self.cfg = config or AIFConfig()
+        self.rng = np.random.default_rng(seed)
+        if predictor is None:
+            predictor = default_predictor()
+        self.pred = predictor if isinstance(predictor, NumpyPredictor) else NumpyPredictor(predictor)
+        refiner = self.pred if self.cfg.vfe.refine_predictor else None
+        self.vfe = VFEMonitor(self.pred.state_noise_std, self.cfg.vfe, refiner)
+        self.behaviour = SpotBehaviour(self.cfg)
+        """Approach, re-entry and unstick states."""
+        self._n_fine = self.cfg.horizon * self.cfg.plan_step
+        self.plan = np.zeros((self._n_fine, 2))
+        """The chosen sequence at the control period (each planning step's action repeated)."""
+        self.prev_action = np.zeros(2)
+        self.prev_ego: np.ndarray | None = None
+        self.last: EFEResult | None = None
+        """The EFE terms of the last decision (for inspection and tests)."""
+        self.last_rollout: tuple[np.ndarray, np.ndarray] | None = None
+        """Candidates ``[B, T, 2]`` and their predicted means ``[B, T, 5]`` of the last decision."""
+        self._sent = 0
+
+    @property
+    def events(self) -> list[dict]:
+        """VFE refinement events so far."""
+        return self.vfe.events
+
+    def take_events(self) -> list[dict]:
+        """VFE, re-entry and unstick events since the last call (in the run's events.jsonl as ``controller_event``)."""
+        self._sent = min(self._sent, len(self.vfe.events))
+        new = self.vfe.events[self._sent:] + self.behaviour.events
+        self._sent = len(self.vfe.events)
+        self.behaviour.events = []
+        return list(new)
+
+    def reset(self, obs: Observation) -> None:
+        """Forget the plan and the last transition (the refined model is kept)."""
+        self.plan = np.zeros((self._n_fine, 2))
+        self.prev_action = np.zeros(2)
+        self.prev_ego = None
+        self.behaviour.reset()
+
+    def act(self, obs: Observation) -> Action:
+        """One decision: VFE update, candidate rollouts, argmin/softmax of G."""
+        cfg = self.cfg
+        ego, p = ego_of(obs), params_of(obs)
+        goal = np.asarray(obs.goal, dtype=float)
+        if self.prev_ego is not None:
+            self.vfe.observe(self.prev_ego, self.prev_action, ego, goal, p, obs.dt, obs.step)
+        self.prev_ego = ego
+        if cfg.hold_when_parked and (a := hold(obs, ego, p)) is not None:
+            self.prev_action = a
+            return Action(float(a[0]), float(a[1]))
+        k = cfg.plan_step
+        dt = k * obs.dt
+        goal, pref = self.behaviour.plan_for(ego, goal, obs)
+        scene = Scene.from_observation(obs, pref.max_others, dt, goal)
+        # Σ(S) from the predictor, scaled by what the VFE monitor learned; per planning step the variance
+        # of k control periods
+        noise_scale2 = (self.vfe.noise_std / np.maximum(self.vfe.noise_std0, 1e-9)) ** 2 * k
+        gains = self.vfe.gains
+        c = generate(ego, goal, scene, p, obs.dt, self.plan[::k], self.rng, self.pred, gains, noise_scale2, cfg)
+        prior_nll = action_nll(c.actions[:, 0], c.prior_mean, c.prior_std)  # −log p(a_0 | S_0; φ)
+        res = expected_free_energy(c.states, c.actions, self.prev_action, scene, pref, cfg.efe, c.noise_var,
+                                   prior_nll, float(gains[1]), Heading.of(c.states, *c.heading))
+        self.last = res
+        self.last_rollout = (c.actions, c.states)
+        idx, seq = self._select(res.G, c)
+        if idx == c.blocks.stop and cfg.selection == "argmin":
+            a = braking_action(ego, p, obs.dt)  # the stop candidate, at the control period
+        else:
+            a = np.clip(seq[0], p.action_low, p.action_high)
+        fine = np.repeat(seq, k, axis=0)
+        self.plan = np.concatenate([fine[1:], fine[-1:]], 0)
+        self.prev_action = a
+        # the intended path goes out with the command: the other AVs plan around it (cosim.core.bus.Vehicle.plan)
+        path = tuple(map(tuple, c.states[idx, :MAX_PLAN][:, (0, 1, 4)].tolist())) if cfg.share_plan else ()
+        return Action(float(a[0]), float(a[1]), path, dt if path else 0.0)
+
+    def _select(self, G: np.ndarray, c: Candidates) -> tuple[int, np.ndarray]:
+        """The chosen candidate's row (its path is sent along) and the action sequence to follow."""
+        idx = int(np.argmin(G))
+        if self.cfg.selection == "argmin":
+            return idx, c.actions[idx]
+        q = policy_posterior(G, self.cfg.efe.gamma)
+        if self.cfg.selection == "sample":
+            idx = int(self.rng.choice(c.blocks.total, p=q))
+            return idx, c.actions[idx]
+        return idx, np.einsum("b,btk->tk", q, c.actions)

@@ -1,0 +1,182 @@
+"""Clearances of predicted states: to the other vehicles (separating-axis gaps) and to the boundary.
+
+Numpy around compiled loops (numba) that make the numpy version's operations in its order
+(``tests/test_compiled.py``); no shapely in the hot path.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from controllers.kernels import rollouts, rows
+from controllers.preference.geometry import chain_nearest
+from controllers.preference.heading import Heading
+from controllers.preference.scene import Scene
+from cosim.core.dynamics import VehicleParams
+
+# Sample points of a unit rectangle (corners, then centre) in (along, across) half-extent units.
+_RECT_POINTS = np.array([(1.0, -1.0), (1.0, 1.0), (-1.0, 1.0), (-1.0, -1.0), (0.0, 0.0)])
+
+
+def vehicle_clearance(
+    states: np.ndarray, scene: Scene, poses: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+    heading: Heading | None = None,
+) -> np.ndarray:
+    """Separation [m] of the ego's rectangle from each other vehicle: ``[..., T, n]`` (< 0: overlap).
+
+    ``states`` is ``[..., T, 5]``; step τ (1-based) is compared with the others at time ``τ dt``
+    (:meth:`Scene.other_poses`: at constant velocity, or along their plans). The separation is the
+    separating-axis gap: the largest gap between the two rectangles' projections on their four edge
+    normals. It is exact for overlap (negative: the smallest push that separates them) and for
+    side-by-side cars, and a lower bound of the Euclidean distance when the nearest features are two
+    corners (conservative).
+    """
+    poses = scene.other_poses(states.shape[-2]) if poses is None else poses
+    return clearances(states, scene.others, scene.params, poses, Heading.of(states) if heading is None else heading)
+
+
+def clearances(states: np.ndarray, o: np.ndarray, p: VehicleParams, poses: tuple[np.ndarray, np.ndarray, np.ndarray],
+                heading: Heading) -> np.ndarray:
+    """:func:`vehicle_clearance` from the others ``o`` ``[n, 7]`` and their poses ``[T, n]`` each."""
+    n = len(o)
+    lead = states.shape[:-1]
+    if n == 0:
+        return np.full((*lead, 0), np.inf)
+    ox, oy, oh = poses
+    hl, hw = p.length / 2, p.width / 2
+    ohl, ohw = o[:, 5] / 2, o[:, 6] / 2
+    T = states.shape[-2]
+    out = np.empty((*lead, n))
+    _separating_gaps(rollouts(states), rows(heading.cos, lead), rows(heading.sin, lead),
+                     *(rows(q, (T, n)) for q in (ox, oy, np.cos(oh), np.sin(oh))),
+                     rows(ohl, (n,))[0], rows(ohw, (n,))[0], float(hl), float(hw), out.reshape(-1, T, n))
+    return out
+
+
+@njit(cache=True)
+def _support_gaps(st, ec, es, ax, ay, nx, ny, hl, hw, out):  # pragma: no cover
+    """:func:`boundary_clearance` in a convex boundary, compiled: states ``[B, T, 5]``, edges ``[m]``, out ``[B, T]``.
+
+    Per state the smallest over the edges of the centre's distance to the edge line minus the rectangle's
+    support along its inward normal; each operation in numpy's order (bit for bit, ``tests/test_compiled.py``).
+    """
+    for b in range(st.shape[0]):
+        for t in range(st.shape[1]):
+            xb, yb, c_e, s_e = st[b, t, 0], st[b, t, 1], ec[b, t], es[b, t]
+            best = np.inf
+            for i in range(ax.shape[0]):
+                centre = nx[i] * (xb - ax[i]) + ny[i] * (yb - ay[i])
+                support = hl * abs(nx[i] * c_e + ny[i] * s_e) + hw * abs(ny[i] * c_e - nx[i] * s_e)
+                best = min(best, centre - support)
+            out[b, t] = best
+
+
+@njit(cache=True)
+def _separating_gaps(st, ec, es, ox, oy, oc, os_, ohl, ohw, hl, hw, out):  # pragma: no cover
+    """:func:`vehicle_clearance`'s gaps, compiled: states ``[B, T, 5]``, others ``[T, n]``, ``out`` ``[B, T, n]``.
+
+    Each operation in numpy's order, so the gaps are numpy's to the bit (``tests/test_compiled.py``).
+    """
+    for b in range(st.shape[0]):
+        for t in range(st.shape[1]):
+            xb, yb, c_e, s_e = st[b, t, 0], st[b, t, 1], ec[b, t], es[b, t]
+            for j in range(ox.shape[1]):
+                dx, dy = ox[t, j] - xb, oy[t, j] - yb  # other centre minus ego centre
+                c_o, s_o = oc[t, j], os_[t, j]
+                c = abs(c_e * c_o + s_e * s_o)  # |cos| and |sin| of the relative heading
+                s = abs(s_e * c_o - c_e * s_o)
+                g1 = abs(c_e * dx + s_e * dy) - hl - ohl[j] * c - ohw[j] * s  # on the ego's axes
+                g2 = abs(c_e * dy - s_e * dx) - hw - ohl[j] * s - ohw[j] * c
+                g3 = abs(c_o * dx + s_o * dy) - ohl[j] - hl * c - hw * s  # on the other's axes
+                g4 = abs(c_o * dy - s_o * dx) - ohw[j] - hl * s - hw * c
+                out[b, t, j] = max(max(g1, g2), max(g3, g4))
+
+
+def within_reach(
+    states: np.ndarray, scene: Scene, poses: tuple[np.ndarray, np.ndarray, np.ndarray], reach: float
+) -> np.ndarray:
+    """Indices of the others whose separation from some rollout state may be below ``reach`` [m].
+
+    A lower bound of the separating-axis gap of :func:`vehicle_clearance`: with ``D`` the centre distance,
+    one of the ego's axes carries at least ``D/√2`` of it, and each rectangle reaches at most its half
+    diagonal (the ego's: its larger half extent) along any axis. ``D`` is bounded below by the distance
+    from the other's centre to the box around all rollouts' centres at that step. The others left out
+    have a gap ≥ ``reach`` at every step, so they add nothing to a penalty that is zero beyond it.
+    """
+    ox, oy, _ = poses
+    p = scene.params
+    o = scene.others
+    bound = np.empty(len(o))
+    _reach_bounds(rollouts(states), rows(ox, ox.shape), rows(oy, oy.shape), rows(o[:, 5], (len(o),))[0],
+                  rows(o[:, 6], (len(o),))[0], max(p.length, p.width) / 2, bound)
+    return np.flatnonzero(bound < reach)
+
+
+@njit(cache=True)
+def _reach_bounds(st, ox, oy, ol, ow, half_ext, out):  # pragma: no cover
+    """:func:`within_reach`'s lower bounds ``[n]``, compiled: states ``[B, T, 5]``, others ``[T, n]``.
+
+    Per step the box around all rollouts' centres, the others' distances to it, their smallest over the
+    steps; in the numpy version's operations (``tests/test_compiled.py``).
+    """
+    n = ox.shape[1]
+    for j in range(n):
+        out[j] = np.inf
+    for t in range(st.shape[1]):
+        lox = hix = st[0, t, 0]
+        loy = hiy = st[0, t, 1]
+        for b in range(1, st.shape[0]):
+            lox, hix = min(lox, st[b, t, 0]), max(hix, st[b, t, 0])
+            loy, hiy = min(loy, st[b, t, 1]), max(hiy, st[b, t, 1])
+        for j in range(n):
+            ddx = max(max(lox - ox[t, j], ox[t, j] - hix), 0.0)
+            ddy = max(max(loy - oy[t, j], oy[t, j] - hiy), 0.0)
+            out[j] = min(out[j], np.hypot(ddx, ddy))
+    for j in range(n):
+        out[j] = out[j] / math.sqrt(2) - half_ext - np.hypot(ol[j], ow[j]) / 2
+
+
+def boundary_clearance(states: np.ndarray, scene: Scene, heading: Heading | None = None) -> np.ndarray:
+    """Signed distance [m] of the ego's rectangle to the boundary: ``[..., T]`` (< 0: partly outside).
+
+    Convex boundary: the smallest distance of the rectangle's support to each edge line (exact).
+    Otherwise: the corners' distances to the nearest edge, signed by a crossing-number inside test.
+    """
+    lead = states.shape[:-1]
+    if len(scene.edges_a) == 0:
+        return np.full(lead, np.inf)
+    p = scene.params
+    hl, hw = p.length / 2, p.width / 2
+    ex, ey = states[..., 0, None], states[..., 1, None]
+    heading = Heading.of(states) if heading is None else heading
+    ec, es = heading.cos[..., None], heading.sin[..., None]
+    if scene.walls is not None:
+        # a segment: the corners' signed distances to the side walls; the entry and exit are open
+        ax, ay = _RECT_POINTS[:4, 0] * hl, _RECT_POINTS[:4, 1] * hw
+        px, py = ex + ec * ax - es * ay, ey + es * ax + ec * ay  # [..., T, 4]
+        la, lb, ra, rb = scene.walls
+        return np.minimum(chain_nearest(px, py, la, lb)[2], chain_nearest(px, py, ra, rb)[2]).min(-1)
+    a, b = scene.edges_a, scene.edges_b
+    e = b - a
+    elen = np.hypot(e[:, 0], e[:, 1])
+    nx, ny = -e[:, 1] / elen, e[:, 0] / elen  # inward normal of a counter-clockwise polygon
+    if scene.convex:
+        out = np.empty(lead)
+        m = (len(a),)
+        _support_gaps(rollouts(states), rows(heading.cos, lead), rows(heading.sin, lead),
+                      *(rows(q, m)[0] for q in (a[:, 0], a[:, 1], nx, ny)), float(hl), float(hw),
+                      out.reshape(-1, lead[-1]))
+        return out
+    ax, ay = _RECT_POINTS[:4, 0] * hl, _RECT_POINTS[:4, 1] * hw
+    px = (ex + ec * ax - es * ay)[..., None]  # [..., T, 4, 1]
+    py = (ey + es * ax + ec * ay)[..., None]
+    t = np.clip(((px - a[:, 0]) * e[:, 0] + (py - a[:, 1]) * e[:, 1]) / elen**2, 0.0, 1.0)
+    dist = np.hypot(px - a[:, 0] - t * e[:, 0], py - a[:, 1] - t * e[:, 1]).min(-1)
+    y0, y1 = a[:, 1], b[:, 1]
+    straddle = (y0 > py) != (y1 > py)
+    xcross = a[:, 0] + (py - y0) * e[:, 0] / np.where(e[:, 1] == 0, 1e-12, e[:, 1])
+    inside = (np.sum(straddle & (px < xcross), -1) % 2) == 1
+    return np.where(inside, dist, -dist).min(-1)

@@ -1,0 +1,219 @@
+"""The reward R and the surprise −log C_β (paper eq. 29–31) of predicted states, and the parking test.
+
+``-log C_β(S) = -β R(S) + c`` with the reward of eq. 30 made bounded and physical::
+
+    R(S_τ, a_τ) = - λ_goal    · d_goal(S_τ)                       funnel distance to the goal [m]
+                  - λ_heading · e_h(S_τ) · exp(-d / r_heading)    heading error to the spot axis (either way)
+                  - λ_speed   · |v_τ| · exp(-d / r_speed)         come to rest in a spot
+                  - λ_lot     · max(0, |v_τ| - v_lot)²             the lot's speed limit
+                  - λ_safety  · Σ_o φ(c_o(S_τ) - κ σ_pos)         clearance to other vehicles
+                  - λ_safety  · φ(c_b(S_τ) - κ σ_pos)             clearance to the boundary
+                  - λ_collide · [min clearance < 0]               overlap or leaving the area (lots;
+                                                                  roads: λ_collide · P(overlap) over
+                                                                  the others' uncertainty)
+                  - λ_inf     · [nominal gap to a parked car or the boundary < 0.1 m]  (spots)
+                  - λ_smooth  · ‖(a_τ - a_{τ-1}) / a_range‖²       action smoothness
+
+with ``d = sqrt(u² + (k w)²)`` in the spot's frame (a funnel along the spot's axis), heading and speed
+terms that only matter near the goal, and the hinge
+``φ(c) = max(0, 1 - c / margin)²`` (zero beyond ``margin``, 1 at contact). Clearances ``c`` are
+separating-axis gaps between the rectangles (exact overlap test, conservative distance), and the
+signed distance of the ego's rectangle to the boundary polygon. The paper's
+``+λ_safety Σ‖S' - S^v‖`` rewards being far from everyone without bound; a hinge keeps the safety term
+local. docs/controllers.md gives the reasons.
+
+Everything runs over ``[B, T]`` candidate rollouts at once, in a compiled loop (numba) that makes the numpy
+version's operations in its order (``tests/test_compiled.py``).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from controllers.kernels import numpy_sum, rollouts, row, rows
+from controllers.preference.clearance import boundary_clearance, clearances, within_reach
+from controllers.preference.config import PreferenceConfig
+from controllers.preference.heading import Heading
+from controllers.preference.scene import Scene
+from cosim.core.dynamics import speed
+from networks.geometry import PARK_HEADING_TOL, PARK_POSITION_TOL, PARK_SPEED_TOL, goal_errors
+
+
+def reward(
+    states: np.ndarray,
+    actions: np.ndarray,
+    prev_action: np.ndarray,
+    scene: Scene,
+    cfg: PreferenceConfig,
+    pos_std: np.ndarray | float = 0.0,
+    heading: Heading | None = None,
+) -> np.ndarray:
+    """Reward R (eq. 30) of every step of every rollout: ``[..., T]``.
+
+    Args:
+        states: ``[..., T, 5]`` predicted states S_1..S_T (means).
+        actions: ``[..., T, 2]`` the actions a_0..a_{T-1} that led to them.
+        prev_action: ``[2]`` the action applied at the previous step (a_{-1}).
+        scene: the decision's :class:`Scene`.
+        cfg: weights.
+        pos_std: predicted position std ``[..., T]`` [m]; clearances shrink by ``kappa * pos_std``.
+        heading: the states' :class:`Heading` (computed here if not given).
+    """
+    heading = Heading.of(states) if heading is None else heading
+    shrink = cfg.kappa * np.asarray(pos_std)
+    growth = cfg.other_growth if scene.spot else cfg.exit_other_growth
+    T = states.shape[-2]
+    lead = states.shape[:-1]
+    mob = np.ones(len(scene.others), dtype=bool) if scene.mobile is None else scene.mobile
+    if len(scene.others):
+        # only the others a rollout may come within the penalty's reach of (the rest add exactly 0)
+        poses = scene.other_poses(T)
+        reach = cfg.margin + growth * T * scene.dt + float(np.max(shrink))
+        near = within_reach(states, scene, poses, reach)
+        c_raw = clearances(states, scene.others[near], scene.params, tuple(q[:, near] for q in poses), heading)
+        mob = mob[near]
+    else:
+        c_raw = np.full((*states.shape[:-1], 0), np.inf)
+    grow = growth * np.arange(1, T + 1)[:, None] * scene.dt * mob  # [T, n]: the others' spread by then
+    c_b_raw = boundary_clearance(states, scene, heading)
+    p = scene.params
+    gx, gy, gh = (float(g) for g in scene.goal)
+    weights = np.array([
+        cfg.goal, cfg.heading, cfg.heading_radius, cfg.speed, cfg.speed_radius, cfg.lot_overspeed, cfg.lot_speed,
+        cfg.lateral, cfg.progress, cfg.exit_lateral, cfg.exit_lateral_radius, cfg.overspeed,
+        min(p.max_speed, cfg.cruise_speed), cfg.margin, cfg.boundary_margin, cfg.safety, cfg.infeasible,
+        cfg.infeasible_gap, cfg.collide, cfg.smooth, p.max_accel, p.max_steer, gx, gy, gh, np.cos(gh), np.sin(gh),
+    ], dtype=float)
+    n = c_raw.shape[-1]
+    out = np.empty(lead)
+    prev = rows(prev_action, np.shape(prev_action))  # one [1, 2] for all rollouts, or one per rollout
+    _reward_rows(
+        rollouts(states), rows(actions, actions.shape).reshape(-1, T, 2),
+        *(rows(q, lead) for q in (heading.speed, shrink, c_b_raw)),
+        prev, np.ascontiguousarray(c_raw).reshape(math.prod(lead[:-1]), T, n),
+        rows(grow, (T, n)), np.ascontiguousarray(mob, dtype=np.bool_),
+        scene.spot, bool(cfg.infeasible), growth > 0, weights, out.reshape(-1, T),
+    )
+    return out
+
+
+@njit(cache=True)
+def _normal_cdf_one(x):  # pragma: no cover
+    """Standard normal CDF Φ(x) of one number (Abramowitz & Stegun 7.1.26 for erf: |error| < 1.5e-7)."""
+    z = abs(x) / math.sqrt(2.0)
+    t = 1.0 / (1.0 + 0.3275911 * z)
+    poly = t * (0.254829592 + t * (-0.284496736 + t * (1.421413741 + t * (-1.453152027 + t * 1.061405429))))
+    erf = 1.0 - poly * math.exp(-z * z)
+    sign = 1.0 if x > 0 else (-1.0 if x < 0 else (0.0 if x == 0 else x))
+    return 0.5 * (1.0 + sign * erf)
+
+
+@njit(cache=True)
+def _reward_rows(st, act, v, shrink, c_b_raw, prev, c_raw, grow, mob, spot, infeasible, grows, w,
+                 out):  # pragma: no cover
+    """:func:`reward` of rollouts ``[B, T]`` from their clearances (``c_raw`` ``[B, T, n]``), compiled.
+
+    The terms of the module docstring in the numpy version's operations and order, so ``R`` is its to the
+    bit (``tests/test_compiled.py``); ``w`` holds the weights in the order :func:`reward` lists them.
+    """
+    (goal, k_head, r_head, k_speed, r_speed, k_lot, v_lot, lateral, progress, k_exit, r_exit, k_over, v_c,
+     margin, b_margin, safety, k_inf, inf_gap, collide, smooth, max_a, max_s, gx, gy, gh, cg, sg) = w
+    n = c_raw.shape[2]
+    hinge = np.empty(n)
+    for b in range(st.shape[0]):
+        pb = row(prev, b)
+        hit_so_far = 0.0
+        for t in range(st.shape[1]):
+            dx, dy = st[b, t, 0] - gx, st[b, t, 1] - gy
+            dh = (st[b, t, 4] - gh + math.pi) % (2 * math.pi) - math.pi
+            vb = abs(v[b, t])
+            if spot:
+                d = math.hypot(cg * dx + sg * dy, lateral * (cg * dy - sg * dx))
+                e_h = abs(math.sin(dh))
+                r = -goal * d - k_head * e_h * math.exp(-d / r_head)
+                r = r - k_speed * vb * math.exp(-d / r_speed)
+                over = max(0.0, vb - v_lot)
+                r = r - k_lot * (over * over)
+            else:  # a segment's exit: progress through it at cruise speed, toward the free place near it
+                e_h = 0.5 * (1.0 - math.cos(dh))
+                u, lat = cg * dx + sg * dy, cg * dy - sg * dx
+                near = math.exp(-abs(u) / r_exit)
+                over = max(0.0, vb - v_c)
+                r = progress * u - k_exit * abs(lat) * near - k_head * e_h * math.exp(-abs(u) / r_head) \
+                    - k_over * (over * over)
+            sh = shrink[b, t]
+            cb_raw = c_b_raw[b, t]
+            c_b = cb_raw - sh
+            if spot and infeasible:
+                static = cb_raw
+                for j in range(n):
+                    if not mob[j]:
+                        static = min(static, c_raw[b, t, j])
+                r = r - k_inf * (1.0 if static < inf_gap else 0.0)
+            worst = c_b
+            for j in range(n):
+                c_v = c_raw[b, t, j] - sh
+                if grows:
+                    c_v = c_v - grow[t, j]
+                q = max(0.0, 1.0 - c_v / margin)
+                hinge[j] = q * q
+                worst = min(worst, c_v)
+            if n:
+                r = r - safety * numpy_sum(hinge, n)
+            q = max(0.0, 1.0 - c_b / b_margin)
+            r = r - safety * (q * q)
+            if spot:
+                hit = 1.0 if worst < 0 else 0.0
+            else:
+                # a road: the expected collision cost over the other road users' uncertainty, collide ·
+                # P(overlap) with P = Φ(-c / growth·t) for vehicles that move (the nominal overlap for the
+                # rest and for the edge). The AV's own predicted spread is open loop — it re-plans every
+                # control period — and stays in the soft safety margins. At 14 m/s the margins are as wide
+                # as the room to evade, and the thresholded ``worst < 0`` counted swerving and braking as the
+                # same collision as driving on; the AV's own spread in P made narrow passages cost more than
+                # standing (docs/controllers.md). A 0.2 s step is ~3 m: a rollout would pass through a car
+                # in a step or two, so a collision is absorbing (it counts at every later step too).
+                p_hit = 1.0 if cb_raw < 0 else 0.0
+                for j in range(n):
+                    p_hit = max(p_hit, _normal_cdf_one(-c_raw[b, t, j] / max(grow[t, j], 1e-6)))
+                hit_so_far = max(hit_so_far, p_hit)
+                hit = hit_so_far
+            r = r - collide * hit
+            a0 = prev[pb, 0] if t == 0 else act[b, t - 1, 0]
+            a1 = prev[pb, 1] if t == 0 else act[b, t - 1, 1]
+            d0, d1 = (act[b, t, 0] - a0) / max_a, (act[b, t, 1] - a1) / max_s
+            out[b, t] = r - smooth * (d0 * d0 + d1 * d1)
+
+
+def surprise(
+    states: np.ndarray,
+    actions: np.ndarray,
+    prev_action: np.ndarray,
+    scene: Scene,
+    cfg: PreferenceConfig,
+    pos_std: np.ndarray | float = 0.0,
+    heading: Heading | None = None,
+) -> np.ndarray:
+    """``-log C_β(S_τ)`` up to the constant c(β) (eq. 29): ``-β R``, ``[..., T]``."""
+    return -cfg.beta * reward(states, actions, prev_action, scene, cfg, pos_std, heading)
+
+
+def in_spot(
+    state: np.ndarray,
+    goal: np.ndarray,
+    pos_tol: float = PARK_POSITION_TOL,
+    heading_tol_deg: float = math.degrees(PARK_HEADING_TOL),
+    speed_tol: float = PARK_SPEED_TOL,
+) -> bool:
+    """The simulator's success test (:func:`networks.geometry.parked`), with tolerances a controller may tighten."""
+    s = np.asarray(state, dtype=float)
+    d, e = goal_errors(s[0], s[1], s[4], tuple(goal), either_way=True)
+    return d <= pos_tol and math.degrees(e) <= heading_tol_deg and abs(float(speed(s))) <= speed_tol
+
+
+HOLD_TOL = (0.5, 10.0, 0.3)
+"""Tighter than the success test (position [m], heading [deg], speed [m/s]): a controller holds the AV
+at rest once inside these, and keeps adjusting while it is merely inside the success tolerances."""

@@ -1,0 +1,176 @@
+"""The scene of one decision (goal, the others and their predicted poses, edges) as arrays."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+from controllers.base import others_array, params_of
+from controllers.kernels import interp, rows, unwrap
+from controllers.preference.geometry import cached_edges, cached_walls
+from cosim.core.bus import Observation, Vehicle
+from cosim.core.dynamics import VehicleParams
+
+
+@dataclass(frozen=True)
+class Scene:
+    """What the reward needs from one observation, as arrays (built once per decision)."""
+
+    goal: np.ndarray
+    """Goal pose ``[x, y, h]``."""
+    spot: bool
+    """``True`` for a parking spot (axis either way, stop there), ``False`` for a segment exit."""
+    params: VehicleParams
+    """The AV's parameters (footprint, action bounds)."""
+    dt: float
+    """Step length [s]."""
+    others: np.ndarray
+    """Other vehicles ``[n, 7]``: x, y, vx, vy, h, length, width (the nearest ``max_others``)."""
+    edges_a: np.ndarray
+    """Boundary edge start points ``[m, 2]``, counter-clockwise."""
+    edges_b: np.ndarray
+    """Boundary edge end points ``[m, 2]``."""
+    convex: bool
+    """Whether the boundary polygon is convex (then a signed distance is a min over edge lines)."""
+    mobile: np.ndarray | None = None
+    """``[n]`` bool: the other vehicle may move (not a parked car); its clearance margin grows with the
+    look-ahead time (``PreferenceConfig.other_growth``). ``None``: every other vehicle."""
+    plans: tuple[tuple[np.ndarray, np.ndarray] | None, ...] = ()
+    """Per other vehicle (aligned with ``others``): its intended path as sent by its controller — times
+    relative to now ``[m]`` [s] and centre poses ``[m, 3]`` (x, y, h, headings unwrapped) — or ``None``
+    (then it is extrapolated at constant velocity). Empty: none has a plan."""
+    walls: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
+    """Exits only: the segment's side walls as edge start/end points, ``(left_a, left_b, right_a,
+    right_b)``, counter-clockwise (inside on the left of each edge). The entry and exit edges are open
+    (:func:`road_walls`): a segment is a lot whose far side is the way on."""
+
+    @classmethod
+    def from_observation(cls, obs: Observation, max_others: int = 8, dt: float | None = None,
+                         goal: np.ndarray | None = None) -> Scene:
+        """Build the scene of ``obs``: goal, neighbours (nearest first; on a road :func:`followers` held), edges.
+
+        ``dt`` and ``goal`` replace the observation's (a planning step, a staging pose).
+        """
+        p = params_of(obs)
+        others = others_array(obs)
+        mobile = np.array([o.kind != "parked" for o in obs.others], dtype=bool)
+        plans: tuple = ()
+        if len(others):
+            d = np.hypot(others[:, 0] - obs.ego[0], others[:, 1] - obs.ego[1])
+            # on a road a follower keeps its gap: held where it is (braking does not run it over, reversing does)
+            held = followers(obs.ego, others, p) if obs.goal_kind == "exit" else None
+            if held is not None:
+                others[held, 2:4] = 0.0
+            order = np.argsort(d)[:max_others]
+            others, mobile = others[order], mobile[order]
+            if any(o.plan for o in obs.others):
+                # an AV with a plan counts twice: along its plan, and at constant velocity (it may replan,
+                # as this AV does every step); the penalty is the sum, a collision either one
+                tracks = [None if held is not None and held[j] else _plan_track(obs.others[j], obs.t)
+                          for j in order.tolist()]
+                twice = [i for i, tr in enumerate(tracks) if tr is not None]
+                plans = tuple(tracks) + (None,) * len(twice)
+                others, mobile = np.concatenate([others, others[twice]]), np.concatenate([mobile, mobile[twice]])
+        bnd = tuple(map(tuple, obs.boundary))
+        a, b, convex = cached_edges(bnd)
+        walls = cached_walls(bnd, tuple(obs.goal)) if obs.goal_kind == "exit" else None
+        goal = np.asarray(obs.goal if goal is None else goal, dtype=float)
+        dt = float(obs.dt if dt is None else dt)
+        return cls(goal, obs.goal_kind == "spot", p, dt, others, a, b, convex, mobile, plans, walls)
+
+    def other_poses(self, T: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The others' centres and headings at ``τ dt``, τ = 1..T: ``x, y, h``, each ``[T, n]``.
+
+        At constant velocity (heading held), or along the vehicle's plan where it sent one: from its
+        observed pose now through the plan's poses, linear in between, held after the plan's end.
+        """
+        o = self.others
+        x, y, h = (np.empty((T, len(o))) for _ in range(3))
+        dt = float(self.dt)
+        _constant_velocity(rows(o, o.shape), dt, x, y, h)
+        for j, pl in enumerate(self.plans):
+            if pl is not None:
+                _along_plan(dt, *pl, x, y, h, j)
+        return x, y, h
+
+
+@njit(cache=True)
+def _constant_velocity(o, dt, x, y, h):  # pragma: no cover
+    """:meth:`Scene.other_poses` at constant velocity, compiled: ``o`` ``[n, 7]`` at ``τ dt`` into ``[T, n]``."""
+    for t in range(x.shape[0]):
+        tau = (t + 1) * dt
+        for j in range(o.shape[0]):
+            x[t, j] = o[j, 0] + o[j, 2] * tau
+            y[t, j] = o[j, 1] + o[j, 3] * tau
+            h[t, j] = o[j, 4]
+
+
+@njit(cache=True)
+def _along_plan(dt, ts, poses, x, y, h, j):  # pragma: no cover
+    """Column ``j`` of :meth:`Scene.other_poses` along a plan ``(ts [m], poses [m, 3])``: ``np.interp`` at ``τ dt``."""
+    for t in range(x.shape[0]):
+        tau = (t + 1) * dt
+        x[t, j] = interp(tau, ts, poses[:, 0])
+        y[t, j] = interp(tau, ts, poses[:, 1])
+        h[t, j] = interp(tau, ts, poses[:, 2])
+
+
+FOLLOWER_HEADING = math.radians(30.0)
+"""A vehicle behind the AV heading within this of the AV's heading counts as following it (:func:`followers`)."""
+
+
+def followers(ego: np.ndarray, others: np.ndarray, p: VehicleParams) -> np.ndarray:
+    """``[n]`` bool: the other vehicle follows the AV — wholly behind it, heading its way, in its corridor.
+
+    Behind: its centre more than the two half lengths behind the AV's along the AV's heading. Its way:
+    headings within :data:`FOLLOWER_HEADING`. In the corridor: the lateral offset of the centres below the
+    two half widths (the two overlap side by side). On a road the follower keeps the gap (the rear vehicle's
+    duty in traffic law, and the rule of responsibility-sensitive safety), so :class:`Scene` holds it where
+    it is: extrapolated at constant velocity it "ran into" every candidate that brakes, and braking for an
+    obstacle ahead scored worse than driving into it (unmarked-two-way, 1200 veh/h, 3 AVs, seed 1:
+    docs/controllers.md); left out altogether, nothing stopped the AV reversing into it. A vehicle behind in
+    another corridor moves as predicted: the AV must not cut in front of it.
+    """
+    if not len(others):
+        return np.zeros(0, dtype=bool)
+    c, s = math.cos(ego[4]), math.sin(ego[4])
+    dx, dy = others[:, 0] - ego[0], others[:, 1] - ego[1]
+    u, w = c * dx + s * dy, c * dy - s * dx
+    behind = u < -(p.length + others[:, 5]) / 2
+    same_way = np.cos(others[:, 4] - ego[4]) > math.cos(FOLLOWER_HEADING)
+    corridor = np.abs(w) < (p.width + others[:, 6]) / 2
+    return behind & same_way & corridor
+
+
+def _plan_track(v: Vehicle, now: float) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(times [m], poses [m, 3])`` from ``v``'s pose now through the future poses of its plan, or ``None``."""
+    if not v.plan:
+        return None
+    ts, poses = _track(np.asarray(v.plan, dtype=float).reshape(-1, 3), float(v.plan_t0 - now), float(v.plan_dt),
+                       float(v.x), float(v.y), float(v.h))
+    return None if len(ts) == 1 else (ts, poses)
+
+
+@njit(cache=True)
+def _track(plan, t_first, plan_dt, x, y, h):  # pragma: no cover
+    """:func:`_plan_track`'s arrays, compiled: the pose now at time 0, then the plan's poses still ahead.
+
+    The plan's pose ``i`` is at ``t_first + plan_dt · i`` [s] from now; headings unwrapped (:func:`unwrap`).
+    """
+    n = 0
+    for i in range(plan.shape[0]):
+        if t_first + plan_dt * i > 1e-9:
+            n += 1
+    ts, poses = np.empty(n + 1), np.empty((n + 1, 3))
+    ts[0], poses[0, 0], poses[0, 1], poses[0, 2] = 0.0, x, y, h
+    k = 1
+    for i in range(plan.shape[0]):
+        t = t_first + plan_dt * i
+        if t > 1e-9:
+            ts[k], poses[k, 0], poses[k, 1], poses[k, 2] = t, plan[i, 0], plan[i, 1], plan[i, 2]
+            k += 1
+    poses[:, 2] = unwrap(poses[:, 2].copy())
+    return ts, poses
