@@ -75,7 +75,8 @@ def test_reentry_subgoal_state_machine():
     stage = goal - np.array([6.0 * math.cos(spot.h), 6.0 * math.sin(spot.h), 0.0])
 
     def sub(state, k, kind="spot"):
-        return c.behaviour.subgoal(np.asarray(state, float), goal, make_observation(LOT, state, spot, [], k, 0.1, p, kind))
+        obs = make_observation(LOT, state, spot, [], k, 0.1, p, kind)
+        return c.behaviour.subgoal(np.asarray(state, float), goal, obs)
 
     askew = make_state(spot.x + 0.6, spot.y, 0.0, spot.h + 0.6)
     assert all(sub(askew, k) is goal for k in range(10))  # at rest for 0.9 s: not yet
@@ -173,7 +174,8 @@ def test_approach_via_the_aisle():
 
     def first(c, s, kind="spot"):
         state = make_state(s.x, s.y, 1.0, s.h) if hasattr(s, "h") else s
-        out = c.behaviour.subgoal(np.asarray(state, float), goal, make_observation(lot, state, spot, [], 0, 0.1, p, kind))
+        obs = make_observation(lot, state, spot, [], 0, 0.1, p, kind)
+        out = c.behaviour.subgoal(np.asarray(state, float), goal, obs)
         return out, c.take_events()
 
     for where in (sp["B3"], sp["B4"], sp["T1"], sp["T4"]):  # in the row two spaces away or more, or across
@@ -186,3 +188,22 @@ def test_approach_via_the_aisle():
         assert out is goal and ev == []
     assert first(aif(approach_row=0.0), sp["B3"])[0] is goal  # off
     assert first(aif(), sp["B3"], "exit")[0] is goal  # road segments: never
+
+
+def test_default_predictor_raises_naming_the_model_file(monkeypatch, tmp_path):
+    # the paper's predictor is never swapped for a fake: a predictor that does not import or load is an error
+    import sys
+
+    import controllers.predictor.checkpoint as checkpoint
+    from controllers.aif.adapter import MODEL_FILE, PredictorUnavailable, default_predictor
+    from controllers.predictor import DEFAULT_MODEL, PredictorError
+
+    assert MODEL_FILE == DEFAULT_MODEL
+    with monkeypatch.context() as mp:
+        mp.setitem(sys.modules, "controllers.predictor", None)
+        with pytest.raises(PredictorUnavailable, match=f"{MODEL_FILE}: .*does not import"):
+            AIFController(0)
+    missing = tmp_path / "missing.pt"
+    monkeypatch.setattr(checkpoint, "DEFAULT_MODEL", missing)
+    with pytest.raises(PredictorError, match=f"{missing}: checkpoint file not found"):
+        default_predictor()
