@@ -14,7 +14,7 @@ from numba import njit
 
 @njit(cache=True)
 def interp(v, xp, fp):  # pragma: no cover
-    """``np.interp(v, xp, fp)`` of one number, non-decreasing ``xp``: numpy's cases and operations (bit for bit)."""
+    """``np.interp(v, xp, fp)`` of one number, non-decreasing ``xp``: numpy's cases and operations."""
     m = xp.shape[0]
     if m == 1:
         return fp[0]
@@ -40,7 +40,7 @@ def interp(v, xp, fp):  # pragma: no cover
 
 @njit(cache=True)
 def unwrap(p):  # pragma: no cover
-    """``np.unwrap`` of angles ``p`` ``[m]`` [rad], compiled: its operations in its order (bit for bit)."""
+    """``np.unwrap`` of angles ``p`` ``[m]`` [rad], compiled: its operations in its order."""
     out = p.copy()
     corr = 0.0
     for i in range(1, len(p)):

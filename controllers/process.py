@@ -51,7 +51,7 @@ class ControllerProcessConfig:
     """Give up if the simulator has not appeared after this long [s]."""
     spin_s: float = 0.003
     """Busy-poll this long [s] after each command before sleeping: a sleeping process wakes slowly
-    (≈1.5 ms on these 2-vCPU machines), which would add to every step's round trip; longer spins steal
+    (a millisecond or more on a small VM), which would add to every step's round trip; longer spins steal
     the cores from SUMO and the other AVs' controllers in multi-AV runs."""
 
 

@@ -1,6 +1,6 @@
 """Fakes for the controllers' tests: a goal-seeking predictor and a tiny in-process lot simulator (one AV or several).
 
-:class:`GoalSeekingPredictor` has the predictor's API (issue 3: ``action_distribution``,
+:class:`GoalSeekingPredictor` has the predictor's API (``action_distribution``,
 ``state_noise_std``, ``params``, ``dt``) with a hand-written action distribution that points toward
 the goal, so the AIF controller can be tested without a trained model. :func:`run_episode` drives one
 controller in a walled lot with parked cars, using :func:`cosim.core.dynamics.step` as the plant and shapely
@@ -70,7 +70,7 @@ class EpisodeResult:
     actions: np.ndarray
     """``[n, 2]`` applied actions."""
     parked: bool
-    """Ended inside the spot (issue 4's test: 0.75 m, 15°, 0.5 m/s)."""
+    """Ended inside the spot (the simulator's success test: 0.75 m, 15°, 0.5 m/s)."""
     collided: bool
     """Touched a parked car or left the lot."""
     steps: int
@@ -143,7 +143,7 @@ def run_avs(ctrls: list[Controller], lot: Lot, starts: list[np.ndarray], spots: 
     """Several AVs in ``lot`` in lockstep, each driven by its controller.
 
     Each sees the others as ``av`` vehicles with the plans they sent (as the simulator relays them) and
-    the cars in ``parked``. An AV in its spot (issue 4's test) is held there.
+    the cars in ``parked``. An AV in its spot (the success test) is held there.
     Returns the step each AV parked at (``None``: not parked) and whether any AV touched another
     vehicle or left the lot.
     """

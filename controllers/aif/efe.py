@@ -81,7 +81,7 @@ def _propagate(nv, steer, v, cos, sin, dt, dt2, half_wb, out):  # pragma: no cov
     """:func:`propagate_variance` compiled: ``out`` ``[B, T, 5]``, noise ``nv`` ``[B·T, 5]`` (per state) or ``[1, 5]``.
 
     In the numpy version's operations and order (its cumulative sums run left to right, as these loops),
-    so the variances are its to the bit (``tests/test_compiled.py``)::
+    so the variances are its (``tests/test_compiled.py``)::
 
         q_v = ½ (σ²_vx + σ²_vy);  var_v = Σ q_v;  var_h = Σ σ²_h + (dt sin β / (L/2))² var_v⁻
         var_x = Σ σ²_x + dt² var_v⁻ cos² h + (v dt)² var_h⁻ sin² h   (var_y: cos ⇄ sin)
@@ -130,7 +130,7 @@ def ambiguity(var: np.ndarray) -> np.ndarray:
 
 @njit(cache=True)
 def _entropy(var, out):  # pragma: no cover
-    """:func:`ambiguity` of each row of ``var`` ``[N, D]``, compiled (numpy's sum order: bit for bit)."""
+    """:func:`ambiguity` of each row of ``var`` ``[N, D]``, compiled, in numpy's sum order."""
     terms = np.empty(var.shape[1])
     for i in range(var.shape[0]):
         for d in range(var.shape[1]):

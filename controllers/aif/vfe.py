@@ -47,13 +47,12 @@ class VFEConfig:
     buffer: int = 200
     """Bounded buffer of recent transitions used for the fine-tune."""
     iters_per_step: int = 2
-    """Adam steps per decision while a refinement runs (fixed, so runs are deterministic; ≈ 2 ms each here)."""
+    """Adam steps per decision while a refinement runs (fixed, so runs are deterministic)."""
     budget_ms: float | None = None
     """Optional cap on the fine-tune's wall time per step [ms] (one step always runs, so that a refinement
     finishes on a loaded machine too); when it bites, fewer steps run that decision
-    and the decisions from then on depend on the machine's speed (``cosim redecide`` no longer reproduces
-    them). Off by default: same seed, same result. (It was 3 ms with 4 steps per decision; on this machine
-    only 2 fitted, and a re-decision with a 2.5× faster or 3× slower clock differed from the trigger on.)"""
+    and the decisions from then on depend on the machine's speed (``cosim redecide`` does not reproduce
+    them). Off by default: same seed, same result."""
     iterations: int = 40
     """Adam steps of one refinement."""
     lr: float = 0.02
@@ -242,7 +241,7 @@ class VFEMonitor:
         done = 0
         cap = math.inf if self.cfg.budget_ms is None else self.cfg.budget_ms
         # at least one iteration per step: on a loaded machine preparing the buffer alone can take the budget,
-        # and the refinement must still progress (beside two road-study batches most steps had made none)
+        # and the refinement must still progress
         while self._iters_left > 0 and done < self.cfg.iters_per_step and (
                 done == 0 or (time.perf_counter() - t0) * 1e3 < cap):
             done += 1

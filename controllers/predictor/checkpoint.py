@@ -67,7 +67,7 @@ def load_predictor(path: str | Path | None = None) -> MotionPredictor:
     try:
         mc = dict(blob["model_config"])
         mc["init_noise_std"] = tuple(mc["init_noise_std"])
-        mc.setdefault("activation", "silu")  # checkpoints from before ModelConfig.activation were SiLU
+        mc.setdefault("activation", "silu")  # checkpoints without ModelConfig.activation are SiLU
         config = ModelConfig(**mc)
         params = VehicleParams(**blob["params"])
         pred = MotionPredictor(params, float(blob["dt"]), config)

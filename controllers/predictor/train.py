@@ -1,4 +1,4 @@
-"""Training of the physics-informed VAE (Algorithm 1 lines 6–12) and online refinement (issue 4)."""
+"""Training of the physics-informed VAE (Algorithm 1 lines 6–12) and its online refinement (the VFE monitor)."""
 
 from __future__ import annotations
 

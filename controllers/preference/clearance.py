@@ -61,7 +61,7 @@ def _support_gaps(st, ec, es, ax, ay, nx, ny, hl, hw, out):  # pragma: no cover
     """:func:`boundary_clearance` in a convex boundary, compiled: states ``[B, T, 5]``, edges ``[m]``, out ``[B, T]``.
 
     Per state the smallest over the edges of the centre's distance to the edge line minus the rectangle's
-    support along its inward normal; each operation in numpy's order (bit for bit, ``tests/test_compiled.py``).
+    support along its inward normal; each operation in numpy's order (``tests/test_compiled.py``).
     """
     for b in range(st.shape[0]):
         for t in range(st.shape[1]):
@@ -78,7 +78,7 @@ def _support_gaps(st, ec, es, ax, ay, nx, ny, hl, hw, out):  # pragma: no cover
 def _separating_gaps(st, ec, es, ox, oy, oc, os_, ohl, ohw, hl, hw, out):  # pragma: no cover
     """:func:`vehicle_clearance`'s gaps, compiled: states ``[B, T, 5]``, others ``[T, n]``, ``out`` ``[B, T, n]``.
 
-    Each operation in numpy's order, so the gaps are numpy's to the bit (``tests/test_compiled.py``).
+    Each operation in numpy's order, so the gaps are numpy's (``tests/test_compiled.py``).
     """
     for b in range(st.shape[0]):
         for t in range(st.shape[1]):

@@ -36,8 +36,8 @@ class PreferenceConfig:
     """Spots only: penalty of a state whose footprint, as predicted (no uncertainty shrink), overlaps a
     parked car or leaves the lot [-]. Those obstacles are where they are; the soft ``collide`` also counts
     conflicts that only the uncertainty margins predict, and when every candidate has some of those
-    (near a wall, with another AV coming) it no longer ranks driving through a parked car below waiting
-    (parking-10x6 seed 4, docs/controllers.md)."""
+    (near a wall, with another AV coming) it alone does not rank driving through a parked car below
+    waiting (docs/controllers.md)."""
     smooth: float = 0.2
     """λ_smooth: weight of the squared action change, actions scaled by their half-range [-]."""
     kappa: float = 1.0
@@ -45,38 +45,35 @@ class PreferenceConfig:
     other_growth: float = 0.3
     """Clearances to vehicles that may move (humans, other AVs) shrink by this times the look-ahead time
     [m/s]: constant-velocity extrapolation is the mean, not a promise; without it two AVs that each
-    predict the other to hold its speed plan to pass in the same gap (measured: 2 of 5 episodes of
-    parking-6x4 collided)."""
+    predict the other to hold its speed plan to pass in the same gap."""
     max_others: int = 8
     """Only the nearest this many other vehicles count (bounded cost per decision)."""
     progress: float = 0.2
     """Exits only: λ_progress, reward per metre of progress ``u`` along the exit's heading (it keeps
-    growing past the exit: the next segment's exit is further on) [1/m]. At 1.0 the progress lost by
-    braking from 14 m/s (≈ 1100 over the horizon) outweighed a predicted collision: the AV drove into an
-    oncoming car that had stopped across its path (unmarked-two-way, seed 2)."""
+    growing past the exit: the next segment's exit is further on) [1/m]. Small against ``collide``: the
+    progress lost by braking from cruise speed over the horizon must not outweigh a predicted collision."""
     cruise_speed: float = 13.89
     """Exits only: cap of the cruise speed ``v_c = min(vehicle.max_speed, cruise_speed)`` [m/s] (the
     built-in roads' 50 km/h limit)."""
     overspeed: float = 4.0
     """Exits only: λ_over, weight of ``max(0, |v| - v_c)²`` [s²/m²] (in a lot: ``lot_overspeed``)."""
     lot_overspeed: float = 20.0
-    """Spots only: λ_lot, weight of ``max(0, |v| - lot_speed)²`` [s²/m²] (4, the road's weight, let the AVs
-    drive 3.5–4 m/s: the distance gained outweighed it)."""
+    """Spots only: λ_lot, weight of ``max(0, |v| - lot_speed)²`` [s²/m²]; larger than the road's
+    ``overspeed``, which the distance gained by driving faster outweighs in a lot."""
     infeasible_gap: float = 0.1
     """Spots only: a predicted gap to a parked car or the boundary below this counts as infeasible [m]
     (the 0.2 s planning step moves the car up to 0.7 m between checks; a corner can dip in between)."""
     lot_speed: float = 3.0
-    """Spots only: the lot's speed limit, forward or reverse [m/s] (≈ 10 km/h). Without it the AVs crossed
-    the aisle at up to 5.7 m/s forward and 5 m/s in reverse, and 17 of the 23 contacts in 200 episodes
-    happened above 3 m/s (docs/controllers.md)."""
+    """Spots only: the lot's speed limit, forward or reverse [m/s] (≈ 10 km/h): contacts in a lot happen
+    mostly above it (docs/controllers.md)."""
     exit_lateral: float = 0.3
     """Exits only: weight of the lateral distance to the free goal on the exit edge, faded in as
     ``exp(-|u| / exit_lateral_radius)`` [1/m]."""
     exit_lateral_radius: float = 20.0
     """Exits only: fade radius of the lateral term [m]."""
     exit_other_growth: float = 0.1
-    """Exits only: ``other_growth`` on a road [m/s]. Traffic there moves along the road: 0.3 m/s made the
-    AV brake from 12 to 3.5 m/s whenever a human overtook it with a 1.2 m gap (unmarked-two-way)."""
+    """Exits only: ``other_growth`` on a road [m/s]. Traffic there moves along the road: the lot's margin
+    makes the AV brake hard whenever a human overtakes it with a normal gap."""
 
     def __post_init__(self) -> None:
         for name in (
@@ -111,6 +108,3 @@ class PreferenceConfig:
         ):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"PreferenceConfig.{name} must be >= 0, got {getattr(self, name)!r}")
-
-
-# Sample points of a unit rectangle (corners, then centre) in (along, across) half-extent units.

@@ -11,9 +11,8 @@ import numpy as np
 class Heading:
     """``cos h``, ``sin h`` and the signed speed of predicted states, each ``[..., T]``.
 
-    Computed once per decision (:meth:`of`) and read by every term that needs them: with each term computing
-    its own, an AIF decision took twelve cosines and sines of the same 138 × 20 headings, now two. The
-    values are those each term computed itself (same operations), so decisions are unchanged bit for bit.
+    Computed once per decision (:meth:`of`) and read by every term that needs them, instead of a cosine and
+    a sine of the same headings per term; the values are those each term would compute (same operations).
     """
 
     cos: np.ndarray

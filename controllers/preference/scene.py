@@ -129,10 +129,10 @@ def followers(ego: np.ndarray, others: np.ndarray, p: VehicleParams) -> np.ndarr
     headings within :data:`FOLLOWER_HEADING`. In the corridor: the lateral offset of the centres below the
     two half widths (the two overlap side by side). On a road the follower keeps the gap (the rear vehicle's
     duty in traffic law, and the rule of responsibility-sensitive safety), so :class:`Scene` holds it where
-    it is: extrapolated at constant velocity it "ran into" every candidate that brakes, and braking for an
-    obstacle ahead scored worse than driving into it (unmarked-two-way, 1200 veh/h, 3 AVs, seed 1:
-    docs/controllers.md); left out altogether, nothing stopped the AV reversing into it. A vehicle behind in
-    another corridor moves as predicted: the AV must not cut in front of it.
+    it is: extrapolated at constant velocity it "runs into" every candidate that brakes, and braking for an
+    obstacle ahead scores worse than driving into it (docs/controllers.md); left out altogether, nothing
+    stops the AV reversing into it. A vehicle behind in another corridor moves as predicted: the AV must
+    not cut in front of it.
     """
     if not len(others):
         return np.zeros(0, dtype=bool)

@@ -1,8 +1,9 @@
 """Kinematic bicycle model: the one dynamics module of the project.
 
-The simulator's AV plant, the predictor's forward sampler and decoder, and every controller's rollouts
-call :func:`step`. It works unchanged on numpy arrays and on torch tensors (differentiable), batched over
-any leading dimensions.
+The equations are written once (the ``_k_*`` functions) and bound to Python floats (:func:`step_one`, the
+simulator's AV plant), numpy and torch (:func:`step`, batched over any leading dimensions: the predictor's
+forward sampler and its differentiable decoder) and numba (:func:`compiled`: :func:`rollout` for MPPI and the
+AIF's candidate rollouts). docs/dynamics.md maps each equation to its function.
 
 Frame: ENU, metres, centre of the vehicle (midpoint of the wheelbase). State vector, as in the paper
 (§III-B): ``S = [x, y, vx, vy, h]`` with position ``x, y`` [m], velocity ``vx, vy`` [m/s] and heading
