@@ -13,6 +13,9 @@ Mirrored speed bounds: the sampler drives with forward and reverse speed bounds 
 ``v_rev``, reversing up to ``v_max``), so that the time-reversed drive, whose signed speed is the negated
 forward speed, stays inside the real bounds ``[-v_rev, v_max]`` of :class:`cosim.core.dynamics.VehicleParams`
 (docs/predictor.md, "Speed bounds").
+
+One module of some 420 lines: the sampler's settings, its batched simulation and the dataset file it
+writes change together (a dataset file carries the settings that made it).
 """
 
 from __future__ import annotations

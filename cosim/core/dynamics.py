@@ -194,7 +194,7 @@ def _kernel_of(a: Any) -> Kernel:
 
 @functools.cache
 def compiled() -> Kernel:
-    """The kernel compiled by numba (``njit(cache=True)``), for compiled rollout loops; numba is imported here.
+    """The kernel compiled by numba (cached, inlined into its callers), for rollout loops; numba is imported here.
 
     numba's cache keys a compiled caller on its own file: after editing the equations, delete the
     ``__pycache__/*.nbi`` files or a caller keeps the old ones; ``tests/test_compiled.py`` compares the
@@ -202,7 +202,8 @@ def compiled() -> Kernel:
     """
     from numba import njit
 
-    return kernel(math.cos, math.sin, math.tan, math.atan, njit(cache=True)(_clip_float), jit=njit(cache=True))
+    return kernel(math.cos, math.sin, math.tan, math.atan, njit(cache=True, inline="always")(_clip_float),
+                  jit=njit(cache=True, inline="always"))
 
 
 def _clip_float(a, low, high):
