@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from controllers.aif import AIFConfig, AIFController
+from controllers.aif.vfe import VFEConfig, VFEMonitor, threshold_from_validation
 from controllers.testing import GoalSeekingPredictor, run_episode
-from controllers.vfe import VFEConfig, VFEMonitor, threshold_from_validation
 from cosim.core.dynamics import VehicleParams, make_state, step
 from networks.geometry import parking_lot
 
