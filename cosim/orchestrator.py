@@ -35,8 +35,9 @@ import numpy as np
 import shapely
 
 import networks
+from cosim import sumo
 from cosim.core import bus as busmod
-from cosim.core import dynamics, sumo
+from cosim.core import dynamics
 from cosim.core.bus import SCHEMA_VERSION, BusConfig, Command, Observation, Vehicle, VehicleSpec
 from cosim.core.errors import BadMessage, FatalError, UserError
 from cosim.recorder import Recorder, plot_trajectories
