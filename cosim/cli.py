@@ -13,6 +13,7 @@ from pathlib import Path
 
 from cosim.core.bus import add_bus_arguments, bus_config_from_args
 from cosim.core.errors import FatalError, UserError
+from cosim.study import add_study_commands
 
 
 def _scenarios(args: argparse.Namespace) -> int:
@@ -93,6 +94,12 @@ def _check_controller(name: str, sumo_ok: bool = False) -> None:
         raise UserError(f"--controller {name!r}: expected one of {', '.join(known)}")
 
 
+def _controller_names() -> list[str]:
+    from controllers.base import known_names
+
+    return [*known_names(), "sumo"]
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``cosim``."""
     p = argparse.ArgumentParser(prog="cosim", description="SUMO ⇄ zenoh ⇄ controller co-simulation")
@@ -159,6 +166,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_bus_arguments(c)
     c.set_defaults(func=_controller)
 
+    add_study_commands(sub, _controller_names)  # study, report
     try:
         from controllers.predictor.cli import add_predictor_commands
     except ImportError:

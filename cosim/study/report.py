@@ -1,0 +1,190 @@
+"""``cosim report DIR``: markdown tables per cell and plots of a study folder.
+
+The tables come from ``episodes.parquet``; they are printed and written to ``DIR/report.md``, the plots beside.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from statistics import median
+
+from cosim.core.errors import UserError
+from cosim.study import results
+
+Z95 = 1.959963984540054
+"""Two-sided 95 % normal quantile."""
+
+
+def wilson(k: int, n: int, z: float = Z95) -> tuple[float, float]:
+    """Wilson score interval of a success share k / n (95 % by default); (0, 1) for n = 0."""
+    if n == 0:
+        return 0.0, 1.0
+    p = k / n
+    d = 1 + z * z / n
+    mid = (p + z * z / (2 * n)) / d
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
+    return max(0.0, mid - half), min(1.0, mid + half)
+
+
+def _med(xs: list) -> float | None:
+    xs = [x for x in xs if x is not None]
+    return float(median(xs)) if xs else None
+
+
+def _mean(xs: list) -> float | None:
+    xs = [x for x in xs if x is not None]
+    return sum(xs) / len(xs) if xs else None
+
+
+def cells(rows: list[dict]) -> list[dict]:
+    """Aggregate the table's rows per cell (in table order): episodes, failures, per-AV success, latency."""
+    order: dict[str, list[dict]] = {}
+    for r in rows:
+        order.setdefault(r["cell"], []).append(r)
+    out = []
+    for cell, rs in order.items():
+        ok = [r for r in rs if r["status"] == "ok"]
+        eps_ok = sorted({r["seed"] for r in ok})
+        eps_failed = sorted({r["seed"] for r in rs if r["status"] == "failed"})
+        per_av = {}
+        for av in dict.fromkeys(r["av"] for r in rs):
+            a = [r for r in ok if r["av"] == av]
+            k = sum(1 for r in a if r["reached"])
+            per_av[av] = {
+                "n": len(a), "reached": k, "success": k / len(a) if a else None, "ci95": wilson(k, len(a)),
+                "time_to_goal_s": _med([r["time_to_goal_s"] for r in a if r["reached"]]),
+                "decision_p50_ms": _med([r["decision_p50_ms"] for r in a]),
+                "decision_p99_ms": _med([r["decision_p99_ms"] for r in a]),
+                "decision_p99_max_ms": max((r["decision_p99_ms"] for r in a if r["decision_p99_ms"] is not None),
+                                           default=None),
+            }
+        by_ep: dict[int, list[dict]] = {}
+        for r in ok:
+            by_ep.setdefault(r["seed"], []).append(r)
+        coll = sum(1 for e in by_ep.values() if (e[0]["episode_collisions"] or 0) > 0)
+        road = [r for r in ok if (r.get("segments_total") or 0) > 0]
+        paired = [(r["av_speed_mps"], r["human_speed_mps"]) for r in road
+                  if r.get("av_speed_mps") is not None and r.get("human_speed_mps") is not None]
+        first = rs[0]
+        out.append({
+            "cell": cell, "scenario": first["scenario"], "controller": first["controller"],
+            "axes": {k: first.get(k) for k in ("demand_scale", "demand_vph", "avs") if first.get(k) is not None},
+            "episodes": len(eps_ok), "failed": len(eps_failed), "failed_seeds": eps_failed,
+            "collision_episodes": coll, "collision_ci95": wilson(coll, len(by_ep)),
+            "all_reached": sum(1 for e in by_ep.values() if all(r["reached"] for r in e)),
+            "time_to_goal_s": _med([r["time_to_goal_s"] for r in ok if r["reached"]]),
+            "times_to_goal_s": [r["time_to_goal_s"] for r in ok if r["reached"]],
+            "decision_p99s_ms": [r["decision_p99_ms"] for r in ok if r["decision_p99_ms"] is not None],
+            "fallback_steps": sum(e[0]["episode_fallback_steps"] or 0 for e in by_ep.values()),
+            "per_av": per_av,
+            "road": None if not road else {
+                "all_segments_share": sum(1 for r in road if r["segments_completed"] == r["segments_total"])
+                / len(road),
+                "speed_ratio": (sum(a for a, _ in paired) / sum(h for _, h in paired)) if paired else None,
+                "hard_brakes_per_episode": _mean([sum(r.get("human_hard_brakes") or 0 for r in e)
+                                                  for e in by_ep.values()]),
+                "median_min_ttc_s": _med([r.get("min_ttc_s") for r in road]),
+                "median_min_lateral_clearance_m": _med([r.get("min_lateral_clearance_m") for r in road]),
+            },
+        })
+    return out
+
+
+def _f(x: float | None, fmt: str = "{:.1f}") -> str:
+    return "—" if x is None else fmt.format(x)
+
+
+def _pct(k: int, n: int) -> str:
+    return "—" if n == 0 else f"{100 * k / n:.0f} %"
+
+
+def markdown(cs: list[dict]) -> str:
+    """The report: one table of every cell, and one of the road metrics for cells on roads."""
+    lines = ["| cell | episodes | failed | success per AV [95 % CI] | collision episodes | all AVs at goal "
+             "| median time to goal [s] | decision p50 / p99 per AV [ms] | fallback steps |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for c in cs:
+        n = c["episodes"]
+        succ = ", ".join(f"{av} {_pct(a['reached'], a['n'])} [{100 * a['ci95'][0]:.0f}, {100 * a['ci95'][1]:.0f}]"
+                         for av, a in c["per_av"].items())
+        lat = ", ".join(f"{av} {_f(a['decision_p50_ms'])} / {_f(a['decision_p99_ms'])}"
+                        for av, a in c["per_av"].items())
+        lines.append(f"| {c['cell']} | {n} | {c['failed']} | {succ} | {c['collision_episodes']} "
+                     f"({_pct(c['collision_episodes'], n)}) | {c['all_reached']} | {_f(c['time_to_goal_s'])} "
+                     f"| {lat} | {c['fallback_steps']} |")
+    road = [c for c in cs if c["road"]]
+    if road:
+        lines += ["", "| cell | all segments | AV / human speed | human hard brakes per episode | median min TTC [s] "
+                  "| median min lateral clearance [m] |", "| --- | --- | --- | --- | --- | --- |"]
+        for c in road:
+            r = c["road"]
+            lines.append(f"| {c['cell']} | {100 * r['all_segments_share']:.0f} % | {_f(r['speed_ratio'], '{:.2f}')} "
+                         f"| {_f(r['hard_brakes_per_episode'], '{:.2f}')} | {_f(r['median_min_ttc_s'], '{:.2f}')} "
+                         f"| {_f(r['median_min_lateral_clearance_m'], '{:.2f}')} |")
+    return "\n".join(lines) + "\n"
+
+
+def plots(cs: list[dict], folder: Path) -> list[Path]:
+    """Success and collision episodes per cell (with 95 % intervals), latency and time-to-goal distributions."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = [c["cell"] for c in cs]
+    x = list(range(len(cs)))
+    paths = []
+    w = max(6.0, 0.6 * len(cs) + 2)
+
+    def save(fig, name: str) -> None:
+        fig.tight_layout()
+        p = folder / name
+        fig.savefig(p, dpi=100)
+        plt.close(fig)
+        paths.append(p)
+
+    fig, axes = plt.subplots(1, 2, figsize=(2 * w, 4.5))
+    for ax, key, title in ((axes[0], "success", "success per AV-episode"), (axes[1], "coll", "collision episodes")):
+        vals, lo, hi = [], [], []
+        for c in cs:
+            if key == "success":
+                k = sum(a["reached"] for a in c["per_av"].values())
+                n = sum(a["n"] for a in c["per_av"].values())
+            else:
+                k, n = c["collision_episodes"], c["episodes"]
+            p = k / n if n else 0.0
+            a, b = wilson(k, n)
+            vals.append(p)
+            lo.append(p - a)
+            hi.append(b - p)
+        ax.bar(x, vals, yerr=[lo, hi], capsize=3, color="tab:green" if key == "success" else "tab:red")
+        ax.set_xticks(x, names, rotation=60, ha="right", fontsize=7)
+        ax.set_ylim(0, 1)
+        ax.set_title(f"{title} (95 % Wilson interval)")
+    save(fig, "success_collisions.png")
+
+    for key, name, label in (("decision_p99s_ms", "latency.png", "decision p99 per AV-episode [ms]"),
+                             ("times_to_goal_s", "time_to_goal.png", "time to goal [s]")):
+        fig, ax = plt.subplots(figsize=(w, 4.5))
+        data = [c[key] or [math.nan] for c in cs]
+        ax.boxplot(data)
+        ax.set_xticks([i + 1 for i in x], names, rotation=60, ha="right", fontsize=7)
+        ax.set_ylabel(label)
+        if key == "decision_p99s_ms" and any(v > 0 for d in data for v in d if v == v):
+            ax.set_yscale("log")
+        save(fig, name)
+    return paths
+
+
+def main(folder: Path) -> int:
+    """``cosim report``: print the tables, write ``report.md`` and the plots into `folder`."""
+    if not (folder / results.TABLE).is_file():
+        raise UserError(f"{folder}: not a study folder (no {results.TABLE}; made by cosim study)")
+    cs = cells(results.read_table(folder))
+    text = markdown(cs)
+    (folder / "report.md").write_text(text)
+    print(text, end="")
+    for p in plots(cs, folder) if cs else []:
+        print(f"wrote {p}")
+    return 0
