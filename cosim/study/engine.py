@@ -77,6 +77,7 @@ class Engine:
         self.episodes = self.study.episodes()
         self.scenarios = {c.name: derived_scenario(c, self.study.source) for c in self.study.cells()}
         self.rows: dict[str, list[dict]] = {}
+        self.nodes: dict[str, str] = {}
 
     def folder(self, ep: Episode) -> Path:
         """The episode's run folder on this machine."""
@@ -118,7 +119,8 @@ class Engine:
             "controller": ep.cell.controller,
             "seed": ep.seed,
             "run_id": task.run_id,
-            "node": res.get("node"),
+            "node": self.node_name(res.get("node_id")) or res.get("host"),
+            "node_id": res.get("node_id"),
             "returncode": res.get("returncode"),
             "timed_out": res.get("timed_out"),
             "stderr_tail": res.get("stderr_tail"),
@@ -138,6 +140,16 @@ class Engine:
         self.rows[ep.key] = results.rows(ep, folder)
         self.write_table()
         return error
+
+    def node_name(self, node_id: str | None) -> str | None:
+        """A Ray node's name (``ray start --node-name``; by default its address)."""
+        if node_id is None:
+            return None
+        if node_id not in self.nodes:
+            import ray
+
+            self.nodes.update({n["NodeID"]: n.get("NodeName") or n.get("NodeManagerAddress") for n in ray.nodes()})
+        return self.nodes.get(node_id)
 
     def write_table(self) -> None:
         """Rewrite ``episodes.parquet`` with every recorded episode of the study, in study order."""

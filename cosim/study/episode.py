@@ -58,6 +58,7 @@ def argv(task: EpisodeTask, folder: Path) -> list[str]:
 def run(task: EpisodeTask) -> dict:
     """Run one attempt; its exit code, output tails, timings and the run folder's files."""
     started = time.time()
+    node_id = _node_id()
     folder = Path(tempfile.mkdtemp(prefix="cosim-episode-"))
     try:
         (folder / "scenario.toml").write_text(task.scenario_toml, encoding="utf-8")
@@ -81,7 +82,8 @@ def run(task: EpisodeTask) -> dict:
             "timed_out": timed_out,
             "stdout_tail": out[-2000:],
             "stderr_tail": err[-4000:],
-            "node": socket.gethostname(),
+            "host": socket.gethostname(),
+            "node_id": node_id,
             "pid": os.getpid(),
             "task_started_at": started,
             "run_started_at": run_started,
@@ -90,6 +92,16 @@ def run(task: EpisodeTask) -> dict:
         }
     finally:
         shutil.rmtree(folder, ignore_errors=True)
+
+
+def _node_id() -> str | None:
+    """The Ray node this task runs on (None outside Ray)."""
+    try:
+        import ray
+
+        return ray.get_runtime_context().get_node_id()
+    except Exception:  # not in a Ray worker
+        return None
 
 
 def _stop(p: subprocess.Popen) -> tuple[str, str]:

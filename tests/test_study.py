@@ -1,0 +1,299 @@
+"""cosim study / cosim report: study files, the Ray engine with real cosim runs, resume, failures, clusters."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from cosim.cli import main as cli
+from cosim.core.errors import UserError
+from cosim.study import report, results, spec
+
+ROOT = Path(__file__).resolve().parents[1]
+ENV = {**os.environ, "PYTHONPATH": f"{ROOT}{os.pathsep}{os.environ.get('PYTHONPATH', '')}",
+       "RAY_USAGE_STATS_ENABLED": "0"}
+
+
+def study_file(tmp: Path, body: str, name: str = "s.toml") -> Path:
+    f = tmp / name
+    f.write_text(body)
+    return f
+
+
+def cosim(*args: str, **kw) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "cosim", *args], capture_output=True, text=True, env=ENV, **kw)
+
+
+def records(out: Path) -> dict[str, dict]:
+    return {f"{f.parent.parent.name}/{f.parent.name}": json.loads(f.read_text()) for f in out.glob("*/s*/study.json")}
+
+
+GOOD = 'scenarios = ["parking-6x4"]\ncontrollers = ["reference"]\nseeds = { first = 1, count = 2 }\n'
+
+
+# ------------------------------------------------------------------------------------------ study files
+
+
+@pytest.mark.parametrize(
+    "body, field, value, expected",
+    [
+        (GOOD + "[grid]\nspeed = [1, 2]\n", "grid.speed", "[1, 2]", "a known axis"),
+        (GOOD.replace("{ first = 1, count = 2 }", "[]"), "seeds", "[]", "a non-empty list"),
+        (GOOD.replace("count = 2", "count = 0"), "seeds.count", "0", "a positive integer"),
+        (GOOD.replace('"parking-6x4"', '"no-such-lot"'), "scenarios[0]", '"no-such-lot"', "a built-in scenario"),
+        (GOOD.replace('"reference"', '"nope"'), "controllers[0]", '"nope"', "one of aif"),
+        (GOOD.replace("count = 2", 'count = "2"'), "seeds.count", '"2"', "a positive integer"),
+        (GOOD + "[episode]\ndeadline_ms = nan\n", "episode.deadline_ms", "nan", "a positive number"),
+        (GOOD + "[episode]\ntimeout_s = inf\n", "episode.timeout_s", "inf", "a positive number"),
+        (GOOD + "[episode]\nretries = -1\n", "episode.retries", "-1", "a non-negative integer"),
+        (GOOD + "[grid]\ndemand_scale = [1.0]\n", "grid.demand_scale", "1", "scenarios with human flows"),
+        (GOOD + "[grid]\navs = [3]\n", "grid.avs", "3", "at most 2"),
+        (GOOD + "colour = 1\n", "colour", "1", "one of the fields"),
+    ],
+)
+def test_a_bad_study_file_is_one_line_naming_file_field_value_and_expectation(tmp_path, capsys, body, field, value,
+                                                                            expected):
+    f = study_file(tmp_path, body)
+    assert cli(["study", str(f), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1, err
+    assert str(f) in err and f"{field} = {value}" in err and expected in err, err
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_bad_study_file_exits_2_without_a_traceback(tmp_path):
+    r = cosim("study", str(study_file(tmp_path, "scenarios = 3\n")), "--out", str(tmp_path / "o"))
+    assert r.returncode == 2 and "scenarios = 3: expected a non-empty list" in r.stderr
+    assert "Traceback" not in r.stderr
+    r = cosim("study", str(tmp_path / "missing.toml"), "--out", str(tmp_path / "o"))
+    assert r.returncode == 2 and "missing.toml: cannot read" in r.stderr
+
+
+def test_the_repository_studies_load_with_the_sizes_of_docs_results():
+    p = spec.load(ROOT / "studies" / "parking.toml")
+    assert len(p.episodes()) == 2 * 3 * 100
+    r = spec.load(ROOT / "studies" / "roads.toml")
+    assert len(r.cells()) == 4 * 3 * 2 * 3 and len(r.episodes()) == 72 * 20
+    assert r.episode.deadline_ms == 2000
+    names = {c.name for c in r.cells()}
+    assert "unmarked-two-way-d1200-av3-sumo" in names
+
+
+def test_a_scenario_variant_keeps_the_files_fields_and_applies_the_axes(tmp_path):
+    import tomllib
+
+    st = spec.parse({"scenarios": ["unmarked-road"], "controllers": ["aif"], "seeds": [1],
+                     "grid": {"demand_vph": [600], "avs": [3]}}, "s.toml", tmp_path)
+    (cell,) = st.cells()
+    v = tomllib.loads(spec.derived_scenario(cell))
+    orig = tomllib.loads(st.files["unmarked-road"].read_text())
+    assert v["name"] == "unmarked-road-d600-av3" and cell.name == "unmarked-road-d600-av3-aif"
+    assert {k: v[k] for k in ("network", "seed", "steps", "description")} == {
+        k: orig[k] for k in ("network", "seed", "steps", "description")}
+    assert math.isclose(sum(f["vehs_per_hour"] for f in v["flow"]), 600, abs_tol=0.01)
+    assert [f["route"] for f in v["flow"]] == [f["route"] for f in orig["flow"]]
+    assert [a["id"] for a in v["av"]] == ["av0", "av1", "av2"] and {a["goal"] for a in v["av"]} == {"exit"}
+    scaled = spec.parse({"scenarios": ["unmarked-road"], "controllers": ["aif"], "seeds": [1],
+                         "grid": {"demand_scale": [0.5]}}, "s.toml", tmp_path).cells()[0]
+    v = tomllib.loads(spec.derived_scenario(scaled))
+    assert [f["vehs_per_hour"] for f in v["flow"]] == [f["vehs_per_hour"] / 2 for f in orig["flow"]]
+
+
+def test_the_toml_writer_round_trips_tables_and_inline_tables():
+    import tomllib
+
+    d = {"name": "x", "process_noise": [0.0, 0.1, 0.0, 0.0, 0.0], "vehicle": {"length": 4.5, "width": 1.8},
+         "av": [{"id": "av0", "goal": "B1", "start": {"x": 1.0, "y": -2.5, "h": 0.1, "speed": 0.0}}]}
+    assert tomllib.loads(spec.dump_toml(d)) == d
+
+
+def test_wilson_intervals():
+    lo, hi = report.wilson(5, 10)
+    assert math.isclose(lo, 0.2366, abs_tol=1e-4) and math.isclose(hi, 0.7634, abs_tol=1e-4)
+    lo, hi = report.wilson(0, 10)
+    assert lo == 0.0 and math.isclose(hi, 0.2775, abs_tol=1e-4)
+    assert report.wilson(0, 0) == (0.0, 1.0)
+    lo, hi = report.wilson(100, 100)
+    assert hi == 1.0 and 0.96 < lo < 0.97
+
+
+# ------------------------------------------------------------------------------------------ real studies
+
+
+SMALL = """name = "small"
+scenarios = ["parking-6x4", "unmarked-road"]
+controllers = ["reference", "sumo"]
+seeds = { first = 1, count = 2 }
+[episode]
+steps = 30
+timeout_s = 300
+retries = 0
+"""
+
+
+@pytest.mark.slow
+def test_a_small_study_on_two_workers_records_every_episode_and_reports(tmp_path):
+    out = tmp_path / "out"
+    r = cosim("study", str(study_file(tmp_path, SMALL)), "--out", str(out), "--workers", "2", timeout=900)
+    assert r.returncode == 0, r.stderr[-3000:]
+    recs = records(out)
+    assert sorted(recs) == sorted(f"{s}-{c}/s{k}" for s in ("parking-6x4", "unmarked-road")
+                                  for c in ("reference", "sumo") for k in (1, 2))
+    assert all(x["status"] == "ok" and x["attempts"] == 1 for x in recs.values())
+    assert len({x["run_id"] for x in recs.values()}) == 8  # episodes never share bus keys
+    for key, x in recs.items():
+        s = json.loads((out / key / "summary.json").read_text())
+        assert s["steps"] == 30 and s["run_id"] == x["run_id"] and s["seed"] == x["seed"]
+        assert s["controller"] == key.split("/")[0].rsplit("-", 1)[1]
+        assert (out / key / "trajectories.csv").stat().st_size > 0 and (out / key / "scenario.toml").is_file()
+        assert 0 <= x["engine_overhead_s"] < 30  # measured; the target (<= 1 s) is in docs/performance.md
+    rows = results.read_table(out)
+    assert len(rows) == 4 * 2 + 4 * 1  # 2 AVs in the lot, 1 on the road
+    assert {(x["cell"], x["seed"], x["av"]) for x in rows} == {
+        (f"parking-6x4-{c}", k, a) for c in ("reference", "sumo") for k in (1, 2) for a in ("av0", "av1")} | {
+        (f"unmarked-road-{c}", k, "av0") for c in ("reference", "sumo") for k in (1, 2)}
+    ref = [x for x in rows if x["controller"] == "reference"]
+    assert all(x["decision_p50_ms"] is not None and x["controller_errors"] == 0 for x in ref)
+    rd = cosim("report", str(out))
+    assert rd.returncode == 0, rd.stderr
+    assert "| parking-6x4-reference | 2 | 0 |" in rd.stdout and "| unmarked-road-sumo |" in rd.stdout
+    assert (out / "report.md").read_text() in rd.stdout
+    for p in ("success_collisions.png", "latency.png", "time_to_goal.png"):
+        assert (out / p).stat().st_size > 1000
+    again = cosim("study", str(out / "study.toml"), "--out", str(out), "--workers", "2", timeout=120)
+    assert again.returncode == 0 and "8 finished earlier, 0 to run" in again.stderr
+    assert records(out) == recs
+
+
+@pytest.mark.slow
+def test_an_episode_whose_controller_crashes_is_recorded_failed_and_the_study_goes_on(tmp_path):
+    body = ('name = "faulty"\nscenarios = ["parking-6x4"]\ncontrollers = ["crash", "reference"]\nseeds = [1]\n'
+            "[episode]\nsteps = 25\ntimeout_s = 300\nretries = 1\n")
+    out = tmp_path / "out"
+    r = cosim("study", str(study_file(tmp_path, body)), "--out", str(out), "--workers", "2", "--no-progress",
+              timeout=900)
+    assert r.returncode == 1, r.stderr[-3000:]
+    recs = records(out)
+    bad, good = recs["parking-6x4-crash/s1"], recs["parking-6x4-reference/s1"]
+    assert bad["status"] == "failed" and bad["attempts"] == 2
+    assert "controller raised" in bad["error"] and "injected failure at step" in bad["error"]
+    assert good["status"] == "ok"
+    assert "parking-6x4-crash/s1 failed after 2 attempt(s)" in r.stderr
+    rows = results.read_table(out)
+    assert [(x["status"], x["av"]) for x in rows if x["controller"] == "crash"] == [("failed", "av0"),
+                                                                                     ("failed", "av1")]
+    assert all(x["reached"] is None for x in rows if x["status"] == "failed")
+    assert "| parking-6x4-crash | 0 | 1 |" in cosim("report", str(out)).stdout
+
+
+@pytest.mark.slow
+def test_ctrl_c_stops_cleanly_and_the_next_call_resumes(tmp_path):
+    body = ('name = "resume"\nscenarios = ["parking-6x4"]\ncontrollers = ["reference"]\n'
+            "seeds = { first = 1, count = 3 }\n[episode]\nsteps = 40\ntimeout_s = 300\nretries = 0\n")
+    f, out = study_file(tmp_path, body), tmp_path / "out"
+    p = subprocess.Popen([sys.executable, "-m", "cosim", "study", str(f), "--out", str(out), "--workers", "1",
+                          "--no-progress"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV)
+    try:
+        deadline = time.monotonic() + 300
+        while not records(out) and time.monotonic() < deadline and p.poll() is None:
+            time.sleep(0.5)
+        first = records(out)
+        assert len(first) == 1, p.stderr.read() if p.poll() is not None else "no episode finished"
+        time.sleep(3)  # the second episode is running
+        p.send_signal(signal.SIGINT)
+        _, err = p.communicate(timeout=120)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.communicate()
+    assert p.returncode == 130, err[-3000:]
+    assert "run the same command to resume" in err and "Traceback" not in err
+    kept = records(out)
+    assert all(x["status"] == "ok" for x in kept.values()) and len(kept) < 3
+    assert {k: v["run_id"] for k, v in kept.items() if k in first} == {k: v["run_id"] for k, v in first.items()}
+    assert not list(out.glob("*/.s*"))  # no half-written folder
+    assert len(results.read_table(out)) == 2 * len(kept)
+    r = cosim("study", str(f), "--out", str(out), "--workers", "1", "--no-progress", timeout=900)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert f"{len(kept)} finished earlier, {3 - len(kept)} to run" in r.stderr
+    done = records(out)
+    assert len(done) == 3 and all(x["status"] == "ok" for x in done.values())
+    assert {k: done[k]["run_id"] for k in kept} == {k: v["run_id"] for k, v in kept.items()}  # not run again
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _ray_node(args: list[str], log: Path) -> subprocess.Popen:
+    ray = str(Path(sys.executable).with_name("ray"))
+    return subprocess.Popen([ray, "start", "--block", "--node-ip-address", "127.0.0.1", "--num-cpus", "1",
+                             "--disable-usage-stats", *args], stdout=log.open("w"), stderr=subprocess.STDOUT,
+                            env=ENV)
+
+
+def _stop(p: subprocess.Popen) -> None:
+    if p.poll() is None:
+        p.terminate()  # ray start --block stops the processes it started
+        try:
+            p.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
+@pytest.mark.slow
+def test_a_two_node_loopback_cluster_loses_a_node_and_the_study_completes(tmp_path):
+    port = _free_port()
+    head = _ray_node(["--head", "--port", str(port), "--include-dashboard", "false", "--node-name", "head"],
+                     tmp_path / "head.log")
+    node2 = study = None
+    try:
+        time.sleep(8)
+        node2 = _ray_node(["--address", f"127.0.0.1:{port}", "--node-name", "node2"], tmp_path / "node2.log")
+        body = ('name = "cluster"\nscenarios = ["parking-6x4"]\ncontrollers = ["reference"]\n'
+                "seeds = { first = 1, count = 5 }\n[episode]\nsteps = 40\ntimeout_s = 300\nretries = 0\n")
+        out = tmp_path / "out"
+        time.sleep(5)
+        study = subprocess.Popen([sys.executable, "-m", "cosim", "study", str(study_file(tmp_path, body)), "--out",
+                                  str(out), "--address", f"127.0.0.1:{port}", "--no-progress"],
+                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV)
+        deadline = time.monotonic() + 400
+        while time.monotonic() < deadline and study.poll() is None:
+            if any(x["node"] == "node2" for x in records(out).values()):
+                break
+            time.sleep(0.5)
+        on2 = {k: v["run_id"] for k, v in records(out).items() if v["node"] == "node2"}
+        assert on2, "no episode ran on the second node"
+        time.sleep(2)  # node2 is running its next episode
+        _stop(node2)
+        _, err = study.communicate(timeout=900)
+        assert study.returncode == 0, err[-3000:]
+    finally:
+        if study is not None and study.poll() is None:
+            study.kill()
+            study.communicate()
+        for p in (node2, head):
+            if p is not None:
+                _stop(p)
+    recs = records(out)
+    assert len(recs) == 5 and all(x["status"] == "ok" for x in recs.values())
+    assert {k: recs[k]["run_id"] for k in on2} == on2  # finished episodes of the lost node are kept
+    assert {x["node"] for x in recs.values()} == {"head", "node2"}
+    assert len(results.read_table(out)) == 10
+
+
+def test_a_report_of_a_folder_without_a_study_is_a_user_error(tmp_path):
+    with pytest.raises(UserError, match="not a study folder"):
+        report.main(tmp_path)
