@@ -62,6 +62,10 @@ class Progress:
         self.bar.update(done + failed)
         self.bar.refresh()
 
+    def note(self, line: str) -> None:
+        """Print a line above the bar (stderr)."""
+        self.bar.write(line, file=sys.stderr)
+
     def close(self) -> None:
         """Leave the bar as it ends."""
         self.bar.close()
@@ -217,7 +221,7 @@ class Engine:
                     elif final:
                         failed += 1
                         bar.update(failed=1)
-                        bar.bar.write(f"cosim study: {ep.key} failed after {attempt} attempt(s): {err}")
+                        bar.note(f"cosim study: {ep.key} failed after {attempt} attempt(s): {err}")
                     else:
                         pending.insert(0, (ep, attempt + 1))
         except KeyboardInterrupt:
