@@ -75,6 +75,8 @@ def main(argv: list[str] | None = None) -> int:
     same_traj = sum(a[k]["sha"] == b[k]["sha"] for k in a)
     differ_clean = sorted(k for k in a if a[k]["sha"] != b[k]["sha"] and k not in missed)
     over = [e["record"]["engine_overhead_s"] for run_ in (a, b) for e in run_.values()]
+    inner = [e["record"].get("task_to_run_s") for run_ in (a, b) for e in run_.values()]
+    inner = [x for x in inner if x is not None]
     print(f"episodes: {len(a)} ({args.controller}, parking-6x4, {args.steps} steps)")
     print(f"wall time: --workers 1 {t1:.1f} s, --workers 2 {t2:.1f} s, ratio {t2 / t1:.2f}")
     print(f"identical outcomes: {same_outcome}/{len(a)}; identical trajectories.csv: {same_traj}/{len(a)}")
@@ -82,6 +84,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"trajectories differing without a missed deadline: {len(differ_clean)} {' '.join(differ_clean)}")
     print(f"engine overhead (task submitted to cosim run started): median {statistics.median(over):.2f} s, "
           f"max {max(over):.2f} s over {len(over)} episodes")
+    if inner:
+        print(f"task started to cosim run started: median {statistics.median(inner):.3f} s, max {max(inner):.3f} s")
     return 0 if not differ_clean else 1
 
 

@@ -297,3 +297,23 @@ def test_a_two_node_loopback_cluster_loses_a_node_and_the_study_completes(tmp_pa
 def test_a_report_of_a_folder_without_a_study_is_a_user_error(tmp_path):
     with pytest.raises(UserError, match="not a study folder"):
         report.main(tmp_path)
+
+
+@pytest.mark.slow
+def test_an_attempt_past_its_timeout_is_stopped_and_counts_as_failed(tmp_path):
+    from cosim.study import episode
+
+    st = spec.parse({"scenarios": ["parking-6x4"], "controllers": ["reference"], "seeds": [1]}, "s.toml", tmp_path)
+    t = episode.EpisodeTask("parking-6x4-reference/s1", spec.derived_scenario(st.cells()[0]), "reference", 1,
+                            f"timeout-{os.getpid()}", 250.0, 12.0, 100_000, "brake", time.time())
+    t0 = time.monotonic()
+    res = episode.run(t)
+    assert res["timed_out"] and time.monotonic() - t0 < 12.0 + episode.STOP_GRACE_S + 5
+    folder = tmp_path / "ep"
+    folder.mkdir()
+    for name, data in res["files"].items():
+        (folder / name).write_bytes(data)
+    assert results.failure(folder, res).startswith("timed out")
+    assert results.complete_summary(folder) is None  # an interrupted run is no episode
+    ps = subprocess.run(["pgrep", "-f", t.run_id], capture_output=True, text=True)
+    assert ps.stdout.strip() == ""  # the run and its controllers are gone

@@ -131,6 +131,7 @@ class Engine:
             "submitted_at": task.submitted_at,
             "task_start_s": _dt(res.get("task_started_at"), task.submitted_at),
             "engine_overhead_s": _dt(res.get("run_started_at"), task.submitted_at),
+            "task_to_run_s": _dt(res.get("run_started_at"), res.get("task_started_at")),
             "wall_time_s": _dt(res.get("run_ended_at"), res.get("run_started_at")),
             "argv": ["cosim", *argv(task, Path("."))[3:]],  # paths relative to the episode folder
         }
@@ -155,6 +156,17 @@ class Engine:
             self.nodes.update({n["NodeID"]: n.get("NodeName") or n.get("NodeManagerAddress") for n in ray.nodes()})
         return self.nodes.get(node_id)
 
+    def keep_study_file(self) -> None:
+        """Copy the study file into the output folder: ``study.toml``, or ``study-N.toml`` if it changed."""
+        text = Path(self.study.source).read_text()
+        for n in range(1, 10_000):
+            f = self.out / ("study.toml" if n == 1 else f"study-{n}.toml")
+            if not f.exists():
+                f.write_text(text)
+                return
+            if f.read_text() == text:
+                return
+
     def write_table(self) -> None:
         """Rewrite ``episodes.parquet`` with every recorded episode of the study, in study order."""
         rows = [r for ep in self.episodes for r in self.rows.get(ep.key, [])]
@@ -170,7 +182,7 @@ class Engine:
                 self.rows[ep.key] = results.rows(ep, f)
             if not results.finished(f):
                 todo.append(ep)
-        (self.out / "study.toml").write_text(Path(self.study.source).read_text())
+        self.keep_study_file()
         self.write_table()
         skipped = len(self.episodes) - len(todo)
         print(f"cosim study: {self.study.name}: {len(self.episodes)} episodes, {skipped} finished earlier, "

@@ -108,7 +108,8 @@ def rows(ep: Episode, folder: Path) -> list[dict[str, Any]]:
         "seed": ep.seed, "status": rec.get("status", "missing"), "error": rec.get("error"),
         "attempts": rec.get("attempts"), "episode_collisions": None, "episode_fallback_steps": None,
         "steps": None, "sim_time_s": None, "wall_time_s": rec.get("wall_time_s"),
-        "engine_overhead_s": rec.get("engine_overhead_s"), "node": rec.get("node"), "run_id": rec.get("run_id"),
+        "engine_overhead_s": rec.get("engine_overhead_s"), "task_to_run_s": rec.get("task_to_run_s"),
+        "node": rec.get("node"), "run_id": rec.get("run_id"),
         "folder": ep.key,
     }
     if s is not None:
