@@ -31,12 +31,13 @@ from __future__ import annotations
 
 import math
 import sys
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 from cosim.core.dynamics import VehicleParams
 from cosim.core.errors import UserError
+from cosim.core.mismatch import MISMATCH_FIELDS, Mismatch
 from networks.demand import Flow, Parked
 
 if sys.version_info >= (3, 11):
@@ -68,6 +69,8 @@ class AVSpec:
     """A spot id of the lot, or ``exit`` (a road: every segment to the end)."""
     start: StartPose | None = None
     """None: random inside the lot (paper Fig. 8), or the road's entry."""
+    plant: Mismatch | None = None
+    """Its plant mismatch (``[av.plant]`` over ``[plant]``); None: the scenario's :attr:`Scenario.plant`."""
 
 
 @dataclass(frozen=True)
@@ -89,6 +92,8 @@ class Scenario:
     """The AVs' physical parameters."""
     process_noise: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)
     """Std of the plant's additive state noise on ``[x, y, vx, vy, h]`` ("slippery" runs); 0 = none."""
+    plant: Mismatch = field(default_factory=Mismatch)
+    """Every AV's plant mismatch (``[plant]``), never told to the controllers; the default is nominal."""
     route_files: tuple[str, ...] = ()
     """Extra SUMO route files loaded after the generated demand (absolute, resolved against the file)."""
     source: str = ""
@@ -201,6 +206,7 @@ def parse(raw: dict, source: str, network_names: list[str] | None = None) -> Sce
             "vehicle",
             "process_noise",
             "route_files",
+            "plant",
         },
         "",
     )
@@ -218,12 +224,12 @@ def parse(raw: dict, source: str, network_names: list[str] | None = None) -> Sce
     avs_raw = r.get(raw, "av", list, "", expected="a list of [[av]] tables")
     if not avs_raw:
         raise r.fail("av", avs_raw, "at least one [[av]] table")
-    avs, seen = [], set()
+    avs, seen, av_plants = [], set(), []
     for i, a in enumerate(avs_raw):
         where = f"av[{i}]."
         if not isinstance(a, dict):
             raise r.fail(f"av[{i}]", a, "a table")
-        r.unknown(a, {"id", "goal", "start"}, where)
+        r.unknown(a, {"id", "goal", "start", "plant"}, where)
         vid = r.get(a, "id", str, where)
         if not vid or "/" in vid or "*" in vid or vid in seen:
             raise r.fail(f"{where}id", vid, "a unique, non-empty id without '/' or '*'")
@@ -241,6 +247,7 @@ def parse(raw: dict, source: str, network_names: list[str] | None = None) -> Sce
                 r.get(start, "speed", float, f"{where}start.", 0.0),
             )
         avs.append(AVSpec(vid, goal, pose))
+        av_plants.append(r.get(a, "plant", dict, where, None))
 
     parked = []
     for i, p in enumerate(r.get(raw, "parked", list, "", [])):
@@ -280,6 +287,9 @@ def parse(raw: dict, source: str, network_names: list[str] | None = None) -> Sce
         isinstance(v, int | float) and not isinstance(v, bool) and 0 <= v <= sys.float_info.max for v in noise
     ):
         raise r.fail("process_noise", noise, "5 non-negative numbers (std of x, y, vx, vy, h)")
+    plant = _plant(r, r.get(raw, "plant", dict, "", {}), "plant.", Mismatch(), vehicle, step_length, steps)
+    avs = [a if d is None else replace(a, plant=_plant(r, d, f"av[{i}].plant.", plant, vehicle, step_length, steps))
+           for i, (a, d) in enumerate(zip(avs, av_plants, strict=True))]
     route_files = []
     for i, rf in enumerate(r.get(raw, "route_files", list, "", [])):
         if not isinstance(rf, str):
@@ -305,8 +315,35 @@ def parse(raw: dict, source: str, network_names: list[str] | None = None) -> Sce
         flows=tuple(flows),
         vehicle=vehicle,
         process_noise=tuple(float(v) for v in noise),
+        plant=plant,
         source=source,
     )
+
+
+def _plant(r: _Reader, d: dict, where: str, base: Mismatch, vehicle: VehicleParams, step_length: float,
+           steps: int) -> Mismatch:
+    """A ``[plant]`` table: its fields over ``base``, each checked against the vehicle and the run."""
+    r.unknown(d, set(MISMATCH_FIELDS), where)
+    out = {k: getattr(base, k) for k in MISMATCH_FIELDS}
+    for k in ("throttle_gain", "steer_gain"):
+        if k in d:
+            out[k] = r.positive(d, k, float, where)
+    if "steer_offset" in d:
+        v = r.get(d, "steer_offset", float, where)
+        if not abs(v) < vehicle.max_steer:
+            raise r.fail(f"{where}steer_offset", v, f"an angle within the steering limit ±{vehicle.max_steer:g} rad")
+        out["steer_offset"] = v
+    if "delay_steps" in d:
+        v = r.get(d, "delay_steps", int, where)
+        if not 0 <= v < steps:
+            raise r.fail(f"{where}delay_steps", v, f"an integer in [0, {steps}) (shorter than the run)")
+        out["delay_steps"] = v
+    if "drag" in d:
+        v = r.get(d, "drag", float, where)
+        if not 0 <= v * step_length < 1:  # at drag · dt ≥ 1 one Euler step reverses the speed
+            raise r.fail(f"{where}drag", v, f"a number in [0, {1 / step_length:g}) [1/s] (below 1/step_length)")
+        out["drag"] = v
+    return Mismatch(**out)
 
 
 def validate(scen: Scenario, net: Any) -> None:

@@ -25,6 +25,7 @@ from cosim.run.commands import CommandSource
 from cosim.run.goals import Goals
 from cosim.run.metrics import Backlog, Collisions, Timings, traffic
 from cosim.run.observe import Observer
+from cosim.run.plant import Plant as MismatchedPlant
 from cosim.run.signals import INTERRUPTS
 from cosim.run.vehicles import AV
 from cosim.run.world import WorldView
@@ -59,7 +60,8 @@ class Clock:
 
     def __init__(self, *, sim: Any, rec: Any, source: CommandSource, avs: dict[str, AV], view: WorldView,
                  observer: Observer, goals: Goals, collisions: Collisions, backlog: Backlog, rng: np.random.Generator,
-                 noise: np.ndarray, dt: float, fallback: str) -> None:
+                 noise: np.ndarray, dt: float, fallback: str,
+                 mismatch: dict[str, MismatchedPlant] | None = None) -> None:
         self.sim = sim
         self.rec = rec
         self.source = source
@@ -74,6 +76,8 @@ class Clock:
         self.noisy = bool(noise.any())
         self.dt = dt
         self.fallback = fallback
+        self.mismatch = mismatch or {}
+        """The plants of the AVs with a plant mismatch (:mod:`cosim.run.plant`); the others step the kernel."""
         self.timings = Timings()
         self.k = 0
         """The step about to run."""
@@ -150,7 +154,9 @@ class Clock:
             if av.id not in self.view.in_sumo:  # SUMO removed it: its own driver took it to the route's end
                 continue
             p = av.plant
-            state = dynamics.step_one(p.state, plans[i].action, p.params, self.dt, noise[i])
+            m = self.mismatch.get(av.id)
+            step = dynamics.step_one if m is None else m.step
+            state = step(p.state, plans[i].action, p.params, self.dt, noise[i])
             p.state = np.array(state)
             if plans[i].sumo_drives:
                 if not p.released:  # SUMO's own driver model takes the AV until commands come back

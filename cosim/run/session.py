@@ -24,6 +24,7 @@ from cosim.run.config import SUMO_DRIVER, RunConfig
 from cosim.run.goals import Goals
 from cosim.run.metrics import Backlog, Collisions, Timings
 from cosim.run.observe import Observer, vehicle_spec
+from cosim.run.plant import plants
 from cosim.run.signals import INTERRUPTS
 from cosim.run.summary import summary
 from cosim.run.world import WorldView
@@ -49,6 +50,7 @@ def run(cfg: RunConfig) -> dict:
     seed = scen.seed if cfg.seed is None else cfg.seed
     steps = cfg.steps if cfg.steps is not None else scen.steps
     dt = scen.step_length
+    mismatch = plants(scen, steps)  # checks the delays against --steps before anything is written
     rng = np.random.default_rng(seed)
     run_id = cfg.run_id or f"{scen.name}-{secrets.token_hex(4)}"
     # per-AV authority tokens: only the process given an AV's token may command it
@@ -93,7 +95,8 @@ def run(cfg: RunConfig) -> dict:
                 observer = Observer(net, area, goals, vehicle_spec(scen.vehicle), run_id, dt)
                 clock = Clock(sim=sim, rec=rec, source=source, avs=avs, view=view, observer=observer, goals=goals,
                               collisions=collisions, backlog=Backlog(rec), rng=rng,
-                              noise=np.asarray(scen.process_noise, dtype=float), dt=dt, fallback=cfg.fallback)
+                              noise=np.asarray(scen.process_noise, dtype=float), dt=dt, fallback=cfg.fallback,
+                              mismatch=mismatch)
                 clock.loop(steps, procs)
             except KeyboardInterrupt:
                 interrupted = True
