@@ -1,6 +1,7 @@
 """Plant mismatch: the action transformation against hand-computed bicycle steps, the scenario fields, and
 real runs (libsumo, controllers in their own processes) where the plant differs from the controllers' model."""
 
+import importlib.util
 import json
 import math
 import subprocess
@@ -18,6 +19,10 @@ from cosim.core.errors import UserError
 from cosim.core.mismatch import MISMATCH_FIELDS, Mismatch
 from cosim.recorder import read_bus_log
 from cosim.run.plant import Plant, plants
+
+_spec = importlib.util.spec_from_file_location("vfe_study", scenario.SCENARIO_DIR.parents[1] / "bench" / "vfe_study.py")
+vfe_study = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(vfe_study)
 
 P = VehicleParams()
 DT = 0.1
@@ -214,15 +219,42 @@ def vfe_events(out):
 
 @pytest.mark.slow
 def test_aif_triggers_and_refines_toward_the_true_gains(tmp_path):
+    """A strong mismatch (both gains 0.4): the AIF's monitor triggers and the refined gains move toward it."""
     lot = (scenario.SCENARIO_DIR / "parking-6x4.toml").read_text()
-    out = run(tmp_path, "aif", lot + "\n[plant]\nsteer_gain = 0.6\nthrottle_gain = 0.7\n", controller="aif",
+    out = run(tmp_path, "aif", lot + "\n[plant]\nsteer_gain = 0.4\nthrottle_gain = 0.4\n", controller="aif",
               steps=200)
     ev = vfe_events(out)
     assert any(e["kind"] == "vfe_trigger" for e in ev)
     refined = [e for e in ev if e["kind"] == "vfe_refined"]
-    assert refined
-    truth = np.array([0.7, 0.6])
+    assert refined and all(e["z2_after"] < e["z2_before"] for e in refined)
+    truth = np.array([0.4, 0.4])
+    assert np.array_equal(vfe_study.true_gains(json.loads((out / "config.json").read_text()), "av0"), truth)
+    assert (vfe_study.plot(out)).stat().st_size > 10_000  # RUN/vfe.png
     for av in {e["av"] for e in refined}:
         last = np.array([e for e in refined if e["av"] == av][-1]["gains"])
         # closer to the truth than the model's nominal gains of 1, and below 1 in both
         assert np.all(last < 1.0) and np.abs(last - truth).sum() < np.abs(1.0 - truth).sum()
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="at steer 0.6 / throttle 0.7 and parking speeds the windowed z² under the "
+                   "trained noise stays near 1.2, below the monitor's threshold of 4 (docs/mismatch.md)")
+def test_aif_triggers_at_steer_06_throttle_07(tmp_path):
+    lot = (scenario.SCENARIO_DIR / "parking-6x4.toml").read_text()
+    out = run(tmp_path, "aif", lot + "\n[plant]\nsteer_gain = 0.6\nthrottle_gain = 0.7\n", controller="aif",
+              steps=200)
+    assert any(e["kind"] == "vfe_trigger" for e in vfe_events(out))
+
+def test_study_time_to_estimate_and_levels(tmp_path):
+    truth = np.array([0.7, 0.6])
+    ev = [{"kind": "vfe_refined", "t": 1.0, "gains": [0.7, 0.6]},  # before any trigger: not counted
+          {"kind": "vfe_trigger", "t": 2.0},
+          {"kind": "vfe_refined", "t": 3.0, "gains": [0.8, 0.62]},  # throttle 14 % off
+          {"kind": "vfe_refined", "t": 6.5, "gains": [0.75, 0.55]}]  # both within 10 %
+    assert vfe_study.time_to_estimate(ev, truth) == pytest.approx(4.5)
+    assert vfe_study.time_to_estimate(ev[:3], truth) is None
+    assert vfe_study.time_to_estimate(ev[:1], truth) is None  # never triggered
+    assert vfe_study.level_table("nominal") == {}
+    assert vfe_study.level_table("steer_gain=0.6,delay_steps=2") == {"steer_gain": 0.6, "delay_steps": 2}
+    f = vfe_study.scenario_file(tmp_path, "parking-6x4", "steer_gain=0.6,throttle_gain=0.7")
+    assert "," not in str(f) and scenario.load(f, networks.names()).plant == Mismatch(0.7, 0.6)
