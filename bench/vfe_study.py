@@ -184,17 +184,23 @@ def plot(run: Path) -> Path:
     config = json.loads((run / "config.json").read_text(encoding="utf-8"))
     ev = vfe_events(run)
     ids = [a["id"] for a in config["scenario"]["avs"]]
+    try:
+        t_end = float(json.loads((run / "summary.json").read_text(encoding="utf-8"))["sim_time_s"])
+    except (OSError, ValueError, KeyError):
+        t_end = max((e["t"] for e in ev), default=0.0)
     fig, axes = plt.subplots(len(ids), 1, figsize=(7, 2.6 * len(ids)), squeeze=False, sharex=True)
     for ax, av in zip(axes[:, 0], ids, strict=True):
         truth = true_gains(config, av)
         mine = [e for e in ev if e["av"] == av]
         ref = [e for e in mine if e["kind"] == "vfe_refined"]
-        for j, (name, colour) in enumerate((("throttle gain", "tab:blue"), ("steer gain", "tab:orange"))):
+        # the throttle drawn wider underneath, so that equal gains show both
+        for j, (name, colour, lw) in enumerate((("throttle gain", "tab:blue", 3.0), ("steer gain", "tab:orange", 1.2))):
             ax.axhline(truth[j], color=colour, ls="--", lw=1, label=f"{name}: plant {truth[j]:g}")
             ax.axhspan(truth[j] * (1 - TOLERANCE), truth[j] * (1 + TOLERANCE), color=colour, alpha=0.08)
-            ts = [0.0] + [e["t"] for e in ref]
-            ax.step(ts, [1.0] + [e["gains"][j] for e in ref], where="post", color=colour, marker="o", ms=3,
-                    label=f"{name}: estimate")
+            ts = [0.0] + [e["t"] for e in ref] + [max(t_end, *(e["t"] for e in ref), 0.0)]
+            gs = [1.0] + [e["gains"][j] for e in ref]
+            ax.step(ts, [*gs, gs[-1]], where="post", color=colour, lw=lw, label=f"{name}: estimate")
+            ax.plot(ts[:-1], gs, "o", color=colour, ms=3)
         for e in mine:
             if e["kind"] == "vfe_trigger":
                 ax.axvline(e["t"], color="grey", ls=":", lw=1)
