@@ -13,8 +13,9 @@ output folder. Controllers are passed to ``cosim run --controller`` as given, va
 episode is one real run (libsumo, zenoh, a controller process per AV), one after another; an episode
 whose summary.json exists is not run again, so the command resumes.
 
-Per cell: AV success (AVs at their goal / AVs), episodes with a contact, AV runs with a ``vfe_trigger``,
-and for those the sim time from the first trigger to the first ``vfe_refined`` whose gain estimates are
+Per cell: AV success (AVs at their goal / AVs), episodes with a contact, fallback steps (a missed
+deadline: the plant brakes while the controller's monitor assumes its command), AV runs with a
+``vfe_trigger``, and for those the sim time from the first trigger to the first ``vfe_refined`` whose gain estimates are
 both within 10 % of the plant's true gains (median, and how many within 5 s).
 """
 
@@ -54,7 +55,7 @@ def level_table(level: str) -> dict[str, float]:
 
 def slug(text: str) -> str:
     """A folder name for a level or controller spec (no ',' for SUMO, no '/' or ':')."""
-    return re.sub(r"[^A-Za-z0-9.]+", "_", text.replace("=", "-")).strip("_")
+    return re.sub(r"[^A-Za-z0-9.-]+", "_", text.replace("=", "-")).strip("_")
 
 
 def scenario_file(out: Path, scenario: str, level: str) -> Path:
@@ -126,7 +127,7 @@ def time_to_estimate(events: list[dict], truth: np.ndarray, tol: float = TOLERAN
 
 def cell(out: Path, scenario: str, level: str, controller: str, seeds: list[int]) -> dict | None:
     """Aggregate the finished episodes of one (scenario, level, controller)."""
-    avs = reached = contact_eps = eps = triggered = 0
+    avs = reached = contact_eps = eps = triggered = fallback = 0
     found: list[float] = []
     for seed in seeds:
         d = run_dir(out, scenario, level, controller, seed)
@@ -139,6 +140,7 @@ def cell(out: Path, scenario: str, level: str, controller: str, seeds: list[int]
             continue
         eps += 1
         contact_eps += s["collisions"] > 0
+        fallback += s["fallback_steps"]
         ev = vfe_events(d)
         for a in s["avs"]:
             avs += 1
@@ -152,7 +154,8 @@ def cell(out: Path, scenario: str, level: str, controller: str, seeds: list[int]
     if not eps:
         return None
     return {"scenario": scenario, "level": level, "controller": controller, "episodes": eps, "avs": avs,
-            "success": reached / avs, "contact_episodes": contact_eps, "triggered": triggered,
+            "success": reached / avs, "contact_episodes": contact_eps,
+            "fallback_steps": fallback, "triggered": triggered,
             "found": len(found), "within_target": sum(t <= TARGET_S for t in found),
             "median_time_to_estimate_s": float(np.median(found)) if found else None}
 
@@ -160,14 +163,15 @@ def cell(out: Path, scenario: str, level: str, controller: str, seeds: list[int]
 def markdown(rows: list[dict]) -> str:
     """The study table, one row per cell."""
     lines = ["| scenario | plant | controller | episodes | AV success | contact episodes | AV runs triggered "
-             f"| estimate within {TOLERANCE:.0%} (of triggered) | median time to it [s] | within {TARGET_S:g} s |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+             f"| estimate within {TOLERANCE:.0%} (of triggered) | median time to it [s] | within {TARGET_S:g} s "
+             "| fallback steps |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in rows:
         med = "—" if r["median_time_to_estimate_s"] is None else f"{r['median_time_to_estimate_s']:.1f}"
         lines.append(f"| {r['scenario']} | {r['level']} | {r['controller']} | {r['episodes']} "
                      f"| {100 * r['success']:.0f} % ({r['avs']} AVs) | {r['contact_episodes']} "
                      f"| {r['triggered']}/{r['avs']} | {r['found']}/{r['triggered']} | {med} "
-                     f"| {r['within_target']}/{r['triggered']} |")
+                     f"| {r['within_target']}/{r['triggered']} | {r['fallback_steps']} |")
     return "\n".join(lines)
 
 
