@@ -227,7 +227,7 @@ def windowed_z2(run: Path, noise_std: np.ndarray | None = None) -> dict[str, dic
     shipped predictor's trained σ, the monitor's σ before any refinement. Returns the mean z² and the
     largest mean over the monitor's window (it triggers above its threshold).
     """
-    from controllers.vfe import VFEConfig, VFEMonitor
+    from controllers.aif.vfe import VFEConfig, VFEMonitor
     from cosim.core import bus
     from cosim.core.dynamics import VehicleParams
     from cosim.recorder import read_bus_log

@@ -427,8 +427,7 @@ def test_one_previous_action_is_the_same_as_it_broadcast():
 
 
 def test_the_vfe_error_on_floats_is_numpys_bit_for_bit():
-    from controllers.vfe import VFEConfig, VFEMonitor
-
+    from controllers.aif.vfe import VFEConfig, VFEMonitor
     from cosim.core.dynamics import wrap_angle
 
     rng = np.random.default_rng(28)
