@@ -35,8 +35,9 @@ import numpy as np
 import shapely
 
 import networks
+from cosim import sumo
 from cosim.core import bus as busmod
-from cosim.core import dynamics, sumo
+from cosim.core import dynamics
 from cosim.core.bus import SCHEMA_VERSION, BusConfig, Command, Observation, Vehicle, VehicleSpec
 from cosim.core.errors import BadMessage, FatalError, UserError
 from cosim.recorder import Recorder, plot_trajectories
@@ -44,6 +45,7 @@ from cosim.scenario import Scenario
 from cosim.scenario import load as load_scenario
 from cosim.sumo import Sumo, World
 from cosim.sumo import start as start_sumo
+from networks.demand import flow_problem
 from networks.geometry import footprints, goal_errors, parked, vehicle_polygon
 from networks.segmenter import lot_view
 
@@ -174,7 +176,7 @@ class Run:
         self.run_id = cfg.run_id or f"{scen.name}-{secrets.token_hex(4)}"
         # per-AV authority tokens: only the process given an AV's token may command it
         self.tokens = {a.id: secrets.token_hex(16) for a in scen.avs} if cfg.authority else {}
-        self.net = networks.get(scen.network)
+        self.net = networks.resolve(scen.network, scen.source)
         self.noise = np.asarray(scen.process_noise, dtype=float)
         self.noisy = bool(self.noise.any())
         self.avs: dict[str, AV] = {}
@@ -258,11 +260,9 @@ class Run:
                         f"{src}: field 'av[{i}].goal' = {a.goal!r}: expected \"exit\" on road {self.net.name}"
                     )
             for i, f in enumerate(self.scen.flows):
-                if f.route not in self.net.flows_from_to:
-                    raise UserError(
-                        f"{src}: field 'flow[{i}].route' = {f.route!r}: expected one of "
-                        f"{', '.join(self.net.flows_from_to)}"
-                    )
+                bad = flow_problem(self.net, f)
+                if bad is not None:
+                    raise UserError(f"{src}: field 'flow[{i}].{bad[0]}' = {bad[1]!r}: expected {bad[2]}")
 
     def _goal(self, av: AV) -> tuple[tuple[float, float, float], str]:
         if self.net.kind == "lot":

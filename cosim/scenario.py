@@ -76,7 +76,8 @@ class Scenario:
 
     name: str
     description: str
-    network: str
+    network: str | dict
+    """A built-in network name, or a ``[network]`` table (:func:`networks.resolve` builds either)."""
     seed: int
     step_length: float
     """SUMO step and control period [s]."""
@@ -201,12 +202,17 @@ def parse(raw: dict, source: str, network_names: list[str] | None = None) -> Sce
             "vehicle",
             "process_noise",
             "route_files",
+            "random_trips",
         },
         "",
     )
-    network = r.get(raw, "network", str, "")
-    if network_names is not None and network not in network_names:
-        raise r.fail("network", network, f"one of {', '.join(network_names)}")
+    network = r.get(raw, "network", (str, dict), "", expected="a built-in network name or a [network] table")
+    if isinstance(network, str) and network_names is not None and network not in network_names:
+        raise r.fail("network", network, f"one of {', '.join(network_names)} or a [network] table")
+    if "random_trips" in raw:  # background demand of a SUMO network: part of the place's table
+        if not isinstance(network, dict) or network.get("kind") not in ("sumo", "town"):
+            raise r.fail("random_trips", raw["random_trips"], 'a [network] table of kind "sumo" or "town"')
+        network = {**network, "random_trips": raw["random_trips"]}
     seed = r.get(raw, "seed", int, "", 0)
     if not 0 <= seed < 2**31:
         raise r.fail("seed", seed, "an integer in [0, 2**31) (SUMO's --seed range)")
@@ -254,18 +260,24 @@ def parse(raw: dict, source: str, network_names: list[str] | None = None) -> Sce
         where = f"flow[{i}]."
         if not isinstance(f, dict):
             raise r.fail(f"flow[{i}]", f, "a table")
-        r.unknown(f, {"type", "route", "vehs_per_hour", "begin", "end", "park_s"}, where)
+        r.unknown(f, {"type", "route", "from", "to", "vehs_per_hour", "begin", "end", "park_s"}, where)
         t = r.get(f, "type", str, where)
         if t not in HUMAN_TYPES:
             raise r.fail(f"{where}type", t, f"one of {', '.join(HUMAN_TYPES)}")
+        ends = None
+        if "from" in f or "to" in f:  # between two edges of a SUMO network, instead of a named route
+            if "route" in f:
+                raise r.fail(f"{where}route", f["route"], "either route or from/to, not both")
+            ends = (r.get(f, "from", str, where), r.get(f, "to", str, where))
         flows.append(
             Flow(
                 t,
-                r.get(f, "route", str, where),
+                r.get(f, "route", str, where) if ends is None else "",
                 r.positive(f, "vehs_per_hour", float, where),
                 r.get(f, "begin", float, where, 0.0),
                 r.get(f, "end", float, where, 3600.0),
                 r.positive(f, "park_s", float, where, None) if "park_s" in f else None,
+                ends,
             )
         )
 

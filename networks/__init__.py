@@ -1,19 +1,21 @@
 """Road and parking-lot networks: geometry for the controllers, SUMO files for the simulator.
 
-``names()`` lists the built-ins, ``get(name)`` returns one; ``Network.build()`` runs netconvert (cached).
+``names()`` lists the built-ins, ``get(name)`` returns one, ``resolve(spec, source)`` takes a scenario's
+``network`` field (a built-in name or a ``[network]`` table); ``Network.build()`` runs netconvert (cached).
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from pathlib import Path
 
 from networks.geometry import parking_lot
 from networks.lot import busy_lot_network, lot_network
 from networks.network import BuiltNetwork, Network
 from networks.road import reference_line, road_network, unmarked_road
 
-__all__ = ["BuiltNetwork", "Network", "get", "names"]
+__all__ = ["BuiltNetwork", "Network", "get", "names", "resolve"]
 
 _BUILTINS: dict[str, Callable[[], Network]] = {
     "parking-6x4": lambda: lot_network(
@@ -68,3 +70,22 @@ def get(name: str) -> Network:
     except KeyError:
         raise KeyError(f"unknown network {name!r}; known networks: {', '.join(names())}") from None
     return factory()
+
+
+def resolve(spec: str | dict, source: str, base_dir: Path | None = None) -> Network:
+    """Return the network of a scenario's ``network`` field: a built-in name or a ``[network]`` table.
+
+    ``source`` is the scenario file (errors name it; relative paths in the table are looked up in its
+    folder unless ``base_dir`` is given). A :class:`~cosim.core.errors.UserError` names the bad field.
+    """
+    from cosim.core.errors import UserError
+
+    if isinstance(spec, str):
+        if spec in _BUILTINS:
+            return _BUILTINS[spec]()
+        raise UserError(f"{source}: field 'network' = {spec!r}: expected one of {', '.join(names())} or a table")
+    if isinstance(spec, dict):
+        from networks.spec import network_from_table
+
+        return network_from_table(spec, source, base_dir)
+    raise UserError(f"{source}: field 'network' = {repr(spec)[:200]}: expected a built-in name or a table")

@@ -57,6 +57,8 @@ class Flow:
     park_s: float | None = None
     """On a visiting route of a busy lot (``Network.visits``): how long each vehicle parks [s];
     ``None``: the network's default."""
+    ends: tuple[str, str] | None = None
+    """``(from, to)`` edges of a SUMO network instead of ``route`` (SUMO routes each vehicle between them)."""
 
 
 @dataclass(frozen=True)
@@ -88,11 +90,31 @@ def _vtype(type_id: str, t: HumanType, min_gap: float | None = None, color: str 
     return "    <vType " + " ".join(f"{k}={quoteattr(v)}" for k, v in attrs.items()) + "/>"
 
 
+def flow_problem(network: Network, flow: Flow) -> tuple[str, str, str] | None:
+    """``(field, value, expected)`` if ``flow`` does not fit ``network`` (its route or its edges), else ``None``."""
+    if flow.ends is None:
+        if flow.route not in network.flows_from_to:
+            return "route", flow.route, f"one of {', '.join(network.flows_from_to)}"
+        return None
+    if network.graph is None:
+        return "from", flow.ends[0], "a named route (flows between edges need a SUMO network)"
+    for fld, edge in zip(("from", "to"), flow.ends, strict=True):
+        if not network.graph.has_edge(edge):
+            return fld, edge, f"an edge of network {network.name!r} ({network.graph.edge_hint()})"
+    if network.graph.route(*flow.ends, HUMAN_TYPES[flow.type].vclass) is None:
+        return "to", flow.ends[1], f"an edge a {flow.type} can reach from {flow.ends[0]!r}"
+    return None
+
+
 def _validate(network: Network, flows: Sequence[Flow], parked: Sequence[Parked]) -> None:
     for f in flows:
         if f.type not in HUMAN_TYPES:
             raise ValueError(f"flow type {f.type!r} unknown; types: {sorted(HUMAN_TYPES)}")
-        if f.route not in network.flows_from_to:
+        if f.ends is not None:
+            bad = flow_problem(network, f)
+            if bad is not None:
+                raise ValueError(f"flow {bad[0]} {bad[1]!r}: expected {bad[2]}")
+        elif f.route not in network.flows_from_to:
             raise ValueError(
                 f"flow route {f.route!r} unknown on {network.name!r}; routes: {sorted(network.flows_from_to)}"
             )
@@ -215,11 +237,12 @@ def write_routes(path: Path, network: Network, flows: Sequence[Flow], parked: Se
     taken = {network.parking_area(p.spot) for p in parked} if network.lot is not None else set()
     visits: list[tuple[float, str, Flow, Visit]] = []
     for i, f in enumerate(flows):
-        o, d = network.flows_from_to[f.route]
+        o, d = network.flows_from_to[f.route] if f.ends is None else f.ends
+        label = f.route if f.ends is None else f"{o}-{d}"
         period = 3600.0 / f.vehs_per_hour
         begin = f.begin + float(rng.uniform(0.0, min(period, f.end - f.begin)))
         head = (
-            f'    <flow id="flow{i}_{f.type}_{f.route}" type="{f.type}" from="{o}" to="{d}"'
+            f'    <flow id={quoteattr(f"flow{i}_{f.type}_{label}")} type="{f.type}" from="{o}" to="{d}"'
             f' begin="{begin:.2f}" end="{f.end:.2f}" vehsPerHour="{f.vehs_per_hour:g}"'
             f' departLane="best" departPosLat="{network.depart_pos_lat}" departSpeed="max"'
         )
@@ -232,6 +255,13 @@ def write_routes(path: Path, network: Network, flows: Sequence[Flow], parked: Se
             visits.append((begin + k * period, f"flow{i}_{f.type}_{f.route}.{k}", f, visit))
             k += 1
     departures += _visitor_vehicles(network, visits, taken)
+    if network.random_trips is not None:
+        import tempfile
+
+        from networks.sumonet import random_trip_lines
+
+        with tempfile.TemporaryDirectory(prefix="cosim-trips-") as tmp:
+            departures += random_trip_lines(network.build().net_file, network.random_trips, seed, Path(tmp))
     areas = {s.id: s for s in network.source.parking}
     for p in _insertion_waves(network, parked):
         if network.lot is None:

@@ -102,6 +102,8 @@ class Segment:
     s_end: float = 0.0
     """Arc length where it ends [m]."""
     extra: dict = field(default_factory=dict, compare=False)
+    kind: str = "edge"
+    """``edge`` (a piece of road) or ``junction`` (a crossing from one edge to the next)."""
 
 
 PARK_POSITION_TOL = 0.75
@@ -137,15 +139,19 @@ def parking_lot(
     spot_depth: float = 5.5,
     aisle_width: float = 8.0,
     end_margin: float = 6.0,
+    rows: int = 2,
 ) -> Lot:
-    """Make a lot with two rows of perpendicular spaces facing one aisle (the paper's Fig. 7).
+    """Make a lot with one or two rows of perpendicular spaces facing one aisle (the paper's Fig. 7).
 
-    Lower-left corner at (0, 0). Bottom row ids ``B0..``, top row ``T0..``, left to right.
+    Lower-left corner at (0, 0). Bottom row ids ``B0..``, top row ``T0..`` (``rows == 2``), left to right.
     """
+    if rows not in (1, 2):
+        raise ValueError(f"a lot has 1 or 2 rows of spots, got {rows!r}")
     width = 2 * end_margin + spots_per_row * spot_width
-    height = 2 * spot_depth + aisle_width
+    height = rows * spot_depth + aisle_width
     spots = []
-    for row, y, h in (("B", spot_depth / 2, -math.pi / 2), ("T", height - spot_depth / 2, math.pi / 2)):
+    sides = (("B", spot_depth / 2, -math.pi / 2), ("T", height - spot_depth / 2, math.pi / 2))[:rows]
+    for row, y, h in sides:
         for i in range(spots_per_row):
             x = end_margin + (i + 0.5) * spot_width
             spots.append(Spot(f"{row}{i}", x, y, h, spot_width, spot_depth))

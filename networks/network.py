@@ -14,12 +14,15 @@ import subprocess
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 from xml.sax.saxutils import quoteattr
 
 from shapely.geometry import LineString, Polygon
 
 from networks.geometry import Lot, Segment, Spot
+
+if TYPE_CHECKING:
+    from networks.sumonet import RandomTrips, RoadGraph
 
 NETCONVERT_OPTIONS: tuple[str, ...] = (
     "--offset.disable-normalization",
@@ -62,6 +65,8 @@ class PlainEdge:
     """Points between the end nodes [m] (curves); empty: a straight edge."""
     bidi: bool = False
     """Shares its lane's geometry with the reverse edge (SUMO ``bidi``: one carriageway both ways)."""
+    priority: int | None = None
+    """netconvert edge ``priority`` (a junction's main road); ``None``: netconvert's default."""
 
 
 @dataclass(frozen=True)
@@ -158,6 +163,8 @@ class NetSource:
                 pts = [ends[e.from_node], *e.shape, ends[e.to_node]]
                 shape = ' shape="' + " ".join(f"{x:.3f},{y:.3f}" for x, y in pts) + '"'
             bidi = ' bidi="true"' if e.bidi else ""
+            if e.priority is not None:
+                bidi += f' priority="{e.priority}"'
             rows.append(
                 f'    <edge id="{e.id}" from="{e.from_node}" to="{e.to_node}" numLanes="1" speed="{e.speed:.3f}"'
                 f' spreadType="{e.spread_type}"{shape}{bidi}>\n        <lane index="0" width="{e.width:.3f}"/>\n'
@@ -237,6 +244,12 @@ class Network:
     depart_pos_lat: str = "random"
     """SUMO ``departPosLat`` of the flows: ``right`` on a carriageway shared by both directions, so a new
     vehicle does not appear in front of oncoming traffic."""
+    prebuilt: BuiltNetwork | None = None
+    """SUMO networks: the ``.net.xml`` already built (cached); :meth:`build` returns it."""
+    graph: RoadGraph | None = field(default=None, repr=False, compare=False)
+    """SUMO networks: edges, junctions and SUMO's router (flows between edges are checked against it)."""
+    random_trips: RandomTrips | None = None
+    """SUMO networks: background demand by ``randomTrips.py`` (written by ``write_routes``)."""
 
     def roadside_spot(self, spot_id: str) -> RoadsideSpot:
         """Return the shoulder place ``spot_id``; ``KeyError`` naming the known ones otherwise."""
@@ -261,6 +274,8 @@ class Network:
         netconvert options and the netconvert version, so a changed source builds afresh and an unchanged
         one reuses the files. ``cache_dir`` defaults to ``$COSIM_CACHE`` or ``~/.cache/cosim/networks``.
         """
+        if self.prebuilt is not None:
+            return self.prebuilt
         root = Path(cache_dir) if cache_dir is not None else default_cache_dir()
         nod, edg, add = self.source.nod_xml(), self.source.edg_xml(), self.source.add_xml()
         netconvert = sumo_binary("netconvert")
