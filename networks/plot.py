@@ -1,7 +1,10 @@
-"""Draw the built-in networks: ``python -m networks.plot [OUT_DIR]`` writes ``<OUT_DIR>/<name>.png``.
+"""Draw places: ``python -m networks.plot [OUT_DIR]`` writes ``<OUT_DIR>/<name>.png``.
 
-``OUT_DIR`` defaults to ``docs/img``. Each plot shows the drivable boundary, the AV's segments (roads) with
-their exit poses, the parking spots (lots) and the shoulder places (roads), in ENU metres.
+It draws every built-in network, the example tables of :data:`EXAMPLES` (a user lot and a user road as a
+scenario file describes them) and the places of the built-in junction scenarios. ``OUT_DIR`` defaults to
+``docs/img``. Each plot shows the drivable boundary, the AV's segments (roads; junction crossings in
+orange) with their exit poses, the parking spots (lots) and the shoulder places (roads); a SUMO network
+is drawn from its ``.net.xml`` (every lane and junction shape), in ENU metres.
 """
 
 from __future__ import annotations
@@ -13,6 +16,20 @@ from pathlib import Path
 import networks
 from networks.network import Network
 
+EXAMPLES: dict[str, dict] = {
+    "user-lot": {"kind": "lot", "name": "user-lot", "rows": 1, "spots_per_row": 6, "spot_width": 2.5,
+                 "spot_length": 5.0, "aisle_width": 7.0, "margin": 5.0},
+    "user-lot-wide": {"kind": "lot", "name": "user-lot-wide", "rows": 2, "spots_per_row": 3, "spot_width": 4.0,
+                      "spot_length": 8.0, "aisle_width": 20.0, "margin": 6.0},
+    "user-road": {"kind": "road", "name": "user-road", "pieces": [[200.0, 0.0], [125.0, 0.008], [200.0, 0.0]],
+                  "layout": "two-lane", "width": 12.0, "segment_length": 50.0},
+    "user-road-shared": {"kind": "road", "name": "user-road-shared", "pieces": [[150.0, 0.0], [100.0, -0.01]],
+                         "layout": "shared", "width": 8.0, "segment_length": 40.0},
+}  # fmt: skip
+"""``[network]`` tables drawn into docs/img (docs/networks.md shows them)."""
+SCENES = ("unmarked-crossroads", "unmarked-t-junction", "unmarked-roundabout", "unmarked-merge", "unmarked-town")
+"""Built-in scenarios whose ``[network]`` table is a junction scene."""
+
 
 def plot_network(net: Network, path: Path) -> Path:
     """Draw ``net`` into ``path`` (PNG) and return it."""
@@ -22,11 +39,20 @@ def plot_network(net: Network, path: Path) -> Path:
     import matplotlib.pyplot as plt
 
     minx, miny, maxx, maxy = net.boundary.bounds
+    if net.graph is not None:
+        lanes, junctions = net.graph.drawing()
+        minx, miny, maxx, maxy = _bounds(lanes + junctions)
     aspect = (maxy - miny + 10) / (maxx - minx + 10)
     fig, ax = plt.subplots(figsize=(10, max(2.5, min(10, 10 * aspect))))
-    ax.fill(*net.boundary.exterior.xy, color="0.85", label="drivable")
+    if net.graph is not None:
+        for g in lanes:
+            ax.fill(*g.exterior.xy, color="0.9", ec="0.7", lw=0.3)
+        for g in junctions:
+            ax.fill(*g.exterior.xy, color="0.75", ec="0.55", lw=0.3)
+    ax.fill(*net.boundary.exterior.xy, color="0.85" if net.graph is None else "#cfe3cf", label="drivable")
     for i, s in enumerate(net.segments):
-        ax.plot(*s.polygon.exterior.xy, color="tab:blue" if i % 2 else "tab:cyan", lw=0.8)
+        colour = "tab:orange" if s.kind == "junction" else ("tab:blue" if i % 2 else "tab:cyan")
+        ax.plot(*s.polygon.exterior.xy, color=colour, lw=0.8)
         e = s.exit_pose
         tip = (e.x + 4 * math.cos(e.h), e.y + 4 * math.sin(e.h))
         ax.annotate("", tip, (e.x, e.y), arrowprops={"arrowstyle": "->", "color": "tab:red"})
@@ -57,12 +83,28 @@ def plot_network(net: Network, path: Path) -> Path:
     return path
 
 
+def _bounds(geoms: list) -> tuple[float, float, float, float]:
+    b = [g.bounds for g in geoms]
+    return min(v[0] for v in b), min(v[1] for v in b), max(v[2] for v in b), max(v[3] for v in b)
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Write one PNG per built-in network."""
+    """Write one PNG per built-in network, example table and junction scene."""
+    if sys.version_info >= (3, 11):
+        import tomllib
+    else:  # pragma: no cover
+        import tomli as tomllib
+
     args = sys.argv[1:] if argv is None else argv
     out = Path(args[0]) if args else Path("docs/img")
     for name in networks.names():
         print(plot_network(networks.get(name), out / f"{name}.png"))
+    for name, table in EXAMPLES.items():
+        print(plot_network(networks.resolve(table, f"{name}.toml"), out / f"{name}.png"))
+    for name in SCENES:
+        path = Path(__file__).resolve().parent / "scenarios" / f"{name}.toml"
+        table = tomllib.loads(path.read_text(encoding="utf-8"))["network"]
+        print(plot_network(networks.resolve(table, str(path)), out / f"{name}.png"))
     return 0
 
 

@@ -178,7 +178,7 @@ def test_sumo_scenario_runs(nets, tmp_path, controller):
     assert s["segments_total"] == len(networks.resolve(
         json.loads((tmp_path / "out" / "config.json").read_text())["scenario"]["network"], str(tmp_path / "s.toml")
     ).segments)  # fmt: skip
-    assert s["avs"][0]["segments_completed"] >= 1  # it drives
+    assert s["avs"][0]["av_speed_mps"] > 1.0  # it drives
 
 
 BAD = [
@@ -239,3 +239,11 @@ def test_junction_scenes_start_and_drive(tmp_path, scene, controller):
     scen = json.loads((tmp_path / "out" / "config.json").read_text())["scenario"]
     types = {f["type"] for f in scen["flows"]} | set(scen["network"].get("random_trips", {}).get("types", []))
     assert types == {"car", "truck", "motorcycle", "bicycle"}
+
+
+def test_plot_draws_sumo_networks_and_tables(tmp_path):
+    from networks.plot import EXAMPLES, plot_network
+
+    for name, table in [("t", {"kind": "t-junction", "turn": "right"}), *EXAMPLES.items()]:
+        png = plot_network(networks.resolve(table, f"{name}.toml"), tmp_path / f"{name}.png")
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
