@@ -140,22 +140,40 @@ def parking_lot(
     aisle_width: float = 8.0,
     end_margin: float = 6.0,
     rows: int = 2,
+    angle: float = 90.0,
 ) -> Lot:
-    """Make a lot with one or two rows of perpendicular spaces facing one aisle (the paper's Fig. 7).
+    """Make a lot with one or two rows of spaces facing one aisle (the paper's Fig. 7 at ``angle = 90``).
 
     Lower-left corner at (0, 0). Bottom row ids ``B0..``, top row ``T0..`` (``rows == 2``), left to right.
+    ``angle`` [deg] between the aisle (driven eastwards) and the spots' axes: 90 perpendicular, 60 or 45
+    angled, so a car driving east turns into a spot by ``angle`` (right into the bottom row, left into the
+    top one); angled spots are side by side along their long sides, ``spot_width / sin(angle)`` apart.
     """
     if rows not in (1, 2):
         raise ValueError(f"a lot has 1 or 2 rows of spots, got {rows!r}")
-    width = 2 * end_margin + spots_per_row * spot_width
-    height = rows * spot_depth + aisle_width
+    if not 0 < angle <= 90:
+        raise ValueError(f"spot angle must be in (0, 90] degrees, got {angle!r}")
+    if angle == 90:
+        width = 2 * end_margin + spots_per_row * spot_width
+        height = rows * spot_depth + aisle_width
+        spots = []
+        sides = (("B", spot_depth / 2, -math.pi / 2), ("T", height - spot_depth / 2, math.pi / 2))[:rows]
+        for row, y, h in sides:
+            for i in range(spots_per_row):
+                x = end_margin + (i + 0.5) * spot_width
+                spots.append(Spot(f"{row}{i}", x, y, h, spot_width, spot_depth))
+        return Lot(name, box(0.0, 0.0, width, height), tuple(spots), spot_depth + aisle_width / 2, aisle_width)
+    a = math.radians(angle)
+    pitch = spot_width / math.sin(a)
+    span = spot_depth * math.cos(a) + spot_width * math.sin(a)  # one spot's extent along the aisle
+    band = spot_depth * math.sin(a) + spot_width * math.cos(a)  # and across it
+    width = 2 * end_margin + (spots_per_row - 1) * pitch + span
+    height = rows * band + aisle_width
     spots = []
-    sides = (("B", spot_depth / 2, -math.pi / 2), ("T", height - spot_depth / 2, math.pi / 2))[:rows]
-    for row, y, h in sides:
+    for row, y, h in (("B", band / 2, -a), ("T", height - band / 2, a))[:rows]:
         for i in range(spots_per_row):
-            x = end_margin + (i + 0.5) * spot_width
-            spots.append(Spot(f"{row}{i}", x, y, h, spot_width, spot_depth))
-    return Lot(name, box(0.0, 0.0, width, height), tuple(spots), spot_depth + aisle_width / 2, aisle_width)
+            spots.append(Spot(f"{row}{i}", end_margin + span / 2 + i * pitch, y, h, spot_width, spot_depth))
+    return Lot(name, box(0.0, 0.0, width, height), tuple(spots), band + aisle_width / 2, aisle_width)
 
 
 def _corners(xp: Any, x: Any, y: Any, h: Any, length: Any, width: Any) -> tuple:

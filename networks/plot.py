@@ -21,6 +21,8 @@ EXAMPLES: dict[str, dict] = {
                  "spot_length": 5.0, "aisle_width": 7.0, "margin": 5.0},
     "user-lot-wide": {"kind": "lot", "name": "user-lot-wide", "rows": 2, "spots_per_row": 3, "spot_width": 4.0,
                       "spot_length": 8.0, "aisle_width": 20.0, "margin": 6.0},
+    "user-lot-angled": {"kind": "lot", "name": "user-lot-angled", "rows": 2, "spots_per_row": 5, "spot_width": 2.6,
+                        "spot_length": 5.0, "aisle_width": 6.0, "margin": 4.0, "spot_angle": 60},
     "user-road": {"kind": "road", "name": "user-road", "pieces": [[200.0, 0.0], [125.0, 0.008], [200.0, 0.0]],
                   "layout": "two-lane", "width": 12.0, "segment_length": 50.0},
     "user-road-shared": {"kind": "road", "name": "user-road-shared", "pieces": [[150.0, 0.0], [100.0, -0.01]],

@@ -22,6 +22,8 @@ from networks.vtypes import AV_PARAMS, HUMAN_TYPES
 
 KINDS = ("lot", "road", "sumo", "crossroads", "t-junction", "roundabout", "merge", "town")
 """Values of ``network.kind``."""
+SPOT_ANGLES = (90.0, 60.0, 45.0)
+"""Values of ``network.spot_angle`` [deg]: perpendicular or angled spots."""
 LAYOUTS = ("two-lane", "shared", "one-way")
 """Values of ``network.layout`` (roads), as :mod:`networks.road`."""
 
@@ -117,7 +119,7 @@ def _lot(r: TableReader, name: str, description: str, vehicle: VehicleParams) ->
     from networks.lot import lot_network
 
     r.unknown({"kind", "name", "description", "rows", "spots_per_row", "spot_width", "spot_length", "aisle_width",
-               "margin"})  # fmt: skip
+               "margin", "spot_angle"})  # fmt: skip
     rows = r.get("rows", int, 2, expected="1 or 2")
     if rows not in (1, 2):
         raise r.fail("rows", rows, "1 or 2")
@@ -132,11 +134,15 @@ def _lot(r: TableReader, name: str, description: str, vehicle: VehicleParams) ->
     turn = f"a width [m] >= {vehicle.length:g} (the AV's length: room to turn into a spot)"
     aisle = r.number("aisle_width", 8.0, at_least=vehicle.length, expected=turn)
     margin = r.number("margin", 6.0, at_least=0.0, expected="a length [m] >= 0")
-    lot = parking_lot(name, n, w, d, aisle, margin, rows=rows)
+    angle = r.get("spot_angle", float, 90.0, expected="90, 60 or 45 [deg]")
+    if angle not in SPOT_ANGLES:
+        raise r.fail("spot_angle", angle, "90, 60 or 45 [deg] (between the aisle and the spots' axes)")
+    lot = parking_lot(name, n, w, d, aisle, margin, rows=rows, angle=angle)
     minx, miny, maxx, maxy = lot.boundary.bounds
     text = description or (
-        f"{rows * n}-spot lot ({rows} row{'s' * (rows > 1)} of {n}, {w:g} x {d:g} m spots), "
-        f"{maxx - minx:g} x {maxy - miny:g} m, {aisle:g} m aisle"
+        f"{rows * n}-spot lot ({rows} row{'s' * (rows > 1)} of {n}, {w:g} x {d:g} m spots"
+        f"{'' if angle == 90 else f' at {angle:g} deg'}), "
+        f"{maxx - minx:.1f} x {maxy - miny:.1f} m, {aisle:g} m aisle"
     )
     return lot_network(lot, text)
 

@@ -102,8 +102,12 @@ def cosim_run(tmp_path, path, *extra):
     )  # fmt: skip
 
 
+ANGLED = LOT.format(rows=2).replace("margin = 6.0", "margin = 6.0\nspot_angle = 60")
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("text", [LOT.format(rows=1), ROAD.format(layout="shared")], ids=["lot", "road"])
+@pytest.mark.parametrize("text", [LOT.format(rows=1), ANGLED, ROAD.format(layout="shared")],
+                         ids=["lot", "angled-lot", "road"])  # fmt: skip
 def test_table_scenario_runs(tmp_path, text):
     r = cosim_run(tmp_path, write(tmp_path, text), "--steps", "20")
     assert r.returncode == 0, r.stderr
@@ -120,7 +124,8 @@ BAD = [
     (LOT.format(rows=2).replace("spots_per_row = 4", "spots_per_row = 0"), "network.spots_per_row", "0"),
     (LOT.format(rows=3), "network.rows", "3"),
     (LOT.format(rows=2).replace("margin = 6.0", "margin = -1.0"), "network.margin", "-1.0"),
-    (LOT.format(rows=2).replace("margin = 6.0", "margin = 6.0\nspot_angle = 45"), "network.spot_angle", ""),
+    (LOT.format(rows=2).replace("margin = 6.0", "margin = 6.0\nspot_colour = 1"), "network.spot_colour", ""),
+    (LOT.format(rows=2).replace("margin = 6.0", "margin = 6.0\nspot_angle = 30"), "network.spot_angle", "30"),
     (ROAD.format(layout="two-lane").replace("[200.0, 0.0], [125", "[-200.0, 0.0], [125"), "network.pieces[0]", ""),
     (ROAD.format(layout="two-lane").replace("0.008", "0.2"), "network.pieces[1]", "0.2"),
     (ROAD.format(layout="zigzag"), "network.layout", "zigzag"),
@@ -148,3 +153,20 @@ def test_resolve_refuses_non_tables():
         networks.resolve("parking-99", "x.toml")
     with pytest.raises(UserError, match="expected a built-in name or a table"):
         networks.resolve(3, "x.toml")
+
+
+@pytest.mark.parametrize("angle", [60, 45])
+def test_angled_lot_spots_tile_inside_the_lot(tmp_path, angle):
+    table = {"kind": "lot", "rows": 2, "spots_per_row": 5, "spot_width": 2.6, "spot_length": 5.0,
+             "aisle_width": 6.0, "margin": 4.0, "spot_angle": angle}  # fmt: skip
+    net = networks.resolve(table, str(tmp_path / "a.toml"))
+    polys = [s.polygon() for s in net.lot.spots]
+    assert all(net.boundary.contains(p) for p in polys)
+    assert all(a.intersection(b).area < 1e-6 for i, a in enumerate(polys) for b in polys[i + 1 :])
+    lot = net.lot
+    for s in lot.spots:  # each row reaches the aisle's edge, its axis at the angle to the aisle
+        _, miny, _, maxy = s.polygon().bounds
+        edge = lot.aisle_y - lot.aisle_width / 2 if s.id[0] == "B" else lot.aisle_y + lot.aisle_width / 2
+        assert (maxy if s.id[0] == "B" else miny) == pytest.approx(edge)
+        assert math.degrees(abs(s.h)) == pytest.approx(angle)
+    net.build(tmp_path / "cache")
