@@ -6,6 +6,8 @@ import subprocess
 import sys
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 import networks
 from cosim import scenario
@@ -170,3 +172,24 @@ def test_angled_lot_spots_tile_inside_the_lot(tmp_path, angle):
         assert (maxy if s.id[0] == "B" else miny) == pytest.approx(edge)
         assert math.degrees(abs(s.h)) == pytest.approx(angle)
     net.build(tmp_path / "cache")
+
+
+LOT_TABLE = {"kind": "lot", "rows": 2, "spots_per_row": 3, "spot_width": 2.6, "spot_length": 5.0,
+             "aisle_width": 7.0, "margin": 6.0, "spot_angle": 60}  # fmt: skip
+ROAD_TABLE = {"kind": "road", "pieces": [[100.0, 0.0], [50.0, 0.01]], "layout": "shared", "width": 9.0,
+              "segment_length": 40.0, "edge_length": 50.0}  # fmt: skip
+LEAF = (st.booleans() | st.integers(-10, 1000) | st.floats(allow_nan=True, allow_infinity=True)
+        | st.sampled_from(["", "lot", "road", "two-lane", "x" * 300]) | st.lists(st.floats(-1, 500), max_size=3)
+        | st.lists(st.lists(st.floats(-1.0, 300.0), max_size=3), max_size=3))  # fmt: skip
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.sampled_from([LOT_TABLE, ROAD_TABLE]), st.dictionaries(st.sampled_from(
+    sorted(set(LOT_TABLE) | set(ROAD_TABLE) | {"name", "typo"})), LEAF, max_size=3))
+def test_any_table_builds_or_is_a_user_error(base, changes):
+    try:
+        net = networks.resolve({**base, **changes}, "f.toml")
+    except UserError as e:
+        assert str(e).startswith("f.toml: ") and "\n" not in str(e)
+        return
+    assert net.boundary.is_valid and net.boundary.area > 0
