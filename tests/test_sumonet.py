@@ -23,7 +23,9 @@ NETGENERATE = {
     "grid": ["--grid", "--grid.number", "4", "--grid.length", "100", "--default.lanenumber", "2"],
     "spider": ["--spider", "--spider.arm-number", "5", "--spider.circle-number", "3", "--spider.space-radius", "60"],
     "rand": ["--rand", "--rand.iterations", "60", "--seed", "3", "--rand.min-distance", "40"],
-}
+    "grid-tls": ["--grid", "--grid.number", "3", "--grid.length", "120", "--default.lanenumber", "2",
+                 "--tls.guess", "true", "--sidewalks.guess", "true"],
+}  # fmt: skip
 
 
 @pytest.fixture(scope="module")
