@@ -69,7 +69,7 @@ def test_run_draws_the_footprint_picture(run_dir):
     from cosim.viz import plot
 
     run = plot.load(run_dir)
-    fig, art = plot.run_figure(run, *plot.network_geometry(run.network))
+    fig, art = plot.run_figure(run, *plot.network_geometry(run.network, run.source))
     # one footprint collection per AV (forward) plus one (reverse), parked cars drawn to scale
     assert len(art["av_footprints"]) == 2 and len(art["reverse_footprints"]) == 2
     parked = art["parked"][0].get_paths()
@@ -91,7 +91,7 @@ def test_picture_marks_a_known_contact_and_reverse_driving(contact_dir):
     contacts = [e for e in events if e["event"] == "collision"]
     assert contacts and contacts[0]["other"] == "parked_B0"
     run = plot.load(contact_dir)
-    fig, art = plot.run_figure(run, *plot.network_geometry(run.network))
+    fig, art = plot.run_figure(run, *plot.network_geometry(run.network, run.source))
     (marker,) = art["collision"]
     assert marker.get_gid() == "collision"
     rows = {(int(r["step"]), r["id"]): r for r in csv_rows(contact_dir)}
@@ -154,7 +154,7 @@ def _frames_args(run_dir, render, follow=None, plans=None):
     from cosim.viz import plot
 
     run = plot.load(run_dir)
-    return (run, *plot.network_geometry(run.network), follow, render.plans(run_dir) if plans is None else plans)
+    return (run, *plot.network_geometry(run.network, run.source), follow, render.plans(run_dir) if plans is None else plans)
 
 
 def test_render_draws_a_shared_plan_ahead_of_the_av(run_dir):

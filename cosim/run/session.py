@@ -45,7 +45,7 @@ def run(cfg: RunConfig) -> dict:
     else:
         scen = load_scenario(cfg.scenario, networks.names())
         scenario_text = setup.read_text(scen.source)
-    net = networks.get(scen.network)
+    net = networks.resolve(scen.network, scen.source)
     validate(scen, net)
     seed = scen.seed if cfg.seed is None else cfg.seed
     steps = cfg.steps if cfg.steps is not None else scen.steps

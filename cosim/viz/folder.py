@@ -55,9 +55,14 @@ class RunFolder:
         return [a["id"] for a in self.config["scenario"]["avs"]]
 
     @property
-    def network(self) -> str:
-        """Name of the run's network."""
-        return str(self.config["scenario"]["network"])
+    def network(self) -> str | dict:
+        """The run's network as its scenario names it: a built-in name or a ``[network]`` table."""
+        return self.config["scenario"]["network"]
+
+    @property
+    def source(self) -> str:
+        """The scenario file the run was made from (a table's relative paths are looked up beside it)."""
+        return str(self.config["scenario"].get("source", "config.json"))
 
     def __len__(self) -> int:
         return len(self.columns["step"])

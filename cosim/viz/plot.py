@@ -18,7 +18,6 @@ from typing import Any
 
 import numpy as np
 
-from cosim.core.errors import UserError
 from cosim.viz.folder import RunFolder, load
 
 AV_COLORS = ("tab:blue", "tab:green", "tab:purple", "tab:brown", "tab:pink", "tab:olive", "tab:cyan", "navy")
@@ -310,14 +309,14 @@ def run_figure(
     return fig, art
 
 
-def network_geometry(name: str) -> tuple[Any, list[Any], list[Any]]:
-    """Boundary, spots (a lot's, or a road's shoulder places) and segments of the network ``name``."""
+def network_geometry(spec: str | dict, source: str = "config.json") -> tuple[Any, list[Any], list[Any]]:
+    """Boundary, spots (a lot's, or a road's shoulder places) and segments of a run's network.
+
+    ``spec`` is the scenario's ``network`` field as recorded: a built-in name or a ``[network]`` table.
+    """
     import networks
 
-    try:
-        net = networks.get(name)
-    except KeyError as e:
-        raise UserError(f"config.json scenario.network {name!r}: {e.args[0]}") from None
+    net = networks.resolve(spec, source)
     spots = list(net.lot.spots) if net.lot else [r.spot for r in net.roadside]
     return net.boundary, spots, list(net.segments)
 
@@ -334,7 +333,7 @@ def save_figure(fig: Any, path: Path, dpi: int = 110) -> Path:
 def plot_run(run_dir: Path | str, out: Path | None = None) -> Path:
     """Draw the picture of a run folder into ``out`` (default ``RUN_DIR/trajectories.png``)."""
     run = load(run_dir)
-    fig, _ = run_figure(run, *network_geometry(run.network))
+    fig, _ = run_figure(run, *network_geometry(run.network, run.source))
     return save_figure(fig, Path(out) if out else run.path / "trajectories.png")
 
 
