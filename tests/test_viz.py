@@ -154,7 +154,8 @@ def _frames_args(run_dir, render, follow=None, plans=None):
     from cosim.viz import plot
 
     run = plot.load(run_dir)
-    return (run, *plot.network_geometry(run.network, run.source), follow, render.plans(run_dir) if plans is None else plans)
+    plans = render.plans(run_dir) if plans is None else plans
+    return (run, *plot.network_geometry(run.network, run.source), follow, plans)
 
 
 def test_render_draws_a_shared_plan_ahead_of_the_av(run_dir):
