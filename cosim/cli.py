@@ -1,16 +1,20 @@
 """The ``cosim`` command: it only parses arguments and calls each subsystem's ``main(config) -> int``.
 
 User mistakes (:class:`~cosim.core.errors.UserError`) print one line naming what is wrong and exit with 2,
-without a traceback.
+without a traceback; internal failures print ``internal error`` with the exception and exit with 1
+(``COSIM_TRACEBACK=1`` prints the traceback too).
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
+import traceback
 from pathlib import Path
 
+from cosim.core import checks
 from cosim.core.bus import add_bus_arguments, bus_config_from_args
 from cosim.core.errors import FatalError, UserError
 
@@ -28,10 +32,6 @@ def _run(args: argparse.Namespace) -> int:
     from cosim.run.config import RunConfig
     from cosim.run.session import main
 
-    if args.deadline_ms <= 0:
-        raise UserError(f"--deadline-ms {args.deadline_ms}: expected a positive number of milliseconds")
-    if args.steps is not None and args.steps <= 0:
-        raise UserError(f"--steps {args.steps}: expected a positive number of steps")
     _check_controller(args.controller, sumo_ok=True)
     out = args.out or Path("runs") / f"{Path(args.scenario).stem}-{args.controller}-s{args.seed}"
     return main(
@@ -47,6 +47,7 @@ def _run(args: argparse.Namespace) -> int:
             bus_config_from_args(args),
             run_id=args.run_id,
             fallback=args.fallback,
+            force=args.force,
         )
     )
 
@@ -56,11 +57,13 @@ def _replay(args: argparse.Namespace) -> int:
     from cosim.run.session import main
 
     run_dir = Path(args.run_dir)
+    if not run_dir.is_dir():
+        raise UserError(f"{run_dir}: no such run folder")
     if not (run_dir / "config.json").is_file():
         raise UserError(f"{run_dir}: not a run folder (no config.json)")
     if args.out.resolve() == run_dir.resolve():
         raise UserError(f"--out {args.out}: must differ from the recorded run folder")
-    return main(RunConfig(str(run_dir), Path(args.out), replay_from=run_dir))
+    return main(RunConfig(str(run_dir), Path(args.out), replay_from=run_dir, force=args.force, partial=args.partial))
 
 
 def _redecide(args: argparse.Namespace) -> int:
@@ -73,6 +76,12 @@ def _controller(args: argparse.Namespace) -> int:
     from controllers.process import ControllerProcessConfig, main
 
     _check_controller(args.controller)
+    checks.key_chunk("--run", args.run)
+    for av in args.av:
+        checks.key_chunk("--av", av)
+    checks.seed("--seed", args.seed)
+    checks.positive("--wait-s", args.wait_s, "seconds")
+    checks.non_negative("--spin-ms", args.spin_ms, "milliseconds")
     return main(
         ControllerProcessConfig(
             args.run,
@@ -87,12 +96,52 @@ def _controller(args: argparse.Namespace) -> int:
     )
 
 
-def _check_controller(name: str, sumo_ok: bool = False) -> None:
-    from controllers.base import known_names
+FAULT_MODULE = "controllers.faulty"
+"""The module of the fault-injection controllers (for tests and bench/faults.py, not for driving)."""
 
-    known = [*known_names(), *(["sumo"] if sumo_ok else [])]
-    if name not in known:
-        raise UserError(f"--controller {name!r}: expected one of {', '.join(known)}")
+
+def _check_controller(name: str, sumo_ok: bool = False) -> None:
+    from controllers.base import BUILTIN_MODULES, known_names
+
+    if name in known_names() or sumo_ok and name == "sumo":
+        return
+    faults = sorted(n for n, m in BUILTIN_MODULES.items() if m == FAULT_MODULE)
+    choices = [n for n in known_names() if n not in faults] + (["sumo (SUMO's own driver)"] if sumo_ok else [])
+    raise UserError(f"--controller {name!r}: expected one of {', '.join(choices)} "
+                    f"(fault injection for tests: {', '.join(faults)})")
+
+
+def _check_numbers(args: argparse.Namespace) -> None:
+    """Every number flag finite (argparse's float takes 'nan' and 'inf')."""
+    for key, v in vars(args).items():
+        if isinstance(v, float) and not math.isfinite(v):
+            raise checks.fail(f"--{key.replace('_', '-')}", v, "a finite number")
+
+
+PREDICTOR_POSITIVE = ("episodes", "epochs", "hidden", "samples")
+"""Integer flags of ``cosim predictor`` that must be positive."""
+
+
+def _check_predictor(args: argparse.Namespace) -> None:
+    """``cosim predictor``'s flags: seeds, counts, input files, and outputs that are never overwritten unasked."""
+    if getattr(args, "command", None) != "predictor":
+        return
+    if getattr(args, "seed", None) is not None and args.seed < 0:
+        raise checks.fail("--seed", args.seed, "a non-negative integer")
+    for key in PREDICTOR_POSITIVE:
+        if getattr(args, key, None) is not None:
+            checks.positive_int(f"--{key}", getattr(args, key))
+    if getattr(args, "sigma_max", None) is not None:
+        checks.positive("--sigma-max", args.sigma_max, "a fraction of each half-range")
+    for key in ("data", "model"):
+        if getattr(args, key, None) is not None:
+            checks.existing_file(f"--{key}", Path(getattr(args, key)))
+    out = getattr(args, "out", None)
+    if out is not None:
+        if args.predictor_command == "evaluate":
+            checks.new_folder("--out", Path(out), getattr(args, "force", False), ("metrics.json",))
+        else:
+            checks.writable_file("--out", Path(out), getattr(args, "force", False))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -117,7 +166,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--external", action="store_true", help="print the controller commands and wait for them")
     r.add_argument("--gui", action="store_true", help="TraCI + sumo-gui instead of in-process libsumo")
     r.add_argument("--deadline-ms", type=float, default=250.0, help="per-step command deadline [ms] (default 250)")
-    r.add_argument("--run-id", default=None, help="bus run id (default: random)")
+    r.add_argument("--run-id", default=None, help="bus run id: letters, digits, '_', '.', '-' (default: random)")
+    r.add_argument("--force", action="store_true", help="replace an earlier run in --out")
     r.add_argument(
         "--fallback",
         choices=["brake", "sumo"],
@@ -130,6 +180,9 @@ def build_parser() -> argparse.ArgumentParser:
     rp = sub.add_parser("replay", help="re-run a recorded run from its bus.log, without controllers")
     rp.add_argument("run_dir", type=Path, help="a run folder written by cosim run")
     rp.add_argument("--out", type=Path, required=True, help="folder for the replayed run")
+    rp.add_argument("--force", action="store_true", help="replace an earlier run in --out")
+    rp.add_argument("--partial", action="store_true",
+                    help="a truncated bus.log: replay its complete steps (said in summary.json) instead of stopping")
     rp.set_defaults(func=_replay)
 
     rd = sub.add_parser("redecide", help="re-make an AV's decisions from a run's observations and compare them")
@@ -144,6 +197,8 @@ def build_parser() -> argparse.ArgumentParser:
     rd.add_argument("--first", type=int, default=None, help="compare from this step on (earlier ones are still fed)")
     rd.add_argument("--last", type=int, default=None, help="compare up to this step (inclusive)")
     rd.add_argument("--print", action="store_true", help="one line per compared step")
+    rd.add_argument("--partial", action="store_true",
+                    help="a truncated bus.log: re-decide its complete steps instead of stopping")
     rd.set_defaults(func=_redecide)
 
     c = sub.add_parser("controller", help="start one controller process")
@@ -167,7 +222,11 @@ def build_parser() -> argparse.ArgumentParser:
         pass
     else:
         pr = sub.add_parser("predictor", help="collect data, train and evaluate the motion predictor")
-        add_predictor_commands(pr.add_subparsers(dest="predictor_command", required=True))
+        psub = pr.add_subparsers(dest="predictor_command", required=True)
+        add_predictor_commands(psub)
+        for name in ("collect", "train", "evaluate"):
+            if name in psub.choices:
+                psub.choices[name].add_argument("--force", action="store_true", help="replace an existing --out")
     return p
 
 
@@ -175,6 +234,8 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point of ``cosim``; returns the exit code."""
     args = build_parser().parse_args(argv)
     try:
+        _check_numbers(args)
+        _check_predictor(args)
         return int(args.func(args))
     except UserError as e:
         print(f"cosim: error: {e}", file=sys.stderr)
@@ -184,3 +245,8 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     except KeyboardInterrupt:
         return 130
+    except Exception as e:  # a bug, not the user's mistake
+        print(f"cosim: internal error: {e!r}", file=sys.stderr)
+        if os.environ.get("COSIM_TRACEBACK"):
+            traceback.print_exc()
+        return 1

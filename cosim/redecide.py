@@ -26,7 +26,7 @@ import msgspec
 
 from cosim.core.bus import Command, Observation, decode
 from cosim.core.errors import BadMessage, FatalError, UserError
-from cosim.recorder import read_bus_log
+from cosim.recorder import complete_bus_log
 
 OWN_REJECTS = ("out_of_range", "oversized")
 """Reject reasons of a payload that carried the AV's token: the controller's own command, not applied."""
@@ -67,10 +67,16 @@ class RunInfo:
     """The controller's answers by step: how recorded, and the command."""
     observations: dict[int, Observation]
     """The AV's recorded observations by step."""
+    partial: int | None = None
+    """The last complete step of a truncated ``bus.log`` (``--partial``); None for a complete one."""
 
 
-def open_run(run_dir: Path, av: str) -> RunInfo:
-    """Read ``config.json`` and the AV's records of ``bus.log``; :class:`UserError` for anything missing."""
+def open_run(run_dir: Path, av: str, partial: bool = False) -> RunInfo:
+    """Read ``config.json`` and the AV's records of ``bus.log``; :class:`UserError` for anything missing.
+
+    A truncated or damaged ``bus.log`` is a UserError naming its last complete step, unless ``partial``:
+    then only the steps up to it are used (:attr:`RunInfo.partial` says so).
+    """
     run_dir = Path(run_dir)
     cfg_path, log_path = run_dir / "config.json", run_dir / "bus.log"
     if not run_dir.is_dir():
@@ -89,8 +95,12 @@ def open_run(run_dir: Path, av: str) -> RunInfo:
         raise UserError(f"--av {av!r}: not an AV of {run_dir}; expected one of {', '.join(av_ids)}")
     commands: dict[int, tuple[str, Command]] = {}
     observations: dict[int, Observation] = {}
+    scan = complete_bus_log(log_path, partial)
+    cut = None if scan.complete() else scan.last_step
     try:
-        for kind, _step, _t, rec_av, note, payload in read_bus_log(log_path):
+        for kind, step, _t, rec_av, note, payload in scan.records:
+            if cut is not None and step > cut:
+                break
             own = kind in ("cmd", "dropped") or kind == "rejected" and note in OWN_REJECTS
             if rec_av != av or not (own or kind == "obs"):
                 continue
@@ -112,7 +122,7 @@ def open_run(run_dir: Path, av: str) -> RunInfo:
     from cosim.run.procs import controller_seed
 
     seed = controller_seed(run_seed, av_ids.index(av))
-    return RunInfo(controller.removeprefix("replay:"), seed, commands, observations)
+    return RunInfo(controller.removeprefix("replay:"), seed, commands, observations, cut)
 
 
 def redecide(
@@ -171,7 +181,9 @@ def _decision(throttle: float, steer: float, plan: tuple, plan_dt: float) -> Dec
 
 def main(args: argparse.Namespace) -> int:
     """``cosim redecide``: 0 when every decision is reproduced (or for another controller), 1 when not."""
-    run = open_run(args.run_dir, args.av)
+    run = open_run(args.run_dir, args.av, getattr(args, "partial", False))
+    if run.partial is not None:
+        print(f"{args.av}: partial: bus.log is incomplete; re-deciding its steps up to {run.partial} only")
     decisions = _redecide(run, args.controller, args.first, args.last)
     experiment = (args.controller or run.controller) != run.controller
     if experiment:

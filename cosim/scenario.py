@@ -35,6 +35,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from cosim.core import checks
 from cosim.core.dynamics import VehicleParams
 from cosim.core.errors import UserError
 from networks.demand import Flow, Parked
@@ -47,6 +48,7 @@ else:  # pragma: no cover
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "networks" / "scenarios"
 """Where the built-in scenario files live."""
 HUMAN_TYPES = ("car", "truck", "motorcycle", "bicycle")
+"""The human vehicle types of flows and parked cars (``networks.demand.HUMAN_TYPES``)."""
 
 
 @dataclass(frozen=True)
@@ -108,6 +110,8 @@ def resolve(name_or_path: str) -> Path:
     p = Path(name_or_path)
     if p.is_file():
         return p
+    if p.is_dir():
+        raise UserError(f"{name_or_path}: a folder; expected a scenario TOML file or a built-in scenario name")
     raise UserError(
         f"{name_or_path}: no such scenario file, and not a built-in scenario (built-ins: {', '.join(builtins)})"
     )
@@ -120,11 +124,7 @@ class _Reader:
         self.source = source
 
     def fail(self, fld: str, value: Any, expected: str) -> UserError:
-        try:
-            shown = repr(value)
-        except ValueError:  # an int beyond Python's 4300-digit str limit
-            shown = f"<an integer of {value.bit_length()} bits>"
-        return UserError(f"{self.source}: field '{fld}' = {shown[:200]}: expected {expected}")
+        return UserError(f"{self.source}: field '{fld}' = {checks.shown(value)}: expected {expected}")
 
     def get(self, d: dict, key: str, kind: type | tuple, where: str, default: Any = ..., expected: str = "") -> Any:
         fld = f"{where}{key}"
@@ -144,9 +144,10 @@ class _Reader:
         return v
 
     def positive(self, d: dict, key: str, kind: type, where: str, default: Any = ...) -> Any:
-        v = self.get(d, key, kind, where, default, expected=f"a positive {_name(kind)}")
+        expected = "a positive integer" if kind is int else "a positive number"
+        v = self.get(d, key, kind, where, default, expected=expected)
         if v <= 0:
-            raise self.fail(f"{where}{key}", v, f"a positive {_name(kind)}")
+            raise self.fail(f"{where}{key}", v, expected)
         return v
 
     def unknown(self, d: dict, allowed: set[str], where: str) -> None:
@@ -225,8 +226,9 @@ def parse(raw: dict, source: str, network_names: list[str] | None = None) -> Sce
             raise r.fail(f"av[{i}]", a, "a table")
         r.unknown(a, {"id", "goal", "start"}, where)
         vid = r.get(a, "id", str, where)
-        if not vid or "/" in vid or "*" in vid or vid in seen:
-            raise r.fail(f"{where}id", vid, "a unique, non-empty id without '/' or '*'")
+        if not checks.KEY_CHUNK.fullmatch(vid) or len(vid) > checks.KEY_CHUNK_MAX or vid in seen:
+            raise r.fail(f"{where}id", vid, f"a unique id of 1 to {checks.KEY_CHUNK_MAX} letters, digits, '_', '.' "
+                                            "or '-' (it is part of bus keys and file names)")
         seen.add(vid)
         goal = r.get(a, "goal", str, where)
         start = r.get(a, "start", (str, dict), where, "random")
@@ -248,7 +250,10 @@ def parse(raw: dict, source: str, network_names: list[str] | None = None) -> Sce
         if not isinstance(p, dict):
             raise r.fail(f"parked[{i}]", p, "a table")
         r.unknown(p, {"spot", "type"}, where)
-        parked.append(Parked(r.get(p, "spot", str, where), r.get(p, "type", str, where, "car")))
+        t = r.get(p, "type", str, where, "car")
+        if t not in HUMAN_TYPES:
+            raise r.fail(f"{where}type", t, f"one of {', '.join(HUMAN_TYPES)}")
+        parked.append(Parked(r.get(p, "spot", str, where), t))
     flows = []
     for i, f in enumerate(r.get(raw, "flow", list, "", [])):
         where = f"flow[{i}]."
@@ -258,16 +263,16 @@ def parse(raw: dict, source: str, network_names: list[str] | None = None) -> Sce
         t = r.get(f, "type", str, where)
         if t not in HUMAN_TYPES:
             raise r.fail(f"{where}type", t, f"one of {', '.join(HUMAN_TYPES)}")
-        flows.append(
-            Flow(
-                t,
-                r.get(f, "route", str, where),
-                r.positive(f, "vehs_per_hour", float, where),
-                r.get(f, "begin", float, where, 0.0),
-                r.get(f, "end", float, where, 3600.0),
-                r.positive(f, "park_s", float, where, None) if "park_s" in f else None,
-            )
-        )
+        route = r.get(f, "route", str, where)
+        rate = r.positive(f, "vehs_per_hour", float, where)
+        begin = r.get(f, "begin", float, where, 0.0)
+        if begin < 0:
+            raise r.fail(f"{where}begin", begin, "a time >= 0 [s]")
+        end = r.get(f, "end", float, where, 3600.0)
+        if end <= begin:
+            raise r.fail(f"{where}end", end, f"a time after begin = {begin:g} [s]")
+        park_s = r.positive(f, "park_s", float, where, None) if "park_s" in f else None
+        flows.append(Flow(t, route, rate, begin, end, park_s))
 
     veh_raw = r.get(raw, "vehicle", dict, "", {})
     r.unknown(veh_raw, set(VehicleParams.__dataclass_fields__), "vehicle.")
@@ -309,12 +314,44 @@ def parse(raw: dict, source: str, network_names: list[str] | None = None) -> Sce
     )
 
 
+
+def drivable(net: Any) -> Any:
+    """Where a footprint is not a wall contact: the lot, or the road with its open ends.
+
+    An AV leaving the last segment, or still behind the first one, is off the road's polygon but has hit
+    nothing.
+    """
+    from networks.geometry import vehicle_polygon
+
+    if net.kind != "road" or not net.segments:
+        return net.boundary
+    ends = []
+    for pose, sign in ((net.segments[-1].exit_pose, 1.0), (net.segments[0].entry, -1.0)):
+        c, s = math.cos(pose.h), math.sin(pose.h)
+        ends.append(vehicle_polygon(pose.x + sign * 15 * c, pose.y + sign * 15 * s, pose.h, 30.0, 60.0))
+    return net.boundary.union(ends[0]).union(ends[1])
+
+
 def validate(scen: Scenario, net: Any) -> None:
-    """Check a scenario against its network: goals, parked cars and flows exist and do not clash."""
+    """Check a scenario against its network before SUMO starts; :class:`UserError` naming the field.
+
+    Goals exist, are unique and not visitors' spots; no more AVs than free spots; parked cars stand in free
+    spots (or a road's shoulder places) they fit; flows use the network's routes (``park_s`` only on a
+    visiting route); fixed starts lie inside the drivable area and overlap neither each other nor a parked car.
+    """
+    from networks.demand import HUMAN_TYPES as TYPES
+    from networks.geometry import vehicle_polygon
+
     src = scen.source
+    parked_fp = []
     if net.kind == "lot":
         spot_ids = {s.id for s in net.lot.spots}
         visitor = {v for visit in getattr(net, "visits", {}).values() for v in visit.areas}
+        free = sorted(s for s in spot_ids if net.parking_area(s) not in visitor)
+        n_free = len(free) - len({p.spot for p in scen.parked} & set(free))
+        if len(scen.avs) > n_free:
+            raise UserError(f"{src}: field 'av' has {len(scen.avs)} AVs: expected at most {n_free}, the free spots "
+                            f"of {net.name} ({len(free)} spots for AVs, {len(scen.parked)} parked cars)")
         used: dict[str, str] = {}
         for i, a in enumerate(scen.avs):
             if a.goal not in spot_ids:
@@ -327,7 +364,10 @@ def validate(scen: Scenario, net: Any) -> None:
                     f"{src}: field 'av[{i}].goal' = {a.goal!r}: expected a spot human visitors do not use "
                     f"(visitors park in {', '.join(sorted(v.removeprefix('pa_') for v in visitor))})"
                 )
-            used.setdefault(a.goal, f"av[{i}].goal")
+            if a.goal in used:
+                raise UserError(f"{src}: field 'av[{i}].goal' = {a.goal!r}: expected a spot no other AV has "
+                                f"({used[a.goal]} has it)")
+            used[a.goal] = f"av[{i}].goal"
         for i, p in enumerate(scen.parked):
             if p.spot not in spot_ids or p.spot in used:
                 raise UserError(
@@ -339,8 +379,42 @@ def validate(scen: Scenario, net: Any) -> None:
         for i, a in enumerate(scen.avs):
             if a.goal != "exit":
                 raise UserError(f"{src}: field 'av[{i}].goal' = {a.goal!r}: expected \"exit\" on road {net.name}")
-        for i, f in enumerate(scen.flows):
-            if f.route not in net.flows_from_to:
-                raise UserError(
-                    f"{src}: field 'flow[{i}].route' = {f.route!r}: expected one of {', '.join(net.flows_from_to)}"
-                )
+        places = {r.spot.id: r.spot for r in getattr(net, "roadside", ())}
+        seen: set[str] = set()
+        for i, p in enumerate(scen.parked):
+            if p.spot not in places or p.spot in seen:
+                raise UserError(f"{src}: field 'parked[{i}].spot' = {p.spot!r}: expected a free shoulder place of "
+                                f"{net.name} ({', '.join(sorted(places)) or 'it has none'})")
+            seen.add(p.spot)
+    for i, p in enumerate(scen.parked):
+        spot = net.lot.spot(p.spot) if net.kind == "lot" else {r.spot.id: r.spot for r in net.roadside}[p.spot]
+        t = TYPES[p.type]
+        if t.length > spot.depth or t.width > spot.width:
+            raise UserError(f"{src}: field 'parked[{i}].type' = {p.type!r}: a {p.type} ({t.length:g} x {t.width:g} m) "
+                            f"does not fit spot {p.spot} ({spot.depth:g} x {spot.width:g} m); expected a smaller type")
+        parked_fp.append((f"parked[{i}]", vehicle_polygon(spot.x, spot.y, spot.h, t.length, t.width)))
+    visits = getattr(net, "visits", {})
+    for i, f in enumerate(scen.flows):
+        if f.route not in net.flows_from_to:
+            raise UserError(
+                f"{src}: field 'flow[{i}].route' = {f.route!r}: expected one of {', '.join(net.flows_from_to)}"
+            )
+        if f.park_s is not None and f.route not in visits:
+            raise UserError(f"{src}: field 'flow[{i}].park_s' = {f.park_s!r}: expected only on a visiting route "
+                            f"({', '.join(sorted(visits)) or f'{net.name} has none'})")
+    area = drivable(net)
+    placed = list(parked_fp)
+    v = scen.vehicle
+    for i, a in enumerate(scen.avs):
+        if a.start is None:
+            continue
+        fp = vehicle_polygon(a.start.x, a.start.y, a.start.h, v.length, v.width)
+        where = f"{src}: field 'av[{i}].start' = (x {a.start.x:g}, y {a.start.y:g}, h {a.start.h:g})"
+        if not area.contains(fp):
+            x0, y0, x1, y1 = area.bounds
+            raise UserError(f"{where}: expected a pose whose footprint lies inside the drivable area of {net.name} "
+                            f"(x {x0:.1f}..{x1:.1f}, y {y0:.1f}..{y1:.1f} m)")
+        for name, other in placed:
+            if fp.intersects(other):
+                raise UserError(f"{where}: expected a pose clear of {name}, whose footprint it overlaps")
+        placed.append((f"av[{i}]", fp))

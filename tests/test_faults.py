@@ -210,7 +210,7 @@ def test_sumo_failing_mid_run_keeps_steps_and_summary(tmp_path):
     err = proc.stderr.read()
     assert "Traceback" not in err and "departLane" in err and str(out) in err
     s = json.loads((out / "summary.json").read_text())
-    assert s["interrupted"] is True and "departLane" in s["error"]
+    assert s["status"] == "failed" and s["interrupted"] is False and "departLane" in s["error"]
     assert 0 < s["steps"] < 300 and steps_done(out) == s["steps"]  # every finished step is on disk
     assert json.loads((out / "events.jsonl").read_text().splitlines()[-1])["event"] == "fatal"
 

@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import shapely
 
-from networks.geometry import vehicle_polygon
+from cosim.scenario import drivable
 
 DEEP_MARGIN = 0.1
 """More than GEOS's error in a shrinking buffer (arcs as chords, input simplified by 1 % of the distance) [m]."""
@@ -18,26 +17,11 @@ class Area:
 
     def __init__(self, net: Any) -> None:
         self.net = net
-        self.drivable = self._drivable()
+        self.drivable = drivable(net)
         """Where a footprint is not a wall contact (prepared: ``contains`` runs every step)."""
         shapely.prepare(self.drivable)
         self._inside: dict[float, Any] = {}
         self._bnd_cache: dict[int, tuple] = {}
-
-    def _drivable(self) -> Any:
-        """The lot, or the road with its open ends.
-
-        An AV leaving the last segment, or still behind the first one, is off the road's polygon but has hit
-        nothing.
-        """
-        net = self.net
-        if net.kind != "road" or not net.segments:
-            return net.boundary
-        ends = []
-        for pose, sign in ((net.segments[-1].exit_pose, 1.0), (net.segments[0].entry, -1.0)):
-            c, s = math.cos(pose.h), math.sin(pose.h)
-            ends.append(vehicle_polygon(pose.x + sign * 15 * c, pose.y + sign * 15 * s, pose.h, 30.0, 60.0))
-        return net.boundary.union(ends[0]).union(ends[1])
 
     def deep_inside(self, radius: float) -> Any:
         """The drivable area shrunk by ``radius`` [m] plus DEEP_MARGIN (prepared, cached per radius).

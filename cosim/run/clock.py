@@ -75,6 +75,10 @@ class Clock:
         self.dt = dt
         self.fallback = fallback
         self.timings = Timings()
+        self.fallbacks: dict[str, int] = {}
+        """Fallback AV-steps by reason."""
+        self.driven = 0
+        """AV-steps with an AV not yet at its goal (the base of the deadline-miss rate)."""
         self.k = 0
         """The step about to run."""
         self.recorded = 0
@@ -86,6 +90,7 @@ class Clock:
         """One lockstep step."""
         t0 = time.perf_counter()
         active = [av for av in self.avs.values() if not av.reached]
+        self.driven += len(active)
         # sumo → bus: the world as SUMO left it after the previous step
         t_pub = time.perf_counter()
         for av in active:
@@ -95,6 +100,7 @@ class Clock:
         self.flush()  # the previous step's bookkeeping runs while the controllers decide
         # bus → plant
         cmds = self.source.collect(self.k, [av.id for av in active], t_pub)
+        self.rec.step_done(self.k)
         plans = self._plans(cmds)
         # plant → sumo
         self._advance(plans)
@@ -137,6 +143,7 @@ class Clock:
                 plan.sumo_drives = True
                 continue
             av.tally.fallback_steps += 1
+            self.fallbacks[reason] = self.fallbacks.get(reason, 0) + 1
             self.rec.event("fallback", self.k, t_now, av=av.id, reason=reason, mode=self.fallback)
             plan.sumo_drives = self.fallback == "sumo"
         return plans

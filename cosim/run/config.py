@@ -6,8 +6,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
+from cosim.core import checks
 from cosim.core.bus import BusConfig
 
+RUN_FILES = ("config.json", "summary.json", "trajectories.csv", "events.jsonl", "bus.log")
+"""Files that make a folder a run folder (never overwritten without ``--force``)."""
 SUMO_DRIVER = "sumo"
 """Controller name for baseline runs where SUMO's own driver model drives the AVs (no bus, no processes)."""
 
@@ -44,3 +47,23 @@ class RunConfig:
     """A missing command: brake to a stop, or hand the AV to SUMO's own driver model until commands return."""
     replay_from: Path | None = None
     """Re-run a recorded run folder from its ``bus.log`` commands: no bus, no controllers."""
+    force: bool = False
+    """Reuse ``out`` even if it holds an earlier run (its files are replaced)."""
+    partial: bool = False
+    """Replay: a truncated ``bus.log`` replays its complete steps instead of stopping with an error."""
+
+
+def check(cfg: RunConfig) -> None:
+    """The options a user gives, each against what it must be (UserError naming the flag)."""
+    if cfg.seed is not None:
+        checks.seed("--seed", cfg.seed)
+    if cfg.steps is not None:
+        checks.positive_int("--steps", cfg.steps, "steps")
+    checks.positive("--deadline-ms", cfg.deadline_ms, "milliseconds")
+    checks.positive("connect_timeout_s", cfg.connect_timeout_s, "seconds")
+    if cfg.run_id is not None:
+        checks.key_chunk("--run-id", cfg.run_id)
+    out = Path(cfg.out)
+    if "," in str(out.resolve()):  # SUMO reads comma-separated file lists
+        raise checks.fail("--out", str(out), "a folder whose path has no ',' (SUMO reads comma-separated lists)")
+    checks.new_folder("--out", out, cfg.force, RUN_FILES)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -136,8 +137,10 @@ def traffic(rec: Any, k: int, t: float, world: World, kinds: list[str], avs: lis
 class Backlog:
     """Demand SUMO cannot insert as given: one ``demand_backlog`` event per flow."""
 
-    def __init__(self, rec: Any) -> None:
+    def __init__(self, rec: Any, warn: Callable[[str], None]) -> None:
         self.rec = rec
+        self.warn = warn
+        """Tells the user (the terminal), once per flow."""
         self.flows: set[str] = set()
         """Flows already reported."""
 
@@ -152,6 +155,8 @@ class Backlog:
                     "demand_backlog", k, t, flow=flow, pending=n,
                     warning="SUMO cannot insert this flow's demand as given",
                 )
+                self.warn(f"flow {flow}: SUMO cannot insert its demand as given ({n} vehicles waiting at "
+                          f"t = {t:g} s; demand_backlog in events.jsonl)")
 
 
 class Timings:

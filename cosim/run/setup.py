@@ -142,8 +142,8 @@ def check_inserted(sim: Any, avs: dict[str, AV]) -> None:
         raise FatalError(f"SUMO could not insert the AVs {missing} on route av_route")
 
 
-def replay_source(run_dir: Path) -> tuple[Scenario, dict, dict[int, list[bytes]]]:
-    """The scenario, config and per-step applied commands of a recorded run folder."""
+def replay_source(run_dir: Path, read_log: bool = True) -> tuple[Scenario, dict, dict[int, list[bytes]]]:
+    """The scenario, config and (``read_log``) per-step applied commands of a recorded run folder."""
     from cosim.recorder import read_bus_log
     from cosim.scenario import parse, tomllib
 
@@ -155,6 +155,8 @@ def replay_source(run_dir: Path) -> tuple[Scenario, dict, dict[int, list[bytes]]
     except (OSError, ValueError, KeyError, TypeError) as e:
         raise UserError(f"{cfg_path}: not the config.json of a cosim run ({e})") from None
     replay: dict[int, list[bytes]] = {}
+    if not read_log:
+        return scen, cfg, replay
     try:
         for kind, step, _t, _av, _note, payload in read_bus_log(run_dir / "bus.log"):
             if kind == "cmd":

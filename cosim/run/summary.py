@@ -58,7 +58,7 @@ def av_summary(av: AV, goals: Goals, n_segments: int) -> dict:
 
 
 def summary(*, scenario: str, controller: str, seed: int, run_id: str, dt: float, recorded: int, wall: float,
-            interrupted: bool, error: str | None, avs: list[AV], goals: Goals, n_segments: int, humans: int,
+            status: str, error: str | None, avs: list[AV], goals: Goals, n_segments: int, humans: int,
             collisions: Collisions, source: Any, timings: Timings) -> dict:
     """The summary.json contract (docs/architecture.md lists its fields)."""
     per_av = [av_summary(av, goals, n_segments) for av in avs]
@@ -69,7 +69,8 @@ def summary(*, scenario: str, controller: str, seed: int, run_id: str, dt: float
         "steps": recorded,  # an interrupt between SUMO's step and its recording leaves that step out
         "sim_time_s": round(recorded * dt, 6),
         "wall_time_s": round(wall, 3),
-        "interrupted": interrupted,
+        "status": status,
+        "interrupted": status == "interrupted",
         "humans": humans,
         "collisions": sum(a.tally.collisions for a in avs),
         "sumo_collisions": collisions.sumo_collisions,
