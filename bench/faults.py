@@ -5,7 +5,13 @@ reads the run folder afterwards: steps the summary reports vs steps in trajector
 hostile commands that were applied (from bus.log), rejected messages by reason, fallback steps, and how
 the simulator exited. Prints a markdown table.
 
-Run: ``python bench/faults.py`` (about 2 minutes on 2 cores).
+A hostile publisher first waits until it sees the simulator's liveliness token (so its messages have a
+route), then publishes until the simulator has recorded what it sent (``bus.log``) or the run ends; each
+row says how many hostile messages were sent and how many the simulator saw. A case whose fault left no
+trace in the run (nothing seen, no fallback, no lost controller, no stop) is marked ``NOT EXERCISED`` and
+the command exits with 1.
+
+Run: ``python bench/faults.py`` (a few minutes on 2 cores).
 """
 
 from __future__ import annotations
@@ -20,7 +26,7 @@ import time
 from pathlib import Path
 
 from cosim.core import bus
-from cosim.recorder import read_bus_log
+from cosim.recorder import read_bus_log, scan_bus_log
 
 ROAD_2AV = """
 network = "unmarked-road"
@@ -46,6 +52,8 @@ class Case:
         self, tmp: Path, name: str, *args: str, steps: int = 300, scenario: str | None = None, env: dict | None = None
     ) -> None:
         self.name, self.out = name, tmp / "".join(ch if ch.isalnum() else "_" for ch in name)
+        self.sent = 0
+        """Hostile messages published."""
         self.rid = f"f{abs(hash(name)) % 10**8}{os.getpid()}"
         if scenario is None:
             scenario = str(tmp / "road2.toml")
@@ -98,6 +106,15 @@ class Case:
         env = open(f"/proc/{self.controller_pid(av)}/environ").read().split("\0")
         return next(x.split("=", 1)[1] for x in env if x.startswith("COSIM_TOKEN="))
 
+    def seen(self) -> int:
+        """Hostile messages the simulator has recorded so far: rejected, dropped, or applied (marked)."""
+        try:
+            records = scan_bus_log(self.out / "bus.log").records
+        except OSError:
+            return 0
+        return sum(1 for kind, *_, payload in records
+                   if kind in ("rejected", "dropped") or kind == "cmd" and _marked(payload))
+
     def finish(self) -> dict:
         try:
             self.proc.wait(timeout=300)
@@ -106,12 +123,15 @@ class Case:
         err = self.proc.stderr.read()
         s = json.loads((self.out / "summary.json").read_text())
         recorded = self.steps_done()
-        applied_bad = sum(
-            1
-            for kind, *_, payload in read_bus_log(self.out / "bus.log")
-            if kind == "cmd" and bus.decode(payload, bus.Command).compute_ms == MARK
-        )
+        log = read_bus_log(self.out / "bus.log")
+        applied_bad = sum(1 for kind, *_, payload in log if kind == "cmd" and _marked(payload))
+        lines = (self.out / "events.jsonl").read_text().splitlines()
+        events = [json.loads(line)["event"] for line in lines if line]
         return {
+            "sent": self.sent,
+            "seen": sum(s.get("rejected_messages", {}).values()) + s["dropped_commands"] + applied_bad,
+            "events": events,
+            "status": s.get("status"),
             "fault": self.name,
             "exit": self.proc.returncode,
             "steps": s["steps"],
@@ -126,19 +146,56 @@ class Case:
         }
 
 
-def hostile(case: Case, make: callable, n: int, av: str = "av0") -> int:
-    """Publish ``n`` rounds of ``make(step) -> list[bytes]`` on ``av``'s command key, aimed at the current step."""
-    sent = 0
+def _marked(payload: bytes) -> bool:
+    try:
+        return bus.decode(payload, bus.Command).compute_ms == MARK
+    except Exception:
+        return False
+
+
+def hostile(case: Case, make: callable, n: int, av: str = "av0", timeout: float = 60.0) -> int:
+    """Publish ``n`` rounds of ``make(step) -> list[bytes]`` on ``av``'s command key, aimed at the current step.
+
+    Waits for the simulator's liveliness token first, then for the simulator to record most of what was sent.
+    """
     with bus.open_session(bus.BusConfig(connect=(case.ep,))) as s:
+        t0 = time.monotonic()
+        while not list(s.liveliness().get(bus.key_sim(case.rid), timeout=1.0)):
+            if case.proc.poll() is not None or time.monotonic() - t0 > timeout:
+                raise RuntimeError(f"{case.name}: the simulator's token never appeared")
         pub = s.declare_publisher(bus.key_cmd(case.rid, av))
         for _ in range(n):
             if case.proc.poll() is not None:
                 break
             for payload in make(case.steps_done()):
                 pub.put(payload)
-                sent += 1
+                case.sent += 1
             time.sleep(0.001)
-    return sent
+        t0 = time.monotonic()
+        while case.proc.poll() is None and case.seen() < case.sent // 2 and time.monotonic() - t0 < timeout:
+            time.sleep(0.05)
+    return case.sent
+
+
+EXERCISED = {
+    "controller SIGKILL": lambda r: "controller_lost" in r["events"],
+    "controller hung 2 s (SIGSTOP)": lambda r: r["fallback"] > 0,
+    "controller slow: 500 ms every 10th step": lambda r: r["fallback"] > 0,
+    "controller raises every 10th step": lambda r: r["fallback"] > 0,
+    "controller killed, then restarted": lambda r: "controller_joined" in r["events"],
+    "SIGTERM mid-run": lambda r: r["status"] == "interrupted",
+    "SIGINT (Ctrl-C) mid-run": lambda r: r["status"] == "interrupted",
+}
+"""Per case without hostile messages: the trace its fault must leave in the run; hostile cases must be seen."""
+
+
+def exercised(r: dict) -> bool:
+    """Whether the case's fault reached the simulator."""
+    if r["fault"] in EXERCISED:
+        return EXERCISED[r["fault"]](r)
+    if r["fault"].startswith("SUMO fails"):
+        return r["status"] == "failed"
+    return r["sent"] > 0 and r["seen"] > 0
 
 
 def cmd(rid: str, step: int, token: str, throttle: float = 1.0, steer: float = 0.0, **kw) -> bytes:
@@ -201,12 +258,12 @@ def main() -> int:
         rows.append(c.finish())
         again.wait(timeout=30)
 
-        c = Case(tmp, "intruder without the token", steps=300)
+        c = Case(tmp, "intruder without the token", steps=1500)
         c.wait_steps(5)
         hostile(c, lambda k: [cmd(c.rid, j, "guess", 5.0, 0.7) for j in range(k, k + 3)], 400)
         rows.append(c.finish())
 
-        c = Case(tmp, "bad messages with the token", steps=300)
+        c = Case(tmp, "bad messages with the token", steps=1500)
         c.wait_steps(5)
         tok = c.token("av0")
         hostile(
@@ -230,7 +287,7 @@ def main() -> int:
         )
         rows.append(c.finish())
 
-        c = Case(tmp, "flood: 50k malformed messages", steps=300)
+        c = Case(tmp, "flood: 50k malformed messages", steps=1500)
         c.wait_steps(5)
         hostile(c, lambda k: [b"\xc1" * 64] * 500, 100)
         rows.append(c.finish())
@@ -255,16 +312,23 @@ def main() -> int:
         rows.append(c.finish())
 
     print(
-        "| fault | exit | steps | lost | interrupted | fallback steps | dropped | rejected | hostile applied "
-        "| traceback | error |"
+        "| fault | exit | status | steps | lost | fallback steps | hostile sent | seen | dropped | rejected "
+        "| hostile applied | traceback | error |"
     )
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    missed = []
     for r in rows:
         rej = ", ".join(f"{k} {v}" for k, v in r["rejected"].items()) or "0"
+        name = r["fault"] if exercised(r) else f"{r['fault']} **NOT EXERCISED**"
+        if not exercised(r):
+            missed.append(r["fault"])
         print(
-            f"| {r['fault']} | {r['exit']} | {r['steps']} | {r['lost']} | {r['interrupted']} | {r['fallback']} | "
-            f"{r['dropped']} | {rej} | {r['applied_hostile']} | {r['traceback']} | {r['error']} |"
+            f"| {name} | {r['exit']} | {r['status']} | {r['steps']} | {r['lost']} | {r['fallback']} | {r['sent']} | "
+            f"{r['seen']} | {r['dropped']} | {rej} | {r['applied_hostile']} | {r['traceback']} | {r['error']} |"
         )
+    if missed:
+        print(f"faults.py: NOT EXERCISED: {'; '.join(missed)}", file=sys.stderr)
+        return 1
     return 0
 
 

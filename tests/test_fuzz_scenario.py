@@ -10,7 +10,7 @@ import tempfile
 from pathlib import Path
 
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
 import networks
@@ -273,3 +273,75 @@ def test_route_files_fuzzed(value):
     doc = copy.deepcopy(RICH)
     doc["route_files"] = value
     check(lambda: scenario.parse(doc, SOURCE, NETWORKS), SOURCE, ("route_files",))
+
+
+# --- cosim run: valid-looking scenario files run, or exit 2 with one line -------------------------------
+
+_NETS = {name: networks.get(name) for name in NETWORKS}
+_SPOTS = {n: [s.id for s in net.lot.spots] if net.lot else [r.spot.id for r in net.roadside]
+          for n, net in _NETS.items()}
+
+
+@st.composite
+def plausible_scenario(draw):
+    """A scenario that looks right: the network's own spots, routes and types, numbers near the valid range."""
+    name = draw(st.sampled_from(NETWORKS))
+    net = _NETS[name]
+    lot = net.kind == "lot"
+    spots = _SPOTS[name] or ["P0"]
+    doc = {"network": name, "seed": draw(st.sampled_from([0, 1, 7, -1, 2**31 - 1, 2**31])),
+           "step_length": draw(st.sampled_from([0.1, 0.05, 0.5, 1.0, 2.0, 0.0]))}
+    avs = []
+    for i in range(draw(st.integers(1, 3))):
+        a = {"id": draw(st.sampled_from([f"av{i}", f"av{i}", "av0", "a b"])),
+             "goal": draw(st.sampled_from(spots)) if lot else draw(st.sampled_from(["exit", "exit", spots[0]]))}
+        if draw(st.booleans()):
+            x0, y0, x1, y1 = net.boundary.bounds
+            a["start"] = {"x": draw(st.floats(x0 - 5, x1 + 5)), "y": draw(st.floats(y0 - 5, y1 + 5)),
+                          "h": draw(st.floats(-4, 4)), "speed": draw(st.sampled_from([0.0, 1.0, -1.0]))}
+        avs.append(a)
+    doc["av"] = avs
+    parked = [{"spot": draw(st.sampled_from(spots)), "type": draw(st.sampled_from(["car", "car", "truck", "bicycle"]))}
+              for _ in range(draw(st.integers(0, 2)))]
+    if parked:
+        doc["parked"] = parked
+    routes = [*net.flows_from_to, "nowhere"]
+    flows = [{"type": draw(st.sampled_from(["car", "truck", "motorcycle"])), "route": draw(st.sampled_from(routes)),
+              "vehs_per_hour": draw(st.sampled_from([100.0, 2000.0, 1e6, 0.0])),
+              "begin": draw(st.sampled_from([0.0, 5.0])), "end": draw(st.sampled_from([100.0, 3.0, 0.0]))}
+             for _ in range(draw(st.integers(0, 2)))]
+    if flows:
+        doc["flow"] = flows
+    return doc
+
+
+@pytest.mark.slow
+@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(doc=plausible_scenario())
+def test_plausible_scenario_files_run_or_exit_2(tmpdir_path, doc):
+    """Through ``cosim run`` (SUMO's own driver, 3 steps): exit 0 with a finished summary, or exit 2 with one
+    line naming the file; never a traceback, never another exit code."""
+    import contextlib
+    import io
+    import json
+    import uuid
+
+    from cosim import cli
+
+    f = tmpdir_path / f"plausible-{uuid.uuid4().hex[:8]}.toml"
+    f.write_text("".join(f"{_string(k)} = {to_toml(v)}\n" for k, v in doc.items() if not isinstance(v, list))
+                 + "".join(f"[[{k}]]\n" + "".join(f"{_string(kk)} = {to_toml(vv)}\n" for kk, vv in t.items())
+                           for k, v in doc.items() if isinstance(v, list) for t in v))
+    out = tmpdir_path / f"out-{f.stem}"
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+        code = cli.main(["run", str(f), "--controller", "sumo", "--steps", "3", "--out", str(out)])
+    text = err.getvalue()
+    event(f"exit {code}")
+    assert "Traceback" not in text and "internal error" not in text, text
+    if code == 0:
+        assert json.loads((out / "summary.json").read_text())["status"] == "finished"
+    else:
+        assert code == 2, (code, text, f.read_text())
+        errors = [line for line in text.splitlines() if line.startswith("cosim: error: ")]
+        assert len(errors) == 1 and str(f) in errors[0], text
