@@ -34,7 +34,7 @@ def run_episode(out: Path, scenario: str, controller: str, seed: int, deadline_m
     f = d / "summary.json"
     if not f.exists():
         argv = [sys.executable, "-m", "cosim", "run", scenario, "--controller", controller, "--seed", str(seed),
-                "--out", str(d)]
+                "--out", str(d), *(["--force"] if d.exists() else [])]  # a run that never finished is replaced
         if deadline_ms is not None:
             argv += ["--deadline-ms", str(deadline_ms)]
         r = subprocess.run(argv, capture_output=True, text=True)
@@ -66,7 +66,7 @@ def summarise(out: Path, scenario: str, controller: str) -> dict | None:
     """Aggregate every finished episode of one (scenario, controller)."""
     runs = sorted(out.glob(f"{scenario}-{controller}-s*/summary.json"))
     sums = [json.loads(f.read_text()) for f in runs]
-    sums = [s for s in sums if not s.get("interrupted") and "avs" in s]
+    sums = [s for s in sums if not s.get("interrupted") and s.get("status", "finished") == "finished" and "avs" in s]
     if not sums:
         return None
     ids = [a["id"] for a in sums[0]["avs"]]

@@ -112,12 +112,12 @@ def run_one(out: Path, road: str, demand: int, n_av: int, controller: str, seed:
     f = d / "summary.json"
     if f.exists():
         s = json.loads(f.read_text())
-        if not s.get("interrupted"):
+        if s.get("status", "interrupted" if s.get("interrupted") else "finished") == "finished":
             return s, False
-        # an interrupted run (Ctrl-C, SIGTERM) is not an episode: run it again
+        # an interrupted or failed run is not an episode: run it again
     scen = write_variant(out / "scenarios", road, demand, n_av)
     argv = [sys.executable, "-m", "cosim", "run", str(scen), "--controller", controller, "--seed", str(seed),
-            "--out", str(d)]
+            "--out", str(d), *(["--force"] if d.exists() else [])]  # an unfinished earlier attempt is replaced
     if deadline_ms is not None:
         argv += ["--deadline-ms", str(deadline_ms)]
     r = subprocess.run(argv, capture_output=True, text=True)
@@ -230,7 +230,7 @@ def collect(out: Path) -> list[dict]:
             road, demand = road_d.rsplit("-d", 1)
         except ValueError:
             continue
-        if s.get("interrupted") or "avs" not in s:
+        if s.get("interrupted") or s.get("status", "finished") != "finished" or "avs" not in s:
             continue
         ev = _events(f.parent)
         avs = {a["id"] for a in s["avs"]}

@@ -1,5 +1,8 @@
 """Scenario files (TOML): network, AVs and their goals, parked cars, human demand, seed, step length.
 
+Over 400 lines: the file format (:func:`parse`) and its consistency with the network (:func:`validate`)
+stay together, so every rule a scenario must follow is in one module.
+
 Built-in names (``cosim scenarios``) resolve to the files shipped in ``networks/scenarios/``; any other
 argument is a path. Every mistake is reported as :class:`UserError` naming the file, the field, the
 value and what was expected.
