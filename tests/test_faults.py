@@ -212,7 +212,24 @@ def test_sumo_failing_mid_run_keeps_steps_and_summary(tmp_path):
     s = json.loads((out / "summary.json").read_text())
     assert s["status"] == "failed" and s["interrupted"] is False and "departLane" in s["error"]
     assert 0 < s["steps"] < 300 and steps_done(out) == s["steps"]  # every finished step is on disk
-    assert json.loads((out / "events.jsonl").read_text().splitlines()[-1])["event"] == "fatal"
+    last = [json.loads(x) for x in (out / "events.jsonl").read_text().splitlines()[-2:]]
+    assert [e["event"] for e in last] == ["fatal", "closed"] and last[1]["status"] == "failed"
+    from cosim.recorder import scan_bus_log, verify_run
+
+    assert verify_run(out) == [] and scan_bus_log(out / "bus.log").complete()
+
+
+def test_a_failure_at_start_up_is_failed_not_interrupted(tmp_path):
+    """SUMO rejects the scenario's extra route file before step 0: status failed, 0 steps, exit 1."""
+    (tmp_path / "broken.rou.xml").write_text("<routes><vehicle")
+    sc = tmp_path / "broken.toml"
+    sc.write_text('route_files = ["broken.rou.xml"]\n' + ROAD_2AV)
+    proc, out = start_run(tmp_path, steps=50, scenario=sc)
+    assert proc.wait(timeout=120) == 1
+    err = proc.stderr.read()
+    assert "Traceback" not in err and "cosim: fatal:" in err
+    s = json.loads((out / "summary.json").read_text())
+    assert s["status"] == "failed" and s["interrupted"] is False and s["steps"] == 0 and s["error"]
 
 
 def test_sigterm_writes_summary_and_keeps_steps(tmp_path):
@@ -253,3 +270,17 @@ def test_a_stop_request_inside_a_held_block_is_raised_when_it_ends():
     except ValueError:
         pass
     assert it.depth == 0
+
+
+def test_deadline_misses_are_told_on_the_terminal_once(tmp_path):
+    scenario = tmp_path / "road2.toml"
+    scenario.write_text(ROAD_2AV)
+    out = tmp_path / "run"
+    r = subprocess.run([sys.executable, "-m", "cosim", "run", str(scenario), "--controller", "slow", "--steps", "60",
+                        "--deadline-ms", "50", "--out", str(out)], capture_output=True, text=True, timeout=300,
+                       env={**os.environ, "COSIM_SLOW_EVERY": "3", "COSIM_SLOW_MS": "200"})
+    assert r.returncode == 0, r.stderr
+    warnings = [line for line in r.stderr.splitlines() if line.startswith("cosim: warning:")]
+    assert len(warnings) == 1 and "missed the 50 ms deadline" in warnings[0], r.stderr
+    events = [json.loads(x) for x in (out / "events.jsonl").read_text().splitlines()]
+    assert [e["warning"] for e in events if e["event"] == "warning"] == [warnings[0].removeprefix("cosim: warning: ")]

@@ -144,3 +144,29 @@ def test_goal_check_parks_an_av_only_at_its_spot_and_slow(tmp_path):
         still = AV.at("av0", spot.id, np.array(make_state(spot.x + 0.1, spot.y, 0.2, spot.h + np.pi)), scen.vehicle)
         goals.check(still, 12, 1.2)
     assert not fast.reached and still.reached and still.time_to_goal == 1.2
+
+
+def test_demand_backlog_is_recorded_and_told_once_per_flow(tmp_path):
+    from cosim.run.metrics import Backlog
+
+    told = []
+    with Recorder(tmp_path / "r") as rec:
+        backlog = Backlog(rec, told.append)
+        pending = [f"flow0_car_east.{i}" for i in range(8)] + ["flow1_car_west.0"]
+        backlog.check(50, 5.0, pending)
+        backlog.check(100, 10.0, pending + ["flow0_car_east.9"])
+    lines = (tmp_path / "r" / "events.jsonl").read_text().splitlines()
+    assert len(told) == 1 and "flow0_car_east" in told[0] and "8 vehicles" in told[0]
+    assert len(lines) == 1 and '"demand_backlog"' in lines[0] and '"pending": 8' in lines[0]
+
+
+def test_strict_json_never_writes_nan(tmp_path):
+    import json
+
+    from cosim.recorder import strict_json, write_json_atomic
+
+    write_json_atomic(tmp_path / "x.json", {"a": float("nan"), "b": [1.0, float("inf")], "c": np.float64(2.5)})
+    text = (tmp_path / "x.json").read_text()
+    assert "NaN" not in text and "Infinity" not in text
+    assert json.loads(text) == {"a": None, "b": [1.0, None], "c": 2.5}
+    assert strict_json({"k": 1}) == '{"k": 1}'
