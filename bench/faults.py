@@ -11,7 +11,7 @@ row says how many hostile messages were sent and how many the simulator saw. A c
 trace in the run (nothing seen, no fallback, no lost controller, no stop) is marked ``NOT EXERCISED`` and
 the command exits with 1.
 
-Run: ``python bench/faults.py`` (a few minutes on 2 cores).
+Run: ``python bench/faults.py [PART-OF-A-NAME ...]`` (all cases: a few minutes on 2 cores).
 """
 
 from __future__ import annotations
@@ -214,102 +214,117 @@ def cmd(rid: str, step: int, token: str, throttle: float = 1.0, steer: float = 0
     return bus.encode(bus.Command(**base))
 
 
+def want(name: str) -> bool:
+    """Whether the case runs: every case, or those whose name contains one of the command's arguments."""
+    return not sys.argv[1:] or any(a in name for a in sys.argv[1:])
+
+
 def main() -> int:
     rows = []
     with tempfile.TemporaryDirectory() as td:
         tmp = Path(td)
         (tmp / "road2.toml").write_text(ROAD_2AV)
+        if want('controller SIGKILL'):
+            c = Case(tmp, "controller SIGKILL", steps=400)
+            c.wait_steps(50)
+            os.kill(c.controller_pid("av0"), signal.SIGKILL)
+            rows.append(c.finish())
 
-        c = Case(tmp, "controller SIGKILL", steps=400)
-        c.wait_steps(50)
-        os.kill(c.controller_pid("av0"), signal.SIGKILL)
-        rows.append(c.finish())
+        if want('controller hung 2 s (SIGSTOP)'):
+            c = Case(tmp, "controller hung 2 s (SIGSTOP)", "--deadline-ms", "100", steps=300)
+            c.wait_steps(30)
+            pid = c.controller_pid("av1")
+            os.kill(pid, signal.SIGSTOP)
+            time.sleep(2.0)
+            os.kill(pid, signal.SIGCONT)
+            rows.append(c.finish())
 
-        c = Case(tmp, "controller hung 2 s (SIGSTOP)", "--deadline-ms", "100", steps=300)
-        c.wait_steps(30)
-        pid = c.controller_pid("av1")
-        os.kill(pid, signal.SIGSTOP)
-        time.sleep(2.0)
-        os.kill(pid, signal.SIGCONT)
-        rows.append(c.finish())
+        if want('controller slow: 500 ms every 10th step'):
+            c = Case(
+                tmp,
+                "controller slow: 500 ms every 10th step",
+                "--controller",
+                "slow",
+                steps=200,
+                env={"COSIM_SLOW_EVERY": "10", "COSIM_SLOW_MS": "500"},
+            )
+            rows.append(c.finish())
 
-        c = Case(
-            tmp,
-            "controller slow: 500 ms every 10th step",
-            "--controller",
-            "slow",
-            steps=200,
-            env={"COSIM_SLOW_EVERY": "10", "COSIM_SLOW_MS": "500"},
-        )
-        rows.append(c.finish())
+        if want('controller raises every 10th step'):
+            c = Case(tmp, "controller raises every 10th step", "--controller", "crash", steps=200)
+            rows.append(c.finish())
 
-        c = Case(tmp, "controller raises every 10th step", "--controller", "crash", steps=200)
-        rows.append(c.finish())
+        if want('controller killed, then restarted'):
+            c = Case(tmp, "controller killed, then restarted", steps=5000)
+            c.wait_steps(30)
+            tok = c.token("av0")
+            os.kill(c.controller_pid("av0"), signal.SIGKILL)
+            c.wait_steps(c.steps_done() + 30)
+            again = subprocess.Popen(
+                [sys.executable, "-m", "cosim", "controller", "--run", c.rid, "--av", "av0", "--connect", c.ep],
+                env={**os.environ, "COSIM_TOKEN": tok},
+            )
+            rows.append(c.finish())
+            again.wait(timeout=30)
 
-        c = Case(tmp, "controller killed, then restarted", steps=5000)
-        c.wait_steps(30)
-        tok = c.token("av0")
-        os.kill(c.controller_pid("av0"), signal.SIGKILL)
-        c.wait_steps(c.steps_done() + 30)
-        again = subprocess.Popen(
-            [sys.executable, "-m", "cosim", "controller", "--run", c.rid, "--av", "av0", "--connect", c.ep],
-            env={**os.environ, "COSIM_TOKEN": tok},
-        )
-        rows.append(c.finish())
-        again.wait(timeout=30)
+        if want('intruder without the token'):
+            c = Case(tmp, "intruder without the token", steps=1500)
+            c.wait_steps(5)
+            hostile(c, lambda k: [cmd(c.rid, j, "guess", 5.0, 0.7) for j in range(k, k + 3)], 400)
+            rows.append(c.finish())
 
-        c = Case(tmp, "intruder without the token", steps=1500)
-        c.wait_steps(5)
-        hostile(c, lambda k: [cmd(c.rid, j, "guess", 5.0, 0.7) for j in range(k, k + 3)], 400)
-        rows.append(c.finish())
+        if want('bad messages with the token'):
+            c = Case(tmp, "bad messages with the token", steps=1500)
+            c.wait_steps(5)
+            tok = c.token("av0")
+            hostile(
+                c,
+                lambda k: [
+                    b"\x00garbage",
+                    b"",
+                    cmd(c.rid, k, tok, version=bus.SCHEMA_VERSION + 1),
+                    cmd(c.rid, k, tok, throttle=float("nan")),
+                    cmd(c.rid, k, tok, steer=float("inf")),
+                    cmd(c.rid, k, tok, throttle=99.0),
+                    cmd(c.rid, k, tok, steer=-3.0),
+                    cmd("another-run", k, tok),
+                    cmd(c.rid, k, tok, av="av1"),
+                    cmd(c.rid, max(0, k - 5), tok),
+                    cmd(c.rid, k + 50, tok),
+                    cmd(c.rid, -1, tok),
+                    cmd(c.rid, k, tok, events=tuple("x" * 10_000 for _ in range(2))),
+                ],
+                300,
+            )
+            rows.append(c.finish())
 
-        c = Case(tmp, "bad messages with the token", steps=1500)
-        c.wait_steps(5)
-        tok = c.token("av0")
-        hostile(
-            c,
-            lambda k: [
-                b"\x00garbage",
-                b"",
-                cmd(c.rid, k, tok, version=bus.SCHEMA_VERSION + 1),
-                cmd(c.rid, k, tok, throttle=float("nan")),
-                cmd(c.rid, k, tok, steer=float("inf")),
-                cmd(c.rid, k, tok, throttle=99.0),
-                cmd(c.rid, k, tok, steer=-3.0),
-                cmd("another-run", k, tok),
-                cmd(c.rid, k, tok, av="av1"),
-                cmd(c.rid, max(0, k - 5), tok),
-                cmd(c.rid, k + 50, tok),
-                cmd(c.rid, -1, tok),
-                cmd(c.rid, k, tok, events=tuple("x" * 10_000 for _ in range(2))),
-            ],
-            300,
-        )
-        rows.append(c.finish())
+        if want('flood: 50k malformed messages'):
+            c = Case(tmp, "flood: 50k malformed messages", steps=1500)
+            c.wait_steps(5)
+            hostile(c, lambda k: [b"\xc1" * 64] * 500, 100)
+            rows.append(c.finish())
 
-        c = Case(tmp, "flood: 50k malformed messages", steps=1500)
-        c.wait_steps(5)
-        hostile(c, lambda k: [b"\xc1" * 64] * 500, 100)
-        rows.append(c.finish())
+        if want('SIGTERM mid-run'):
+            c = Case(tmp, "SIGTERM mid-run", steps=100000)
+            c.wait_steps(150)
+            c.proc.send_signal(signal.SIGTERM)
+            rows.append(c.finish())
 
-        c = Case(tmp, "SIGTERM mid-run", steps=100000)
-        c.wait_steps(150)
-        c.proc.send_signal(signal.SIGTERM)
-        rows.append(c.finish())
+        if want('SIGINT (Ctrl-C) mid-run'):
+            c = Case(tmp, "SIGINT (Ctrl-C) mid-run", steps=100000)
+            c.wait_steps(150)
+            c.proc.send_signal(signal.SIGINT)
+            rows.append(c.finish())
 
-        c = Case(tmp, "SIGINT (Ctrl-C) mid-run", steps=100000)
-        c.wait_steps(150)
-        c.proc.send_signal(signal.SIGINT)
-        rows.append(c.finish())
-
-        bad_routes = tmp / "bad.rou.xml"
-        bad_routes.write_text(
-            '<routes><vehicle id="late" depart="30" departLane="5"><route edges="e0 e1"/></vehicle></routes>\n'
-        )
-        sc = tmp / "sumo-fails.toml"
-        sc.write_text('route_files = ["bad.rou.xml"]\n' + ROAD_2AV)
-        c = Case(tmp, "SUMO fails mid-run (an invalid vehicle departing at t=30 s)", scenario=str(sc), steps=3000)
-        rows.append(c.finish())
+        if want('SUMO fails mid-run (an invalid vehicle departing at t=30 s)'):
+            bad_routes = tmp / "bad.rou.xml"
+            bad_routes.write_text(
+                '<routes><vehicle id="late" depart="30" departLane="5"><route edges="e0 e1"/></vehicle></routes>\n'
+            )
+            sc = tmp / "sumo-fails.toml"
+            sc.write_text('route_files = ["bad.rou.xml"]\n' + ROAD_2AV)
+            c = Case(tmp, "SUMO fails mid-run (an invalid vehicle departing at t=30 s)", scenario=str(sc), steps=3000)
+            rows.append(c.finish())
 
     print(
         "| fault | exit | status | steps | lost | fallback steps | hostile sent | seen | dropped | rejected "
