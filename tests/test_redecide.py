@@ -6,6 +6,7 @@ import re
 import shutil
 import subprocess
 import sys
+import zlib
 from collections import Counter
 
 import msgspec
@@ -16,7 +17,7 @@ pytest.importorskip("torch")
 
 from cosim import cli  # noqa: E402
 from cosim.core.bus import Command, decode, encode  # noqa: E402
-from cosim.recorder import read_bus_log  # noqa: E402
+from cosim.recorder import BUS_LOG_MAGIC, read_bus_log  # noqa: E402
 from cosim.redecide import redecide  # noqa: E402
 
 
@@ -95,12 +96,13 @@ def test_a_command_one_ulp_off_is_a_determinism_failure(run_dir, tmp_path):
     bad.mkdir()
     shutil.copy(run_dir / "config.json", bad / "config.json")
     with open(bad / "bus.log", "wb") as f:
+        f.write(BUS_LOG_MAGIC)
         for kind, step, t, av, note, payload in read_bus_log(run_dir / "bus.log"):
             if kind == "cmd" and av == "av0" and step == 8:
                 cmd = decode(payload, Command)
                 payload = encode(msgspec.structs.replace(cmd, throttle=math.nextafter(cmd.throttle, math.inf)))
             rec = msgspec.msgpack.encode((kind, step, t, av, note, payload))
-            f.write(len(rec).to_bytes(4, "little") + rec)
+            f.write(len(rec).to_bytes(4, "little") + zlib.crc32(rec).to_bytes(4, "little") + rec)
     r = cosim("redecide", bad, "--av", "av0", "--print", "--last", 9)
     assert r.returncode == 1, r.stdout + r.stderr
     assert "DIFFERENT" in [ln for ln in r.stdout.splitlines() if ln.startswith("step     8")][0]

@@ -7,6 +7,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
@@ -49,7 +50,7 @@ def cosim(*args, timeout=300):
 
 
 def run_scenario(tmp_path, name, *extra, steps=300, seed=1):
-    out = tmp_path / f"{name}-{seed}"
+    out = tmp_path / f"{Path(name).name}-{seed}"  # a scenario path names its file, not a folder beside it
     cosim(
         "run",
         name,
