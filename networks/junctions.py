@@ -20,13 +20,21 @@ from shapely.geometry import Polygon
 
 from cosim.core.dynamics import VehicleParams
 from cosim.core.errors import UserError
-from networks.network import NetSource, Network, PlainEdge, PlainNode, _sumo_env, netconvert_version, sumo_binary
+from networks.network import (
+    NetSource,
+    Network,
+    PlainEdge,
+    PlainNode,
+    _sumo_env,
+    cached_dir,
+    netconvert_version,
+    sumo_binary,
+)
 from networks.road import ROAD_SPEED
 from networks.sumonet import (
     LATERAL_RESOLUTION,
     SEGMENT_LENGTH,
     av_route,
-    cached_dir,
     graph_of,
     random_trips_of,
     sumo_network,

@@ -12,6 +12,7 @@ import os
 import shutil
 import subprocess
 import tempfile
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Literal
@@ -276,22 +277,11 @@ class Network:
         """
         if self.prebuilt is not None:
             return self.prebuilt
-        root = Path(cache_dir) if cache_dir is not None else default_cache_dir()
         nod, edg, add = self.source.nod_xml(), self.source.edg_xml(), self.source.add_xml()
         netconvert = sumo_binary("netconvert")
         parts = [nod, edg, add or "", " ".join(NETCONVERT_OPTIONS), netconvert_version(str(netconvert))]
-        key = hashlib.sha256("\0".join(parts).encode()).hexdigest()[:16]
-        out = root / f"{self.name}-{key}"
-        built = BuiltNetwork(
-            out / f"{self.name}.net.xml",
-            (out / f"{self.name}.add.xml",) if add is not None else (),
-            self.lateral_resolution,
-        )
-        if (out / "BUILT").exists():
-            return built
-        root.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{self.name}-", dir=root))
-        try:
+
+        def make(tmp: Path) -> None:
             (tmp / f"{self.name}.nod.xml").write_text(nod)
             (tmp / f"{self.name}.edg.xml").write_text(edg)
             if add is not None:
@@ -308,22 +298,47 @@ class Network:
                 msg = f"netconvert failed for network {self.name!r}: {' '.join(cmd)}\n{res.stderr}"
                 raise RuntimeError(msg)
             (tmp / "netconvert.log").write_text(res.stdout + res.stderr)
-            (tmp / "BUILT").write_text(" ".join(cmd) + "\n")
-            if out.exists() and not (out / "BUILT").exists():
-                # Left over by a build that died before it finished: move it aside, then drop it.
-                stale = Path(tempfile.mkdtemp(prefix=f".stale-{self.name}-", dir=root))
-                out.rename(stale / "old")
-                shutil.rmtree(stale, ignore_errors=True)
-            try:
-                tmp.rename(out)
-            except OSError:
-                # Another process built the same source meanwhile; its files are identical.
-                if not (out / "BUILT").exists():
-                    raise
-        finally:
-            if tmp.exists():
-                shutil.rmtree(tmp, ignore_errors=True)
-        return built
+
+        out = cached_dir(self.name, parts, make, cache_dir)
+        return BuiltNetwork(
+            out / f"{self.name}.net.xml",
+            (out / f"{self.name}.add.xml",) if add is not None else (),
+            self.lateral_resolution,
+        )
+
+
+def cached_dir(name: str, key_parts: list[str], make: Callable[[Path], None], cache_dir: Path | None = None) -> Path:
+    """Return ``<cache>/<name>-<hash of key_parts>``, made by ``make(tmp_dir)`` once.
+
+    ``make`` fills a fresh temporary folder that is then renamed into place, so a reader never sees a half
+    build and concurrent builders of the same key agree (their files are identical). ``cache_dir`` defaults
+    to ``$COSIM_CACHE`` or ``~/.cache/cosim/networks``.
+    """
+    root = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    key = hashlib.sha256("\0".join(key_parts).encode()).hexdigest()[:16]
+    out = root / f"{name}-{key}"
+    if (out / "BUILT").exists():
+        return out
+    root.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{name}-", dir=root))
+    try:
+        make(tmp)
+        (tmp / "BUILT").write_text("\n".join(key_parts[-2:]) + "\n")
+        if out.exists() and not (out / "BUILT").exists():
+            # Left over by a build that died before it finished: move it aside, then drop it.
+            stale = Path(tempfile.mkdtemp(prefix=f".stale-{name}-", dir=root))
+            out.rename(stale / "old")
+            shutil.rmtree(stale, ignore_errors=True)
+        try:
+            tmp.rename(out)
+        except OSError:
+            # Another process built the same key meanwhile; its files are identical.
+            if not (out / "BUILT").exists():
+                raise
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+    return out
 
 
 def parking_area_id(spot_id: str) -> str:

@@ -22,7 +22,6 @@ import math
 import shutil
 import subprocess
 import sys
-import tempfile
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -41,7 +40,7 @@ from networks.network import (
     NetSource,
     Network,
     _sumo_env,
-    default_cache_dir,
+    cached_dir,
     netconvert_version,
     sumo_binary,
 )
@@ -66,31 +65,6 @@ def _run(cmd: list[str], cwd: Path, what: str) -> subprocess.CompletedProcess:
     if res.returncode != 0:
         raise RuntimeError(f"{what} failed: {' '.join(cmd)}\n{res.stderr[-2000:]}")
     return res
-
-
-def cached_dir(name: str, key_parts: list[str], make: Any, cache_dir: Path | None = None) -> Path:
-    """Return ``<cache>/<name>-<hash of key_parts>``, made by ``make(tmp_dir)`` once (atomic rename)."""
-    root = Path(cache_dir) if cache_dir is not None else default_cache_dir()
-    key = hashlib.sha256("\0".join(key_parts).encode()).hexdigest()[:16]
-    out = root / f"{name}-{key}"
-    if (out / "BUILT").exists():
-        return out
-    root.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{name}-", dir=root))
-    try:
-        make(tmp)
-        (tmp / "BUILT").write_text("\n".join(key_parts[-2:]) + "\n")
-        if out.exists() and not (out / "BUILT").exists():
-            shutil.rmtree(out, ignore_errors=True)
-        try:
-            tmp.rename(out)
-        except OSError:
-            if not (out / "BUILT").exists():
-                raise
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
-    return out
 
 
 def unmarked_net(name: str, net_file: Path, cache_dir: Path | None = None) -> Path:
