@@ -39,12 +39,12 @@ def latency(ctrl, obs, n: int) -> tuple[float, float, float, float]:
 
 VARIANTS = {
     "default": {},
-    "horizon 16": {"horizon": 16},
+    "horizon 16": {"horizon_s": 3.2},
     "fewer candidates (32 prior, 24 local)": {"n_prior": 32, "n_local": 24},
     "no two-phase manoeuvres": {"two_phase": False},
-    "10 steps x 0.4 s (requery 2)": {"horizon": 10, "plan_step": 4, "requery": 2},
-    "horizon 16, 24 prior, 16 local": {"horizon": 16, "n_prior": 24, "n_local": 16},
-    "the last, no two-phase manoeuvres": {"horizon": 16, "n_prior": 24, "n_local": 16, "two_phase": False},
+    "10 steps x 0.4 s (requery 2)": {"horizon_s": 4.0, "plan_step_s": 0.4, "requery_s": 0.8},
+    "horizon 16, 24 prior, 16 local": {"horizon_s": 3.2, "n_prior": 24, "n_local": 16},
+    "the last, no two-phase manoeuvres": {"horizon_s": 3.2, "n_prior": 24, "n_local": 16, "two_phase": False},
 }
 """Cheaper AIF settings for ``--variants`` (AIFConfig fields); docs/performance.md says why none is the default."""
 
@@ -150,7 +150,7 @@ def main() -> None:
     m = MPCConfig()
     for name, ctrl, work in (("aif", a, lambda: f"{len(a.last.G)} candidates x {a.last_rollout[0].shape[1]} steps"),
                              ("mpc", MPPIController(0, m),
-                              lambda: f"{m.samples} x {m.horizon} x {m.iterations} iterations")):
+                              lambda: f"{m.samples} x {m.horizon_s} s x {m.iterations} iterations")):
         p50, p99, lo, cpu = latency(ctrl, obs, args.n)
         print(f"{name}: p50 {p50:.2f} p99 {p99:.2f} min {lo:.2f} ms, CPU {cpu:.2f} ms per decision ({work()})")
     if args.breakdown:

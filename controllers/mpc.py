@@ -26,8 +26,8 @@ from cosim.core.dynamics import braking_action, rollout
 class MPCConfig:
     """MPPI settings."""
 
-    horizon: int = 20
-    """Planning horizon T [steps]."""
+    horizon_s: float = 2.0
+    """Planning horizon [s]: T = round(horizon_s / dt) control periods, at least 1 (20 at 0.1 s)."""
     samples: int = 256
     """Sampled action sequences per iteration."""
     iterations: int = 2
@@ -57,15 +57,19 @@ class MPPIController(Controller):
 
     def reset(self, obs: Observation) -> None:
         """Forget the plan."""
-        self.plan = np.zeros((self.cfg.horizon, 2))
+        self.plan = np.zeros((self.horizon(obs.dt), 2))
         self.prev_action = np.zeros(2)
+
+    def horizon(self, dt: float) -> int:
+        """The horizon in control periods of ``dt`` [s]."""
+        return max(1, round(self.cfg.horizon_s / dt))
 
     def act(self, obs: Observation) -> Action:
         """One MPPI decision."""
         cfg = self.cfg
         ego = ego_of(obs)
         p = params_of(obs)
-        if self.plan is None:
+        if self.plan is None or len(self.plan) != self.horizon(obs.dt):
             self.reset(obs)
         if cfg.hold_when_parked and (a := hold(obs, ego, p)) is not None:
             self.prev_action = a
@@ -74,7 +78,7 @@ class MPPIController(Controller):
         low, high = p.action_low, p.action_high
         std = np.asarray(cfg.noise_std)
         plan = self.plan
-        T, N = cfg.horizon, cfg.samples
+        T, N = len(plan), cfg.samples
         s0 = np.broadcast_to(ego, (N, 5))
         for _ in range(cfg.iterations):
             eps = ar1_recursion(self.rng.standard_normal((N, T, 2)), cfg.noise_corr)

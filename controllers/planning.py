@@ -22,7 +22,8 @@ from cosim.core.dynamics import VehicleParams, braking_action
 
 def hold(obs: Observation, ego: np.ndarray, p: VehicleParams) -> np.ndarray | None:
     """The braking action once the AV is in its spot within :data:`~controllers.preference.HOLD_TOL`, else ``None``."""
-    if obs.goal_kind == "spot" and in_spot(ego, np.asarray(obs.goal, dtype=float), *HOLD_TOL):
+    if obs.goal_kind == "spot" and in_spot(ego, np.asarray(obs.goal, dtype=float), *HOLD_TOL,
+                                             direction=obs.place.direction):
         return braking_action(ego, p, obs.dt)
     return None
 

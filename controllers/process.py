@@ -106,6 +106,8 @@ def main(cfg: ControllerProcessConfig) -> int:
                         ctrl.reset(obs)
                     try:
                         a = ctrl.act(obs)
+                    except UserError as e:  # the run asks what the controller cannot do (e.g. another period)
+                        raise UserError(f"--controller {cfg.controller} on {av}: {e}") from None
                     except Exception as e:  # the simulator falls back for this step; keep serving
                         print(
                             f"cosim controller: {cfg.controller} failed on {av} step {obs.step}: {e!r}", file=sys.stderr

@@ -17,9 +17,9 @@ import numpy as np
 
 from controllers.base import Controller
 from controllers.preference import in_spot
-from cosim.core.bus import SCHEMA_VERSION, Observation, Vehicle, VehicleSpec
+from cosim.core.bus import SCHEMA_VERSION, Observation, Place, Vehicle, VehicleSpec
 from cosim.core.dynamics import VehicleParams, speed, step, wrap_angle
-from networks.geometry import Lot, Spot, boundary_coords, vehicle_polygon
+from networks.geometry import Lot, Spot, boundary_coords, lot_place, vehicle_polygon
 
 
 class GoalSeekingPredictor:
@@ -80,13 +80,15 @@ class EpisodeResult:
 
 
 def make_observation(lot: Lot, ego: np.ndarray, goal: Spot | tuple[float, float, float], others: list[Vehicle],
-                     k: int, dt: float, p: VehicleParams, goal_kind: str = "spot", av: str = "av0") -> Observation:
-    """An :class:`Observation` for an AV in ``lot`` at step ``k``."""
+                     k: int, dt: float, p: VehicleParams, goal_kind: str = "spot", av: str = "av0",
+                     direction: str = "either") -> Observation:
+    """An :class:`Observation` for an AV in ``lot`` at step ``k`` (with the spot's place when ``goal`` is a Spot)."""
     g = (goal.x, goal.y, goal.h) if isinstance(goal, Spot) else tuple(goal)
     spec = VehicleSpec(p.length, p.width, p.wheelbase, p.max_accel, p.max_steer, p.max_speed, p.max_reverse_speed)
     boundary = tuple((float(x), float(y)) for x, y in boundary_coords(lot.boundary))
+    place = lot_place(lot, goal, direction) if isinstance(goal, Spot) and goal_kind == "spot" else Place()
     return Observation(SCHEMA_VERSION, "test", k, k * dt, dt, av, tuple(float(c) for c in ego), g, goal_kind,
-                       boundary, tuple(others), spec)
+                       boundary, tuple(others), spec, place=place)
 
 
 def parked_cars(spots: list[Spot], p: VehicleParams) -> list[Vehicle]:

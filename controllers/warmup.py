@@ -5,6 +5,7 @@ from __future__ import annotations
 from controllers.base import Controller
 from cosim.core.bus import SCHEMA_VERSION, Observation, Vehicle, VehicleSpec
 from cosim.core.dynamics import VehicleParams
+from networks.geometry import lot_place, parking_lot
 
 
 def warm_up(ctrl: Controller, decisions: int = 3) -> None:
@@ -22,7 +23,7 @@ def warm_up(ctrl: Controller, decisions: int = 3) -> None:
     av = Vehicle("warm-av", "av", 16.0, 14.0, -1.0, 0.0, 3.1416, p.length, p.width, path, 0.2, 0.2)
     obs = Observation(SCHEMA_VERSION, "warm-up", 0, 0.0, 0.1, "warm", (10.0, 9.5, 1.0, 0.0, 0.0),
                       (10.5, 2.75, -1.5708), "spot", ((0.0, 0.0), (21.0, 0.0), (21.0, 19.0), (0.0, 19.0)),
-                      (car, av), spec)
+                      (car, av), spec, place=lot_place(parking_lot("warm-up", 3), "B1"))
     ctrl.reset(obs)
     for _ in range(decisions):
         ctrl.act(obs)

@@ -17,6 +17,7 @@ Example::
     id = "av0"
     goal = "B1"          # a spot id, or "exit" on a road (drive every segment to the end)
     start = "random"     # or { x = 5.0, y = 9.5, h = 0.0, speed = 1.0 }
+    direction = "either" # in the spot: "either" way, "forward" (nose-in) or "reverse" (tail-in)
 
     [[parked]]
     spot = "B0"
@@ -35,6 +36,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from cosim.core.bus import DIRECTIONS
 from cosim.core.dynamics import VehicleParams
 from cosim.core.errors import UserError
 from networks.demand import Flow, Parked
@@ -68,6 +70,8 @@ class AVSpec:
     """A spot id of the lot, or ``exit`` (a road: every segment to the end)."""
     start: StartPose | None = None
     """None: random inside the lot (paper Fig. 8), or the road's entry."""
+    direction: str = "either"
+    """How it ends in its spot: ``either`` way, ``forward`` (nose-in) or ``reverse`` (tail-in)."""
 
 
 @dataclass(frozen=True)
@@ -223,7 +227,7 @@ def parse(raw: dict, source: str, network_names: list[str] | None = None) -> Sce
         where = f"av[{i}]."
         if not isinstance(a, dict):
             raise r.fail(f"av[{i}]", a, "a table")
-        r.unknown(a, {"id", "goal", "start"}, where)
+        r.unknown(a, {"id", "goal", "start", "direction"}, where)
         vid = r.get(a, "id", str, where)
         if not vid or "/" in vid or "*" in vid or vid in seen:
             raise r.fail(f"{where}id", vid, "a unique, non-empty id without '/' or '*'")
@@ -240,7 +244,10 @@ def parse(raw: dict, source: str, network_names: list[str] | None = None) -> Sce
                 *(r.get(start, k, float, f"{where}start.") for k in ("x", "y", "h")),
                 r.get(start, "speed", float, f"{where}start.", 0.0),
             )
-        avs.append(AVSpec(vid, goal, pose))
+        direction = r.get(a, "direction", str, where, "either")
+        if direction not in DIRECTIONS:
+            raise r.fail(f"{where}direction", direction, " | ".join(f'"{d}"' for d in DIRECTIONS))
+        avs.append(AVSpec(vid, goal, pose, direction))
 
     parked = []
     for i, p in enumerate(r.get(raw, "parked", list, "", [])):

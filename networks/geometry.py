@@ -16,6 +16,7 @@ from numpy.typing import ArrayLike
 from shapely.geometry import Polygon, box
 from shapely.geometry.base import BaseGeometry
 
+from cosim.core.bus import Place
 from cosim.core.dynamics import wrap_angle
 
 
@@ -113,20 +114,27 @@ PARK_SPEED_TOL = 0.5
 
 
 def goal_errors(
-    x: float, y: float, h: float, goal: tuple[float, float, float], either_way: bool
+    x: float, y: float, h: float, goal: tuple[float, float, float], either_way: bool, direction: str = "forward"
 ) -> tuple[float, float]:
     """Position error [m] and heading error [rad] to a goal pose ``(x, y, h)``.
 
     ``either_way``: the goal heading counts along its axis in both directions (a spot: front-in or back-in).
+    Otherwise ``direction`` ``forward`` measures it to ``h``, ``reverse`` to ``h + pi`` (a spot tail-in).
     """
     pos = math.hypot(x - goal[0], y - goal[1])
     dh = abs(wrap_angle(h - goal[2]))
-    return pos, (min(dh, math.pi - dh) if either_way else dh)
+    if either_way:
+        return pos, min(dh, math.pi - dh)
+    return pos, (math.pi - dh if direction == "reverse" else dh)
 
 
-def parked(x: float, y: float, h: float, speed: float, spot: tuple[float, float, float]) -> bool:
-    """The success test of parking (both the simulator's and the controllers'): in the spot, on its axis, at rest."""
-    pos, dh = goal_errors(x, y, h, spot, either_way=True)
+def parked(x: float, y: float, h: float, speed: float, spot: tuple[float, float, float],
+           direction: str = "either") -> bool:
+    """The success test of parking (both the simulator's and the controllers'): in the spot, on its axis, at rest.
+
+    ``direction``: ``either`` way, nose-in ``forward`` or tail-in ``reverse`` (``spot[2]`` points aisle → space).
+    """
+    pos, dh = goal_errors(x, y, h, spot, direction == "either", direction)
     return pos <= PARK_POSITION_TOL and dh <= PARK_HEADING_TOL and abs(speed) <= PARK_SPEED_TOL
 
 
@@ -186,3 +194,24 @@ def footprints(x: ArrayLike, y: ArrayLike, h: ArrayLike, length: ArrayLike, widt
 def boundary_coords(poly: BaseGeometry) -> np.ndarray:
     """Exterior ring of a polygon as ``[n, 2]`` (closing point dropped), for the bus."""
     return np.asarray(poly.exterior.coords, dtype=float)[:-1]
+
+
+def lot_place(lot: Lot, spot: Spot | str, direction: str = "either") -> Place:
+    """The bus's :class:`~cosim.core.bus.Place` of ``spot`` (or the spot of that id).
+
+    Its polygon, its mouth (the side toward the aisle: the polygon's last two corners), the aisle and
+    ``direction``; the built-in lots have no obstacles.
+    """
+    s = lot.spot(spot) if isinstance(spot, str) else spot
+    ring = tuple((float(x), float(y)) for x, y in list(s.polygon().exterior.coords)[:-1])
+    x0, _, x1, _ = lot.boundary.bounds
+    lo, hi = lot.aisle_y - lot.aisle_width / 2, lot.aisle_y + lot.aisle_width / 2
+    return Place(ring, ring[2:4], float(lot.aisle_width), ((x0, lo), (x1, lo), (x1, hi), (x0, hi)), (), direction)
+
+
+def segment_place(seg: Segment) -> Place:
+    """The :class:`~cosim.core.bus.Place` of a road segment: its polygon, its exit edge as the mouth."""
+    e, hw = seg.exit_pose, seg.exit_width / 2
+    nx, ny = -math.sin(e.h) * hw, math.cos(e.h) * hw
+    ring = tuple((float(x), float(y)) for x, y in list(seg.polygon.exterior.coords)[:-1])
+    return Place(ring, ((e.x - nx, e.y - ny), (e.x + nx, e.y + ny)), float(seg.exit_width), ring, (), "either")

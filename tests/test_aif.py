@@ -38,7 +38,7 @@ def test_aif_parks_between_cars_deterministically():
 
 def test_predictor_is_queried_a_bounded_number_of_times():
     pred = GoalSeekingPredictor()
-    c = AIFController(0, pred, AIFConfig(horizon=20, requery=5))
+    c = AIFController(0, pred, AIFConfig(horizon_s=4.0, requery_s=1.0))
     p = VehicleParams()
     obs = make_observation(LOT, make_state(4.0, 9.5, 1.0, 0.0), SPOTS["B1"], [], 0, 0.1, p)
     c.reset(obs)
@@ -154,7 +154,7 @@ def test_the_shared_path_fits_the_bus():
 
     p = VehicleParams()
     for horizon in (20, MAX_PLAN + 6):
-        c = aif(horizon=horizon)
+        c = aif(horizon_s=horizon * 0.2)
         obs = make_observation(LOT, make_state(4.0, 9.5, 1.0, 0.0), SPOTS["B1"], [], 0, 0.1, p)
         c.reset(obs)
         a = c.act(obs)

@@ -44,7 +44,7 @@ def test_fast_heads_match_the_module(pred, which):
 
 
 def _decide(pred, plan_step, ego=(14.0, 9.5, 1.5, 2.5)):
-    c = AIFController(0, pred, AIFConfig(plan_step=plan_step))
+    c = AIFController(0, pred, AIFConfig(horizon_s=2.0 * plan_step, plan_step_s=0.1 * plan_step))
     obs = make_observation(LOT, make_state(*ego), SPOTS["B1"], parked_cars([SPOTS["B0"], SPOTS["T1"]], P), 0, 0.1, P)
     c.reset(obs)
     c.act(obs)

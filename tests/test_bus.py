@@ -57,6 +57,29 @@ def test_observation_rejects_non_finite(kw):
     assert e.value.reason == "non_finite"
 
 
+PLACE = bus.Place(spot=((8.5, 0.0), (11.5, 0.0), (11.5, 5.5), (8.5, 5.5)), mouth=((11.5, 5.5), (8.5, 5.5)),
+                  aisle_width=8.0, aisle=((0.0, 5.5), (20.0, 5.5), (20.0, 13.5), (0.0, 13.5)),
+                  obstacles=(((3.0, 3.0), (4.0, 3.0), (4.0, 4.0)),), direction="reverse")
+
+
+def test_place_round_trips_and_defaults_to_either():
+    m = make_obs(place=PLACE)
+    assert bus.decode(bus.encode(m), bus.Observation) == m
+    assert make_obs().place.direction == "either"
+
+
+@pytest.mark.parametrize("place, reason", [
+    (bus.Place(direction="sideways"), "malformed"),
+    (bus.Place(mouth=((0.0, 0.0),)), "malformed"),
+    (bus.Place(aisle_width=math.nan), "non_finite"),
+    (bus.Place(obstacles=(((0.0, math.inf), (1.0, 0.0), (1.0, 1.0)),)), "non_finite"),
+])
+def test_bad_places_are_rejected(place, reason):
+    with pytest.raises(BadMessage) as e:
+        bus.decode(bus.encode(make_obs(place=place)), bus.Observation)
+    assert e.value.reason == reason
+
+
 PLAN = ((1.2, 2.0, 0.0), (1.4, 2.0, 0.05))
 
 

@@ -31,6 +31,12 @@ def _spec():
     return st.builds(bus.VehicleSpec, *[finite] * 7)
 
 
+def _place():
+    pts = st.lists(st.tuples(finite, finite), max_size=5).map(tuple)
+    return st.builds(bus.Place, pts, st.lists(st.tuples(finite, finite), min_size=2, max_size=2).map(tuple),
+                     finite, pts, st.lists(pts, max_size=2).map(tuple), st.sampled_from(bus.DIRECTIONS))
+
+
 def valid_observation():
     return st.builds(
         bus.Observation,
@@ -47,6 +53,7 @@ def valid_observation():
         others=st.lists(_vehicle(), max_size=4).map(tuple),
         vehicle=_spec(),
         segment=st.integers(0, 1000),
+        place=_place(),
     )
 
 

@@ -20,10 +20,12 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
 from controllers.aif.config import AIFConfig
+from controllers.place import SpotPlace, spot_place
 from controllers.preference import PreferenceConfig, in_spot
 from cosim.core.bus import Observation
 from cosim.core.frames import enu_to_lot
@@ -32,6 +34,36 @@ SPOT, STAGING = "spot", "staging"
 """The target states: the goal itself, or a staging pose."""
 GROWING, UNSTUCK = "growing", "unstuck"
 """The margin states: the preference's growing margin, or none."""
+
+
+@dataclass(frozen=True)
+class Distances:
+    """The behaviour's distances [m] for one spot and AV: the config's, or derived from the place (None there)."""
+
+    approach_row: float
+    """Less than this in front of the spot's centre: in its row (half the spot's depth)."""
+    approach_lateral: float
+    """Farther than this off the spot's axis: off to the side (one and a half spot widths)."""
+    approach_aisle: float
+    """The aisle's width: farther than ``approach_row`` + this in front: in the opposite row."""
+    reentry_radius: float
+    """Getting nowhere within this of the spot's centre is ``near`` (the spot's width)."""
+    reentry_distance: float
+    """The staging pose's distance from the spot's centre toward the aisle."""
+
+    @classmethod
+    def of(cls, cfg: AIFConfig, place: SpotPlace, length: float) -> Distances:
+        """Each ``None`` of ``cfg`` derived from ``place`` and the AV's ``length`` [m] (AIFConfig's docstrings)."""
+        half = place.depth / 2
+        out = half + length / 2 + cfg.reentry_clearance  # the AV's near end this far out of the mouth
+        room = half + place.aisle - length / 2 - cfg.reentry_clearance  # its far end as far from the opposite row
+        stage = out if out <= room else half + place.aisle / 2
+        def pick(v: float | None, d: float) -> float:
+            return d if v is None else v
+
+        return cls(pick(cfg.approach_row, half), pick(cfg.approach_lateral, 1.5 * place.width),
+                   pick(cfg.approach_aisle, place.aisle), pick(cfg.reentry_radius, place.width),
+                   pick(cfg.reentry_distance, stage))
 
 
 class Dwell:
@@ -125,11 +157,12 @@ class SpotBehaviour:
                 return stage
             self._staging = None
             self.events.append({"kind": "reentry_end", "step": obs.step, "reached": t < until})
+        d = Distances.of(c, spot_place(obs), obs.vehicle.length)
         ahead, side, _ = enu_to_lot(tuple(goal), ego[0], ego[1], ego[4])  # the AV's centre in the spot's frame
-        in_row = c.approach_row > 0 and (ahead > -c.approach_row and abs(side) > c.approach_lateral
-                                         or ahead < -c.approach_row - c.approach_aisle)
+        in_row = d.approach_row > 0 and (ahead > -d.approach_row and abs(side) > d.approach_lateral
+                                         or ahead < -d.approach_row - d.approach_aisle)
         dist = float(np.hypot(ego[0] - goal[0], ego[1] - goal[1]))
-        near = dist <= c.reentry_radius
+        near = dist <= d.reentry_radius
         still = self._near_still.update(t, ego)
         if in_row:
             cause = "row"
@@ -138,7 +171,7 @@ class SpotBehaviour:
         else:
             return goal
         self._near_still.reset()
-        stage = goal - np.array([c.reentry_distance * np.cos(goal[2]), c.reentry_distance * np.sin(goal[2]), 0.0])
+        stage = goal - np.array([d.reentry_distance * np.cos(goal[2]), d.reentry_distance * np.sin(goal[2]), 0.0])
         self._staging = (stage, t + c.reentry_timeout)
         self.events.append({"kind": "reentry_start", "step": obs.step, "staging": stage.round(3).tolist(),
                             "position_error_m": round(dist, 3), "cause": cause})

@@ -78,7 +78,7 @@ class Candidates:
 
 def generate(ego: np.ndarray, goal: np.ndarray, scene: Scene, p: VehicleParams, control_dt: float,
              plan: np.ndarray, rng: np.random.Generator, pred: Any, gains: np.ndarray, noise_scale2: np.ndarray,
-             cfg: AIFConfig) -> Candidates:
+             cfg: AIFConfig, requery: int) -> Candidates:
     """Sample the candidates toward ``goal`` and roll them out.
 
     Args:
@@ -93,8 +93,9 @@ def generate(ego: np.ndarray, goal: np.ndarray, scene: Scene, p: VehicleParams, 
         gains: ``[2]`` the VFE monitor's action gains (throttle, steer).
         noise_scale2: ``[5]`` the VFE monitor's state noise variance scale per planning step.
         cfg: the controller's settings.
+        requery: planning steps between predictor queries (:meth:`AIFConfig.steps`).
     """
-    T, rq = cfg.horizon, cfg.requery
+    T, rq = len(plan), requery
     dt = scene.dt
     low, high = p.action_low, p.action_high
     K, L = cfg.n_prior, cfg.n_local

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Literal, NamedTuple
 
 from controllers.aif.efe import EFEConfig
 from controllers.aif.vfe import VFEConfig
@@ -14,17 +14,18 @@ from controllers.preference import PreferenceConfig
 class AIFConfig:
     """AIF controller settings (docs/controllers.md gives the reasons for the defaults)."""
 
-    horizon: int = 20
-    """Planning horizon T [planning steps] (T · plan_step · dt seconds)."""
-    plan_step: int = 2
-    """Control periods per planning step: rollouts advance ``plan_step · dt`` per step and hold each action
-    that long, so a horizon of T steps looks ``plan_step`` times further for the same cost."""
+    horizon_s: float = 4.0
+    """Planning horizon [s]: T = round(horizon_s / (plan_step · dt)) planning steps (:meth:`steps`)."""
+    plan_step_s: float = 0.2
+    """Planning step [s]: round(plan_step_s / dt) control periods, at least 1; rollouts advance that long per
+    step and hold each action that long, so the horizon looks further for the same cost."""
     n_prior: int = 48
     """Candidates sampled from the predictor's action distribution."""
     n_local: int = 40
     """Candidates around the previous plan."""
-    requery: int = 4
-    """Query the predictor every this many planning steps along each candidate (its action is held in between)."""
+    requery_s: float = 0.8
+    """Query the predictor every this long along each candidate [s] (round(requery_s / planning step) planning
+    steps, at least 1; its action is held in between)."""
     local_std: tuple[float, float] = (2.0, 0.35)
     """Std of the perturbations of the previous plan (throttle [m/s²], steer [rad])."""
     local_corr: float = 0.8
@@ -62,11 +63,16 @@ class AIFConfig:
     reentry_still: float = 0.3
     """Moving less than this far from where it was counts as getting nowhere for the re-entry trigger [m]:
     an AV at rest, or one fidgeting back and forth at ±0.25 m/s, but not one creeping in."""
-    reentry_radius: float = 3.0
-    """Distance of the AV's centre from the spot's centre within which getting nowhere triggers a re-entry [m]."""
-    reentry_distance: float = 6.0
-    """Staging pose: this far from the spot's centre toward the aisle, on its axis [m] (with a 5.5 m space and
-    an 8 m aisle a 4.5 m car there is clear of the space and of the opposite row)."""
+    reentry_radius: float | None = None
+    """Distance of the AV's centre from the spot's centre within which getting nowhere triggers a re-entry [m];
+    ``None``: the spot's width (beside the spot or in its mouth, not yet past a neighbour)."""
+    reentry_distance: float | None = None
+    """Staging pose: this far from the spot's centre toward the aisle, on its axis [m]; ``None``: half the spot's
+    depth + half the AV's length + ``reentry_clearance`` (the AV wholly out of the space), at most the aisle's
+    middle when the aisle is too narrow for that clearance on both sides."""
+    reentry_clearance: float = 1.0
+    """Gap between the staging AV's near end and the spot's mouth [m]: room for the neighbours' corners as the
+    AV turns in."""
     reentry_reached: tuple[float, float] = (0.6, 10.0)
     """The staging pose counts as reached within this position [m] and axis heading [deg] error (any speed)."""
     reentry_timeout: float = 10.0
@@ -76,18 +82,18 @@ class AIFConfig:
     pose all the same [s]. An AV wedged in a wrong space or askew in the aisle sits in a local minimum of the
     spot's funnel (every way out first moves it away from the spot's axis); longer than ``reentry_after``
     because far from the spot getting nowhere is mostly waiting for another car to pass."""
-    approach_row: float = 2.75
+    approach_row: float | None = None
     """Spots only: an AV whose centre is less than this far in front of its spot's centre along the spot's axis
-    (half the 5.5 m space: in the spot's row of spaces) and farther than ``approach_lateral`` to the side of
-    the axis, or in the opposite row (``approach_aisle``), heads for the staging pose first: out of the row,
-    down the aisle [m] (0: off). Driving along a row through free spaces toward the spot ends against the
-    first parked car in the way (docs/controllers.md)."""
-    approach_lateral: float = 4.5
-    """Farther than this from the spot's axis [m] (one 3 m space and a half) counts as off to the side for
-    ``approach_row``: the AV would have to cross at least one other space to reach its own."""
-    approach_aisle: float = 8.0
-    """The aisle's width [m]: farther than ``approach_row + approach_aisle`` in front of the spot's centre the AV is
-    in the opposite row of spaces and heads for the staging pose first as well."""
+    (in the spot's row of spaces) and farther than ``approach_lateral`` to the side of the axis, or in the
+    opposite row (``approach_aisle``), heads for the staging pose first: out of the row, down the aisle [m]
+    (0: off; ``None``: half the spot's depth). Driving along a row through free spaces toward the spot ends
+    against the first parked car in the way (docs/controllers.md)."""
+    approach_lateral: float | None = None
+    """Farther than this from the spot's axis [m] counts as off to the side for ``approach_row``; ``None``: one
+    and a half spot widths (the AV would have to cross at least one other space to reach its own)."""
+    approach_aisle: float | None = None
+    """Farther than ``approach_row + approach_aisle`` in front of the spot's centre the AV is in the opposite row
+    of spaces and heads for the staging pose first as well [m]; ``None``: the aisle's width."""
     reentry_lateral: float = 1.0
     """``PreferenceConfig.lateral`` while heading for a staging pose [-]: a plain distance. The spot's funnel
     (``lateral`` = 3) lines a car up with the space's sides; a staging pose is out in the aisle, and with the
@@ -114,5 +120,26 @@ class AIFConfig:
     """Prediction-error monitor and online refinement."""
 
     def __post_init__(self) -> None:
-        if self.horizon < 1 or self.n_prior < 1 or self.n_local < 0 or self.requery < 1 or self.plan_step < 1:
-            raise ValueError(f"AIFConfig: horizon, n_prior, requery, plan_step >= 1 and n_local >= 0 required: {self}")
+        if not (self.horizon_s > 0 and self.plan_step_s > 0 and self.requery_s > 0) or self.n_prior < 1 \
+                or self.n_local < 0:
+            raise ValueError(f"AIFConfig: horizon_s, plan_step_s, requery_s > 0, n_prior >= 1 and n_local >= 0 "
+                             f"required: {self}")
+
+    def steps(self, dt: float) -> Steps:
+        """The horizon, planning step and re-query interval in counts at control period ``dt`` [s].
+
+        Each is the nearest integer, at least 1 (at 0.1 s: 20 planning steps of 2 periods, re-query every 4).
+        """
+        k = max(1, round(self.plan_step_s / dt))
+        return Steps(max(1, round(self.horizon_s / (k * dt))), k, max(1, round(self.requery_s / (k * dt))))
+
+
+class Steps(NamedTuple):
+    """:meth:`AIFConfig.steps`: the seconds of the config in counts at one control period."""
+
+    horizon: int
+    """Planning steps T."""
+    plan_step: int
+    """Control periods per planning step."""
+    requery: int
+    """Planning steps between predictor queries."""

@@ -32,6 +32,14 @@ from controllers.planning import hold
 from controllers.preference import Heading, Scene
 from cosim.core.bus import MAX_PLAN, Observation
 from cosim.core.dynamics import braking_action
+from cosim.core.errors import UserError
+
+
+class PeriodMismatch(UserError):
+    """The predictor's training period differs from the run's step length: its one-step model is another.
+
+    A user error: the controller process stops with one line, the run records ``controller_lost``.
+    """
 
 
 class AIFController(Controller):
@@ -49,8 +57,9 @@ class AIFController(Controller):
         self.vfe = VFEMonitor(self.pred.state_noise_std, self.cfg.vfe, refiner)
         self.behaviour = SpotBehaviour(self.cfg)
         """Approach, re-entry and unstick states."""
-        self._n_fine = self.cfg.horizon * self.cfg.plan_step
-        self.plan = np.zeros((self._n_fine, 2))
+        self._steps = self.cfg.steps(0.1)
+        """The horizon in counts at the last observation's period (:meth:`AIFConfig.steps`)."""
+        self.plan = np.zeros((self._steps.horizon * self._steps.plan_step, 2))
         """The chosen sequence at the control period (each planning step's action repeated)."""
         self.prev_action = np.zeros(2)
         self.prev_ego: np.ndarray | None = None
@@ -75,7 +84,8 @@ class AIFController(Controller):
 
     def reset(self, obs: Observation) -> None:
         """Forget the plan and the last transition (the refined model is kept)."""
-        self.plan = np.zeros((self._n_fine, 2))
+        self._steps = self.cfg.steps(obs.dt)
+        self.plan = np.zeros((self._steps.horizon * self._steps.plan_step, 2))
         self.prev_action = np.zeros(2)
         self.prev_ego = None
         self.behaviour.reset()
@@ -83,6 +93,10 @@ class AIFController(Controller):
     def act(self, obs: Observation) -> Action:
         """One decision: VFE update, candidate rollouts, argmin/softmax of G."""
         cfg = self.cfg
+        trained = getattr(self.pred.pred, "dt", None)
+        if trained is not None and abs(float(trained) - float(obs.dt)) > 1e-9:
+            raise PeriodMismatch(f"the predictor was trained at a {float(trained):g} s period, the run steps "
+                                 f"{float(obs.dt):g} s (train one at the run's step length)")
         ego, p = ego_of(obs), params_of(obs)
         goal = np.asarray(obs.goal, dtype=float)
         if self.prev_ego is not None:
@@ -91,7 +105,10 @@ class AIFController(Controller):
         if cfg.hold_when_parked and (a := hold(obs, ego, p)) is not None:
             self.prev_action = a
             return Action(float(a[0]), float(a[1]))
-        k = cfg.plan_step
+        if (st := cfg.steps(obs.dt)) != self._steps:  # another period than the last: the plan in its counts
+            self._steps = st
+            self.plan = np.zeros((st.horizon * st.plan_step, 2))
+        k = self._steps.plan_step
         dt = k * obs.dt
         goal, pref = self.behaviour.plan_for(ego, goal, obs)
         scene = Scene.from_observation(obs, pref.max_others, dt, goal)
@@ -99,7 +116,8 @@ class AIFController(Controller):
         # of k control periods
         noise_scale2 = (self.vfe.noise_std / np.maximum(self.vfe.noise_std0, 1e-9)) ** 2 * k
         gains = self.vfe.gains
-        c = generate(ego, goal, scene, p, obs.dt, self.plan[::k], self.rng, self.pred, gains, noise_scale2, cfg)
+        c = generate(ego, goal, scene, p, obs.dt, self.plan[::k], self.rng, self.pred, gains, noise_scale2, cfg,
+                     self._steps.requery)
         prior_nll = action_nll(c.actions[:, 0], c.prior_mean, c.prior_std)  # −log p(a_0 | S_0; φ)
         res = expected_free_energy(c.states, c.actions, self.prev_action, scene, pref, cfg.efe, c.noise_var,
                                    prior_nll, float(gains[1]), Heading.of(c.states, *c.heading))

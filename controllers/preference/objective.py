@@ -3,7 +3,7 @@
 ``-log C_β(S) = -β R(S) + c`` with the reward of eq. 30 made bounded and physical::
 
     R(S_τ, a_τ) = - λ_goal    · d_goal(S_τ)                       funnel distance to the goal [m]
-                  - λ_heading · e_h(S_τ) · exp(-d / r_heading)    heading error to the spot axis (either way)
+                  - λ_heading · e_h(S_τ) · exp(-d / r_heading)    heading error to the spot axis (or its direction)
                   - λ_speed   · |v_τ| · exp(-d / r_speed)         come to rest in a spot
                   - λ_lot     · max(0, |v_τ| - v_lot)²             the lot's speed limit
                   - λ_safety  · Σ_o φ(c_o(S_τ) - κ σ_pos)         clearance to other vehicles
@@ -86,6 +86,7 @@ def reward(
         cfg.lateral, cfg.progress, cfg.exit_lateral, cfg.exit_lateral_radius, cfg.overspeed,
         min(p.max_speed, cfg.cruise_speed), cfg.margin, cfg.boundary_margin, cfg.safety, cfg.infeasible,
         cfg.infeasible_gap, cfg.collide, cfg.smooth, p.max_accel, p.max_steer, gx, gy, gh, np.cos(gh), np.sin(gh),
+        float(scene.directed),
     ], dtype=float)
     n = c_raw.shape[-1]
     out = np.empty(lead)
@@ -120,7 +121,7 @@ def _reward_rows(st, act, v, shrink, c_b_raw, prev, c_raw, grow, mob, spot, infe
     bit (``tests/test_compiled.py``); ``w`` holds the weights in the order :func:`reward` lists them.
     """
     (goal, k_head, r_head, k_speed, r_speed, k_lot, v_lot, lateral, progress, k_exit, r_exit, k_over, v_c,
-     margin, b_margin, safety, k_inf, inf_gap, collide, smooth, max_a, max_s, gx, gy, gh, cg, sg) = w
+     margin, b_margin, safety, k_inf, inf_gap, collide, smooth, max_a, max_s, gx, gy, gh, cg, sg, directed) = w
     n = c_raw.shape[2]
     hinge = np.empty(n)
     for b in range(st.shape[0]):
@@ -133,6 +134,8 @@ def _reward_rows(st, act, v, shrink, c_b_raw, prev, c_raw, grow, mob, spot, infe
             if spot:
                 d = math.hypot(cg * dx + sg * dy, lateral * (cg * dy - sg * dx))
                 e_h = abs(math.sin(dh))
+                if directed and abs(dh) > 0.5 * math.pi:  # the wrong way round: 1 at 90°, 2 at 180°
+                    e_h = 2.0 - e_h
                 r = -goal * d - k_head * e_h * math.exp(-d / r_head)
                 r = r - k_speed * vb * math.exp(-d / r_speed)
                 over = max(0.0, vb - v_lot)
@@ -207,10 +210,14 @@ def in_spot(
     pos_tol: float = PARK_POSITION_TOL,
     heading_tol_deg: float = math.degrees(PARK_HEADING_TOL),
     speed_tol: float = PARK_SPEED_TOL,
+    direction: str = "either",
 ) -> bool:
-    """The simulator's success test (:func:`networks.geometry.parked`), with tolerances a controller may tighten."""
+    """The simulator's success test (:func:`networks.geometry.parked`), with tolerances a controller may tighten.
+
+    ``direction``: ``either`` way along the axis, ``forward`` (heading ``goal[2]``) or ``reverse`` (tail-in).
+    """
     s = np.asarray(state, dtype=float)
-    d, e = goal_errors(s[0], s[1], s[4], tuple(goal), either_way=True)
+    d, e = goal_errors(s[0], s[1], s[4], tuple(goal), direction == "either", direction)
     return d <= pos_tol and math.degrees(e) <= heading_tol_deg and abs(float(speed(s))) <= speed_tol
 
 

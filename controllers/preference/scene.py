@@ -46,6 +46,9 @@ class Scene:
     """Exits only: the segment's side walls as edge start/end points, ``(left_a, left_b, right_a,
     right_b)``, counter-clockwise (inside on the left of each edge). The entry and exit edges are open
     (:func:`road_walls`): a segment is a lot whose far side is the way on."""
+    directed: bool = False
+    """A spot goal with a direction (``Place.direction`` not ``either``): ``goal[2]`` is the heading to end
+    with (the spot's axis, reversed for ``reverse``) and the wrong way round costs more than sideways."""
 
     @classmethod
     def from_observation(cls, obs: Observation, max_others: int = 8, dt: float | None = None,
@@ -77,9 +80,13 @@ class Scene:
         bnd = tuple(map(tuple, obs.boundary))
         a, b, convex = cached_edges(bnd)
         walls = cached_walls(bnd, tuple(obs.goal)) if obs.goal_kind == "exit" else None
+        own = goal is None or np.array_equal(goal, obs.goal)  # the goal itself, not a staging pose
         goal = np.asarray(obs.goal if goal is None else goal, dtype=float)
+        directed = own and obs.goal_kind == "spot" and obs.place.direction != "either"
+        if directed and obs.place.direction == "reverse":
+            goal = np.array([goal[0], goal[1], goal[2] + np.pi])
         dt = float(obs.dt if dt is None else dt)
-        return cls(goal, obs.goal_kind == "spot", p, dt, others, a, b, convex, mobile, plans, walls)
+        return cls(goal, obs.goal_kind == "spot", p, dt, others, a, b, convex, mobile, plans, walls, directed)
 
     def other_poses(self, T: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The others' centres and headings at ``τ dt``, τ = 1..T: ``x, y, h``, each ``[T, n]``.

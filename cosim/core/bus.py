@@ -27,8 +27,11 @@ import msgspec
 
 from cosim.core.errors import BadMessage, UserError
 
-SCHEMA_VERSION = 2
-"""Bumped on every incompatible change of a message struct (2: intended paths, ``plan``)."""
+SCHEMA_VERSION = 3
+"""Bumped on every incompatible change of a message struct (3: the place, :class:`Place`)."""
+
+DIRECTIONS = ("either", "forward", "reverse")
+"""How an AV may end in its spot: either way along the axis, nose-in (``forward``) or tail-in (``reverse``)."""
 
 MAX_PLAN = 64
 """Most poses a command's (and so an observed vehicle's) ``plan`` may carry."""
@@ -68,6 +71,27 @@ class VehicleSpec(msgspec.Struct, array_like=True, frozen=True):
     max_reverse_speed: float
 
 
+Point = tuple[float, float]
+"""A point ``(x, y)`` [m]."""
+
+
+class Place(msgspec.Struct, array_like=True, frozen=True):
+    """The static structure around the AV's goal: what the controller derives its distances from."""
+
+    spot: tuple[Point, ...] = ()
+    """The goal spot's polygon [m] (a lot); on a road the segment's polygon."""
+    mouth: tuple[Point, ...] = ()
+    """The two corners of the spot's side open to the aisle [m] (a road: the exit edge's)."""
+    aisle_width: float = 0.0
+    """Width of the aisle in front of the spot [m] (a road: the exit edge's width)."""
+    aisle: tuple[Point, ...] = ()
+    """The aisle's polygon [m] (a road: the segment's)."""
+    obstacles: tuple[tuple[Point, ...], ...] = ()
+    """Static obstacles inside the drivable area other than vehicles, as polygons [m]."""
+    direction: str = "either"
+    """One of :data:`DIRECTIONS`: which way round the AV ends in its spot (``either`` on roads)."""
+
+
 class Observation(msgspec.Struct, frozen=True, tag="obs"):
     """What one AV observes at the start of step ``step`` (sim time ``t``)."""
 
@@ -84,14 +108,16 @@ class Observation(msgspec.Struct, frozen=True, tag="obs"):
     goal: tuple[float, float, float]
     """Goal pose ``(x, y, h)``: the assigned spot, or the current segment's exit."""
     goal_kind: str
-    """``spot``: park there, heading either way along the axis (front-in or back-in), speed ≈ 0.
-    ``exit``: a segment's exit, drive through it along ``h``."""
+    """``spot``: park there along the axis (``h`` points from the aisle into the space; which way round is
+    ``place.direction``), speed ≈ 0. ``exit``: a segment's exit, drive through it along ``h``."""
     boundary: tuple[tuple[float, float], ...]
     """Drivable area (lot walls or segment) as polygon vertices [m]."""
     others: tuple[Vehicle, ...]
     vehicle: VehicleSpec
     segment: int = 0
     """Index of the road segment the AV is in (0 in a lot)."""
+    place: Place = msgspec.field(default_factory=Place)
+    """The goal's spot, mouth and aisle, the static obstacles and the goal's direction."""
 
 
 class Command(msgspec.Struct, frozen=True, tag="cmd"):
@@ -148,6 +174,15 @@ def _plan_ok(plan: tuple[tuple[float, float, float], ...], plan_dt: float) -> bo
     return _finite(c for p in plan for c in p)
 
 
+def _place_ok(p: Place) -> bool:
+    """A place is finite, its mouth two corners or none, its direction one of :data:`DIRECTIONS`."""
+    if p.direction not in DIRECTIONS or len(p.mouth) not in (0, 2):
+        raise BadMessage("malformed", f"place with direction {p.direction!r} and {len(p.mouth)} mouth corners "
+                                      f"(expected one of {DIRECTIONS} and 2 corners or none)")
+    pts = (*p.spot, *p.mouth, *p.aisle, *(q for o in p.obstacles for q in o))
+    return math.isfinite(p.aisle_width) and _finite(c for q in pts for c in q)
+
+
 def decode(data: bytes, kind: type[Observation] | type[Command]) -> Any:
     """Decode and validate a message of type ``kind``.
 
@@ -170,6 +205,7 @@ def decode(data: bytes, kind: type[Observation] | type[Command]) -> Any:
             and _finite(c for p in msg.boundary for c in p)
             and _finite(c for o in msg.others for c in (o.x, o.y, o.vx, o.vy, o.h, o.length, o.width, o.plan_t0))
             and all(_plan_ok(o.plan, o.plan_dt) for o in msg.others)
+            and _place_ok(msg.place)
         )
     if not ok:
         raise BadMessage("non_finite", "NaN or inf in a numeric field")

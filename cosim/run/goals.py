@@ -30,10 +30,12 @@ class Goals:
         return (e.x, e.y, e.h), "exit"
 
     def errors(self, av: AV) -> tuple[float, float]:
-        """Position [m] and heading [rad] error to the goal pose (a spot either way round)."""
+        """Position [m] and heading [rad] error to the goal pose (a spot the AV's ``direction`` round)."""
         goal, kind = self.pose(av)
         s = av.plant.state
-        return goal_errors(s[0], s[1], s[4], goal, either_way=kind == "spot")
+        if kind != "spot":
+            return goal_errors(s[0], s[1], s[4], goal, either_way=False)
+        return goal_errors(s[0], s[1], s[4], goal, av.direction == "either", av.direction)
 
     def segments_done(self, av: AV) -> int:
         """Road segments the AV has completed (0 in a lot)."""
@@ -46,7 +48,7 @@ class Goals:
         s = av.plant.state
         if self.net.kind == "lot":
             pos, dh = self.errors(av)
-            if parked(s[0], s[1], s[4], dynamics.speed_one(s), self.pose(av)[0]):
+            if parked(s[0], s[1], s[4], dynamics.speed_one(s), self.pose(av)[0], av.direction):
                 self._reached(av, k)
                 self.rec.event(
                     "goal_reached",

@@ -7,11 +7,12 @@ from typing import Any
 import numpy as np
 
 from cosim import sumo
-from cosim.core.bus import SCHEMA_VERSION, Observation, Vehicle, VehicleSpec
+from cosim.core.bus import SCHEMA_VERSION, Observation, Place, Vehicle, VehicleSpec
 from cosim.run.area import Area
 from cosim.run.goals import Goals
 from cosim.run.vehicles import AV
 from cosim.run.world import WorldView
+from networks.geometry import lot_place, segment_place
 from networks.segmenter import lot_view
 
 REACH = 60.0
@@ -21,6 +22,13 @@ REACH = 60.0
 def vehicle_spec(v: Any) -> VehicleSpec:
     """The AVs' parameters as an observation carries them (every AV of a scenario shares them)."""
     return VehicleSpec(v.length, v.width, v.wheelbase, v.max_accel, v.max_steer, v.max_speed, v.max_reverse_speed)
+
+
+def place_of(net: Any, av: AV) -> Place:
+    """The static place around ``av``'s goal: its spot, mouth and aisle (a lot) or its segment and exit edge."""
+    if net.kind == "lot":
+        return lot_place(net.lot, av.goal_name, av.direction)
+    return segment_place(net.segments[min(av.segment, len(net.segments) - 1)])
 
 
 class Observer:
@@ -33,6 +41,7 @@ class Observer:
         self.spec = spec
         self.run_id = run_id
         self.dt = dt
+        self._places: dict[tuple[str, int], Place] = {}
 
     def build(self, av: AV, k: int, view: WorldView, avs: dict[str, AV]) -> Observation:
         """What ``av`` sees at step ``k``: the world of ``view`` plus the other AVs SUMO has, with their plans."""
@@ -71,4 +80,12 @@ class Observer:
             tuple(others),
             self.spec,
             av.segment,
+            self._place(av),
         )
+
+    def _place(self, av: AV) -> Place:
+        """:func:`place_of`, once per AV and segment (it is static)."""
+        key = (av.id, av.segment)
+        if key not in self._places:
+            self._places[key] = place_of(self.net, av)
+        return self._places[key]

@@ -123,7 +123,7 @@ def insert_avs(sim: Any, scen: Scenario, net: Any, rng: np.random.Generator) -> 
     avs: dict[str, AV] = {}
     for i, a in enumerate(scen.avs):
         sim.add_vehicle(a.id, "av_route", "av", depart_pos=5.0 + 5.5 * i)
-        avs[a.id] = AV.at(a.id, a.goal, starts[a.id], scen.vehicle)
+        avs[a.id] = AV.at(a.id, a.goal, starts[a.id], scen.vehicle, a.direction)
     for k in range(WARMUP_STEPS + INSERT_RETRY_STEPS):
         if k >= WARMUP_STEPS and all(a in sim.ids() for a in avs):
             break

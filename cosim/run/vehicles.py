@@ -84,8 +84,11 @@ class AV:
     """At its goal (a road: past the last segment's exit)."""
     time_to_goal: float | None = None
     """Sim time it reached its goal [s]."""
+    direction: str = "either"
+    """Which way round it ends in its spot: ``either``, ``forward`` (nose-in), ``reverse`` (tail-in)."""
 
     @classmethod
-    def at(cls, vid: str, goal: str, state: np.ndarray, params: dynamics.VehicleParams) -> AV:
+    def at(cls, vid: str, goal: str, state: np.ndarray, params: dynamics.VehicleParams,
+           direction: str = "either") -> AV:
         """A fresh AV at ``state``."""
-        return cls(vid, goal, Plant(np.asarray(state, dtype=float), params))
+        return cls(vid, goal, Plant(np.asarray(state, dtype=float), params), direction=direction)
