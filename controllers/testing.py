@@ -98,12 +98,13 @@ def parked_cars(spots: list[Spot], p: VehicleParams) -> list[Vehicle]:
 
 def run_episode(ctrl: Controller, lot: Lot, start: np.ndarray, spot: Spot, parked: list[Spot], steps: int = 300,
                 dt: float = 0.1, params: VehicleParams | None = None, plant: VehicleParams | None = None,
-                noise_std: np.ndarray | None = None, seed: int = 0, stop_when_parked: int = 5) -> EpisodeResult:
+                noise_std: np.ndarray | None = None, seed: int = 0, stop_when_parked: int = 5,
+                direction: str = "either") -> EpisodeResult:
     """Drive ``ctrl`` from ``start`` toward ``spot`` in ``lot`` with cars parked in ``parked``.
 
     ``params`` is what the observation declares, ``plant`` what the plant really is (defaults to the
-    same), ``noise_std`` optional process noise ``[5]``. Ends ``stop_when_parked`` steps after the AV is
-    first in its spot, at a collision, or after ``steps``.
+    same), ``noise_std`` optional process noise ``[5]``, ``direction`` the spot goal's. Ends
+    ``stop_when_parked`` steps after the AV is first in its spot, at a collision, or after ``steps``.
     """
     p = params or VehicleParams()
     plant = plant or p
@@ -114,7 +115,7 @@ def run_episode(ctrl: Controller, lot: Lot, start: np.ndarray, spot: Spot, parke
     states, actions, ms = [s], [], []
     parked_ok, collided, in_since = False, False, None
     for k in range(steps):
-        obs = make_observation(lot, s, spot, cars, k, dt, p)
+        obs = make_observation(lot, s, spot, cars, k, dt, p, direction=direction)
         if k == 0:
             ctrl.reset(obs)
         t0 = time.perf_counter()
@@ -130,7 +131,7 @@ def run_episode(ctrl: Controller, lot: Lot, start: np.ndarray, spot: Spot, parke
         if not lot.boundary.contains(poly) or any(poly.intersects(o) for o in obstacles):
             collided = True
             break
-        if in_spot(s, np.array([spot.x, spot.y, spot.h])):
+        if in_spot(s, np.array([spot.x, spot.y, spot.h]), direction=direction):
             in_since = k if in_since is None else in_since
             if k - in_since >= stop_when_parked:
                 parked_ok = True

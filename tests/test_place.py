@@ -1,0 +1,164 @@
+"""The place in the observation: derived distances, the goal's direction, horizons in seconds, the period rule."""
+
+import csv
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from controllers.aif import AIFConfig, AIFController
+from controllers.aif.behaviour import STAGING, Distances, SpotBehaviour
+from controllers.aif.controller import PeriodMismatch
+from controllers.mpc import MPPIController
+from controllers.place import spot_place
+from controllers.preference import PreferenceConfig, Scene, in_spot, reward
+from controllers.testing import GoalSeekingPredictor, make_observation
+from cosim import scenario
+from cosim.core.dynamics import VehicleParams, make_state
+from cosim.core.errors import UserError
+from networks.geometry import lot_place, parked, parking_lot
+
+P = VehicleParams()
+BUILT_IN = parking_lot("built-in", 3)
+NARROW = parking_lot("narrow", 4, spot_width=2.5, spot_depth=5.0, aisle_width=7.0)
+WIDE = parking_lot("wide", 3, spot_width=4.0, spot_depth=8.0, aisle_width=20.0)
+
+
+def _obs(lot, ego, spot="B1", direction="either", dt=0.1):
+    return make_observation(lot, ego, lot.spot(spot), [], 0, dt, P, direction=direction)
+
+
+@pytest.mark.parametrize("lot", [BUILT_IN, NARROW, WIDE], ids=lambda lot: lot.name)
+def test_the_place_is_read_from_the_observation(lot):
+    sp = spot_place(_obs(lot, make_state(4.0, lot.aisle_y, 0.0, 0.0)))
+    s = lot.spot("B1")
+    assert (sp.depth, sp.width, sp.aisle) == pytest.approx((s.depth, s.width, lot.aisle_width), abs=1e-9)
+
+
+def test_distances_change_with_the_lot():
+    cfg = AIFConfig()
+    d = {lot.name: Distances.of(cfg, spot_place(_obs(lot, make_state(4.0, lot.aisle_y, 0.0, 0.0))), P.length)
+         for lot in (BUILT_IN, NARROW, WIDE)}
+    # the built-in lot keeps the fitted values exactly
+    assert d["built-in"] == Distances(2.75, 4.5, 8.0, 3.0, 6.0)
+    assert d["narrow"] == Distances(2.5, 3.75, 7.0, 2.5, 5.75)
+    assert d["wide"] == Distances(4.0, 6.0, 20.0, 4.0, 7.25)
+    # an AV's length moves the staging pose: its near end stays reentry_clearance out of the mouth
+    big = Distances.of(cfg, spot_place(_obs(WIDE, make_state(4.0, WIDE.aisle_y, 0.0, 0.0))), 5.0)
+    assert big.reentry_distance == pytest.approx(4.0 + 2.5 + cfg.reentry_clearance)
+    # a config value overrides the derived one
+    assert Distances.of(AIFConfig(reentry_distance=9.0), spot_place(_obs(WIDE, make_state(0, 0, 0, 0))),
+                        P.length).reentry_distance == 9.0
+
+
+@pytest.mark.parametrize("lot", [BUILT_IN, WIDE], ids=lambda lot: lot.name)
+def test_an_av_in_the_opposite_row_stages_at_the_derived_pose(lot):
+    # an AV in front of T0 (opposite row of B1) heads for the staging pose first, out of B1's mouth
+    t0 = lot.spot("T0")
+    obs = _obs(lot, make_state(t0.x, t0.y, 0.0, t0.h))
+    b = SpotBehaviour(AIFConfig())
+    goal = np.asarray(obs.goal)
+    stage = b.subgoal(np.asarray(obs.ego), goal, obs)
+    assert b.target == STAGING and b.events[-1]["cause"] == "row"
+    s = lot.spot("B1")
+    expect = s.depth / 2 + P.length / 2 + AIFConfig().reentry_clearance
+    assert math.hypot(stage[0] - s.x, stage[1] - s.y) == pytest.approx(expect)
+    assert stage[1] > s.y + s.depth / 2  # out in the aisle, not in the spot
+
+
+def test_horizons_are_seconds():
+    assert tuple(AIFConfig().steps(0.1)) == (20, 2, 4)  # the integers of the built-in 0.1 s step
+    assert tuple(AIFConfig().steps(0.2)) == (20, 1, 4)  # the same 4 s horizon and 0.8 s re-query
+    assert tuple(AIFConfig().steps(0.05)) == (20, 4, 4)
+    m = MPPIController(0)
+    assert (m.horizon(0.1), m.horizon(0.2)) == (20, 10)
+    c = AIFController(0, GoalSeekingPredictor(dt=0.2))
+    obs = _obs(BUILT_IN, make_state(4.0, BUILT_IN.aisle_y, 1.0, 0.0), dt=0.2)
+    c.reset(obs)
+    a = c.act(obs)
+    assert a.plan_dt == pytest.approx(0.2) and len(c.plan) == 20  # 20 planning steps of one 0.2 s period
+
+
+def test_a_predictor_of_another_period_is_refused():
+    c = AIFController(0, GoalSeekingPredictor(dt=0.1))
+    obs = _obs(BUILT_IN, make_state(4.0, BUILT_IN.aisle_y, 1.0, 0.0), dt=0.2)
+    c.reset(obs)
+    with pytest.raises(PeriodMismatch, match=r"0\.1 s.*0\.2 s") as e:
+        c.act(obs)
+    assert isinstance(e.value, UserError) and "\n" not in str(e.value)
+
+
+@pytest.mark.parametrize("direction, ok_fwd, ok_rev", [("either", True, True), ("forward", True, False),
+                                                        ("reverse", False, True)])
+def test_the_success_test_obeys_the_direction(direction, ok_fwd, ok_rev):
+    s = BUILT_IN.spot("B1")
+    assert parked(s.x, s.y, s.h, 0.0, (s.x, s.y, s.h), direction) == ok_fwd
+    assert parked(s.x, s.y, s.h + math.pi, 0.0, (s.x, s.y, s.h), direction) == ok_rev
+    goal = np.array([s.x, s.y, s.h])
+    assert in_spot(make_state(s.x, s.y, 0.0, s.h), goal, direction=direction) == ok_fwd
+    assert in_spot(make_state(s.x, s.y, 0.0, s.h + math.pi), goal, direction=direction) == ok_rev
+
+
+@pytest.mark.parametrize("direction", ["either", "forward", "reverse"])
+def test_the_heading_term_obeys_the_direction(direction):
+    s = BUILT_IN.spot("B1")
+    obs = _obs(BUILT_IN, make_state(s.x, s.y, 0.0, s.h), direction=direction)
+    scene = Scene.from_observation(obs)
+    states = np.array([[make_state(s.x, s.y, 0.0, s.h)], [make_state(s.x, s.y, 0.0, s.h + math.pi)]])
+    r = reward(states, np.zeros((2, 1, 2)), np.zeros(2), scene, PreferenceConfig())[:, 0]
+    nose_in, tail_in = r
+    if direction == "either":
+        assert nose_in == pytest.approx(tail_in)
+    else:
+        assert (nose_in > tail_in + 5.0) if direction == "forward" else (tail_in > nose_in + 5.0)
+
+
+def test_direction_is_validated(tmp_path):
+    text = 'name = "d"\nnetwork = "parking-6x4"\n[[av]]\nid = "av0"\ngoal = "B1"\ndirection = "{}"\n'
+    ok = tmp_path / "ok.toml"
+    ok.write_text(text.format("reverse"))
+    assert scenario.load(ok).avs[0].direction == "reverse"
+    bad = tmp_path / "bad.toml"
+    bad.write_text(text.format("sideways"))
+    with pytest.raises(UserError, match=r"bad\.toml: field 'av\[0\]\.direction' = 'sideways': expected"):
+        scenario.load(bad)
+
+
+def test_the_place_of_a_lot_spot():
+    pl = lot_place(BUILT_IN, "B1", "forward")
+    s = BUILT_IN.spot("B1")
+    (ax, ay), (bx, by) = pl.mouth
+    assert ay == pytest.approx(s.y + s.depth / 2) and by == pytest.approx(s.y + s.depth / 2)  # B faces up
+    assert abs(bx - ax) == pytest.approx(s.width) and pl.aisle_width == BUILT_IN.aisle_width
+    assert pl.direction == "forward" and len(pl.spot) == 4
+
+
+@pytest.mark.slow
+def test_direction_is_obeyed_in_a_run(tmp_path):
+    scen = tmp_path / "dir.toml"
+    scen.write_text('name = "place-direction"\nnetwork = "parking-6x4"\nseed = 1\nsteps = 600\n\n'
+                    '[[av]]\nid = "av0"\ngoal = "B1"\ndirection = "forward"\n\n'
+                    '[[av]]\nid = "av1"\ngoal = "T2"\ndirection = "reverse"\n\n'
+                    '[[parked]]\nspot = "B0"\n\n[[parked]]\nspot = "T1"\n')
+    out = tmp_path / "run"
+    r = subprocess.run([sys.executable, "-m", "cosim", "run", str(scen), "--controller", "aif", "--out", str(out),
+                        "--deadline-ms", "1000"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    s = json.loads((out / "summary.json").read_text())
+    assert all(a["reached"] for a in s["avs"]) and s["collisions"] == 0, s["avs"]
+    # each AV's obs carries its direction; the final heading against the spot's axis (aisle → space)
+    last = {}
+    with open(out / "trajectories.csv") as f:
+        for row in csv.DictReader(f):
+            last[row["id"]] = float(row["h"])
+    for av, spot, want in (("av0", "B1", 0.0), ("av1", "T2", math.pi)):
+        axis = BUILT_IN_6x4.spot(spot).h
+        dh = abs((last[av] - axis - want + math.pi) % (2 * math.pi) - math.pi)
+        assert dh < math.radians(15), (av, math.degrees(dh))
+
+
+BUILT_IN_6x4 = parking_lot("parking-6x4", 3)
+"""parking-6x4's geometry (networks.lot builds it with the defaults, 3 spots a row)."""
