@@ -48,14 +48,16 @@ def main() -> None:
             start = make_state(float(rng.uniform(x0 + p.length, x1 - p.length)),
                                lot.aisle_y + float(rng.uniform(-0.25, 0.25)) * lot.aisle_width, 0.0,
                                float(rng.choice([0.0, math.pi])))
-            r = run_episode(AIFController(seed, pred, FITTED if args.fitted else None), lot, start, spot, [lot.spots[i - 1], lot.spots[i + 1]],
-                            steps=args.steps, params=p, seed=seed, direction=args.direction)
+            ctrl = AIFController(seed, pred, FITTED if args.fitted else None)
+            r = run_episode(ctrl, lot, start, spot, [lot.spots[i - 1], lot.spots[i + 1]], steps=args.steps, params=p,
+                            seed=seed, direction=args.direction)
             s = r.states[-1]
             good = r.parked and parked(s[0], s[1], s[4], 0.0, (spot.x, spot.y, spot.h), args.direction)
             ok += good
             contacts += r.collided
             print(f"  {name} seed {seed} {spot.id}: parked={good} contact={r.collided} steps={r.steps}", flush=True)
-        print(f"{name}, direction {args.direction}{', fitted' if args.fitted else ''}: {ok}/{args.seeds} parked, {contacts} contacts", flush=True)
+        tag = ", fitted" if args.fitted else ""
+        print(f"{name}, direction {args.direction}{tag}: {ok}/{args.seeds} parked, {contacts} contacts", flush=True)
 
 
 if __name__ == "__main__":
