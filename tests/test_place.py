@@ -17,8 +17,10 @@ from controllers.place import spot_place
 from controllers.preference import PreferenceConfig, Scene, in_spot, reward
 from controllers.testing import GoalSeekingPredictor, make_observation
 from cosim import scenario
+from cosim.core.bus import Observation, decode
 from cosim.core.dynamics import VehicleParams, make_state
 from cosim.core.errors import UserError
+from cosim.recorder import read_bus_log
 from networks.geometry import lot_place, parked, parking_lot
 
 P = VehicleParams()
@@ -149,7 +151,14 @@ def test_direction_is_obeyed_in_a_run(tmp_path):
     assert r.returncode == 0, r.stderr
     s = json.loads((out / "summary.json").read_text())
     assert all(a["reached"] for a in s["avs"]) and s["collisions"] == 0, s["avs"]
-    # each AV's obs carries its direction; the final heading against the spot's axis (aisle → space)
+    # each AV's observations carry its spot's place and direction
+    seen = {}
+    for kind, _, _, av, _, payload in read_bus_log(out / "bus.log"):
+        if kind == "obs":
+            o = decode(payload, Observation)
+            seen[av] = (o.place.direction, len(o.place.mouth), o.place.aisle_width)
+    assert seen == {"av0": ("forward", 2, 8.0), "av1": ("reverse", 2, 8.0)}
+    # the final heading against the spot's axis (aisle → space)
     last = {}
     with open(out / "trajectories.csv") as f:
         for row in csv.DictReader(f):
