@@ -17,9 +17,9 @@ import numpy as np
 
 from controllers.base import Controller
 from controllers.preference import in_spot
-from cosim.core.bus import SCHEMA_VERSION, Observation, Vehicle, VehicleSpec
+from cosim.core.bus import SCHEMA_VERSION, Observation, Place, Vehicle, VehicleSpec
 from cosim.core.dynamics import VehicleParams, speed, step, wrap_angle
-from networks.geometry import Lot, Spot, boundary_coords, vehicle_polygon
+from networks.geometry import Lot, Spot, boundary_coords, lot_place, vehicle_polygon
 
 
 class GoalSeekingPredictor:
@@ -80,13 +80,15 @@ class EpisodeResult:
 
 
 def make_observation(lot: Lot, ego: np.ndarray, goal: Spot | tuple[float, float, float], others: list[Vehicle],
-                     k: int, dt: float, p: VehicleParams, goal_kind: str = "spot", av: str = "av0") -> Observation:
-    """An :class:`Observation` for an AV in ``lot`` at step ``k``."""
+                     k: int, dt: float, p: VehicleParams, goal_kind: str = "spot", av: str = "av0",
+                     direction: str = "either") -> Observation:
+    """An :class:`Observation` for an AV in ``lot`` at step ``k`` (with the spot's place when ``goal`` is a Spot)."""
     g = (goal.x, goal.y, goal.h) if isinstance(goal, Spot) else tuple(goal)
     spec = VehicleSpec(p.length, p.width, p.wheelbase, p.max_accel, p.max_steer, p.max_speed, p.max_reverse_speed)
     boundary = tuple((float(x), float(y)) for x, y in boundary_coords(lot.boundary))
+    place = lot_place(lot, goal, direction) if isinstance(goal, Spot) and goal_kind == "spot" else Place()
     return Observation(SCHEMA_VERSION, "test", k, k * dt, dt, av, tuple(float(c) for c in ego), g, goal_kind,
-                       boundary, tuple(others), spec)
+                       boundary, tuple(others), spec, place=place)
 
 
 def parked_cars(spots: list[Spot], p: VehicleParams) -> list[Vehicle]:
@@ -96,12 +98,13 @@ def parked_cars(spots: list[Spot], p: VehicleParams) -> list[Vehicle]:
 
 def run_episode(ctrl: Controller, lot: Lot, start: np.ndarray, spot: Spot, parked: list[Spot], steps: int = 300,
                 dt: float = 0.1, params: VehicleParams | None = None, plant: VehicleParams | None = None,
-                noise_std: np.ndarray | None = None, seed: int = 0, stop_when_parked: int = 5) -> EpisodeResult:
+                noise_std: np.ndarray | None = None, seed: int = 0, stop_when_parked: int = 5,
+                direction: str = "either") -> EpisodeResult:
     """Drive ``ctrl`` from ``start`` toward ``spot`` in ``lot`` with cars parked in ``parked``.
 
     ``params`` is what the observation declares, ``plant`` what the plant really is (defaults to the
-    same), ``noise_std`` optional process noise ``[5]``. Ends ``stop_when_parked`` steps after the AV is
-    first in its spot, at a collision, or after ``steps``.
+    same), ``noise_std`` optional process noise ``[5]``, ``direction`` the spot goal's. Ends
+    ``stop_when_parked`` steps after the AV is first in its spot, at a collision, or after ``steps``.
     """
     p = params or VehicleParams()
     plant = plant or p
@@ -112,7 +115,7 @@ def run_episode(ctrl: Controller, lot: Lot, start: np.ndarray, spot: Spot, parke
     states, actions, ms = [s], [], []
     parked_ok, collided, in_since = False, False, None
     for k in range(steps):
-        obs = make_observation(lot, s, spot, cars, k, dt, p)
+        obs = make_observation(lot, s, spot, cars, k, dt, p, direction=direction)
         if k == 0:
             ctrl.reset(obs)
         t0 = time.perf_counter()
@@ -128,7 +131,7 @@ def run_episode(ctrl: Controller, lot: Lot, start: np.ndarray, spot: Spot, parke
         if not lot.boundary.contains(poly) or any(poly.intersects(o) for o in obstacles):
             collided = True
             break
-        if in_spot(s, np.array([spot.x, spot.y, spot.h])):
+        if in_spot(s, np.array([spot.x, spot.y, spot.h]), direction=direction):
             in_since = k if in_since is None else in_since
             if k - in_since >= stop_when_parked:
                 parked_ok = True

@@ -20,6 +20,7 @@ Example::
     id = "av0"
     goal = "B1"          # a spot id, or "exit" on a road (drive every segment to the end)
     start = "random"     # or { x = 5.0, y = 9.5, h = 0.0, speed = 1.0 }
+    direction = "either" # in the spot: "either" way, "forward" (nose-in) or "reverse" (tail-in)
 
     [[parked]]
     spot = "B0"
@@ -39,6 +40,7 @@ from pathlib import Path
 from typing import Any
 
 from cosim.core import checks
+from cosim.core.bus import DIRECTIONS
 from cosim.core.dynamics import VehicleParams
 from cosim.core.errors import UserError
 from cosim.core.mismatch import MISMATCH_FIELDS, Mismatch
@@ -76,6 +78,8 @@ class AVSpec:
     """None: random inside the lot (paper Fig. 8), or the road's entry."""
     plant: Mismatch | None = None
     """Its plant mismatch (``[av.plant]`` over ``[plant]``); None: the scenario's :attr:`Scenario.plant`."""
+    direction: str = "either"
+    """How it ends in its spot: ``either`` way, ``forward`` (nose-in) or ``reverse`` (tail-in)."""
 
 
 @dataclass(frozen=True)
@@ -239,7 +243,7 @@ def parse(raw: dict, source: str, network_names: list[str] | None = None) -> Sce
         where = f"av[{i}]."
         if not isinstance(a, dict):
             raise r.fail(f"av[{i}]", a, "a table")
-        r.unknown(a, {"id", "goal", "start", "plant"}, where)
+        r.unknown(a, {"id", "goal", "start", "plant", "direction"}, where)
         vid = r.get(a, "id", str, where)
         if not checks.KEY_CHUNK.fullmatch(vid) or len(vid) > checks.KEY_CHUNK_MAX or vid in seen:
             raise r.fail(f"{where}id", vid, f"a unique id of 1 to {checks.KEY_CHUNK_MAX} letters, digits, '_', '.' "
@@ -257,7 +261,10 @@ def parse(raw: dict, source: str, network_names: list[str] | None = None) -> Sce
                 *(r.get(start, k, float, f"{where}start.") for k in ("x", "y", "h")),
                 r.get(start, "speed", float, f"{where}start.", 0.0),
             )
-        avs.append(AVSpec(vid, goal, pose))
+        direction = r.get(a, "direction", str, where, "either")
+        if direction not in DIRECTIONS:
+            raise r.fail(f"{where}direction", direction, " | ".join(f'"{d}"' for d in DIRECTIONS))
+        avs.append(AVSpec(vid, goal, pose, direction=direction))
         av_plants.append(r.get(a, "plant", dict, where, None))
 
     parked = []
