@@ -100,3 +100,49 @@ def test_controller_logs_refinement_with_noisy_plant():
     assert not r.collided
     assert any(e["kind"] == "vfe_refined" for e in c.events)
     assert math.isfinite(c.vfe.noise_std.sum())
+
+
+def slow_transitions(gains, n=200, seed=0):
+    """Parking-speed manoeuvres (≈ 1 m/s) through a plant whose actuator scales the action by ``gains``."""
+    p, rng = VehicleParams(), np.random.default_rng(seed)
+    s, out = make_state(5.0, 9.5, 1.0, 0.0), []
+    for _ in range(n):
+        a = np.array([rng.uniform(-1.5, 1.5) - 0.5 * (s[2] - 1.0), rng.uniform(-0.6, 0.6)])
+        nxt = step(s, a * np.asarray(gains), p, 0.1)
+        out.append((s, a, nxt))
+        s = nxt
+    return out
+
+
+def test_a_small_gain_mismatch_is_found_by_the_score_test():
+    """0.7 / 0.6 at ≈ 1 m/s changes a step by less than σ: the mean z² stays low, the score test triggers."""
+    p, truth = VehicleParams(), np.array([0.7, 0.6])
+    mon = VFEMonitor(NOISE * 2, VFEConfig())
+    z2 = []
+    for k, (s, a, n) in enumerate(slow_transitions(truth)):
+        mon.observe(s, a, n, np.zeros(3), p, 0.1, k)
+        z2.append(mon.windowed_error())
+    trig = [e for e in mon.events if e["kind"] == "vfe_trigger"]
+    assert trig and trig[0]["test"] == "score" and trig[0]["z2"] < VFEConfig().threshold
+    first = next(e for e in mon.events if e["kind"] == "vfe_refined")
+    assert np.all(np.abs(np.array(first["gains"]) - truth) <= 0.1 * truth), first["gains"]
+    assert first["z2_after"] < first["z2_before"] and first["vfe_after"] < first["vfe_before"]
+
+
+def test_an_exact_plant_leaves_the_gains_at_exactly_one():
+    p = VehicleParams()
+    mon = VFEMonitor(NOISE, VFEConfig())
+    for k, (s, a, n) in enumerate(slow_transitions([1.0, 1.0])):
+        mon.observe(s, a, n, np.zeros(3), p, 0.1, k)
+    assert mon.events == [] and mon.score_statistic() < 1e-6
+    assert mon.gains.tolist() == [1.0, 1.0]
+
+
+def test_gain_estimates_stay_positive_and_bounded():
+    p = VehicleParams()
+    cfg = VFEConfig(gain_bounds=(0.3, 2.0))
+    mon = VFEMonitor(NOISE, cfg)
+    for k, (s, a, n) in enumerate(slow_transitions([0.05, 0.05])):
+        mon.observe(s, a, n, np.zeros(3), p, 0.1, k)
+    assert any(e["kind"] == "vfe_refined" for e in mon.events)
+    assert np.all(mon.gains >= 0.3 - 1e-12) and np.all(mon.gains <= 2.0 + 1e-12)

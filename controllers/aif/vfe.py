@@ -31,6 +31,9 @@ import numpy as np
 
 from cosim.core.dynamics import VehicleParams, step, step_one, wrap_angle
 
+_EPS = 1e-5
+"""Forward-difference step in log g [-]."""
+
 
 @dataclass(frozen=True)
 class VFEConfig:
@@ -53,11 +56,18 @@ class VFEConfig:
     finishes on a loaded machine too); when it bites, fewer steps run that decision
     and the decisions from then on depend on the machine's speed (``cosim redecide`` does not reproduce
     them). Off by default: same seed, same result."""
-    iterations: int = 40
-    """Adam steps of one refinement."""
-    lr: float = 0.02
-    """Adam learning rate of the log gains (Adam's steps are ≈ lr each, so the gains move at most
-    ``exp(± lr · iterations)`` per refinement); the noise σ is set in closed form each step."""
+    iterations: int = 6
+    """Gauss–Newton steps of one refinement (the MAP of log g converges in a few: the model is nearly
+    linear in log g)."""
+    score_window: int = 200
+    """Transitions over which the gain score test accumulates evidence (cleared by each refinement)."""
+    score_threshold: float = 13.8
+    """Refine when the score statistic of ``g = current`` passes this [-]: the 99.9 % point of its null
+    distribution, χ² with 2 degrees of freedom, for a model whose noise σ is calibrated (an overestimated
+    σ only makes the test more conservative)."""
+    gain_bounds: tuple[float, float] = (0.2, 3.0)
+    """The range the action gains' estimates stay in [-]: positive (an actuator does not reverse the
+    command) and bounded (a few poorly excited transitions cannot send the planner's model off)."""
     prior_precision: float = 10.0
     """ρ: precision of the Gaussian prior on θ around the trained values (the KL term of eq. 28)."""
     cooldown: int = 20
@@ -89,12 +99,14 @@ class VFEMonitor:
         """Current θ."""
         self.buf: deque[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = deque(maxlen=self.cfg.buffer)
         self.z2: deque[float] = deque(maxlen=self.cfg.window)
+        self.score: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=self.cfg.score_window)
+        """Per transition ``(J̃ᵀ r̃ [2], J̃ᵀ J̃ [2, 2])``: the whitened residual's projection on the gains'
+        sensitivity at the current gains, and its information (:meth:`score_statistic`)."""
         self.events: list[dict] = []
         """Refinement events: ``vfe_trigger`` and ``vfe_refined`` dicts."""
         self.predictor = predictor
         self._params: VehicleParams | None = None
         self._dt = 0.1
-        self._opt: Any = None
         self._iters_left = 0
         self._cool = 0
         self._before = 0.0
@@ -120,8 +132,9 @@ class VFEMonitor:
         self.theta = self.theta0.copy()
         self.buf.clear()
         self.z2.clear()
+        self.score.clear()
         self.events.clear()
-        self._opt, self._iters_left, self._cool = None, 0, 0
+        self._iters_left, self._cool = 0, 0
 
     @property
     def gains(self) -> np.ndarray:
@@ -162,6 +175,44 @@ class VFEMonitor:
             z2 += q * q
         return z2 / 5
 
+    def score_terms(self, state: np.ndarray, action: np.ndarray, nxt: np.ndarray, p: VehicleParams,
+                    dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """One transition's ``(J̃ᵀ r̃, J̃ᵀ J̃)`` at the current gains.
+
+        ``r̃`` is the whitened residual ``(S'_obs − f_θ(S, a)) / σ_θ`` and ``J̃ = ∂f_θ/∂log g / σ_θ`` (forward
+        differences of :func:`~cosim.core.dynamics.step_one`): the part of the error an action gain explains.
+        """
+        g = self.gains.tolist()
+        a = np.asarray(action, dtype=float).tolist()
+        sig = self.noise_std
+        base = np.array(step_one(state, (a[0] * g[0], a[1] * g[1]), p, dt))
+        r = np.asarray(nxt, dtype=float) - base
+        r[4] = wrap_angle(r[4])
+        cols = []
+        for j in range(2):
+            gj = list(g)
+            gj[j] *= math.exp(_EPS)
+            d = np.array(step_one(state, (a[0] * gj[0], a[1] * gj[1]), p, dt)) - base
+            d[4] = wrap_angle(d[4])
+            cols.append(d / _EPS)
+        jac = np.stack(cols, 1) / sig[:, None]
+        rw = r / sig
+        return jac.T @ rw, jac.T @ jac
+
+    def score_statistic(self) -> float:
+        """The score test of "the gains are the current ones" over the last ``score_window`` transitions.
+
+        ``T = Sᵀ (F + ρ I)⁻¹ S`` with ``S = Σ J̃ᵀ r̃`` and ``F = Σ J̃ᵀ J̃``: twice the log-likelihood gain of
+        one Gauss–Newton step on log g (with the prior ρ), χ²₂ when the model is right. Unlike the mean z²
+        it ignores the error the gains cannot explain and grows with every informative transition, so a
+        gain mismatch that changes one step by less than σ still builds up to a detection.
+        """
+        if not self.score:
+            return 0.0
+        sc = np.sum([t[0] for t in self.score], axis=0)
+        info = np.sum([t[1] for t in self.score], axis=0) + self.cfg.prior_precision * np.eye(2)
+        return float(sc @ np.linalg.solve(info, sc))
+
     def windowed_error(self) -> float:
         """Mean z² over the last ``window`` transitions (0 before any)."""
         return float(np.fromiter(self.z2, float, len(self.z2)).mean()) if self.z2 else 0.0
@@ -175,11 +226,14 @@ class VFEMonitor:
         self.buf.append((np.asarray(state, float), np.asarray(action, float), np.asarray(nxt, float),
                          np.asarray(goal, float)))
         self.z2.append(self.standardized_error(state, action, nxt, p, dt))
+        self.score.append(self.score_terms(state, action, nxt, p, dt))
         if self._cool > 0:
             self._cool -= 1
-        if (not self.refining and self._cool == 0 and len(self.z2) == self.cfg.window
-                and self.windowed_error() > self.cfg.threshold):
-            self._start(step_index)
+        if not self.refining and self._cool == 0:
+            if len(self.z2) == self.cfg.window and self.windowed_error() > self.cfg.threshold:
+                self._start(step_index, "z2")
+            elif len(self.score) >= self.cfg.window and self.score_statistic() > self.cfg.score_threshold:
+                self._start(step_index, "score")
         if self.refining:
             self._work(step_index)
 
@@ -210,34 +264,46 @@ class VFEMonitor:
         prior = 0.5 * self.cfg.prior_precision * ((theta - torch.as_tensor(self.theta0)) ** 2).sum() / len(s)
         return nll + prior
 
-    def _start(self, step_index: int) -> None:
-        import torch
-
-        self._theta_t = torch.tensor(self.theta[:2], requires_grad=True)
-        self._opt = torch.optim.Adam([self._theta_t], lr=self.cfg.lr)
+    def _start(self, step_index: int, test: str = "z2") -> None:
         self._iters_left = self.cfg.iterations
         self._before = self.windowed_error()
         self._vfe_before = self.buffer_vfe()
         self._t_spent = 0.0
         self.events.append({"kind": "vfe_trigger", "step": step_index, "z2": self._before,
-                            "threshold": self.cfg.threshold, "buffer": len(self.buf)})
+                            "threshold": self.cfg.threshold, "score": self.score_statistic(),
+                            "score_threshold": self.cfg.score_threshold, "test": test, "buffer": len(self.buf)})
 
-    def _noise_update(self, s: Any, a: Any, n: Any) -> None:
+    def _gauss_newton(self, s: np.ndarray, a: np.ndarray, n: np.ndarray) -> None:
+        """One Gauss–Newton step on log g of the buffer's VFE (its MAP under the prior), kept in the bounds."""
+        assert self._params is not None
+        sig = self.noise_std
+        th = self.theta[:2]
+
+        def resid(t: np.ndarray) -> np.ndarray:
+            r = n - step(s, a * np.exp(t), self._params, self._dt)
+            r[:, 4] = wrap_angle(r[:, 4])
+            return r / sig
+
+        r = resid(th)
+        jac = np.stack([(r - resid(th + _EPS * np.eye(2)[j])) / _EPS for j in range(2)], -1)  # ∂f/∂log g / σ
+        rho = self.cfg.prior_precision
+        info = np.einsum("ndi,ndj->ij", jac, jac) + rho * np.eye(2)
+        grad = np.einsum("ndi,nd->i", jac, r) - rho * (th - self.theta0[:2])
+        lo, hi = np.log(self.cfg.gain_bounds)
+        self.theta[:2] = np.clip(th + np.linalg.solve(info, grad), lo, hi)
+
+    def _noise_update(self, s: np.ndarray, a: np.ndarray, n: np.ndarray) -> None:
         """The noise part of θ in closed form: the MAP σ² of a Gaussian, shrunk toward the trained σ_0²."""
-        import torch
-
-        with torch.no_grad():
-            mean = step(s, a * torch.exp(self._theta_t[:2]), self._params, self._dt)
-            r = n - mean
-            r = torch.cat([r[:, :4], wrap_angle(r[:, 4:5])], -1)
-            rho = self.cfg.prior_precision
-            var0 = np.exp(2 * self.theta0[2:])
-            var = (len(s) * (r**2).mean(0).numpy() + rho * var0) / (len(s) + rho)
+        r = n - step(s, a * self.gains, self._params, self._dt)
+        r[:, 4] = wrap_angle(r[:, 4])
+        rho = self.cfg.prior_precision
+        var0 = np.exp(2 * self.theta0[2:])
+        var = (len(s) * (r**2).mean(0) + rho * var0) / (len(s) + rho)
         self.theta[2:] = 0.5 * np.log(var)
 
     def _work(self, step_index: int) -> None:
         t0 = time.perf_counter()
-        s, a, n = self._tensors()
+        s, a, n, _ = (np.stack(c) for c in zip(*self.buf, strict=True))
         done = 0
         cap = math.inf if self.cfg.budget_ms is None else self.cfg.budget_ms
         # at least one iteration per step: on a loaded machine preparing the buffer alone can take the budget,
@@ -245,14 +311,8 @@ class VFEMonitor:
         while self._iters_left > 0 and done < self.cfg.iters_per_step and (
                 done == 0 or (time.perf_counter() - t0) * 1e3 < cap):
             done += 1
-            import torch
-
-            loss = self._vfe(torch.cat([self._theta_t, torch.as_tensor(self.theta[2:])]), s, a, n)
-            self._opt.zero_grad()
-            loss.backward()
-            self._opt.step()
+            self._gauss_newton(s, a, n)
             self._iters_left -= 1
-            self.theta[:2] = self._theta_t.detach().numpy()
             self._noise_update(s, a, n)
         if self.predictor is not None and self.cfg.refine_predictor and hasattr(self.predictor, "refine"):
             st, ac, nx, go = (np.stack(c) for c in zip(*self.buf, strict=True))
@@ -263,6 +323,7 @@ class VFEMonitor:
             after = float(np.mean([self.standardized_error(s_, a_, n_, self._params, self._dt)
                                    for s_, a_, n_, _ in list(self.buf)[-self.cfg.window:]]))
             self.z2 = deque([after] * len(self.z2), maxlen=self.cfg.window)
+            self.score.clear()  # evidence about the gains before this refinement, not about the new ones
             self.events.append({"kind": "vfe_refined", "step": step_index, "z2_before": self._before,
                                 "z2_after": after, "vfe_before": self._vfe_before, "vfe_after": self.buffer_vfe(),
                                 "gains": self.gains.tolist(), "noise_std": self.noise_std.tolist(),
