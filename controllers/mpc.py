@@ -97,9 +97,10 @@ def _precompile() -> None:
     warm_up(MPPIController(0))
 
 
-@register("mpc", "sampling MPC (MPPI) on the true bicycle model with the AIF reward", precompile=_precompile)
-def _make(seed: int) -> Controller:
+@register("mpc", "sampling MPC (MPPI) on the true bicycle model with the AIF reward", precompile=_precompile,
+          config=MPCConfig)
+def _make(seed: int, config: MPCConfig | None = None) -> Controller:
     # the warm-up (compiled loops, first numpy calls) on a spare instance: the one returned has drawn
     # nothing from its generator yet, so a run's decisions depend on its seed alone
-    warm_up(MPPIController(seed))
-    return MPPIController(seed)
+    warm_up(MPPIController(seed, config))
+    return MPPIController(seed, config)

@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 from cosim.core.bus import add_bus_arguments, bus_config_from_args
@@ -27,6 +28,7 @@ def _scenarios(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
+    from controllers.registry import spec_slug
     from cosim.run.config import RunConfig
     from cosim.run.session import main
 
@@ -35,7 +37,7 @@ def _run(args: argparse.Namespace) -> int:
     if args.steps is not None and args.steps <= 0:
         raise UserError(f"--steps {args.steps}: expected a positive number of steps")
     _check_controller(args.controller, sumo_ok=True)
-    out = args.out or Path("runs") / f"{Path(args.scenario).stem}-{args.controller}-s{args.seed}"
+    out = args.out or Path("runs") / f"{Path(args.scenario).stem}-{spec_slug(args.controller)}-s{args.seed}"
     return main(
         RunConfig(
             args.scenario,
@@ -90,17 +92,15 @@ def _controller(args: argparse.Namespace) -> int:
 
 
 def _check_controller(name: str, sumo_ok: bool = False) -> None:
-    from controllers.registry import known_names
+    from controllers.registry import check_spec
 
-    known = [*known_names(), *(["sumo"] if sumo_ok else [])]
-    if name not in known:
-        raise UserError(f"--controller {name!r}: expected one of {', '.join(known)}")
+    check_spec(name, "--controller", ("sumo",) if sumo_ok else ())
 
 
-def _controller_names() -> list[str]:
-    from controllers.base import known_names
+def _controller_names() -> Callable[[str], str | None]:
+    from controllers.registry import spec_problem
 
-    return [*known_names(), "sumo"]
+    return lambda spec: spec_problem(spec, ("sumo",))
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -128,7 +128,7 @@ def redecide(
 
 
 def _redecide(run: RunInfo, controller: str | None, first: int | None, last: int | None) -> Iterator[Redecision]:
-    from controllers.registry import known_names, make_controller
+    from controllers.registry import check_spec, make_controller
 
     lo, hi = -1 if first is None else first, float("inf") if last is None else last
     steps = sorted(s for s in run.commands if s <= hi)
@@ -137,8 +137,7 @@ def _redecide(run: RunInfo, controller: str | None, first: int | None, last: int
         raise UserError(f"--first/--last {window}: no recorded command in these steps; "
                         f"expected steps within {min(run.commands)}..{max(run.commands)}")
     name = controller or run.controller
-    if name not in known_names():
-        raise UserError(f"--controller {name!r}: expected one of {', '.join(known_names())}")
+    check_spec(name, "--controller")
     ctrl = make_controller(name, run.seed)
 
     def feed() -> Iterator[Redecision]:

@@ -21,15 +21,15 @@ def _precompile() -> None:
 
 
 @register("aif", "active inference: predictor-sampled candidates, min expected free energy, VFE refinement",
-          precompile=_precompile)
-def _make(seed: int) -> AIFController:
+          precompile=_precompile, config=AIFConfig)
+def _make(seed: int, config: AIFConfig | None = None) -> AIFController:
     try:
         import torch
 
         torch.set_num_threads(1)  # one controller process per AV on a 2-core machine
     except ImportError:
         pass
-    ctrl = AIFController(seed)
+    ctrl = AIFController(seed, config=config)
     warm_up(ctrl)
     ctrl.vfe.warm_up(VehicleParams(), 0.1)
     return ctrl

@@ -13,8 +13,13 @@ from collections.abc import Callable
 from pathlib import Path
 
 
-def add_study_commands(sub: argparse._SubParsersAction, controller_names: Callable[[], list[str]]) -> None:
-    """Register ``study`` and ``report`` on the ``cosim`` parser; `controller_names` lists ``cosim run``'s."""
+def add_study_commands(sub: argparse._SubParsersAction,
+                       controller_names: Callable[[], list[str] | Callable[[str], str | None]]) -> None:
+    """Register ``study`` and ``report`` on the ``cosim`` parser.
+
+    `controller_names` lists ``cosim run``'s controllers or makes a check of one controller spec
+    (:func:`cosim.study.spec.load`).
+    """
     s = sub.add_parser("study", help="run a study file's seeded episodes on Ray (resumable)")
     s.add_argument("study_file", type=Path, help="a study TOML file (docs/studies.md), e.g. studies/parking.toml")
     s.add_argument("--out", type=Path, required=True, help="study folder: one run folder per episode, episodes.parquet")
@@ -29,7 +34,7 @@ def add_study_commands(sub: argparse._SubParsersAction, controller_names: Callab
     r.set_defaults(func=_report)
 
 
-def _study(args: argparse.Namespace, controller_names: Callable[[], list[str]]) -> int:
+def _study(args: argparse.Namespace, controller_names: Callable[[], list[str] | Callable[[str], str | None]]) -> int:
     from cosim.study import spec
     from cosim.study.engine import StudyConfig, main
 

@@ -20,7 +20,9 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -79,8 +81,8 @@ class Cell:
 
     @property
     def name(self) -> str:
-        """Folder name of the cell: the variant, then the controller."""
-        return f"{self.variant}-{self.controller}"
+        """Folder name of the cell: the variant, then the controller spec (``aif:vfe=off`` → ``aif_vfe-off``)."""
+        return f"{self.variant}-{re.sub(r'[^A-Za-z0-9.+-]+', '_', self.controller.replace('=', '-')).strip('_')}"
 
 
 @dataclass(frozen=True)
@@ -153,8 +155,12 @@ def _show(v: Any) -> str:
         return repr(v)
 
 
-def load(path: str | Path, controller_names: list[str] | None = None) -> Study:
-    """Read and validate a study file; `controller_names` are the controllers ``cosim run`` knows."""
+def load(path: str | Path, controller_names: list[str] | Callable[[str], str | None] | None = None) -> Study:
+    """Read and validate a study file.
+
+    `controller_names` are the controllers ``cosim run`` knows, or a check of one controller spec returning
+    what was expected when it is bad (``None``: good).
+    """
     p = Path(path)
     src = str(p)
     try:
@@ -166,7 +172,8 @@ def load(path: str | Path, controller_names: list[str] | None = None) -> Study:
     return parse(raw, src, p.parent, controller_names)
 
 
-def parse(raw: dict, source: str, base: Path, controller_names: list[str] | None = None) -> Study:
+def parse(raw: dict, source: str, base: Path,
+          controller_names: list[str] | Callable[[str], str | None] | None = None) -> Study:
     """Validate a parsed study file; relative scenario paths resolve against `base` (the file's folder)."""
     from cosim.scenario import builtin_scenarios
     from cosim.scenario import load as load_scenario
@@ -209,8 +216,10 @@ def parse(raw: dict, source: str, base: Path, controller_names: list[str] | None
         raise r.fail("controllers", ctls, "a non-empty list of distinct controller names")
     if controller_names is not None:
         for i, c in enumerate(ctls):
-            if c not in controller_names:
-                raise r.fail(f"controllers[{i}]", c, f"one of {', '.join(controller_names)}")
+            why = controller_names(c) if callable(controller_names) else (
+                None if c in controller_names else f"one of {', '.join(controller_names)}")
+            if why:
+                raise r.fail(f"controllers[{i}]", c, why)
 
     seeds_raw = raw.get("seeds")
     if isinstance(seeds_raw, dict):
