@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 SCENARIOS = ("parking-6x4", "parking-10x6", "unmarked-road")
-CONTROLLERS = ("aif",)
+CONTROLLERS = ("aif", "aif:vfe=off", "aif:refine_predictor=on", "mpc")
 LEVELS = ("nominal", "steer_gain=0.6,throttle_gain=0.7")
 TOLERANCE = 0.10
 """Relative error at which a gain estimate counts as found [-]."""

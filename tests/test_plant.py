@@ -237,13 +237,28 @@ def test_aif_triggers_and_refines_toward_the_true_gains(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="at steer 0.6 / throttle 0.7 and parking speeds the windowed z² under the "
-                   "trained noise stays near 1.2, below the monitor's threshold of 4 (docs/mismatch.md)")
 def test_aif_triggers_at_steer_06_throttle_07(tmp_path):
+    """The gains' score test detects a mismatch the mean z² does not, and the refinement finds the gains."""
     lot = (scenario.SCENARIO_DIR / "parking-6x4.toml").read_text()
     out = run(tmp_path, "aif", lot + "\n[plant]\nsteer_gain = 0.6\nthrottle_gain = 0.7\n", controller="aif",
               steps=200)
-    assert any(e["kind"] == "vfe_trigger" for e in vfe_events(out))
+    ev = vfe_events(out)
+    assert any(e["kind"] == "vfe_trigger" and e["test"] == "score" for e in ev)
+    truth = np.array([0.7, 0.6])
+    for av in {e["av"] for e in ev}:
+        mine = [dict(e, t=e["step"] * DT) for e in ev if e["av"] == av]
+        t = vfe_study.time_to_estimate(mine, truth)
+        assert t is not None and t <= vfe_study.TARGET_S
+
+
+@pytest.mark.slow
+def test_a_variant_without_vfe_never_triggers(tmp_path):
+    """``--controller aif:vfe=off`` reaches the controller process: the mismatch that triggers ``aif`` does not."""
+    lot = (scenario.SCENARIO_DIR / "parking-6x4.toml").read_text()
+    out = run(tmp_path, "aif-novfe", lot + "\n[plant]\nsteer_gain = 0.4\nthrottle_gain = 0.4\n",
+              controller="aif:vfe=off", steps=120)
+    assert json.loads((out / "config.json").read_text())["controller"] == "aif:vfe=off"
+    assert vfe_events(out) == []
 
 def test_study_time_to_estimate_and_levels(tmp_path):
     truth = np.array([0.7, 0.6])
