@@ -10,13 +10,16 @@ the transition that just happened with the observed state::
     VFE = KL[q(θ) ‖ p(θ)] − E_q[log p(S' | S, a, θ)]
         ≈ ½ ρ ‖θ − θ_0‖² / N + mean_buffer Σ_d [½ r_d² / σ_d² + log σ_d + ½ log 2π]
 
-(a point-mass q and a Gaussian prior of precision ρ around the trained θ_0). When the mean z² over
-the last ``window`` transitions passes ``threshold``, θ is fine-tuned on the bounded buffer of recent
-transitions: ``iters_per_step`` steps per decision (optionally capped at ``budget_ms``), ``iterations`` in all;
-each step is one Adam step on log g and the closed-form MAP update of σ given g (exact for a Gaussian
-likelihood, the prior acting as ρ pseudo-observations of σ_0²). Each trigger and each finished
-refinement is an event. A plant that differs from the model (process noise on, another wheelbase)
-raises z²; the refinement lowers it. Optionally the predictor's own ``refine`` runs on the same buffer.
+(a point-mass q and a Gaussian prior of precision ρ around the trained θ_0). Two tests trigger a
+refinement: the mean z² over the last ``window`` transitions passing ``threshold`` (the noise or the
+model's shape is wrong), or the score statistic of the gains over the last ``score_window`` transitions
+passing ``score_threshold`` (:meth:`VFEMonitor.score_statistic`: the error's projection on the gains'
+sensitivity, which finds a gain mismatch too small to show in one step's z²). A refinement fine-tunes θ on
+the bounded buffer of recent transitions: ``iters_per_step`` steps per decision (optionally capped at
+``budget_ms``), ``iterations`` in all; each step is one Gauss–Newton step on log g (the MAP of a model
+nearly linear in log g, kept within ``gain_bounds``) and the closed-form MAP update of σ given g (exact
+for a Gaussian likelihood, the prior acting as ρ pseudo-observations of σ_0²). Each trigger and each
+finished refinement is an event. Optionally the predictor's own ``refine`` runs on the same buffer.
 """
 
 from __future__ import annotations
