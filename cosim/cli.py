@@ -12,6 +12,7 @@ import math
 import os
 import sys
 import traceback
+from collections.abc import Callable
 from pathlib import Path
 
 from cosim.core import checks
@@ -31,11 +32,12 @@ def _scenarios(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
+    from controllers.registry import spec_slug
     from cosim.run.config import RunConfig
     from cosim.run.session import main
 
     _check_controller(args.controller, sumo_ok=True)
-    out = args.out or Path("runs") / f"{Path(args.scenario).stem}-{args.controller}-s{args.seed}"
+    out = args.out or Path("runs") / f"{Path(args.scenario).stem}-{spec_slug(args.controller)}-s{args.seed}"
     return main(
         RunConfig(
             args.scenario,
@@ -99,21 +101,6 @@ def _controller(args: argparse.Namespace) -> int:
     )
 
 
-FAULT_MODULE = "controllers.faulty"
-"""The module of the fault-injection controllers (for tests and bench/faults.py, not for driving)."""
-
-
-def _check_controller(name: str, sumo_ok: bool = False) -> None:
-    from controllers.registry import BUILTIN_MODULES, known_names
-
-    if name in known_names() or sumo_ok and name == "sumo":
-        return
-    faults = sorted(n for n, m in BUILTIN_MODULES.items() if m == FAULT_MODULE)
-    choices = [n for n in known_names() if n not in faults] + (["sumo (SUMO's own driver)"] if sumo_ok else [])
-    raise UserError(f"--controller {name!r}: expected one of {', '.join(choices)} "
-                    f"(fault injection for tests: {', '.join(faults)})")
-
-
 def _check_numbers(args: argparse.Namespace) -> None:
     """Every number flag finite (argparse's float takes 'nan' and 'inf')."""
     for key, v in vars(args).items():
@@ -147,10 +134,16 @@ def _check_predictor(args: argparse.Namespace) -> None:
             checks.writable_file("--out", Path(out), getattr(args, "force", False))
 
 
-def _controller_names() -> list[str]:
-    from controllers.registry import known_names
+def _check_controller(name: str, sumo_ok: bool = False) -> None:
+    from controllers.registry import check_spec
 
-    return [*known_names(), "sumo"]
+    check_spec(name, "--controller", ("sumo",) if sumo_ok else ())
+
+
+def _controller_names() -> Callable[[str], str | None]:
+    from controllers.registry import spec_problem
+
+    return lambda spec: spec_problem(spec, ("sumo",))
 
 
 def build_parser() -> argparse.ArgumentParser:
