@@ -21,10 +21,10 @@ def test_a_plain_name_has_no_config():
 def test_options_set_typed_fields_top_level_nested_and_by_unique_leaf():
     name, cfg = parse_spec("aif:vfe=off")
     assert name == "aif" and cfg.vfe.enabled is False and cfg.vfe.threshold == AIFConfig().vfe.threshold
-    _, cfg = parse_spec("aif: refine_predictor=on, vfe.threshold=6 ,horizon=12,selection=sample,"
+    _, cfg = parse_spec("aif: refine_predictor=on, vfe.threshold=6 ,horizon_s=2.4,selection=sample,"
                         "local_std=1/0.2,budget_ms=none,score_window=50")
     assert cfg.vfe.refine_predictor is True and cfg.vfe.threshold == 6.0 and isinstance(cfg.vfe.threshold, float)
-    assert cfg.horizon == 12 and cfg.selection == "sample" and cfg.local_std == (1.0, 0.2)
+    assert cfg.horizon_s == 2.4 and cfg.selection == "sample" and cfg.local_std == (1.0, 0.2)
     assert cfg.vfe.budget_ms is None and cfg.vfe.score_window == 50
     assert cfg.vfe.enabled and cfg.n_prior == AIFConfig().n_prior  # everything else: the defaults
     _, cfg = parse_spec("mpc:samples=64,temperature=1.5")
@@ -32,16 +32,16 @@ def test_options_set_typed_fields_top_level_nested_and_by_unique_leaf():
 
 
 @pytest.mark.parametrize("spec, expected", [
-    ("aif:colour=red", "unknown option 'colour' of AIFConfig; expected one of horizon"),
+    ("aif:colour=red", "unknown option 'colour' of AIFConfig; expected one of horizon_s"),
     ("aif:vfe.colour=1", "unknown option 'vfe.colour': vfe has no field 'colour'"),
     ("aif:vfe=maybe", "option 'vfe' = 'maybe': expected on or off"),
-    ("aif:horizon=2.5", "option 'horizon' = '2.5': expected an integer"),
+    ("aif:n_prior=2.5", "option 'n_prior' = '2.5': expected an integer"),
     ("aif:threshold=nan", "option 'threshold' = 'nan': expected a finite number"),
     ("aif:selection=best", "expected one of argmin, sample, average"),
-    ("aif:horizon=0", "option 'horizon' = '0': rejected by AIFConfig"),
+    ("aif:horizon_s=0", "option 'horizon_s' = '0': rejected by AIFConfig"),
     ("aif:local_std=1", "expected 2 '/'-separated values"),
-    ("aif:horizon", "option 'horizon': expected key=value"),
-    ("aif:horizon=3,horizon=4", "given twice"),
+    ("aif:horizon_s", "option 'horizon_s': expected key=value"),
+    ("aif:horizon_s=3,horizon_s=4", "given twice"),
     ("aif:", "expected key=value"),
     ("aif:pref=off", "pref is a group of settings"),
     ("reference:x=1", "'reference' takes no options"),
@@ -54,8 +54,8 @@ def test_bad_specs_say_what_is_wrong_in_one_line(spec, expected):
 
 
 def test_the_controller_gets_the_config():
-    ctrl = make_controller("aif:vfe=off,horizon=8", 3)
-    assert isinstance(ctrl, AIFController) and ctrl.cfg.horizon == 8 and not ctrl.vfe.cfg.enabled
+    ctrl = make_controller("aif:vfe=off,horizon_s=1.6", 3)
+    assert isinstance(ctrl, AIFController) and ctrl.cfg.horizon_s == 1.6 and not ctrl.vfe.cfg.enabled
 
 
 def test_folder_names_are_sanitized():
