@@ -38,13 +38,13 @@ def run_dir(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def contact_dir(tmp_path_factory):
-    """An AV started against a parked car, backing away from it: a contact at step 1, then reverse driving."""
+    """An AV started 3 cm clear of a parked car, reversing into it: a contact at step 1, and reverse driving."""
     d = tmp_path_factory.mktemp("contact")
     scen = d / "contact.toml"
     scen.write_text(
         'name = "contact"\ndescription = "an AV against a parked car"\nnetwork = "parking-6x4"\nseed = 1\n'
         "step_length = 0.1\nsteps = 30\n\n"
-        '[[av]]\nid = "av0"\ngoal = "B2"\nstart = { x = 7.5, y = 6.0, h = -1.5707963, speed = -1.0 }\n\n'
+        '[[av]]\nid = "av0"\ngoal = "B2"\nstart = { x = 7.5, y = 7.28, h = 1.5707963, speed = -1.5 }\n\n'
         '[[parked]]\nspot = "B0"\n'
     )
     r = cosim("run", scen, "--controller", "reference", "--out", d / "run", "--deadline-ms", 3000)
@@ -273,10 +273,10 @@ def test_existing_output_is_replaced_with_force(run_dir, tmp_path):
 
 def test_replay_gui_flag_reaches_the_run(monkeypatch, run_dir, tmp_path):
     """``cosim replay --gui`` hands ``gui=True`` to the run (which starts sumo-gui through TraCI)."""
-    import cosim.orchestrator as orch
+    import cosim.run.session as session
 
     seen = []
-    monkeypatch.setattr(orch, "main", lambda cfg: seen.append(cfg) or 0)
+    monkeypatch.setattr(session, "main", lambda cfg: seen.append(cfg) or 0)
     args = build_parser().parse_args(["replay", str(run_dir), "--out", str(tmp_path / "r"), "--gui"])
     assert args.func(args) == 0
     assert seen[0].gui is True and seen[0].replay_from == run_dir
