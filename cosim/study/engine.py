@@ -133,7 +133,7 @@ class Engine:
             "engine_overhead_s": _dt(res.get("run_started_at"), task.submitted_at),
             "task_to_run_s": _dt(res.get("run_started_at"), res.get("task_started_at")),
             "wall_time_s": _dt(res.get("run_ended_at"), res.get("run_started_at")),
-            "argv": ["cosim", *argv(task, Path("."))[3:]],  # paths relative to the episode folder
+            "argv": _here(["cosim", *argv(task, Path("."))[3:]]),  # paths relative to the episode folder
         }
         (tmp / results.RECORD).write_text(json.dumps(rec, indent=1))
         old = folder.with_name(f".{folder.name}.old")
@@ -265,3 +265,8 @@ def main(cfg: StudyConfig) -> int:
         raise UserError(f"--workers {cfg.workers}: expected a positive number of episodes at once")
     return Engine(cfg).run()
 
+
+def _here(cmd: list[str]) -> list[str]:
+    """An attempt's command with ``--out`` at the episode folder, where its files are kept."""
+    i = cmd.index("--out") + 1
+    return [*cmd[:i], ".", *cmd[i + 1:]]

@@ -39,6 +39,10 @@ class EpisodeTask:
     """Wall clock of the driver when the task was submitted [s since the epoch]."""
 
 
+RUN_SUBDIR = "run"
+"""Where an attempt's ``cosim run`` writes, inside the attempt's temporary folder."""
+
+
 def _die_with_parent() -> None:  # pragma: no cover - runs in the child between fork and exec
     """Ask Linux to send SIGINT to ``cosim run`` when its worker dies (a node stopped, a cancelled task)."""
     try:
@@ -48,9 +52,12 @@ def _die_with_parent() -> None:  # pragma: no cover - runs in the child between 
 
 
 def argv(task: EpisodeTask, folder: Path) -> list[str]:
-    """The ``cosim run`` command line of an attempt whose run folder is `folder`."""
+    """The ``cosim run`` command line of an attempt: ``folder/scenario.toml`` run into ``folder/run``.
+
+    The run gets a folder of its own: ``cosim run`` refuses to write into a folder that holds other files.
+    """
     a = [sys.executable, "-m", "cosim", "run", str(folder / "scenario.toml"), "--controller", task.controller,
-         "--seed", str(task.seed), "--out", str(folder), "--run-id", task.run_id,
+         "--seed", str(task.seed), "--out", str(folder / RUN_SUBDIR), "--run-id", task.run_id,
          "--deadline-ms", repr(task.deadline_ms), "--fallback", task.fallback]
     return a + (["--steps", str(task.steps)] if task.steps is not None else [])
 
@@ -76,7 +83,10 @@ def run(task: EpisodeTask) -> dict:
             _stop(p)
             raise
         ended = time.time()
-        files = {f.name: f.read_bytes() for f in sorted(folder.iterdir()) if f.is_file()}
+        run_dir = folder / RUN_SUBDIR
+        files = {"scenario.toml": (folder / "scenario.toml").read_bytes()}
+        if run_dir.is_dir():
+            files.update({f.name: f.read_bytes() for f in sorted(run_dir.iterdir()) if f.is_file()})
         return {
             "returncode": p.returncode,
             "timed_out": timed_out,
