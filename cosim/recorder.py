@@ -65,9 +65,9 @@ class Recorder:
         """Write the resolved configuration."""
         write_json_atomic(self.out / "config.json", cfg)
 
-    def event(self, kind: str, step: int, t: float, **fields: Any) -> None:
-        """Append one event and flush it."""
-        rec = {"event": kind, "step": step, "t": round(t, 6), **fields}
+    def event(self, name: str, step: int, t: float, /, **fields: Any) -> None:
+        """Append one event ``name`` and flush it (``fields`` may hold any key, ``kind`` too)."""
+        rec = {"event": name, "step": step, "t": round(t, 6), **fields}
         self._events_f.write(json.dumps(rec, default=_jsonable) + "\n")
         self._events_f.flush()
         self.n_events += 1

@@ -23,6 +23,7 @@ from cosim.core import dynamics
 from cosim.core.bus import Command
 from cosim.run.commands import CommandSource
 from cosim.run.goals import Goals
+from cosim.run.junction import JunctionMetrics
 from cosim.run.metrics import Backlog, Collisions, Timings, traffic
 from cosim.run.observe import Observer
 from cosim.run.plant import Plant as MismatchedPlant
@@ -61,7 +62,8 @@ class Clock:
     def __init__(self, *, sim: Any, rec: Any, source: CommandSource, avs: dict[str, AV], view: WorldView,
                  observer: Observer, goals: Goals, collisions: Collisions, backlog: Backlog, rng: np.random.Generator,
                  noise: np.ndarray, dt: float, fallback: str,
-                 mismatch: dict[str, MismatchedPlant] | None = None) -> None:
+                 mismatch: dict[str, MismatchedPlant] | None = None,
+                 junctions: JunctionMetrics | None = None) -> None:
         self.sim = sim
         self.rec = rec
         self.source = source
@@ -78,6 +80,8 @@ class Clock:
         self.fallback = fallback
         self.mismatch = mismatch or {}
         """The plants of the AVs with a plant mismatch (:mod:`cosim.run.plant`); the others step the kernel."""
+        self.junctions = junctions
+        """Waits, PETs and humans' times at the route's junction segments (None: no junction metrics)."""
         self.timings = Timings()
         self.k = 0
         """The step about to run."""
@@ -184,6 +188,8 @@ class Clock:
         traffic(self.rec, k, t, world, kinds, list(self.avs.values()))
         self.collisions.check(k, t, world, [a for a in self.avs.values() if a.id in self.view.in_sumo])
         self.collisions.check_sumo(k, t, self.sim.collisions(), self.avs)
+        if self.junctions is not None:
+            self.junctions.check(t, self.dt, world, kinds, [a for a in self.avs.values() if a.id in self.view.in_sumo])
         self._remove_leaving(k, t)
         if k % BACKLOG_EVERY == 0:
             self.backlog.check(k, self.sim.time(), self.sim.pending_ids())

@@ -63,7 +63,7 @@ class Goals:
             ahead = (s[0] - e.x) * math.cos(e.h) + (s[1] - e.y) * math.sin(e.h)
             if ahead <= 0:
                 break
-            self.rec.event("segment_completed", k, t, av=av.id, segment=av.segment)
+            self.rec.event("segment_completed", k, t, av=av.id, segment=av.segment, kind=segs[av.segment].kind)
             av.segment += 1
         if av.segment >= len(segs):
             self._reached(av, k)
@@ -76,7 +76,8 @@ class Goals:
         """SUMO removed an AV (its driver model drove it off the end of its route)."""
         self.rec.event("av_left_network", k, t, av=av.id)
         if self.net.kind == "road" and not av.reached and av.segment >= len(self.net.segments) - 1:
-            self.rec.event("segment_completed", k, t, av=av.id, segment=av.segment)
+            seg = self.net.segments[av.segment]
+            self.rec.event("segment_completed", k, t, av=av.id, segment=av.segment, kind=seg.kind)
             av.segment = len(self.net.segments)
             self._reached(av, k)
             self.rec.event("goal_reached", k, t, av=av.id)

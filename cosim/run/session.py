@@ -22,6 +22,7 @@ from cosim.run.clock import Clock
 from cosim.run.commands import CommandSource, LiveBus, Recorded, SumoDriver
 from cosim.run.config import SUMO_DRIVER, RunConfig
 from cosim.run.goals import Goals
+from cosim.run.junction import JunctionMetrics
 from cosim.run.metrics import Backlog, Collisions, Timings
 from cosim.run.observe import Observer, vehicle_spec
 from cosim.run.plant import plants
@@ -92,11 +93,12 @@ def run(cfg: RunConfig) -> dict:
                 if live:
                     _start_controllers(cfg, scen, run_id, seed, bus_cfg, endpoints, tokens, out, avs, procs, source)
                 rec.event("start", 0, sim.time(), run_id=run_id, avs=list(avs))
+                junctions = JunctionMetrics(net.segments, list(avs))
                 observer = Observer(net, area, goals, vehicle_spec(scen.vehicle), run_id, dt)
                 clock = Clock(sim=sim, rec=rec, source=source, avs=avs, view=view, observer=observer, goals=goals,
                               collisions=collisions, backlog=Backlog(rec), rng=rng,
                               noise=np.asarray(scen.process_noise, dtype=float), dt=dt, fallback=cfg.fallback,
-                              mismatch=mismatch)
+                              mismatch=mismatch, junctions=junctions)
                 clock.loop(steps, procs)
             except KeyboardInterrupt:
                 interrupted = True
@@ -125,6 +127,7 @@ def run(cfg: RunConfig) -> dict:
                         interrupted=interrupted, error=error, avs=list(avs.values()), goals=goals,
                         n_segments=len(net.segments), humans=len(view.humans_seen) if view else 0,
                         collisions=collisions, source=source, timings=clock.timings if clock else Timings(),
+                        junctions=clock.junctions if clock else None,
                     )
                     rec.summary(s)
                     stack.close()  # undeclares the simulator's token: controllers stop

@@ -8,6 +8,7 @@ from typing import Any
 import numpy as np
 
 from cosim.run.goals import Goals
+from cosim.run.junction import JunctionMetrics
 from cosim.run.metrics import Collisions, Timings
 from cosim.run.vehicles import AV
 
@@ -31,7 +32,8 @@ def _p(values: list[float]) -> dict:
     return {"p50": pct(values, 50), "p99": pct(values, 99)}
 
 
-def av_summary(av: AV, goals: Goals, n_segments: int) -> dict:
+def av_summary(av: AV, goals: Goals, n_segments: int, junctions: JunctionMetrics | None = None,
+               dt: float = 0.1) -> dict:
     """One AV's entry of ``avs``."""
     pos, dh = goals.errors(av)
     t = av.tally
@@ -54,14 +56,15 @@ def av_summary(av: AV, goals: Goals, n_segments: int) -> dict:
         "min_ttc_s": finite_or_none(t.min_ttc),
         "min_lateral_clearance_m": finite_or_none(t.min_lateral),
         "human_hard_brakes": len(t.hard_brakers),
+        "junctions": junctions.av_entries(av.id, dt) if junctions else [],
     }
 
 
 def summary(*, scenario: str, controller: str, seed: int, run_id: str, dt: float, recorded: int, wall: float,
             interrupted: bool, error: str | None, avs: list[AV], goals: Goals, n_segments: int, humans: int,
-            collisions: Collisions, source: Any, timings: Timings) -> dict:
+            collisions: Collisions, source: Any, timings: Timings, junctions: JunctionMetrics | None = None) -> dict:
     """The summary.json contract (docs/architecture.md lists its fields)."""
-    per_av = [av_summary(av, goals, n_segments) for av in avs]
+    per_av = [av_summary(av, goals, n_segments, junctions, dt) for av in avs]
     out = {
         "scenario": scenario,
         "controller": controller,
@@ -87,6 +90,7 @@ def summary(*, scenario: str, controller: str, seed: int, run_id: str, dt: float
         "min_ttc_s": finite_or_none(min((a.tally.min_ttc for a in avs), default=math.inf)),
         "min_lateral_clearance_m": finite_or_none(min((a.tally.min_lateral for a in avs), default=math.inf)),
         "human_hard_brakes": sum(a["human_hard_brakes"] for a in per_av),
+        "junctions": junctions.totals(dt) if junctions else [],
         "avs": per_av,
         "run_id": run_id,
     }

@@ -1,0 +1,152 @@
+"""Junction metrics (wait, PET, humans' time through) and the AV through a crossroads with crossing traffic."""
+
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from shapely.geometry import box
+
+from cosim import sumo
+from cosim.core import dynamics
+from cosim.run.junction import PET_CELL, JunctionMetrics, movement
+from cosim.run.vehicles import AV
+from cosim.sumo import World
+from networks.geometry import Pose, Segment
+from networks.vtypes import AV_PARAMS
+
+DT = 0.1
+H_LEN, H_WID = 4.0, 1.8
+"""The synthetic human's footprint [m]."""
+
+
+def _junction() -> Segment:
+    """A 20 m square junction segment (index 1) at the origin, entered from the south."""
+    return Segment("s1", 1, box(-10, -10, 10, 10), Pose(0, -10, math.pi / 2), Pose(0, 10, math.pi / 2), 6.0,
+                   kind="junction", extra={"junction": "C"})  # fmt: skip
+
+
+def _world(hx: float, hy: float, h: float, v: float) -> World:
+    row = np.zeros((1, len(sumo.COLUMNS)))
+    row[0, [sumo.X, sumo.Y, sumo.H, sumo.SPEED, sumo.LENGTH, sumo.WIDTH]] = hx, hy, h, v, H_LEN, H_WID
+    row[0, sumo.VX], row[0, sumo.VY] = v * math.cos(h), v * math.sin(h)
+    return World(("h0",), ("car",), row)
+
+
+def _drive(av_y, human_x, steps):
+    """AV north along x = 0 at ``av_y(t)``; a human east along y = 0 at ``human_x(t)``: the metrics after."""
+    av = AV.at("av0", "exit", np.array(dynamics.make_state(0.0, av_y(0.0), 0.0, math.pi / 2)), AV_PARAMS)
+    m = JunctionMetrics([_junction()], ["av0"])
+    for k in range(steps + 1):
+        t = k * DT
+        y = av_y(t)
+        v = (av_y(t + DT) - y) / DT
+        av.plant.state = np.array(dynamics.make_state(0.0, y, v, math.pi / 2))
+        av.segment = 0 if y < -10 else 1 if y <= 10 else 2
+        m.check(t, DT, _world(human_x(t), 0.0, 0.0, 10.0), ["human"], [av])
+    return m
+
+
+def _pet_continuous(av_y0, v_av, hx0, v_h):
+    """PET of the conflict cells' corner: the human's rear leaves the cell, then the AV's front reaches it."""
+    # conflict cells: centres inside both paths (|x| <= AV half width, |y| <= human half width)
+    centres = np.arange(-10 + PET_CELL / 2, 10, PET_CELL)
+    xs = centres[np.abs(centres) <= AV_PARAMS.width / 2]
+    ys = centres[np.abs(centres) <= H_WID / 2]
+    t_h_last = (xs.max() + H_LEN / 2 - hx0) / v_h
+    t_av_first = (ys.min() - AV_PARAMS.length / 2 - av_y0) / v_av
+    return t_av_first - t_h_last
+
+
+def test_pet_human_first_then_av():
+    m = _drive(lambda t: -15.0 + 5.0 * t, lambda t: -20.0 + 10.0 * t, 80)
+    (entry,) = m.av_entries("av0", DT)
+    expected = _pet_continuous(-15.0, 5.0, -20.0, 10.0)
+    assert expected > 0
+    assert abs(entry["min_pet_s"] - expected) <= DT + 1e-9
+    assert entry["pet_with"] == "h0"
+    assert entry["waited_s"] == 0.0
+    # the AV's centre is inside the 20 m square for 20 m at 5 m/s: 4 s (first to last step, plus one)
+    assert abs(entry["time_through_s"] - 4.0) <= DT + 1e-9
+    assert entry["movement"] == "N-straight"
+
+
+def test_pet_av_first_then_human():
+    # the AV crosses y = 0 at t = 1 s; the human reaches x = 0 at t = 3 s
+    m = _drive(lambda t: -5.0 + 5.0 * t, lambda t: -30.0 + 10.0 * t, 60)
+    (entry,) = m.av_entries("av0", DT)
+    # the AV's rear (centre - 2.25) leaves the top conflict cell (y = 0.75), then the human's front
+    # (centre + 2) reaches the AV's leftmost conflict cell (x = -0.75)
+    t_av_last = (0.75 + AV_PARAMS.length / 2 + 5.0) / 5.0
+    t_h_first = (-0.75 - H_LEN / 2 + 30.0) / 10.0
+    assert abs(entry["min_pet_s"] - (t_h_first - t_av_last)) <= DT + 1e-9
+
+
+def test_pet_zero_on_overlap_and_none_without_conflict():
+    # both reach the centre at t = 2 s: their footprints overlap there
+    m = _drive(lambda t: -10.0 + 5.0 * t, lambda t: -20.0 + 10.0 * t, 60)
+    assert m.av_entries("av0", DT)[0]["min_pet_s"] == 0.0
+    # the human never comes near the AV's path
+    m = _drive(lambda t: -15.0 + 5.0 * t, lambda t: -60.0, 60)
+    assert m.av_entries("av0", DT)[0]["min_pet_s"] is None
+
+
+def test_wait_counts_only_near_the_junction():
+    # stopped 2 s 1 m before the polygon (inside APPROACH), then across at 5 m/s
+    def y_near(t):
+        return -11.0 if t < 2.0 else -11.0 + 5.0 * (t - 2.0)
+
+    m = _drive(y_near, lambda t: -60.0, 80)
+    assert abs(m.av_entries("av0", DT)[0]["waited_s"] - 2.0) <= DT + 1e-9
+
+    # stopped 2 s 40 m before it: not waiting at the junction
+    def y_far(t):
+        return -50.0 if t < 2.0 else -50.0 + 5.0 * (t - 2.0)
+
+    m = _drive(y_far, lambda t: -60.0, 200)
+    assert m.av_entries("av0", DT)[0]["waited_s"] == 0.0
+
+
+def test_humans_time_through_by_movement():
+    m = JunctionMetrics([_junction()], [])
+    for k in range(60):  # east at 10 m/s from x = -15: inside for x in [-10, 10], 2 s
+        m.check(k * DT, DT, _world(-15.0 + 10.0 * k * DT, -3.0, 0.0, 10.0), ["human"], [])
+    (tot,) = m.totals(DT)
+    assert tot["humans_through"] == 1
+    assert abs(tot["human_time_median_s"] - 2.0) <= DT + 1e-9
+    assert list(tot["human_time_by_movement_s"]) == ["E-straight"]
+
+
+def test_movement_names():
+    assert movement(math.pi / 2, math.pi) == "N-left"
+    assert movement(math.pi / 2, 0.0) == "N-right"
+    assert movement(0.0, 0.1) == "E-straight"
+    assert movement(-math.pi / 2, math.pi / 2) == "S-back"
+
+
+def _run(tmp_path, scenario, controller, *extra):
+    out = tmp_path / f"run-{controller}"
+    r = subprocess.run([sys.executable, "-m", "cosim", "run", str(scenario), "--controller", controller,
+                        "--out", str(out), *extra], capture_output=True, text=True, timeout=600)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    events = [json.loads(x) for x in (out / "events.jsonl").read_text().splitlines() if x.strip()]
+    return json.loads((out / "summary.json").read_text()), events, out
+
+
+@pytest.mark.slow
+def test_segment_completed_names_the_kind(tmp_path):
+    import networks
+    from cosim.scenario import load
+
+    s, events, _ = _run(tmp_path, "unmarked-t-junction", "sumo", "--seed", "2")
+    scen = load("unmarked-t-junction")
+    net = networks.resolve(scen.network, scen.source)
+    done = [e for e in events if e["event"] == "segment_completed"]
+    assert done and {e["kind"] for e in done} == {"edge", "junction"}
+    assert all(e["kind"] == net.segments[e["segment"]].kind for e in done)
+    assert s["segments_total"] == len(net.segments) and s["segments_completed"] == len(done)
+    (j,) = s["avs"][0]["junctions"]
+    assert j["segment"] == next(g.index for g in net.segments if g.kind == "junction")
+    assert j["time_through_s"] > 0
