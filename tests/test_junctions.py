@@ -150,3 +150,52 @@ def test_segment_completed_names_the_kind(tmp_path):
     (j,) = s["avs"][0]["junctions"]
     assert j["segment"] == next(g.index for g in net.segments if g.kind == "junction")
     assert j["time_through_s"] > 0
+
+
+CROSSING_STREAM = """
+name = "crossing-stream"
+description = "crossroads; the AV straight from the south, a stream of cars crossing from the west on the main road"
+seed = 1
+step_length = 0.1
+steps = 400
+
+[network]
+kind = "crossroads"
+turn = "straight"
+junction = "priority"
+
+[[av]]
+id = "av0"
+goal = "exit"
+
+[[flow]]
+type = "car"
+route = "W-E"
+vehs_per_hour = 2400
+begin = 0.0
+end = 8.0
+"""
+
+
+@pytest.mark.slow
+def test_aif_waits_for_crossing_cars(tmp_path):
+    """Cars 1.5 s apart cross the AV's way when it arrives: it stops short of their lane, lets them pass, crosses."""
+    import csv
+
+    scen = tmp_path / "crossing.toml"
+    scen.write_text(CROSSING_STREAM)
+    s, events, out = _run(tmp_path, scen, "aif", "--deadline-ms", "3000")
+    av = s["avs"][0]
+    assert av["reached"] and s["collisions"] == 0 and s["sumo_collisions"] == 0
+    rows = list(csv.DictReader((out / "trajectories.csv").open()))
+    # the eastbound lane is y in [-6, 0]: the AV's front is short of it while its centre is below -6 - 2.25
+    front_short = -6.0 - AV_PARAMS.length / 2
+    av_rows = [(int(r["step"]), float(r["y"]), float(r["speed"])) for r in rows if r["id"] == "av0"]
+    before = [v for _, y, v in av_rows if -40.0 < y < front_short]
+    assert min(before) < 0.5  # it stopped before the conflict area
+    enter = min(k for k, y, _ in av_rows if y > front_short)
+    crossed_first = {r["id"] for r in rows if r["id"] != "av0" and int(r["step"]) < enter and abs(float(r["x"])) < 1}
+    assert crossed_first  # at least one crossing car went through the conflict while the AV waited
+    (j,) = av["junctions"]
+    assert j["waited_s"] > 0 and j["min_pet_s"] > 0
+    assert any(e["event"] == "controller_event" and e["detail"].get("kind") == "give_way" for e in events)

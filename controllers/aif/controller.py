@@ -26,6 +26,7 @@ from controllers.aif.behaviour import SpotBehaviour
 from controllers.aif.candidates import Candidates, generate
 from controllers.aif.config import AIFConfig
 from controllers.aif.efe import EFEResult, action_nll, expected_free_energy, policy_posterior
+from controllers.aif.junction import must_yield
 from controllers.aif.vfe import VFEMonitor
 from controllers.base import Action, Controller, ego_of, params_of
 from controllers.planning import hold
@@ -59,6 +60,8 @@ class AIFController(Controller):
         self.last_rollout: tuple[np.ndarray, np.ndarray] | None = None
         """Candidates ``[B, T, 2]`` and their predicted means ``[B, T, 5]`` of the last decision."""
         self._sent = 0
+        self._waiting = False
+        """Giving way to a crossing vehicle at the last decision (:mod:`controllers.aif.junction`)."""
 
     @property
     def events(self) -> list[dict]:
@@ -95,6 +98,8 @@ class AIFController(Controller):
         dt = k * obs.dt
         goal, pref = self.behaviour.plan_for(ego, goal, obs)
         scene = Scene.from_observation(obs, pref.max_others, dt, goal)
+        if obs.goal_kind == "exit" and (a := self._give_way(obs, ego, scene, p)) is not None:
+            return a
         # Σ(S) from the predictor, scaled by what the VFE monitor learned; per planning step the variance
         # of k control periods
         noise_scale2 = (self.vfe.noise_std / np.maximum(self.vfe.noise_std0, 1e-9)) ** 2 * k
@@ -116,6 +121,19 @@ class AIFController(Controller):
         # the intended path goes out with the command: the other AVs plan around it (cosim.core.bus.Vehicle.plan)
         path = tuple(map(tuple, c.states[idx, :MAX_PLAN][:, (0, 1, 4)].tolist())) if cfg.share_plan else ()
         return Action(float(a[0]), float(a[1]), path, dt if path else 0.0)
+
+    def _give_way(self, obs: Observation, ego: np.ndarray, scene: Scene, p: Any) -> Action | None:
+        """Braking while a crossing vehicle's gap is too short (:mod:`controllers.aif.junction`), else None."""
+        w = must_yield(ego, np.asarray(obs.goal, dtype=float), scene.others, scene.mobile, p)
+        if w is None:
+            self._waiting = False
+            return None
+        if not self._waiting:
+            self.behaviour.events.append({"kind": "give_way", "step": obs.step, "conflict_in_s": round(w[1], 3)})
+        self._waiting = True
+        a = braking_action(ego, p, obs.dt)
+        self.prev_action = a
+        return Action(float(a[0]), float(a[1]))
 
     def _select(self, G: np.ndarray, c: Candidates) -> tuple[int, np.ndarray]:
         """The chosen candidate's row (its path is sent along) and the action sequence to follow."""
