@@ -107,9 +107,9 @@ class Recorder:
         """Write the resolved configuration."""
         write_json_atomic(self.out / "config.json", cfg)
 
-    def event(self, kind: str, step: int, t: float, **fields: Any) -> None:
-        """Append one event and flush it."""
-        rec = {"event": kind, "step": step, "t": round(t, 6), **fields}
+    def event(self, name: str, step: int, t: float, /, **fields: Any) -> None:
+        """Append one event ``name`` and flush it (``fields`` may hold any key, ``kind`` too)."""
+        rec = {"event": name, "step": step, "t": round(t, 6), **fields}
         self._write("events.jsonl", self._events_f, strict_json(rec) + "\n")
         self._events_f.flush()
         self.n_events += 1
