@@ -41,15 +41,11 @@ from typing import Any
 
 from cosim.core import checks
 from cosim.core.bus import DIRECTIONS
+from cosim.core.checks import tomllib  # noqa: F401  (re-exported: replays and tests parse recorded TOML)
 from cosim.core.dynamics import VehicleParams
 from cosim.core.errors import UserError
 from cosim.core.mismatch import MISMATCH_FIELDS, Mismatch
 from networks.demand import Flow, Parked, flow_problem
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
 
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "networks" / "scenarios"
 """Where the built-in scenario files live."""
@@ -186,15 +182,7 @@ def _name(kind: type | tuple) -> str:
 def load(name_or_path: str | Path, network_names: list[str] | None = None) -> Scenario:
     """Read and validate a scenario file (or built-in name)."""
     path = resolve(str(name_or_path))
-    src = str(path)
-    try:
-        raw = tomllib.loads(path.read_text(encoding="utf-8"))
-    except (tomllib.TOMLDecodeError, RecursionError, ValueError) as e:
-        # RecursionError: arrays/tables nested too deeply; ValueError: an integer beyond 4300 digits
-        raise UserError(f"{src}: not valid TOML: {str(e) or type(e).__name__}") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise UserError(f"{src}: cannot read: {e}") from None
-    return parse(raw, src, network_names)
+    return parse(checks.read_toml(path), str(path), network_names)
 
 
 def parse(raw: dict, source: str, network_names: list[str] | None = None) -> Scenario:

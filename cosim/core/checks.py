@@ -9,9 +9,15 @@ from __future__ import annotations
 import math
 import os
 import re
+import sys
 from pathlib import Path
 
 from cosim.core.errors import UserError
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
 
 SEED_MAX = 2**31 - 1
 """Largest seed SUMO's ``--seed`` takes (a C int)."""
@@ -137,3 +143,14 @@ def _creatable(name: str, folder: Path) -> None:
         raise UserError(f"{name} {folder}: {q} is a file, not a folder")
     if not os.access(q, os.W_OK | os.X_OK):
         raise UserError(f"{name} {folder}: {q} is not writable")
+
+
+def read_toml(path: Path) -> dict:
+    """A TOML file's tables; :class:`UserError` naming the file when it cannot be read or parsed."""
+    try:
+        return tomllib.loads(Path(path).read_text(encoding="utf-8"))
+    except (tomllib.TOMLDecodeError, RecursionError, ValueError) as e:
+        # RecursionError: arrays/tables nested too deeply; ValueError: an integer beyond 4300 digits
+        raise UserError(f"{path}: not valid TOML: {str(e) or type(e).__name__}") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise UserError(f"{path}: cannot read: {e}") from None

@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from cosim.core import checks
 from cosim.core.errors import UserError
 
 if sys.version_info >= (3, 11):
@@ -163,13 +164,7 @@ def load(path: str | Path, controller_names: list[str] | Callable[[str], str | N
     """
     p = Path(path)
     src = str(p)
-    try:
-        raw = tomllib.loads(p.read_text(encoding="utf-8"))
-    except (tomllib.TOMLDecodeError, RecursionError, ValueError) as e:
-        raise UserError(f"{src}: not valid TOML: {str(e) or type(e).__name__}") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise UserError(f"{src}: cannot read: {e}") from None
-    return parse(raw, src, p.parent, controller_names)
+    return parse(checks.read_toml(p), src, p.parent, controller_names)
 
 
 def parse(raw: dict, source: str, base: Path,
