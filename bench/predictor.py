@@ -70,8 +70,8 @@ def bench_inference(model: str | None, batch: int = 1024, reps: int = 300) -> di
 def bench_ablation(batch: int = 1024, reps: int = 300) -> dict:
     """What width, activation and the inference path each cost, 1 thread, untrained encoders (same FLOPs).
 
-    ``action_distribution`` is today's path (action heads only, inference mode); ``all_heads_no_grad`` is
-    the path before it (every head, including the plant-noise one, under ``no_grad``).
+    ``action_distribution`` is the controller's path (action heads only, inference mode);
+    ``all_heads_no_grad`` evaluates every head, including the plant-noise one, under ``no_grad``.
     """
     torch.set_num_threads(1)
     s, g = _inputs(batch)

@@ -1,15 +1,14 @@
-"""Why AIF does not drive road segments: the same AIF controller in-process on the empty `unmarked-road`.
+"""What the road mechanisms each do: the AIF controller in-process on the empty `unmarked-road`.
 
     python bench/roads_aif_probe.py --steps 600 --out runs/roads/aif-probe.json
 
 No SUMO, no bus, no traffic: the AV's bicycle model (cosim.core.dynamics, as in the simulator) and
-`controllers.aif.AIFController` (unchanged) with the observation built as `cosim run` builds it (goal =
-the current segment's exit pose, the middle of the exit edge when the road is empty; boundary = the
-current segment's polygon; handover when the AV's centre crosses the exit). Variants change only the
-observation, never the controller:
+`controllers.aif.AIFController` with an observation built in the bench (goal = the current segment's exit
+pose, the middle of the exit edge when the road is empty; handover when the AV's centre crosses the
+exit). Variants change only the observation and configuration, never the controller's code:
 
-- `as-simulator`: the observation `cosim run` sends today.
-- `open-exit`: boundary = current segment ∪ next segment (the exit edge is no longer a wall).
+- `as-simulator`: the current segment alone as the boundary, the exit as the goal.
+- `open-exit`: boundary = current segment ∪ next segment (the exit edge is no wall).
 - `open-exit+lookahead-goal`: as `open-exit`, and the goal is the exit pose moved 10 m beyond the exit
   (inside the next segment), so the handover point is not the goal's minimum.
 - `open-exit+lookahead-goal+road-speeds`: as the last, and the AIF's

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from controllers.base import Action, Controller, ego_of, params_of
-from controllers.planning import ar1_recursion, hold
+from controllers.planning import ar1_map, hold, perturb
 from controllers.preference import PreferenceConfig, Scene, surprise
 from controllers.registry import register
 from controllers.warmup import warm_up
@@ -81,10 +81,9 @@ class MPPIController(Controller):
         T, N = len(plan), cfg.samples
         s0 = np.broadcast_to(ego, (N, 5))
         for _ in range(cfg.iterations):
-            eps = ar1_recursion(self.rng.standard_normal((N, T, 2)), cfg.noise_corr)
-            eps *= std
-            eps[0] = 0.0  # the current plan itself
-            acts = np.clip(plan + eps, low, high)
+            acts = np.empty((N, T, 2))
+            perturb(ar1_map(T, cfg.noise_corr), self.rng.standard_normal((N, T, 2)), plan, std, low, high, acts, 0)
+            acts[0] = np.clip(plan, low, high)  # the current plan itself
             acts[1] = braking_action(ego, p, obs.dt)  # and a hard stop, held
             states = rollout(s0, acts, p, obs.dt)
             cost = surprise(states, acts, self.prev_action, scene, cfg.pref).sum(-1)

@@ -2,10 +2,8 @@
 
 The perturbations are a stationary AR(1) process per action component, ``w_0 = e_0``,
 ``w_t = ρ w_{t-1} + √(1-ρ²) e_t`` with white ``e``, scaled by a std and added to the plan: smooth
-sequences explore further than white noise. The AIF draws them through the process's ``[T, T]`` map
-(:func:`ar1_map`, :func:`perturb`, compiled); MPPI by the recursion (:func:`ar1_recursion`). The two
-evaluations round differently, so each controller keeps its own and its recorded decisions re-decide
-identically.
+sequences explore further than white noise. Both draw them through the process's ``[T, T]`` map
+(:func:`ar1_map`, :func:`perturb`, compiled).
 """
 
 from __future__ import annotations
@@ -26,15 +24,6 @@ def hold(obs: Observation, ego: np.ndarray, p: VehicleParams) -> np.ndarray | No
                                              direction=obs.place.direction):
         return braking_action(ego, p, obs.dt)
     return None
-
-
-def ar1_recursion(w: np.ndarray, rho: float) -> np.ndarray:
-    """White noise ``w`` ``[N, T, k]`` made an AR(1) sequence of unit variance along ``T``, by the recursion."""
-    eps = np.empty_like(w)
-    eps[:, 0] = w[:, 0]
-    for t in range(1, w.shape[1]):
-        eps[:, t] = rho * eps[:, t - 1] + np.sqrt(1 - rho * rho) * w[:, t]
-    return eps
 
 
 @njit(cache=True)

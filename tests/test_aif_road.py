@@ -55,11 +55,10 @@ def test_aif_drives_through_road_segments(tmp_path):
 
 
 def test_aif_evades_an_oncoming_car_that_stops_in_its_path():
-    """unmarked-two-way, 1200 veh/h, 3 AVs, seed 1 (the study's one collision, docs/controllers.md), as a
-    closed loop without SUMO: on the AV's half of the carriageway an oncoming car 0.6 m into its path
-    brakes to a stop; another AV follows 20 m behind. Before the expected collision cost and the
-    follower rule every candidate scored as a collision and the AV drove on into the car; now it moves
-    over, slows and passes."""
+    """A scene of unmarked-two-way (1200 veh/h, 3 AVs) as a closed loop without SUMO: on the AV's half of
+    the carriageway an oncoming car 0.6 m into its path brakes to a stop; another AV follows 20 m behind.
+    Without the expected collision cost and the follower rule every candidate scores as a collision; with
+    them the AV moves over, slows and passes."""
     torch = pytest.importorskip("torch")
     torch.set_num_threads(1)
     from controllers.aif import AIFController

@@ -76,9 +76,8 @@ def cosim_run(tmp_path, scenario, *extra):
 
 
 def test_reentry_straightens_an_askew_car(pred):
-    # The end of a failed run (parking-6x4 seed 1 before the re-entry existed): av0 at rest in B1, 37°
-    # askew, B0 parked beside it. Planning alone never leaves it within 30 s; with the re-entry the car
-    # pulls out to the staging pose and parks.
+    # av0 at rest in B1, 37° askew, B0 parked beside it (parking-6x4). Planning alone never leaves it
+    # within 30 s; with the re-entry the car pulls out to the staging pose and parks.
     lot = parking_lot("parking-6x4", 3)
     sp = {s.id: s for s in lot.spots}
     start = np.array([11.497902, 3.025188, 0.0, 0.0, -2.209035])
@@ -95,7 +94,7 @@ def test_reentry_straightens_an_askew_car(pred):
 
 
 def test_staging_pose_is_planned_with_a_plain_distance(pred):
-    # parking-6x4 seed 83 at 30 s (session 4's code): av0 at rest in B1, 51° askew, B0 parked beside it. With
+    # av0 at rest in B1, 51° askew, B0 parked beside it (parking-6x4). With
     # the spot's funnel (lateral weight 3) toward the staging pose, backing out at that angle first takes the
     # car off the staging pose's axis and scores worse than standing: it never leaves the space. With the
     # plain distance it pulls out toward the staging pose (y = 8.75) and parks.
@@ -113,7 +112,7 @@ def test_staging_pose_is_planned_with_a_plain_distance(pred):
 
 @pytest.mark.slow
 def test_unstick_breaks_a_standoff(pred):
-    # parking-10x6 seed 2 at 10 s before the unstick existed: av0 parked in B1; av1 (to T3) and av2 (to B4)
+    # parking-10x6: av0 parked in B1; av1 (to T3) and av2 (to B4)
     # face each other in the aisle, each padding the other by the growing margin, and fidget in place for
     # the remaining 70 s. Without the unstick they stay; with it av1 (the smaller id) moves first and all park.
     lot = parking_lot("parking-10x6", 5)
@@ -197,7 +196,7 @@ def test_refinement_events_reach_the_run_log(tmp_path):
 
 @pytest.mark.slow
 def test_a_spot_is_approached_via_the_aisle(pred):
-    # parking-10x6 seed 5 at 4 s (session 5's code): av0, bound for B1, comes from the right down into the
+    # parking-10x6: av0, bound for B1, comes from the right down into the
     # free space B4 at 2.2 m/s, heading for B1 along the row. Without the approach rule it wedges itself in B3
     # against B2's parked car and keeps av2 (bound for B4) out: neither parks in 26 s. With it av0 heads for
     # B1's staging pose in the aisle first, and all three park.

@@ -1,10 +1,10 @@
-"""The controllers' compiled loops (numba) against the numpy code they replaced: equal to the bit.
+"""The controllers' compiled loops (numba) against the numpy code they implement: equal to the bit.
 
-Each reference below is the numpy version as it was before the loop was compiled. A compiled loop performs
-the same IEEE operations in the same order, so its results are numpy's exactly, and the controllers'
-decisions did not change (docs/performance.md, "Controllers"). Where the loop calls sin, cos, tan or atan,
-that holds where numpy's float64 versions are the C library's, as on this project's machines (numpy's
-AVX-512 builds have their own): ``LIBM`` checks it, and elsewhere the test asks for 1e-12.
+Each reference below is the loop's numpy version. A compiled loop performs the same IEEE operations in
+the same order, so its results are numpy's exactly, and so are the controllers' decisions
+(docs/performance.md, "Controllers"). Where the loop calls sin, cos, tan or atan, that holds where
+numpy's float64 versions are the C library's, as on this project's machines (numpy's AVX-512 builds have
+their own): ``LIBM`` checks it, and elsewhere the test asks for 1e-12.
 """
 
 import dataclasses

@@ -213,7 +213,7 @@ def test_checkpoint_carries_the_architecture(tmp_path):
     s = torch.as_tensor(dyn.make_state(np.arange(4.0), np.zeros(4), np.ones(4), np.zeros(4)), dtype=torch.float32)
     g = torch.tensor([[5.0, 0.0, 0.0]]).expand(4, 3)
     torch.testing.assert_close(back.action_distribution(s, g), old.action_distribution(s, g))
-    assert isinstance(MotionPredictor(P, 0.1).encoder[1], torch.nn.ReLU)  # today's default
+    assert isinstance(MotionPredictor(P, 0.1).encoder[1], torch.nn.ReLU)  # the default
 
 
 @pytest.mark.skipif(not DEFAULT_MODEL.exists(), reason="default model not built")
