@@ -84,6 +84,26 @@ def test_run_draws_the_footprint_picture(run_dir):
         assert av["goal"] in line and ("reached" in line)
 
 
+def test_picture_of_a_sumo_network_spans_all_of_it(tmp_path):
+    """A junction scene's picture draws every lane and junction of the .net.xml, not only the AV's route."""
+    from cosim.viz import plot
+
+    out = tmp_path / "run"
+    r = cosim("run", "unmarked-crossroads", "--controller", "sumo", "--steps", 20, "--out", out)
+    assert r.returncode == 0, r.stderr
+    assert (out / "trajectories.png").is_file()
+    run = plot.load(out)
+    boundary, spots, segments, background = plot.network_geometry(run.network, run.source)
+    assert len(background) > len(segments)  # every lane of every edge and the junction, the route's few segments
+    fig, _ = plot.run_figure(run, boundary, spots, segments, background)
+    ax = fig.axes[0]
+    (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
+    bx0, by0, bx1, by1 = plot._bounds(background)
+    assert x0 <= bx0 and x1 >= bx1 and y0 <= by0 and y1 >= by1
+    rx0, ry0, rx1, ry1 = boundary.bounds
+    assert (bx1 - bx0) * (by1 - by0) > 1.5 * (rx1 - rx0) * (ry1 - ry0)  # the net is more than the route
+
+
 def test_picture_marks_a_known_contact_and_reverse_driving(contact_dir):
     from cosim.viz import plot
 
@@ -155,7 +175,8 @@ def _frames_args(run_dir, render, follow=None, plans=None):
 
     run = plot.load(run_dir)
     plans = render.plans(run_dir) if plans is None else plans
-    return (run, *plot.network_geometry(run.network, run.source), follow, plans)
+    boundary, spots, segments, background = plot.network_geometry(run.network, run.source)
+    return (run, boundary, spots, segments, follow, plans, background)
 
 
 def test_render_draws_a_shared_plan_ahead_of_the_av(run_dir):

@@ -38,6 +38,7 @@ from cosim.run.world import WorldView
 from cosim.scenario import Scenario, validate
 from cosim.scenario import load as load_scenario
 from cosim.sumo import start as start_sumo
+from cosim.viz.plot import network_background
 
 DEADLINE_WARN = 0.05
 """Deadline misses above this share of the AVs' driving steps are a warning on the terminal."""
@@ -191,7 +192,8 @@ def run(cfg: RunConfig) -> dict:
                     stack.close()  # undeclares the simulator's token: controllers stop
                     procmod.stop(procs)
         try:
-            plot_trajectories(out, net.boundary, list(net.lot.spots) if net.lot else [], list(net.segments), list(avs))
+            plot_trajectories(out, net.boundary, list(net.lot.spots) if net.lot else [], list(net.segments), list(avs),
+                              network_background(net))
         except Exception as e:  # a plot must never cost the run its data
             print(f"cosim: could not draw trajectories.png: {e}", file=sys.stderr)
     if user_error is not None:

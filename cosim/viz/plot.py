@@ -54,10 +54,18 @@ def draw_footprints(ax: Any, x: Any, y: Any, h: Any, length: Any, width: Any, **
 
 
 def draw_network(
-    ax: Any, boundary: Any, spots: Sequence[Any] = (), segments: Sequence[Any] = (), labels: bool = True
+    ax: Any, boundary: Any, spots: Sequence[Any] = (), segments: Sequence[Any] = (), labels: bool = True,
+    background: Sequence[Any] = (),
 ) -> list[Any]:
-    """Draw the drivable boundary (filled), the segments and the spots (shapely geometry) into ``ax``."""
+    """Draw the drivable boundary (filled), the segments and the spots (shapely geometry) into ``ax``.
+
+    ``background`` is the rest of the network (a SUMO network's lanes and junction shapes, see
+    :func:`network_background`), drawn lighter under the AVs' area.
+    """
     artists = []
+    for g in background:
+        for part in getattr(g, "geoms", [g]):
+            artists += ax.fill(*part.exterior.xy, color="0.97", ec="0.8", lw=0.4, zorder=0)
     geoms = getattr(boundary, "geoms", [boundary])
     for g in geoms:
         artists += ax.fill(*g.exterior.xy, color="0.93", ec="goldenrod", lw=1.5, zorder=0)
@@ -264,9 +272,12 @@ def _panels(bounds: tuple[float, float, float, float]) -> tuple[int, bool]:
 
 
 def run_figure(
-    run: RunFolder, boundary: Any, spots: Sequence[Any] = (), segments: Sequence[Any] = ()
+    run: RunFolder, boundary: Any, spots: Sequence[Any] = (), segments: Sequence[Any] = (),
+    background: Sequence[Any] = (),
 ) -> tuple[Any, dict[str, list[Any]]]:
     """The figure of a run over its geometry; a long road is cut into up to 6 stacked panels.
+
+    With a ``background`` (:func:`network_background`) the figure spans the whole network.
 
     Returns the figure and its artists by role (see :func:`draw_run`; lists over all panels).
     """
@@ -275,7 +286,7 @@ def run_figure(
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    bounds = boundary.bounds
+    bounds = _bounds([boundary, *background])
     n, along_x = _panels(bounds)
     minx, miny, maxx, maxy = bounds
     span = ((maxx - minx) if along_x else (maxy - miny)) / n
@@ -284,7 +295,7 @@ def run_figure(
     fig, axes = plt.subplots(n, 1, figsize=(10, max(3.0, n * 10 * aspect + 0.8)), squeeze=False)
     art: dict[str, list[Any]] = {}
     for i, ax in enumerate(axes[:, 0]):
-        draw_network(ax, boundary, spots, segments, labels=n == 1)
+        draw_network(ax, boundary, spots, segments, labels=n == 1, background=background)
         for k, v in draw_run(ax, run).items():
             art.setdefault(k, []).extend(v)
         pad = 2.0
@@ -309,16 +320,31 @@ def run_figure(
     return fig, art
 
 
-def network_geometry(spec: str | dict, source: str = "config.json") -> tuple[Any, list[Any], list[Any]]:
-    """Boundary, spots (a lot's, or a road's shoulder places) and segments of a run's network.
+def _bounds(geoms: Sequence[Any]) -> tuple[float, float, float, float]:
+    """``(minx, miny, maxx, maxy)`` over shapely geometries."""
+    b = np.array([g.bounds for g in geoms], dtype=float)
+    return float(b[:, 0].min()), float(b[:, 1].min()), float(b[:, 2].max()), float(b[:, 3].max())
+
+
+def network_background(net: Any) -> list[Any]:
+    """A SUMO network's every lane area and junction shape (``.net.xml``), or ``[]`` for lots and roads."""
+    if getattr(net, "graph", None) is None:
+        return []
+    lanes, junctions = net.graph.drawing()
+    return [g for g in lanes + junctions if not g.is_empty]
+
+
+def network_geometry(spec: str | dict, source: str = "config.json") -> tuple[Any, list[Any], list[Any], list[Any]]:
+    """Boundary, spots (a lot's, or a road's shoulder places), segments and background of a run's network.
 
     ``spec`` is the scenario's ``network`` field as recorded: a built-in name or a ``[network]`` table.
+    The background is :func:`network_background`.
     """
     import networks
 
     net = networks.resolve(spec, source)
     spots = list(net.lot.spots) if net.lot else [r.spot for r in net.roadside]
-    return net.boundary, spots, list(net.segments)
+    return net.boundary, spots, list(net.segments), network_background(net)
 
 
 def save_figure(fig: Any, path: Path, dpi: int = 110) -> Path:
@@ -337,14 +363,16 @@ def plot_run(run_dir: Path | str, out: Path | None = None) -> Path:
     return save_figure(fig, Path(out) if out else run.path / "trajectories.png")
 
 
-def plot_trajectories(out: Path, boundary: Any, spots: list[Any], segments: list[Any], av_ids: list[str]) -> Path:
+def plot_trajectories(out: Path, boundary: Any, spots: list[Any], segments: list[Any], av_ids: list[str],
+                      background: Sequence[Any] = ()) -> Path:
     """Draw ``out/trajectories.png`` of the finished run in ``out`` over the given geometry.
 
     ``av_ids`` is the run's AVs; the picture takes them (and everything else) from the run folder.
+    ``background`` is :func:`network_background`.
     """
     run = load(out)
     missing = [a for a in av_ids if a not in run.av_ids]
     if missing:
         raise ValueError(f"AVs {missing} are not in {out}/config.json")
-    fig, _ = run_figure(run, boundary, spots, segments)
+    fig, _ = run_figure(run, boundary, spots, segments, background)
     return save_figure(fig, Path(out) / "trajectories.png")

@@ -104,11 +104,11 @@ def render(
         raise UserError(f"--follow {follow!r}: not an AV of this run; expected one of {', '.join(run.av_ids)}")
     if len(run) == 0:
         raise UserError(f"{run.path / 'trajectories.csv'}: no recorded steps to render")
-    boundary, spots, segments = plot.network_geometry(run.network, run.source)
+    boundary, spots, segments, background = plot.network_geometry(run.network, run.source)
     if follow is None and plot._panels(boundary.bounds)[0] > 1 and run.av_ids:
         follow = run.av_ids[0]
     writer_fps = fps
-    frames = _Frames(run, boundary, spots, segments, follow, plans(run.path))
+    frames = _Frames(run, boundary, spots, segments, follow, plans(run.path), background)
     steps = frames.steps
     which = frame_steps(steps, run.dt, fps)
     import imageio.v2 as imageio
@@ -183,7 +183,8 @@ class _Frames:
     """The figure of the animation: static background drawn once, moving artists updated in place."""
 
     def __init__(
-        self, run: RunFolder, boundary: Any, spots: list, segments: list, follow: str | None, av_plans: dict
+        self, run: RunFolder, boundary: Any, spots: list, segments: list, follow: str | None, av_plans: dict,
+        background: list = (),
     ) -> None:
         import matplotlib
 
@@ -220,7 +221,7 @@ class _Frames:
         self.ax = ax = fig.add_axes((0, 0, 1, 1))
         ax.set_axis_off()
         ax.set_aspect("equal", adjustable="datalim" if follow is None else "box")
-        plot.draw_network(ax, boundary, spots, segments, labels=follow is None)
+        plot.draw_network(ax, boundary, spots, segments, labels=follow is None, background=background)
         ax.set_xlim(self.view[0], self.view[1])
         ax.set_ylim(self.view[2], self.view[3])
         # moving artists (animated: left out of the background, drawn each frame)
