@@ -8,6 +8,7 @@ without a traceback; internal failures print ``internal error`` with the excepti
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import math
 import os
 import sys
@@ -146,8 +147,8 @@ def _controller_names() -> Callable[[str], str | None]:
     return lambda spec: spec_problem(spec, ("sumo",))
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The argument parser of ``cosim``."""
+def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
+    """The argument parser of ``cosim`` (for the command line ``argv``, default ``sys.argv[1:]``)."""
     p = argparse.ArgumentParser(prog="cosim", description="SUMO ⇄ zenoh ⇄ controller co-simulation")
     sub = p.add_subparsers(dest="command", required=True)
 
@@ -222,12 +223,14 @@ def build_parser() -> argparse.ArgumentParser:
     c.set_defaults(func=_controller)
 
     add_study_commands(sub, _controller_names)  # study, report
-    try:
+    if importlib.util.find_spec("torch") is None:
+        return p
+    pr = sub.add_parser("predictor", help="collect data, train and evaluate the motion predictor")
+    # its sub-commands import torch (seconds): only for a command line that names them, not for every
+    # simulator and controller process
+    if "predictor" in (sys.argv[1:] if argv is None else argv):
         from controllers.predictor.cli import add_predictor_commands
-    except ImportError:
-        pass
-    else:
-        pr = sub.add_parser("predictor", help="collect data, train and evaluate the motion predictor")
+
         psub = pr.add_subparsers(dest="predictor_command", required=True)
         add_predictor_commands(psub)
         for name in ("collect", "train", "evaluate"):
@@ -238,7 +241,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``cosim``; returns the exit code."""
-    args = build_parser().parse_args(argv)
+    args = build_parser(argv).parse_args(argv)
     try:
         _check_numbers(args)
         _check_predictor(args)
