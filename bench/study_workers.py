@@ -38,20 +38,25 @@ from pathlib import Path
 OUTCOME = ("reached", "time_to_goal_s", "collisions", "fallback_steps", "position_error_m", "heading_error_deg")
 SAMPLE_S = 0.05
 """How often the descendants' CPU times are read [s]."""
+RECHECK = 40
+"""A process's kind is read again from its command line during its first this many samples."""
 TICK_S = 1.0 / os.sysconf("SC_CLK_TCK")
 """One /proc CPU-time tick [s]."""
 KINDS = (  # (kind, a piece of its command line); the first match wins
     ("simulator", " -m cosim run "),
     ("controller", " -m cosim controller "),
     ("driver", " -m cosim study "),
+    ("dashboard agent", "ray::DashboardAgent"),
+    ("dashboard agent", "dashboard/agent.py"),
+    ("runtime env agent", "ray::RuntimeEnvAgent"),
+    ("runtime env agent", "runtime_env/agent"),
     ("ray worker", "default_worker.py"),
     ("ray worker", "ray::"),
     ("raylet", "/raylet"),
     ("gcs", "gcs_server"),
-    ("dashboard", "dashboard"),
+    ("dashboard", "dashboard/dashboard.py"),
     ("log monitor", "log_monitor"),
-    ("monitor", "monitor.py"),
-    ("runtime env agent", "runtime_env"),
+    ("autoscaler monitor", "monitor.py"),
 )
 EPISODE_KINDS = ("simulator", "controller", "ray worker")
 """Process kinds started once per episode (their CPU is also shown per episode)."""
@@ -75,6 +80,7 @@ class Proc:
     """User + system CPU time [s]."""
     threads: int = 0
     """Most threads seen at once."""
+    samples: int = 0
 
 
 @dataclass
@@ -163,9 +169,9 @@ def run_accounted(cmd: list[str], env: dict) -> Accounting:
                 proc = acct.procs.get(key)
                 if proc is None:
                     proc = acct.procs[key] = Proc(kind_of(_cmdline(pid)))
-                if proc.kind.startswith("ray worker") or proc.kind.startswith("other"):
-                    k = kind_of(_cmdline(pid))  # a fresh process is still its parent's image for a moment
-                    proc.kind = k if not k.startswith("other") else proc.kind
+                if proc.samples < RECHECK and (cmd := _cmdline(pid)):  # its parent's image until it execs
+                    proc.kind = kind_of(cmd)
+                proc.samples += 1
                 proc.cpu_s = max(proc.cpu_s, cpu)
                 proc.threads = max(proc.threads, threads)
             if last:

@@ -1,7 +1,9 @@
-"""The study engine on Ray: one Ray task per episode, each in a fresh worker process.
+"""The study engine on Ray: one Ray task per episode, each running ``cosim run`` as a fresh process.
 
-A fresh worker per episode (``max_calls=1``) because libsumo allows one simulation per process; each task
-reserves CPUs for the simulator and its controllers.
+libsumo allows one simulation per process: every episode's simulator is a new ``cosim run`` subprocess of
+the task, so Ray's worker processes are reused from one episode to the next (a fresh worker per episode
+would add its start-up, about a CPU second of importing Ray, to every episode). Each task reserves CPUs for
+the simulator and its controllers.
 
 Without an address a local Ray instance is started with ``workers × cpus`` CPUs; with one, the study runs on
 that cluster. The driver keeps at most ``workers`` episodes in flight, writes each finished episode's files
@@ -29,6 +31,15 @@ NODE_RETRIES = 3
 """Ray re-runs an episode whose worker or node died this many times (system failures, not failed runs)."""
 STOP_WAIT_S = 30.0
 """After Ctrl-C: how long the running episodes get to stop their runs [s]."""
+EPISODE_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "NUMBA_NUM_THREADS": "1"}
+"""Environment of every episode's processes: one thread per numeric library, since the simulator and each
+controller are processes of their own and the episode's CPUs are reserved for all of them."""
+
+
+def episode(task: EpisodeTask) -> dict:
+    """The Ray task: one attempt of one episode (:func:`cosim.study.episode.run`) with :data:`EPISODE_ENV`."""
+    os.environ.update(EPISODE_ENV)
+    return run_task(task)
 
 
 @dataclass(frozen=True)
@@ -205,8 +216,8 @@ class Engine:
                 raise UserError(f"--address {self.cfg.address}: no Ray cluster there ({e})") from None
             total = ray.cluster_resources().get("CPU", 1)
             workers = self.cfg.workers or max(1, int(total // cpus))
-        remote = ray.remote(num_cpus=cpus, max_calls=1, max_retries=NODE_RETRIES, retry_exceptions=False,
-                            scheduling_strategy="SPREAD")(run_task)
+        remote = ray.remote(num_cpus=cpus, max_retries=NODE_RETRIES, retry_exceptions=False,
+                            scheduling_strategy="SPREAD")(episode)
         bar = Progress(len(todo), self.cfg.progress)
         pending = [(ep, 1) for ep in todo]
         flight: dict = {}
