@@ -15,8 +15,9 @@ everything `cosim study` starts (Ray's processes stay in its tree), and reads ea
 from /proc every SAMPLE_S (a process's last SAMPLE_S before it exits is not counted; Ray's raylet reaps
 its workers without their resource usage, so RUSAGE_CHILDREN cannot give the total). Per mode it prints
 the CPU seconds per process kind (per episode for the episode's processes), the cores the study used on
-average (CPU / wall), and the cores the rest of the machine used meanwhile. On C cores the ratio cannot
-go below max(1/workers, cores used by `--workers 1` / C): that bound is printed beside the measured ratio.
+average (CPU / wall), the time they waited for a CPU (/proc/PID/schedstat: contention), and the cores the
+rest of the machine used meanwhile. On C cores the ratio cannot go below max(1/workers, cores used by
+`--workers 1` / C): that bound is printed beside the measured ratio.
 """
 
 from __future__ import annotations
@@ -80,6 +81,8 @@ class Proc:
     """User + system CPU time [s]."""
     threads: int = 0
     """Most threads seen at once."""
+    waited_s: float = 0.0
+    """Time its threads were runnable but waited for a CPU (the machine's contention) [s]."""
     samples: int = 0
 
 
@@ -93,12 +96,12 @@ class Accounting:
     """CPU time every process on the machine used meanwhile (/proc/stat) [s]."""
     wall_s: float = 0.0
 
-    def by_kind(self) -> dict[str, tuple[float, int, int]]:
-        """Kind → (CPU seconds, processes, most threads of one process)."""
-        out: dict[str, tuple[float, int, int]] = {}
+    def by_kind(self) -> dict[str, tuple[float, float, int, int]]:
+        """Kind → (CPU seconds, seconds waited for a CPU, processes, most threads of one process)."""
+        out: dict[str, tuple[float, float, int, int]] = {}
         for p in self.procs.values():
-            cpu, n, th = out.get(p.kind, (0.0, 0, 0))
-            out[p.kind] = (cpu + p.cpu_s, n + 1, max(th, p.threads))
+            cpu, waited, n, th = out.get(p.kind, (0.0, 0.0, 0, 0))
+            out[p.kind] = (cpu + p.cpu_s, waited + p.waited_s, n + 1, max(th, p.threads))
         return out
 
     @property
@@ -121,6 +124,15 @@ def _stat(pid: str) -> tuple[int, int, float, int] | None:
         return None
     f_ = s[s.rindex(")") + 2:].split()
     return int(f_[1]), int(f_[19]), (int(f_[11]) + int(f_[12])) * TICK_S, int(f_[17])
+
+
+def _run_delay_s(pid: str) -> float:
+    """How long the process's threads have waited for a CPU while runnable (/proc/PID/schedstat) [s]."""
+    try:
+        with open(f"/proc/{pid}/schedstat", "rb") as f:
+            return int(f.read().split()[1]) / 1e9
+    except (OSError, IndexError, ValueError):
+        return 0.0
 
 
 def _cmdline(pid: str) -> str:
@@ -173,6 +185,7 @@ def run_accounted(cmd: list[str], env: dict) -> Accounting:
                     proc.kind = kind_of(cmd)
                 proc.samples += 1
                 proc.cpu_s = max(proc.cpu_s, cpu)
+                proc.waited_s = max(proc.waited_s, _run_delay_s(pid))
                 proc.threads = max(proc.threads, threads)
             if last:
                 return
@@ -238,12 +251,14 @@ def report_mode(workers: int, acct: Accounting, eps: dict[str, dict]) -> None:
     over = [e["record"]["engine_overhead_s"] for e in eps.values()]
     print(f"  cosim run wall per episode: median {statistics.median(walls):.2f} s; engine overhead median "
           f"{statistics.median(over):.2f} s, max {max(over):.2f} s")
-    episode_cpu = sum(kinds.get(k, (0.0, 0, 0))[0] for k in EPISODE_KINDS)
+    episode_cpu = sum(kinds.get(k, (0.0, 0.0, 0, 0))[0] for k in EPISODE_KINDS)
+    sim_wait = kinds.get("simulator", (0.0, 0.0, 0, 0))[1]
     print(f"  episode processes ({', '.join(EPISODE_KINDS)}): {episode_cpu / n:.2f} CPU s per episode, "
-          f"{episode_cpu / sum(walls):.2f} cores while their cosim run ran")
-    print(f"  {'process kind':<22} {'CPU s':>8} {'per episode':>12} {'processes':>10} {'threads':>8}")
-    for k, (cpu, procs, threads) in sorted(kinds.items(), key=lambda kv: -kv[1][0]):
-        print(f"  {k:<22} {cpu:8.2f} {cpu / n:12.3f} {procs:10d} {threads:8d}")
+          f"{episode_cpu / sum(walls):.2f} cores while their cosim run ran; the simulator waited "
+          f"{sim_wait / n:.2f} s per episode for a CPU")
+    print(f"  {'process kind':<22} {'CPU s':>8} {'per episode':>12} {'waited s':>9} {'processes':>10} {'threads':>8}")
+    for k, (cpu, waited, procs, threads) in sorted(kinds.items(), key=lambda kv: -kv[1][0]):
+        print(f"  {k:<22} {cpu:8.2f} {cpu / n:12.3f} {waited:9.2f} {procs:10d} {threads:8d}")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -136,6 +136,7 @@ class Engine:
             "run_id": task.run_id,
             "node": self.node_name(res.get("node_id")) or res.get("host"),
             "node_id": res.get("node_id"),
+            "worker_pid": res.get("pid"),
             "returncode": res.get("returncode"),
             "timed_out": res.get("timed_out"),
             "stderr_tail": res.get("stderr_tail"),
