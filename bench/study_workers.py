@@ -43,33 +43,47 @@ RECHECK = 40
 """A process's kind is read again from its command line during its first this many samples."""
 TICK_S = 1.0 / os.sysconf("SC_CLK_TCK")
 """One /proc CPU-time tick [s]."""
-KINDS = (  # (kind, a piece of its command line); the first match wins
-    ("simulator", " -m cosim run "),
-    ("controller", " -m cosim controller "),
-    ("driver", " -m cosim study "),
-    ("dashboard agent", "ray::DashboardAgent"),
-    ("dashboard agent", "dashboard/agent.py"),
-    ("runtime env agent", "ray::RuntimeEnvAgent"),
-    ("runtime env agent", "runtime_env/agent"),
-    ("ray worker", "default_worker.py"),
-    ("ray worker", "ray::"),
-    ("raylet", "/raylet"),
-    ("gcs", "gcs_server"),
-    ("dashboard", "dashboard/dashboard.py"),
-    ("log monitor", "log_monitor"),
-    ("autoscaler monitor", "monitor.py"),
-)
+KINDS = {  # a process's name (Ray renames its workers and agents), executable, script or cosim command → kind
+    "ray::DashboardAgent": "dashboard agent",
+    "ray::RuntimeEnvAgent": "runtime env agent",
+    "ray::": "ray worker",
+    "raylet": "raylet",
+    "gcs_server": "gcs",
+    "default_worker.py": "ray worker",
+    "setup_worker.py": "ray worker",
+    "dashboard/agent.py": "dashboard agent",
+    "runtime_env/agent/main.py": "runtime env agent",
+    "dashboard/dashboard.py": "dashboard",
+    "log_monitor.py": "log monitor",
+    "monitor.py": "autoscaler monitor",
+    "cosim run": "simulator",
+    "cosim controller": "controller",
+    "cosim study": "driver",
+}
 EPISODE_KINDS = ("simulator", "controller", "ray worker")
 """Process kinds started once per episode (their CPU is also shown per episode)."""
 
 
 def kind_of(cmdline: str) -> str:
     """The kind of a process from its command line (``other: NAME`` if none matches)."""
-    padded = f" {cmdline} "
-    for kind, piece in KINDS:
-        if piece in padded:
-            return kind
-    return "other: " + Path(cmdline.split(" ", 1)[0]).name
+    argv = cmdline.split()
+    if not argv:
+        return "other: ?"
+    if argv[0].startswith("ray::"):
+        return KINDS.get(argv[0], "ray worker")
+    exe = Path(argv[0]).name
+    if exe in KINDS:
+        return KINDS[exe]
+    if exe.startswith("python"):
+        rest = [a for a in argv[1:] if not a.startswith("-") or a == "-m"]
+        if rest[:1] == ["-m"] and rest[1:2] == ["cosim"] and len(rest) > 2:
+            return KINDS.get(f"cosim {rest[2]}", f"other: cosim {rest[2]}")
+        if rest:
+            for script, kind in KINDS.items():
+                if rest[0].endswith("/" + script):
+                    return kind
+            return "other: " + Path(rest[0]).name
+    return "other: " + exe
 
 
 @dataclass
@@ -284,10 +298,16 @@ def main(argv: list[str] | None = None) -> int:
         assert len(eps[w]) == args.seeds, "the run must hold every episode"
         report_mode(w, accts[w], eps[w])
     if 1 in accts:
-        c1 = accts[1].cores
+        a1 = accts[1]
+        c1 = a1.cores
         print(f"CPU bound: --workers 1 uses {c1:.2f} cores, so on {cores} cores --workers W takes at least "
               f"max(1/W, {c1:.2f}/{cores}) of its wall time: "
               + ", ".join(f"W={w}: {max(1 / w, c1 / cores):.2f}" for w in modes if w > 1))
+        # one episode at a time, the simulator is the critical path but while it waits for its controllers:
+        # its waits for a CPU are what the other jobs on the machine added to the wall time
+        quiet = a1.wall_s - a1.by_kind().get("simulator", (0.0, 0.0, 0, 0))[1]
+        print(f"--workers 1 without the simulator's waits for a CPU: {quiet:.1f} s, {a1.total_cpu_s / quiet:.2f} "
+              f"cores (the machine to itself: about these; bound W=2: {max(0.5, a1.total_cpu_s / quiet / cores):.2f})")
     if len(modes) < 2:
         return 0
     w1, w2 = modes[0], modes[1]

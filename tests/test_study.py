@@ -320,3 +320,61 @@ def test_an_attempt_past_its_timeout_is_stopped_and_counts_as_failed(tmp_path):
     assert results.complete_summary(folder) is None  # an interrupted run is no episode
     ps = subprocess.run(["pgrep", "-f", t.run_id], capture_output=True, text=True)
     assert ps.stdout.strip() == ""  # the run and its controllers are gone
+
+
+def _environ(pid: int) -> dict[str, str]:
+    try:
+        raw = Path(f"/proc/{pid}/environ").read_bytes()
+    except OSError:
+        return {}
+    return dict(kv.split("=", 1) for kv in raw.decode(errors="replace").split("\0") if "=" in kv)
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(sys.platform != "linux", reason="reads /proc")
+def test_an_episodes_simulator_and_controllers_run_with_one_thread_per_numeric_library(tmp_path):
+    import threading
+
+    from cosim.study import engine, episode
+
+    st = spec.parse({"scenarios": ["parking-6x4"], "controllers": ["reference"], "seeds": [1]}, "s.toml", tmp_path)
+    t = episode.EpisodeTask("parking-6x4-reference/s1", spec.derived_scenario(st.cells()[0]), "reference", 1,
+                            f"threads-{os.getpid()}", 250.0, 300.0, 200, "brake", time.time())
+    for k in engine.EPISODE_ENV:  # restored after the test: the task sets them in this process
+        os.environ.pop(k, None)
+    seen: dict[int, dict[str, str]] = {}
+    out: dict = {}
+    th = threading.Thread(target=lambda: out.update(engine.episode(t)))
+    th.start()
+    try:
+        while th.is_alive():
+            ps = subprocess.run(["pgrep", "-f", t.run_id], capture_output=True, text=True).stdout.split()
+            for pid in map(int, ps):  # cosim run --run-id ID and cosim controller --run ID
+                if pid not in seen and (env := _environ(pid)):
+                    seen[pid] = env
+            time.sleep(0.05)
+    finally:
+        th.join()
+        for k in engine.EPISODE_ENV:
+            os.environ.pop(k, None)
+    assert out["returncode"] == 0, out.get("stderr_tail")
+    assert len(seen) >= 3, seen.keys()  # the simulator and the two AVs' controller processes
+    for env in seen.values():
+        assert {k: env.get(k) for k in engine.EPISODE_ENV} == engine.EPISODE_ENV
+
+
+@pytest.mark.slow
+def test_episodes_reuse_ray_workers_and_each_gets_a_fresh_cosim_run(tmp_path):
+    body = ('name = "reuse"\nscenarios = ["parking-6x4"]\ncontrollers = ["reference"]\n'
+            "seeds = { first = 1, count = 3 }\n[episode]\nsteps = 10\ntimeout_s = 300\nretries = 0\n")
+    out = tmp_path / "out"
+    r = cosim("study", str(study_file(tmp_path, body)), "--out", str(out), "--workers", "1", "--no-progress",
+              timeout=900)
+    assert r.returncode == 0, r.stderr[-3000:]
+    recs = records(out)
+    assert len(recs) == 3 and all(x["status"] == "ok" for x in recs.values())
+    assert len({x["worker_pid"] for x in recs.values()}) < 3  # a worker runs more than one episode
+    assert len({x["run_id"] for x in recs.values()}) == 3
+    for key, x in recs.items():
+        s = json.loads((out / key / "summary.json").read_text())
+        assert s["run_id"] == x["run_id"] and s["steps"] == 10  # its own cosim run, start to end
