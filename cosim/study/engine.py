@@ -2,7 +2,7 @@
 
 libsumo allows one simulation per process: every episode's simulator is a new ``cosim run`` subprocess of
 the task, so Ray's worker processes are reused from one episode to the next (a fresh worker per episode
-would add its start-up, about a CPU second of importing Ray, to every episode). Each task reserves CPUs for
+would add its start-up, about 0.7 CPU seconds of importing Ray, to every episode). Each task reserves CPUs for
 the simulator and its controllers.
 
 Without an address a local Ray instance is started with ``workers × cpus`` CPUs; with one, the study runs on
