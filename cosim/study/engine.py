@@ -254,8 +254,8 @@ class Engine:
                   file=sys.stderr, flush=True)
             for ref in flight:
                 ray.cancel(ref)
-            ray.wait(list(flight), num_returns=len(flight), timeout=STOP_WAIT_S)
-            for ref in flight:
+            _, stuck = ray.wait(list(flight), num_returns=len(flight), timeout=STOP_WAIT_S)
+            for ref in stuck:  # a finished task's worker lives on for the next one: only stuck ones are killed
                 ray.cancel(ref, force=True)
             return 130
         finally:
