@@ -53,6 +53,7 @@ def _run(args: argparse.Namespace) -> int:
             run_id=args.run_id,
             fallback=args.fallback,
             force=args.force,
+            plot=not args.no_plot,
         )
     )
 
@@ -171,6 +172,8 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     r.add_argument("--deadline-ms", type=float, default=250.0, help="per-step command deadline [ms] (default 250)")
     r.add_argument("--run-id", default=None, help="bus run id: letters, digits, '_', '.', '-' (default: random)")
     r.add_argument("--force", action="store_true", help="replace an earlier run in --out")
+    r.add_argument("--no-plot", action="store_true",
+                   help="skip trajectories.png (about a third of a short run's CPU); cosim plot RUN draws it later")
     r.add_argument(
         "--fallback",
         choices=["brake", "sumo"],
@@ -205,7 +208,7 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
                     help="a truncated bus.log: re-decide its complete steps instead of stopping")
     rd.set_defaults(func=_redecide)
 
-    add_viz_commands(sub)  # render, export
+    add_viz_commands(sub)  # plot, render, export
 
     c = sub.add_parser("controller", help="start one controller process")
     c.add_argument("--run", required=True, help="run id printed by cosim run")

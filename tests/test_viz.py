@@ -104,6 +104,23 @@ def test_picture_of_a_sumo_network_spans_all_of_it(tmp_path):
     assert (bx1 - bx0) * (by1 - by0) > 1.5 * (rx1 - rx0) * (ry1 - ry0)  # the net is more than the route
 
 
+def test_no_plot_skips_the_picture_and_cosim_plot_draws_it_later(tmp_path):
+    out = tmp_path / "run"
+    r = cosim("run", "parking-6x4", "--controller", "reference", "--steps", 20, "--out", out, "--no-plot")
+    assert r.returncode == 0, r.stderr
+    assert (out / "summary.json").is_file() and not (out / "trajectories.png").exists()
+    r = cosim("plot", out)
+    assert r.returncode == 0, r.stderr
+    png = out / "trajectories.png"
+    assert png.stat().st_size > 10_000
+    again = cosim("plot", out)  # never overwritten unasked
+    assert again.returncode == 2 and again.stderr.count("\n") == 1 and "--force" in again.stderr
+    assert "Traceback" not in again.stderr
+    assert cosim("plot", out, "--force").returncode == 0
+    bad = cosim("plot", out, "--out", tmp_path / "pic.jpg")
+    assert bad.returncode == 2 and ".png" in bad.stderr
+
+
 def test_picture_marks_a_known_contact_and_reverse_driving(contact_dir):
     from cosim.viz import plot
 

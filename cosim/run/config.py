@@ -51,6 +51,8 @@ class RunConfig:
     """Reuse ``out`` even if it holds an earlier run (its files are replaced)."""
     partial: bool = False
     """Replay: a truncated ``bus.log`` replays its complete steps instead of stopping with an error."""
+    plot: bool = True
+    """Draw ``trajectories.png`` at the end (a study's thousands of runs may skip it: ``cosim plot`` later)."""
 
 
 def check(cfg: RunConfig) -> None:

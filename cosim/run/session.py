@@ -192,8 +192,9 @@ def run(cfg: RunConfig) -> dict:
                     stack.close()  # undeclares the simulator's token: controllers stop
                     procmod.stop(procs)
         try:
-            plot_trajectories(out, net.boundary, list(net.lot.spots) if net.lot else [], list(net.segments), list(avs),
-                              network_background(net))
+            if cfg.plot:
+                spots = list(net.lot.spots) if net.lot else []
+                plot_trajectories(out, net.boundary, spots, list(net.segments), list(avs), network_background(net))
         except Exception as e:  # a plot must never cost the run its data
             print(f"cosim: could not draw trajectories.png: {e}", file=sys.stderr)
     if user_error is not None:

@@ -1,9 +1,19 @@
-"""The ``render`` and ``export`` subcommands of ``cosim`` (registered by :func:`add_commands`)."""
+"""The ``plot``, ``render`` and ``export`` subcommands of ``cosim`` (registered by :func:`add_commands`)."""
 
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
+
+
+def _plot(args: argparse.Namespace) -> int:
+    from cosim.viz.folder import check_output, load
+    from cosim.viz.plot import plot_run
+
+    run = load(args.run_dir)
+    out = check_output(args.out or run.path / "trajectories.png", (".png",), args.force)
+    print(f"cosim: {plot_run(run.path, out)}")
+    return 0
 
 
 def _render(args: argparse.Namespace) -> int:
@@ -22,7 +32,13 @@ def _export(args: argparse.Namespace) -> int:
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
-    """Add ``render`` and ``export`` to the ``cosim`` subcommands ``sub``."""
+    """Add ``plot``, ``render`` and ``export`` to the ``cosim`` subcommands ``sub``."""
+    p = sub.add_parser("plot", help="draw a recorded run's trajectories.png (runs made with --no-plot)")
+    p.add_argument("run_dir", type=Path, help="a run folder written by cosim run")
+    p.add_argument("--out", type=Path, default=None, help="PNG file (default RUN_DIR/trajectories.png)")
+    p.add_argument("--force", action="store_true", help="overwrite an existing picture")
+    p.set_defaults(func=_plot)
+
     r = sub.add_parser("render", help="an animation of a recorded run: MP4 or GIF")
     r.add_argument("run_dir", type=Path, help="a run folder written by cosim run")
     r.add_argument("--out", type=Path, required=True, help="video file: FILE.mp4 or FILE.gif")
