@@ -22,7 +22,8 @@ from numba import njit
 from controllers.aif.config import AIFConfig
 from controllers.planning import ar1_map, perturb
 from controllers.preference import Scene, road_frame
-from cosim.core.dynamics import VehicleParams, compiled, speed_one, wrap_angle
+from controllers.preference.geometry import frame_one
+from cosim.core.dynamics import VehicleParams, compiled, speed_one
 
 _KERNEL = compiled()
 _slip, _advance_one, _wrap = _KERNEL.slip, _KERNEL.advance, _KERNEL.wrap
@@ -129,6 +130,7 @@ def generate(ego: np.ndarray, goal: np.ndarray, scene: Scene, p: VehicleParams, 
     model = (*map(float, (gains[0], gains[1], p.max_accel, p.max_steer, p.wheelbase / 2, dt,
                           0.5 * (dt - control_dt), p.max_reverse_speed, p.max_speed, max(dt, 0.5))),)
     prim_v = np.ascontiguousarray(prims[:, :, 0])
+    walls = tuple(np.ascontiguousarray(w, dtype=float) for w in scene.walls) if len(cruise) else ()
     for t0 in range(0, T, rq):
         t1 = min(T, t0 + rq)
         # prior candidates: the predictor on their own states (batch K), its action held for the block
@@ -140,9 +142,7 @@ def generate(ego: np.ndarray, goal: np.ndarray, scene: Scene, p: VehicleParams, 
         # every candidate but the cruise ones knows its actions (or its closed loop) for the block
         _rollout(x, y, v, h, acts, states, 0, C0, t0, t1, blk.stop, P0, prim_v, *model)
         if len(cruise):  # the cruise candidates steer by where they are: one step at a time
-            for t in range(t0, t1):
-                acts[C0:, t] = _cruise_action(x[C0:], y[C0:], v[C0:], h[C0:], cruise, scene, p, dt)
-                _rollout(x, y, v, h, acts, states, C0, B, t, t + 1, -1, B, prim_v, *model)
+            _cruise_block(x, y, v, h, acts, states, C0, cruise, *walls, float(p.wheelbase), t0, t1, prim_v, *model)
     ch, sh = _velocities(states)  # the speeds in states[..., 2] become (vx, vy)
     return Candidates(blk, acts, states, (ch, sh), mean0, std0, noise_var)
 
@@ -227,24 +227,55 @@ def _cruise_targets(ego: np.ndarray, scene: Scene, p: VehicleParams, cfg: AIFCon
     return np.array([(f * v_c, o) for f in cfg.cruise_fractions for o in offs])
 
 
-def _cruise_action(x: np.ndarray, y: np.ndarray, v: np.ndarray, h: np.ndarray, targets: np.ndarray,
-                   scene: Scene, p: VehicleParams, dt: float) -> np.ndarray:
-    """Closed-loop (throttle, steer) ``[C, 2]`` of the cruise candidates.
+@njit(cache=True)
+def _cruise_block(x, y, v, h, acts, states, c0, targets, la, lb, ra, rb, wheelbase, t0, t1, prim_v,
+                  g_thr, g_steer, max_a, max_s, lr, dt, half_lag, v_rev, v_max, tau):  # pragma: no cover
+    """The cruise candidates (rows ``c0:``) from planning step ``t0`` to ``t1``, compiled.
 
-    Pure pursuit of the point at the target lateral offset a look-ahead ``max(6, 0.8 v)`` ahead along the
-    segment; the throttle tracks the target speed.
+    One step at a time: each step's actions by where they are (:func:`_cruise_action`), then
+    :func:`_rollout` of that step.
     """
-    cx, cy, nx, ny, _, _ = road_frame(x, y, scene)
-    ld = np.maximum(6.0, 0.8 * np.abs(v))
+    B = x.shape[0]
+    for t in range(t0, t1):
+        for b in range(c0, B):
+            acts[b, t, 0], acts[b, t, 1] = _cruise_action(x[b], y[b], v[b], h[b], targets[b - c0, 0],
+                                                          targets[b - c0, 1], la, lb, ra, rb, wheelbase,
+                                                          max_s, max_a, dt)
+        _rollout(x, y, v, h, acts, states, c0, B, t, t + 1, -1, B, prim_v, g_thr, g_steer, max_a, max_s, lr, dt,
+                 half_lag, v_rev, v_max, tau)
+
+
+@njit(cache=True)
+def _cruise_action(x, y, v, h, v_target, lat_target, la, lb, ra, rb, wheelbase, max_steer, max_accel,
+                   dt):  # pragma: no cover
+    """Closed-loop ``(throttle, steer)`` of one cruise candidate at ``(x, y, v, h)``, compiled.
+
+    Pure pursuit of the point at the target lateral offset a look-ahead ``max(6, 0.8 |v|)`` ahead along the
+    segment (:func:`~controllers.preference.geometry.frame_one`); the throttle tracks the target speed. The
+    numpy version's operations in its order (``tests/test_compiled.py``).
+    """
+    cx, cy, nx, ny, _, _ = frame_one(x, y, la, lb, ra, rb)
+    ld = 0.8 * abs(v)
+    ld = ld if ld >= 6.0 or math.isnan(ld) else 6.0
     ax, ay = cx + ny * ld, cy - nx * ld  # ahead along the road's tangent (the left normal turned right)
-    cx, cy, nx, ny, _, _ = road_frame(ax, ay, scene)
-    tx, ty = cx + nx * targets[:, 1], cy + ny * targets[:, 1]
-    alpha = wrap_angle(np.arctan2(ty - y, tx - x) - h)
-    dist = np.maximum(np.hypot(tx - x, ty - y), 1e-3)
-    sin_b = np.clip(p.wheelbase * np.sin(alpha) / dist, -0.99, 0.99)  # curvature 2 sin α / d = sin β / (L/2)
-    steer = np.clip(np.arctan(2.0 * np.tan(np.arcsin(sin_b))), -p.max_steer, p.max_steer)
-    thr = np.clip((targets[:, 0] - v) / max(dt, 0.5), -p.max_accel, p.max_accel)
-    return np.stack([thr, steer], -1)
+    cx, cy, nx, ny, _, _ = frame_one(ax, ay, la, lb, ra, rb)
+    tx, ty = cx + nx * lat_target, cy + ny * lat_target
+    alpha = (math.atan2(ty - y, tx - x) - h + math.pi) % (2 * math.pi) - math.pi
+    dist = np.hypot(tx - x, ty - y)
+    dist = dist if dist >= 1e-3 or math.isnan(dist) else 1e-3
+    sin_b = _clip(wheelbase * math.sin(alpha) / dist, -0.99, 0.99)  # curvature 2 sin α / d = sin β / (L/2)
+    steer = _clip(math.atan(2.0 * math.tan(math.asin(sin_b))), -max_steer, max_steer)
+    thr = _clip((v_target - v) / max(dt, 0.5), -max_accel, max_accel)
+    return thr, steer
+
+
+@njit(cache=True)
+def _clip(a, low, high):  # pragma: no cover
+    """``np.clip`` of one number: ``minimum(maximum(a, low), high)``, NaN kept."""
+    if math.isnan(a):
+        return a
+    a = a if a > low else low
+    return a if a < high else high
 
 
 @functools.lru_cache(maxsize=8)

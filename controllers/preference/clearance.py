@@ -12,7 +12,7 @@ import numpy as np
 from numba import njit
 
 from controllers.kernels import rollouts, rows
-from controllers.preference.geometry import chain_nearest
+from controllers.preference.geometry import nearest_one
 from controllers.preference.heading import Heading
 from controllers.preference.scene import Scene
 from cosim.core.dynamics import VehicleParams
@@ -149,34 +149,82 @@ def boundary_clearance(states: np.ndarray, scene: Scene, heading: Heading | None
     if len(scene.edges_a) == 0:
         return np.full(lead, np.inf)
     p = scene.params
-    hl, hw = p.length / 2, p.width / 2
-    ex, ey = states[..., 0, None], states[..., 1, None]
+    hl, hw = float(p.length / 2), float(p.width / 2)
     heading = Heading.of(states) if heading is None else heading
-    ec, es = heading.cos[..., None], heading.sin[..., None]
+    out = np.empty(lead)
+    st, ec, es = rollouts(states), rows(heading.cos, lead), rows(heading.sin, lead)
     if scene.walls is not None:
         # a segment: the corners' signed distances to the side walls; the entry and exit are open
-        ax, ay = _RECT_POINTS[:4, 0] * hl, _RECT_POINTS[:4, 1] * hw
-        px, py = ex + ec * ax - es * ay, ey + es * ax + ec * ay  # [..., T, 4]
-        la, lb, ra, rb = scene.walls
-        return np.minimum(chain_nearest(px, py, la, lb)[2], chain_nearest(px, py, ra, rb)[2]).min(-1)
+        _wall_gaps(st, ec, es, *(np.ascontiguousarray(w, dtype=float) for w in scene.walls), hl, hw,
+                   out.reshape(-1, lead[-1]))
+        return out
     a, b = scene.edges_a, scene.edges_b
     e = b - a
     elen = np.hypot(e[:, 0], e[:, 1])
-    nx, ny = -e[:, 1] / elen, e[:, 0] / elen  # inward normal of a counter-clockwise polygon
+    m = (len(a),)
     if scene.convex:
-        out = np.empty(lead)
-        m = (len(a),)
-        _support_gaps(rollouts(states), rows(heading.cos, lead), rows(heading.sin, lead),
-                      *(rows(q, m)[0] for q in (a[:, 0], a[:, 1], nx, ny)), float(hl), float(hw),
+        nx, ny = -e[:, 1] / elen, e[:, 0] / elen  # inward normal of a counter-clockwise polygon
+        _support_gaps(st, ec, es, *(rows(q, m)[0] for q in (a[:, 0], a[:, 1], nx, ny)), hl, hw,
                       out.reshape(-1, lead[-1]))
         return out
-    ax, ay = _RECT_POINTS[:4, 0] * hl, _RECT_POINTS[:4, 1] * hw
-    px = (ex + ec * ax - es * ay)[..., None]  # [..., T, 4, 1]
-    py = (ey + es * ax + ec * ay)[..., None]
-    t = np.clip(((px - a[:, 0]) * e[:, 0] + (py - a[:, 1]) * e[:, 1]) / elen**2, 0.0, 1.0)
-    dist = np.hypot(px - a[:, 0] - t * e[:, 0], py - a[:, 1] - t * e[:, 1]).min(-1)
-    y0, y1 = a[:, 1], b[:, 1]
-    straddle = (y0 > py) != (y1 > py)
-    xcross = a[:, 0] + (py - y0) * e[:, 0] / np.where(e[:, 1] == 0, 1e-12, e[:, 1])
-    inside = (np.sum(straddle & (px < xcross), -1) % 2) == 1
-    return np.where(inside, dist, -dist).min(-1)
+    _polygon_gaps(st, ec, es, *(rows(q, m)[0] for q in (a[:, 0], a[:, 1], b[:, 1], e[:, 0], e[:, 1], elen)),
+                  hl, hw, out.reshape(-1, lead[-1]))
+    return out
+
+
+@njit(cache=True)
+def _corner(xb, yb, c_e, s_e, k, hl, hw):  # pragma: no cover
+    """Corner ``k`` of the rectangle at ``(xb, yb)`` heading ``(c_e, s_e)`` (:data:`_RECT_POINTS` order)."""
+    ax = (1.0 if k < 2 else -1.0) * hl
+    ay = (-1.0 if k == 0 or k == 3 else 1.0) * hw
+    return xb + c_e * ax - s_e * ay, yb + s_e * ax + c_e * ay
+
+
+@njit(cache=True)
+def _wall_gaps(st, ec, es, la, lb, ra, rb, hl, hw, out):  # pragma: no cover
+    """:func:`boundary_clearance` in a segment, compiled: states ``[B, T, 5]``, ``out`` ``[B, T]``.
+
+    Per state the smallest over the four corners of the signed distance to the nearer wall
+    (:func:`~controllers.preference.geometry.nearest_one`); numpy's operations (``tests/test_compiled.py``).
+    """
+    for b in range(st.shape[0]):
+        for t in range(st.shape[1]):
+            best = np.inf
+            for k in range(4):
+                px, py = _corner(st[b, t, 0], st[b, t, 1], ec[b, t], es[b, t], k, hl, hw)
+                dl = nearest_one(px, py, la, lb)[2]
+                dr = nearest_one(px, py, ra, rb)[2]
+                d = dl if dl <= dr or math.isnan(dl) else dr
+                best = d if k == 0 or d < best or math.isnan(d) else best
+            out[b, t] = best
+
+
+@njit(cache=True)
+def _polygon_gaps(st, ec, es, ax, ay, by, ex, ey, elen, hl, hw, out):  # pragma: no cover
+    """:func:`boundary_clearance` in a non-convex polygon, compiled: states ``[B, T, 5]``, ``out`` ``[B, T]``.
+
+    Per corner the distance to the nearest edge, signed by a crossing-number inside test; the smallest
+    over the corners. Each operation in numpy's order (``tests/test_compiled.py``).
+    """
+    m = ax.shape[0]
+    for b in range(st.shape[0]):
+        for t in range(st.shape[1]):
+            best = np.inf
+            for k in range(4):
+                px, py = _corner(st[b, t, 0], st[b, t, 1], ec[b, t], es[b, t], k, hl, hw)
+                dist = np.inf
+                crossings = 0
+                for i in range(m):
+                    q = ((px - ax[i]) * ex[i] + (py - ay[i]) * ey[i]) / elen[i] ** 2
+                    if not math.isnan(q):
+                        q = q if q > 0.0 else 0.0
+                        q = q if q < 1.0 else 1.0
+                    d = np.hypot(px - ax[i] - q * ex[i], py - ay[i] - q * ey[i])
+                    dist = d if i == 0 or d < dist or math.isnan(d) else dist
+                    if (ay[i] > py) != (by[i] > py):
+                        xcross = ax[i] + (py - ay[i]) * ex[i] / (1e-12 if ey[i] == 0 else ey[i])
+                        if px < xcross:
+                            crossings += 1
+                d = dist if crossings % 2 == 1 else -dist
+                best = d if k == 0 or d < best or math.isnan(d) else best
+            out[b, t] = best

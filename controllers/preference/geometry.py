@@ -7,6 +7,7 @@ import math
 from typing import TYPE_CHECKING
 
 import numpy as np
+from numba import njit
 
 if TYPE_CHECKING:
     from controllers.preference.scene import Scene
@@ -99,19 +100,76 @@ def chain_nearest(
 
     The distance is positive on the left of the nearest edge (inside a counter-clockwise polygon).
     """
-    e = cb - ca
-    el2 = np.maximum(e[:, 0] ** 2 + e[:, 1] ** 2, 1e-12)
-    dx, dy = px[..., None] - ca[:, 0], py[..., None] - ca[:, 1]
-    t = np.clip((dx * e[:, 0] + dy * e[:, 1]) / el2, 0.0, 1.0)
-    rx, ry = dx - t * e[:, 0], dy - t * e[:, 1]
-    d2 = rx * rx + ry * ry
-    j = np.argmin(d2, -1)[..., None]
-    qx = np.take_along_axis(ca[:, 0] + t * e[:, 0], j, -1)[..., 0]
-    qy = np.take_along_axis(ca[:, 1] + t * e[:, 1], j, -1)[..., 0]
-    ex, ey = e[j[..., 0], 0], e[j[..., 0], 1]
-    side = ex * (py - qy) - ey * (px - qx)  # > 0: left of the edge (inside of a CCW polygon)
-    dist = np.sqrt(np.take_along_axis(d2, j, -1)[..., 0])
-    return qx, qy, np.where(side >= 0, dist, -dist)
+    px, py = np.broadcast_arrays(np.asarray(px, dtype=float), np.asarray(py, dtype=float))
+    out = np.empty((3, px.size))
+    _chain_nearest(np.ascontiguousarray(px).ravel(), np.ascontiguousarray(py).ravel(), _chain(ca), _chain(cb),
+                   out)
+    return out[0].reshape(px.shape), out[1].reshape(px.shape), out[2].reshape(px.shape)
+
+
+def _chain(c: np.ndarray) -> np.ndarray:
+    """Edge points ``[m, 2]`` as a C-contiguous float64 array for a compiled loop (a view where they are one)."""
+    return np.ascontiguousarray(c, dtype=float)
+
+
+@njit(cache=True)
+def nearest_one(px, py, ca, cb):  # pragma: no cover
+    """:func:`chain_nearest` of one point, compiled: ``(qx, qy, signed distance)``.
+
+    Per edge the numpy version's operations in its order (``t = clip((d·e) / max(|e|², 1e-12), 0, 1)``,
+    ``d2 = |d - t e|²``), its ``argmin`` (the first smallest, the first NaN), ``sqrt`` and sign
+    (``tests/test_compiled.py``).
+    """
+    j, best, tj = 0, np.inf, 0.0
+    for i in range(ca.shape[0]):
+        e0, e1 = cb[i, 0] - ca[i, 0], cb[i, 1] - ca[i, 1]
+        el2 = e0 ** 2 + e1 ** 2
+        el2 = el2 if el2 >= 1e-12 or math.isnan(el2) else 1e-12
+        dx, dy = px - ca[i, 0], py - ca[i, 1]
+        t = (dx * e0 + dy * e1) / el2
+        if not math.isnan(t):
+            t = t if t > 0.0 else 0.0
+            t = t if t < 1.0 else 1.0
+        rx, ry = dx - t * e0, dy - t * e1
+        d2 = rx * rx + ry * ry
+        if i == 0 or d2 < best:
+            j, best, tj = i, d2, t
+        elif math.isnan(d2) and not math.isnan(best):
+            j, best, tj = i, d2, t
+        if math.isnan(best):
+            break
+    e0, e1 = cb[j, 0] - ca[j, 0], cb[j, 1] - ca[j, 1]
+    qx, qy = ca[j, 0] + tj * e0, ca[j, 1] + tj * e1
+    side = e0 * (py - qy) - e1 * (px - qx)  # > 0: left of the edge (inside of a CCW polygon)
+    dist = math.sqrt(best)
+    return qx, qy, dist if side >= 0 else -dist
+
+
+@njit(cache=True)
+def _chain_nearest(px, py, ca, cb, out):  # pragma: no cover
+    """:func:`chain_nearest` of points ``[N]`` into ``out`` ``[3, N]``, compiled (:func:`nearest_one`)."""
+    for k in range(px.shape[0]):
+        out[0, k], out[1, k], out[2, k] = nearest_one(px[k], py[k], ca, cb)
+
+
+@njit(cache=True)
+def frame_one(px, py, la, lb, ra, rb):  # pragma: no cover
+    """:func:`road_frame` of one point, compiled: ``(cx, cy, nx, ny, lat, half)``, numpy's operations."""
+    lx, ly, _ = nearest_one(px, py, la, lb)
+    rx, ry, _ = nearest_one(px, py, ra, rb)
+    wx, wy = lx - rx, ly - ry
+    w = np.hypot(wx, wy)
+    w = w if w >= 1e-9 or math.isnan(w) else 1e-9
+    nx, ny = wx / w, wy / w
+    cx, cy = 0.5 * (lx + rx), 0.5 * (ly + ry)
+    return cx, cy, nx, ny, (px - cx) * nx + (py - cy) * ny, 0.5 * w
+
+
+@njit(cache=True)
+def _road_frame(px, py, la, lb, ra, rb, out):  # pragma: no cover
+    """:func:`road_frame` of points ``[N]`` into ``out`` ``[6, N]``, compiled (:func:`frame_one`)."""
+    for k in range(px.shape[0]):
+        out[0, k], out[1, k], out[2, k], out[3, k], out[4, k], out[5, k] = frame_one(px[k], py[k], la, lb, ra, rb)
 
 
 def road_frame(
@@ -120,17 +178,15 @@ def road_frame(
     """Local road frame at points ``[...]`` from the walls (requires ``scene.walls``).
 
     Returns the centre ``(cx, cy)``, the unit left normal ``(nx, ny)`` (the road's heading is
-    ``atan2(-nx, ny)``), the lateral offset from the centre [m] and the half width [m].
+    ``atan2(-nx, ny)``), the lateral offset from the centre [m] and the half width [m]: from the nearest
+    points on the left and the right wall (:func:`chain_nearest`), the centre half-way, the normal along
+    the right-to-left chord.
     """
-    la, lb, ra, rb = scene.walls
-    lx, ly, _ = chain_nearest(px, py, la, lb)
-    rx, ry, _ = chain_nearest(px, py, ra, rb)
-    wx, wy = lx - rx, ly - ry
-    w = np.maximum(np.hypot(wx, wy), 1e-9)
-    nx, ny = wx / w, wy / w
-    cx, cy = 0.5 * (lx + rx), 0.5 * (ly + ry)
-    lat = (px - cx) * nx + (py - cy) * ny
-    return cx, cy, nx, ny, lat, 0.5 * w
+    px, py = np.broadcast_arrays(np.asarray(px, dtype=float), np.asarray(py, dtype=float))
+    out = np.empty((6, px.size))
+    _road_frame(np.ascontiguousarray(px).ravel(), np.ascontiguousarray(py).ravel(),
+                *(_chain(w) for w in scene.walls), out)
+    return tuple(q.reshape(px.shape) for q in out)
 
 
 def boundary_edges(verts: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
