@@ -6,12 +6,19 @@ and CPU time per decision.
 
 ``--breakdown`` adds the AIF's CPU time per part of a decision; ``--variants`` times cheaper AIF settings
 round-robin with the default (so that the machine's load hits all alike) and prints their cost ratios.
+
+``--run RUN_DIR [--av AV]`` times the AIF on a recorded run's observations instead (a road or a junction:
+``cosim run unmarked-road --steps 300 --out RUN_DIR``): the run's AIF with the VFE monitor on, every recorded
+observation of the AV in step order, ``-n`` decisions in all (the run's observations again from the start
+when it has fewer), CPU per decision p50 and mean and, with ``--breakdown``, per part.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -50,18 +57,24 @@ VARIANTS = {
 
 
 _PARTS = [("Scene", "from_observation", "scene"),
-          ("pred", "heads", "predictor heads (1 + re-queries)"),
+          ("aif", "generate", "candidates and rollouts"),
+          ("pred", "heads", "  predictor heads (1 + re-queries)"),
           ("aif", "expected_free_energy", "EFE (the parts below)"),
           ("efe", "surprise", "  reward"),
           ("reward", "clearances", "    vehicle clearance"),
           ("reward", "boundary_clearance", "    boundary clearance"),
           ("efe", "propagate_variance", "  variance propagation"),
-          ("efe", "ambiguity", "  ambiguity")]
+          ("efe", "ambiguity", "  ambiguity"),
+          ("aif", "must_yield", "junction gap acceptance"),
+          ("vfe", "observe", "VFE monitor")]
 """(module or object, function, label) of :func:`breakdown`; an indented label is part of the one above."""
 
 
 def breakdown(ctrl: AIFController, obs, n: int) -> dict[str, float]:
-    """CPU [ms] per decision spent in each part of an AIF decision (the parts nest: the EFE holds the reward)."""
+    """CPU [ms] per decision spent in each part of an AIF decision (the parts nest: the EFE holds the reward).
+
+    ``obs`` is one observation, decided ``n`` times, or a list of a run's observations, decided in turn.
+    """
     import controllers.aif.controller as aif_mod
     import controllers.aif.efe as efe_mod
     import controllers.preference.objective as reward_mod
@@ -83,17 +96,20 @@ def breakdown(ctrl: AIFController, obs, n: int) -> dict[str, float]:
         patched.append((owner, name, f))
         setattr(owner, name, timed)
 
-    owners = {"aif": aif_mod, "efe": efe_mod, "reward": reward_mod, "pred": ctrl.pred, "Scene": Scene}
+    owners = {"aif": aif_mod, "efe": efe_mod, "vfe": ctrl.vfe, "reward": reward_mod, "pred": ctrl.pred, "Scene": Scene}
     for owner, name, label in _PARTS:
         wrap(owners[owner], name, label)
+    seq = obs if isinstance(obs, list) else [obs]
     try:
-        ctrl.reset(obs)
-        for _ in range(10):
-            ctrl.act(obs)
+        ctrl.reset(seq[0])
+        for _ in range(10 if len(seq) == 1 else 0):
+            ctrl.act(seq[0])
         acc.clear()
         t0 = time.process_time()
-        for _ in range(n):
-            ctrl.act(obs)
+        for i in range(n):
+            if i and i % len(seq) == 0:
+                ctrl.reset(seq[0])
+            ctrl.act(seq[i % len(seq)])
         total = time.process_time() - t0
     finally:
         for owner, name, f in reversed(patched):
@@ -124,13 +140,54 @@ def variants(pred, obs, n: int) -> None:
               f"ratio {med / base:.2f}")
 
 
+def recorded(run_dir: Path, av: str | None) -> tuple[AIFController, list]:
+    """The run's AIF controller (as ``cosim redecide`` builds it) and the AV's recorded observations in order."""
+    from controllers.registry import make_controller
+    from cosim.redecide import open_run
+
+    cfg = json.loads((run_dir / "config.json").read_text())
+    av = av or cfg["scenario"]["avs"][0]["id"]
+    run = open_run(run_dir, av)
+    ctrl = make_controller(run.controller, run.seed)
+    if not isinstance(ctrl, AIFController):
+        raise SystemExit(f"controller_latency: {run_dir}: a run of {run.controller!r}; expected one of aif")
+    return ctrl, [run.observations[s] for s in sorted(run.commands)]
+
+
+def on_run(args: argparse.Namespace) -> None:
+    """``--run``: CPU per decision of the run's AIF on its recorded observations, and its parts."""
+    ctrl, seq = recorded(args.run, args.av)
+    cpu = []
+    for i in range(max(args.n, len(seq))):
+        if i % len(seq) == 0:
+            ctrl.reset(seq[0])
+        c = time.process_time()
+        ctrl.act(seq[i % len(seq)])
+        cpu.append((time.process_time() - c) * 1e3)
+    print(f"aif on {args.run} ({len(seq)} observations, {len(cpu)} decisions): CPU p50 {np.median(cpu):.2f} "
+          f"mean {np.mean(cpu):.2f} p99 {np.percentile(cpu, 99):.2f} ms per decision "
+          f"({len(ctrl.last.G)} candidates at the last)")
+    if args.breakdown:
+        print("aif CPU per decision by part [ms]:")
+        for k, v in breakdown(recorded(args.run, args.av)[0], seq, max(args.n, len(seq))).items():
+            print(f"  {k:40s} {v:5.2f}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("-n", type=int, default=200, help="decisions per controller")
     ap.add_argument("--fake", action="store_true", help="AIF with the goal-seeking fake instead of the predictor")
     ap.add_argument("--breakdown", action="store_true", help="the AIF's CPU time per part of a decision")
     ap.add_argument("--variants", action="store_true", help="cheaper AIF settings side by side with the default")
+    ap.add_argument("--run", type=Path, help="time the AIF on this recorded run's observations (a road, a junction)")
+    ap.add_argument("--av", help="the AV of --run (default: its first)")
     args = ap.parse_args()
+    if args.run is not None:
+        import torch
+
+        torch.set_num_threads(1)
+        on_run(args)
+        return
     lot = parking_lot("p", 5)
     p = VehicleParams()
     sp = lot.spots

@@ -489,3 +489,168 @@ def test_action_nll_is_numpys_bit_for_bit():
         want = np.sum(0.5 * z**2 + np.log(std) + 0.5 * math.log(2 * math.pi), -1)
         for acts in (a, np.ascontiguousarray(np.stack([a, a], 1))[:, 0]):  # and a strided view, as the AIF's
             same(efe.action_nll(acts, mean, std), want)
+
+
+# --- a road's walls and frame, the cruise candidates, the boundary of a segment and of a non-convex polygon ---
+
+
+def np_chain_nearest(px, py, ca, cb):
+    e = cb - ca
+    el2 = np.maximum(e[:, 0] ** 2 + e[:, 1] ** 2, 1e-12)
+    dx, dy = px[..., None] - ca[:, 0], py[..., None] - ca[:, 1]
+    t = np.clip((dx * e[:, 0] + dy * e[:, 1]) / el2, 0.0, 1.0)
+    rx, ry = dx - t * e[:, 0], dy - t * e[:, 1]
+    d2 = rx * rx + ry * ry
+    j = np.argmin(d2, -1)[..., None]
+    qx = np.take_along_axis(ca[:, 0] + t * e[:, 0], j, -1)[..., 0]
+    qy = np.take_along_axis(ca[:, 1] + t * e[:, 1], j, -1)[..., 0]
+    ex, ey = e[j[..., 0], 0], e[j[..., 0], 1]
+    side = ex * (py - qy) - ey * (px - qx)
+    dist = np.sqrt(np.take_along_axis(d2, j, -1)[..., 0])
+    return qx, qy, np.where(side >= 0, dist, -dist)
+
+
+def np_road_frame(px, py, walls):
+    la, lb, ra, rb = walls
+    lx, ly, _ = np_chain_nearest(px, py, la, lb)
+    rx, ry, _ = np_chain_nearest(px, py, ra, rb)
+    wx, wy = lx - rx, ly - ry
+    w = np.maximum(np.hypot(wx, wy), 1e-9)
+    nx, ny = wx / w, wy / w
+    cx, cy = 0.5 * (lx + rx), 0.5 * (ly + ry)
+    lat = (px - cx) * nx + (py - cy) * ny
+    return cx, cy, nx, ny, lat, 0.5 * w
+
+
+def np_cruise_action(x, y, v, h, targets, walls, p, dt):
+    cx, cy, nx, ny, _, _ = np_road_frame(x, y, walls)
+    ld = np.maximum(6.0, 0.8 * np.abs(v))
+    ax, ay = cx + ny * ld, cy - nx * ld
+    cx, cy, nx, ny, _, _ = np_road_frame(ax, ay, walls)
+    tx, ty = cx + nx * targets[:, 1], cy + ny * targets[:, 1]
+    alpha = (np.arctan2(ty - y, tx - x) - h + math.pi) % (2 * math.pi) - math.pi
+    dist = np.maximum(np.hypot(tx - x, ty - y), 1e-3)
+    sin_b = np.clip(p.wheelbase * np.sin(alpha) / dist, -0.99, 0.99)
+    steer = np.clip(np.arctan(2.0 * np.tan(np.arcsin(sin_b))), -p.max_steer, p.max_steer)
+    thr = np.clip((targets[:, 0] - v) / max(dt, 0.5), -p.max_accel, p.max_accel)
+    return np.stack([thr, steer], -1)
+
+
+def np_wall_clearance(states, walls):
+    hl, hw = P.length / 2, P.width / 2
+    ax, ay = np.array([1.0, 1.0, -1.0, -1.0]) * hl, np.array([-1.0, 1.0, 1.0, -1.0]) * hw
+    ex, ey = states[..., 0, None], states[..., 1, None]
+    ec, es = np.cos(states[..., 4])[..., None], np.sin(states[..., 4])[..., None]
+    px, py = ex + ec * ax - es * ay, ey + es * ax + ec * ay
+    la, lb, ra, rb = walls
+    return np.minimum(np_chain_nearest(px, py, la, lb)[2], np_chain_nearest(px, py, ra, rb)[2]).min(-1)
+
+
+def np_polygon_clearance(states, a, b):
+    hl, hw = P.length / 2, P.width / 2
+    e = b - a
+    elen = np.hypot(e[:, 0], e[:, 1])
+    ax, ay = np.array([1.0, 1.0, -1.0, -1.0]) * hl, np.array([-1.0, 1.0, 1.0, -1.0]) * hw
+    ex, ey = states[..., 0, None], states[..., 1, None]
+    ec, es = np.cos(states[..., 4])[..., None], np.sin(states[..., 4])[..., None]
+    px = (ex + ec * ax - es * ay)[..., None]
+    py = (ey + es * ax + ec * ay)[..., None]
+    t = np.clip(((px - a[:, 0]) * e[:, 0] + (py - a[:, 1]) * e[:, 1]) / elen**2, 0.0, 1.0)
+    dist = np.hypot(px - a[:, 0] - t * e[:, 0], py - a[:, 1] - t * e[:, 1]).min(-1)
+    y0, y1 = a[:, 1], b[:, 1]
+    straddle = (y0 > py) != (y1 > py)
+    xcross = a[:, 0] + (py - y0) * e[:, 0] / np.where(e[:, 1] == 0, 1e-12, e[:, 1])
+    inside = (np.sum(straddle & (px < xcross), -1) % 2) == 1
+    return np.where(inside, dist, -dist).min(-1)
+
+
+def _band(rng, m: int):
+    """A random curved road band: its walls ``(left_a, left_b, right_a, right_b)`` (inside on the left of
+    each edge) from a centre line of ``m`` pieces, and the band's polygon (counter-clockwise)."""
+    h = np.cumsum(np.concatenate([[rng.uniform(-np.pi, np.pi)], rng.normal(0, 0.3, m - 1)]))
+    step = rng.uniform(2, 40, m)
+    c = np.concatenate([rng.normal(0, 50, (1, 2)), np.cumsum(np.stack([step * np.cos(h), step * np.sin(h)], -1), 0)])
+    c[1:] += c[0]
+    hh = np.concatenate([h, h[-1:]])
+    half = rng.uniform(2, 8)
+    n = np.stack([-np.sin(hh), np.cos(hh)], -1) * half
+    right, left = c - n, (c + n)[::-1]
+    poly = np.concatenate([right, left])
+    return (left[:-1], left[1:], right[:-1], right[1:]), poly, c
+
+
+def _points_near(rng, c, n: int, spread: float):
+    """Points ``[n]`` near a centre line ``c``: some on its vertices exactly (ties between two pieces)."""
+    k = rng.integers(0, len(c), n)
+    px, py = c[k, 0] + rng.normal(0, spread, n), c[k, 1] + rng.normal(0, spread, n)
+    on = rng.random(n) < 0.1
+    px[on], py[on] = c[k[on], 0], c[k[on], 1]
+    return px, py
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_chain_nearest_and_road_frame_are_numpys_bit_for_bit(seed):
+    from controllers.preference.geometry import chain_nearest
+
+    rng = np.random.default_rng(100 + seed)
+    for _ in range(40):
+        walls, _, c = _band(rng, int(rng.integers(1, 30)))
+        px, py = _points_near(rng, c, 200, 10.0)
+        for a, b in ((walls[0], walls[1]), (walls[2], walls[3]), (c[:-1], c[1:])):
+            for got, want in zip(chain_nearest(px, py, a, b), np_chain_nearest(px, py, a, b), strict=True):
+                same(got, want)
+        scene = dataclasses.replace(_scene(), walls=walls)
+        for got, want in zip(reward.road_frame(px, py, scene), np_road_frame(px, py, walls), strict=True):
+            same(got, want)
+        q = (px.reshape(20, 10), py.reshape(20, 10))  # any shape of points
+        same(reward.road_frame(*q, scene)[4], np_road_frame(*q, walls)[4])
+    # a zero-length edge (el² floored at 1e-12) and two equally near edges (the first wins)
+    a, b = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 0.0]]), np.array([[1.0, 0.0], [1.0, 0.0], [1.0, 1.0]])
+    px, py = np.array([2.0, 1.0, 0.5, 1.5, 1.0]), np.array([-1.0, 0.0, 0.5, 0.5, -0.5])
+    for got, want in zip(chain_nearest(px, py, a, b), np_chain_nearest(px, py, a, b), strict=True):
+        same(got, want)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_cruise_candidates_are_numpys_bit_for_bit(seed):
+    """The compiled cruise block (pure pursuit and rollout per step) against the numpy action and the rollout."""
+    from controllers.aif.candidates import _cruise_block, _rollout
+
+    rng = np.random.default_rng(200 + seed)
+    for _ in range(10):
+        walls, _, c = _band(rng, int(rng.integers(1, 20)))
+        B, c0, T = 30, 18, 10
+        x, y = _points_near(rng, c, B, 3.0)
+        v, h = rng.uniform(-2, 15, B), rng.uniform(-np.pi, np.pi, B)
+        targets = np.column_stack([rng.uniform(0, 14, B - c0), rng.normal(0, 2, B - c0)])
+        model = (1.0, rng.uniform(0.8, 1.2), P.max_accel, P.max_steer, P.wheelbase / 2, 0.2, 0.05,
+                 P.max_reverse_speed, P.max_speed, 0.5)
+        prim_v = np.zeros((0, T))
+        got = [q.copy() for q in (x, y, v, h)] + [np.zeros((B, T, 2)), np.zeros((B, T, 5))]
+        want = [q.copy() for q in got]
+        cw = tuple(np.ascontiguousarray(w) for w in walls)
+        _cruise_block(*got, c0, targets, *cw, float(P.wheelbase), 2, 7, prim_v, *model)
+        wx, wy, wv, wh, wa, ws = want
+        for t in range(2, 7):
+            wa[c0:, t] = np_cruise_action(wx[c0:], wy[c0:], wv[c0:], wh[c0:], targets, walls, P, 0.2)
+            _rollout(wx, wy, wv, wh, wa, ws, c0, B, t, t + 1, -1, B, prim_v, *model)
+        for g, w in zip(got, want, strict=True):
+            same(g, w, trig=True)
+        assert not got[4][:c0].any() and got[4][c0:, 2:7].any()  # only the cruise rows, only those steps
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_segment_and_polygon_boundary_clearance_are_numpys_bit_for_bit(seed):
+    rng = np.random.default_rng(300 + seed)
+    for _ in range(30):
+        walls, poly, c = _band(rng, int(rng.integers(1, 20)))
+        a, b, convex = reward.boundary_edges(poly)
+        B, T = int(rng.integers(1, 30)), int(rng.integers(1, 20))
+        x, y = _points_near(rng, c, B * T, 4.0)
+        states = np.concatenate([np.stack([x, y], -1).reshape(B, T, 2), rng.normal(0, 3, (B, T, 2)),
+                                 rng.uniform(-np.pi, np.pi, (B, T, 1))], -1)
+        seg = dataclasses.replace(_scene(a=a, b=b, convex=convex), walls=walls)
+        poly_scene = _scene(a=a, b=b, convex=False)
+        for s in (states, states[0], states[:, ::-1]):
+            same(reward.boundary_clearance(s, seg), np_wall_clearance(s, walls))
+            same(reward.boundary_clearance(s, poly_scene), np_polygon_clearance(s, a, b))
