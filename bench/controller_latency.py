@@ -157,6 +157,9 @@ def recorded(run_dir: Path, av: str | None) -> tuple[AIFController, list]:
 def on_run(args: argparse.Namespace) -> None:
     """``--run``: CPU per decision of the run's AIF on its recorded observations, and its parts."""
     ctrl, seq = recorded(args.run, args.av)
+    ctrl.reset(seq[0])
+    for o in seq[:3]:  # the first decisions of a scene's kind compile nothing after the factory's warm-up; but
+        ctrl.act(o)    # a numba cache made stale by an edit is re-compiled here, not in the timed decisions
     cpu = []
     for i in range(max(args.n, len(seq))):
         if i % len(seq) == 0:

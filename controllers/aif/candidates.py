@@ -22,7 +22,7 @@ from numba import njit
 from controllers.aif.config import AIFConfig
 from controllers.planning import ar1_map, perturb
 from controllers.preference import Scene, road_frame
-from controllers.preference.geometry import frame_one
+from controllers.preference.geometry import chain_table, frame_one
 from cosim.core.dynamics import VehicleParams, compiled, speed_one
 
 _KERNEL = compiled()
@@ -236,29 +236,29 @@ def _cruise_block(x, y, v, h, acts, states, c0, targets, la, lb, ra, rb, wheelba
     :func:`_rollout` of that step.
     """
     B = x.shape[0]
+    lt, rt = chain_table(la, lb), chain_table(ra, rb)
     for t in range(t0, t1):
         for b in range(c0, B):
             acts[b, t, 0], acts[b, t, 1] = _cruise_action(x[b], y[b], v[b], h[b], targets[b - c0, 0],
-                                                          targets[b - c0, 1], la, lb, ra, rb, wheelbase,
+                                                          targets[b - c0, 1], lt, rt, wheelbase,
                                                           max_s, max_a, dt)
         _rollout(x, y, v, h, acts, states, c0, B, t, t + 1, -1, B, prim_v, g_thr, g_steer, max_a, max_s, lr, dt,
                  half_lag, v_rev, v_max, tau)
 
 
 @njit(cache=True)
-def _cruise_action(x, y, v, h, v_target, lat_target, la, lb, ra, rb, wheelbase, max_steer, max_accel,
-                   dt):  # pragma: no cover
+def _cruise_action(x, y, v, h, v_target, lat_target, lt, rt, wheelbase, max_steer, max_accel, dt):  # pragma: no cover
     """Closed-loop ``(throttle, steer)`` of one cruise candidate at ``(x, y, v, h)``, compiled.
 
     Pure pursuit of the point at the target lateral offset a look-ahead ``max(6, 0.8 |v|)`` ahead along the
     segment (:func:`~controllers.preference.geometry.frame_one`); the throttle tracks the target speed. The
     numpy version's operations in its order (``tests/test_compiled.py``).
     """
-    cx, cy, nx, ny, _, _ = frame_one(x, y, la, lb, ra, rb)
+    cx, cy, nx, ny, _, _ = frame_one(x, y, lt, rt)
     ld = 0.8 * abs(v)
     ld = ld if ld >= 6.0 or math.isnan(ld) else 6.0
     ax, ay = cx + ny * ld, cy - nx * ld  # ahead along the road's tangent (the left normal turned right)
-    cx, cy, nx, ny, _, _ = frame_one(ax, ay, la, lb, ra, rb)
+    cx, cy, nx, ny, _, _ = frame_one(ax, ay, lt, rt)
     tx, ty = cx + nx * lat_target, cy + ny * lat_target
     alpha = (math.atan2(ty - y, tx - x) - h + math.pi) % (2 * math.pi) - math.pi
     dist = np.hypot(tx - x, ty - y)

@@ -12,7 +12,7 @@ import numpy as np
 from numba import njit
 
 from controllers.kernels import rollouts, rows
-from controllers.preference.geometry import nearest_one
+from controllers.preference.geometry import chain_table, nearest_d2
 from controllers.preference.heading import Heading
 from controllers.preference.scene import Scene
 from cosim.core.dynamics import VehicleParams
@@ -185,18 +185,25 @@ def _wall_gaps(st, ec, es, la, lb, ra, rb, hl, hw, out):  # pragma: no cover
     """:func:`boundary_clearance` in a segment, compiled: states ``[B, T, 5]``, ``out`` ``[B, T]``.
 
     Per state the smallest over the four corners of the signed distance to the nearer wall
-    (:func:`~controllers.preference.geometry.nearest_one`); numpy's operations (``tests/test_compiled.py``).
+    (:func:`~controllers.preference.geometry.nearest_d2`); numpy's operations (``tests/test_compiled.py``).
     """
+    lt, rt = chain_table(la, lb), chain_table(ra, rb)
+    jl = jr = 0  # the nearest edges of the last corner: the first ones tried
     for b in range(st.shape[0]):
         for t in range(st.shape[1]):
-            best = np.inf
+            # the smallest of the eight signed distances ±sqrt(d2): sqrt is monotone, so the one of the
+            # smallest key (d2 on the inside, -d2 outside) and a single sqrt give numpy's minimum
+            key, nan = np.inf, False
             for k in range(4):
                 px, py = _corner(st[b, t, 0], st[b, t, 1], ec[b, t], es[b, t], k, hl, hw)
-                dl = nearest_one(px, py, la, lb)[2]
-                dr = nearest_one(px, py, ra, rb)[2]
-                d = dl if dl <= dr or math.isnan(dl) else dr
-                best = d if k == 0 or d < best or math.isnan(d) else best
-            out[b, t] = best
+                _, _, d2l, sl, jl = nearest_d2(px, py, lt, jl)
+                _, _, d2r, sr, jr = nearest_d2(px, py, rt, jr)
+                kl = d2l if sl >= 0 else -d2l
+                kr = d2r if sr >= 0 else -d2r
+                nan = nan or d2l != d2l or d2r != d2r
+                key = min(key, min(kl, kr))
+            d = math.sqrt(abs(key))
+            out[b, t] = np.nan if nan else (d if key >= 0 else -d)
 
 
 @njit(cache=True)

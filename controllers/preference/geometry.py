@@ -113,50 +113,121 @@ def _chain(c: np.ndarray) -> np.ndarray:
 
 
 @njit(cache=True)
-def nearest_one(px, py, ca, cb):  # pragma: no cover
-    """:func:`chain_nearest` of one point, compiled: ``(qx, qy, signed distance)``.
+def chain_table(ca, cb):  # pragma: no cover
+    """A polyline's edges ``ca → cb`` ``[m, 2]`` as ``[m, 9]`` rows for :func:`nearest_in`, compiled.
 
-    Per edge the numpy version's operations in its order (``t = clip((d·e) / max(|e|², 1e-12), 0, 1)``,
-    ``d2 = |d - t e|²``), its ``argmin`` (the first smallest, the first NaN), ``sqrt`` and sign
-    (``tests/test_compiled.py``).
+    Per edge its start ``(ax, ay)``, its vector ``(ex, ey) = b - a``, ``max(|e|², 1e-12)`` (numpy's
+    operations) and its bounding box ``(x_lo, x_hi, y_lo, y_hi)``.
     """
-    j, best, tj = 0, np.inf, 0.0
+    tab = np.empty((ca.shape[0], 9))
     for i in range(ca.shape[0]):
         e0, e1 = cb[i, 0] - ca[i, 0], cb[i, 1] - ca[i, 1]
         el2 = e0 ** 2 + e1 ** 2
-        el2 = el2 if el2 >= 1e-12 or math.isnan(el2) else 1e-12
-        dx, dy = px - ca[i, 0], py - ca[i, 1]
-        t = (dx * e0 + dy * e1) / el2
-        if not math.isnan(t):
-            t = t if t > 0.0 else 0.0
-            t = t if t < 1.0 else 1.0
-        rx, ry = dx - t * e0, dy - t * e1
-        d2 = rx * rx + ry * ry
-        if i == 0 or d2 < best:
-            j, best, tj = i, d2, t
-        elif math.isnan(d2) and not math.isnan(best):
-            j, best, tj = i, d2, t
-        if math.isnan(best):
-            break
-    e0, e1 = cb[j, 0] - ca[j, 0], cb[j, 1] - ca[j, 1]
-    qx, qy = ca[j, 0] + tj * e0, ca[j, 1] + tj * e1
+        tab[i, 0], tab[i, 1], tab[i, 2], tab[i, 3] = ca[i, 0], ca[i, 1], e0, e1
+        tab[i, 4] = el2 if el2 >= 1e-12 or math.isnan(el2) else 1e-12
+        tab[i, 5], tab[i, 6] = min(ca[i, 0], cb[i, 0]), max(ca[i, 0], cb[i, 0])
+        tab[i, 7], tab[i, 8] = min(ca[i, 1], cb[i, 1]), max(ca[i, 1], cb[i, 1])
+    return tab
+
+
+@njit(cache=True, inline="always")
+def _edge_d2(px, py, tab, i):  # pragma: no cover
+    """Squared distance of ``(px, py)`` to edge ``i`` of a :func:`chain_table`, and its ``t``.
+
+    As numpy computes them: ``t = clip((d·e) / el², 0, 1)`` (the division only where it is not clipped),
+    ``d2 = |d - t e|²``.
+    """
+    dx, dy = px - tab[i, 0], py - tab[i, 1]
+    e0, e1, el2 = tab[i, 2], tab[i, 3], tab[i, 4]
+    dot = dx * e0 + dy * e1
+    if dot <= 0.0:
+        t = 0.0
+    elif dot >= el2:
+        t = 1.0
+    elif dot == dot:
+        t = dot / el2
+    else:
+        t = dot  # NaN, kept as numpy's clip keeps it
+    rx, ry = dx - t * e0, dy - t * e1
+    return rx * rx + ry * ry, t
+
+
+_PRUNE_EDGES = 4
+"""Polylines of more edges skip the edges whose bounding box is farther than the best one so far."""
+
+
+@njit(cache=True)
+def nearest_in(px, py, tab, guess):  # pragma: no cover
+    """:func:`chain_nearest` of one point on :func:`chain_table` rows: ``(qx, qy, signed distance, edge)``.
+
+    The distance is ``sqrt`` of :func:`nearest_d2`'s, negative where its side is not ``>= 0``.
+    """
+    qx, qy, d2, side, j = nearest_d2(px, py, tab, guess)
+    dist = math.sqrt(d2)
+    return qx, qy, (dist if side >= 0 else -dist), j
+
+
+@njit(cache=True, inline="always")
+def nearest_d2(px, py, tab, guess):  # pragma: no cover
+    """The nearest point of a polyline (:func:`chain_table` rows) to one point: ``(qx, qy, d2, side, edge)``.
+
+    numpy's result (:func:`chain_nearest`): the first edge of the smallest squared distance ``d2`` (the first
+    NaN if any), its point, and the side ``e × (p - q)`` (``>= 0``: on the left). Edge ``guess`` is tried
+    first; on longer polylines an edge whose bounding box is farther (with a margin far above rounding)
+    cannot be the nearest and is skipped. ``tests/test_compiled.py``.
+    """
+    m = tab.shape[0]
+    if m <= _PRUNE_EDGES:  # every edge in order: the first smallest
+        j, best, tj, nan = 0, np.inf, 0.0, False
+        for i in range(m):
+            d2, t = _edge_d2(px, py, tab, i)
+            if d2 < best:
+                j, best, tj = i, d2, t
+            nan = nan or d2 != d2
+    else:
+        j = guess if 0 <= guess < m else 0
+        best, tj = _edge_d2(px, py, tab, j)
+        nan = best != best
+        for i in range(m):
+            if i == j or nan:
+                continue
+            bx = max(max(tab[i, 5] - px, px - tab[i, 6]), 0.0)
+            by = max(max(tab[i, 7] - py, py - tab[i, 8]), 0.0)
+            if bx * bx + by * by > best * (1.0 + 1e-6) + 1e-6:
+                continue
+            d2, t = _edge_d2(px, py, tab, i)
+            if d2 < best or (d2 == best and i < j):
+                j, best, tj = i, d2, t
+            elif d2 != d2:
+                nan = True
+    if nan:  # numpy's argmin: the first NaN
+        for i in range(m):
+            d2, t = _edge_d2(px, py, tab, i)
+            if d2 != d2:
+                j, best, tj = i, d2, t
+                break
+    e0, e1 = tab[j, 2], tab[j, 3]
+    qx, qy = tab[j, 0] + tj * e0, tab[j, 1] + tj * e1
     side = e0 * (py - qy) - e1 * (px - qx)  # > 0: left of the edge (inside of a CCW polygon)
-    dist = math.sqrt(best)
-    return qx, qy, dist if side >= 0 else -dist
+    return qx, qy, best, side, j
 
 
 @njit(cache=True)
 def _chain_nearest(px, py, ca, cb, out):  # pragma: no cover
-    """:func:`chain_nearest` of points ``[N]`` into ``out`` ``[3, N]``, compiled (:func:`nearest_one`)."""
+    """:func:`chain_nearest` of points ``[N]`` into ``out`` ``[3, N]``, compiled (:func:`nearest_in`)."""
+    tab, j = chain_table(ca, cb), 0
     for k in range(px.shape[0]):
-        out[0, k], out[1, k], out[2, k] = nearest_one(px[k], py[k], ca, cb)
+        out[0, k], out[1, k], out[2, k], j = nearest_in(px[k], py[k], tab, j)
 
 
 @njit(cache=True)
-def frame_one(px, py, la, lb, ra, rb):  # pragma: no cover
-    """:func:`road_frame` of one point, compiled: ``(cx, cy, nx, ny, lat, half)``, numpy's operations."""
-    lx, ly, _ = nearest_one(px, py, la, lb)
-    rx, ry, _ = nearest_one(px, py, ra, rb)
+def frame_one(px, py, lt, rt):  # pragma: no cover
+    """:func:`road_frame` of one point on the walls' :func:`chain_table` rows, compiled.
+
+    ``(cx, cy, nx, ny, lat, half)`` in numpy's operations.
+    """
+    lx, ly, _, _ = nearest_in(px, py, lt, 0)
+    rx, ry, _, _ = nearest_in(px, py, rt, 0)
     wx, wy = lx - rx, ly - ry
     w = np.hypot(wx, wy)
     w = w if w >= 1e-9 or math.isnan(w) else 1e-9
@@ -168,8 +239,9 @@ def frame_one(px, py, la, lb, ra, rb):  # pragma: no cover
 @njit(cache=True)
 def _road_frame(px, py, la, lb, ra, rb, out):  # pragma: no cover
     """:func:`road_frame` of points ``[N]`` into ``out`` ``[6, N]``, compiled (:func:`frame_one`)."""
+    lt, rt = chain_table(la, lb), chain_table(ra, rb)
     for k in range(px.shape[0]):
-        out[0, k], out[1, k], out[2, k], out[3, k], out[4, k], out[5, k] = frame_one(px[k], py[k], la, lb, ra, rb)
+        out[0, k], out[1, k], out[2, k], out[3, k], out[4, k], out[5, k] = frame_one(px[k], py[k], lt, rt)
 
 
 def road_frame(
