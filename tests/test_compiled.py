@@ -654,3 +654,12 @@ def test_segment_and_polygon_boundary_clearance_are_numpys_bit_for_bit(seed):
         for s in (states, states[0], states[:, ::-1]):
             same(reward.boundary_clearance(s, seg), np_wall_clearance(s, walls))
             same(reward.boundary_clearance(s, poly_scene), np_polygon_clearance(s, a, b))
+
+
+def test_the_collision_probability_is_zero_where_the_reward_skips_it():
+    """The road reward skips Φ(x) below ``_PHI_ZERO``: there it is exactly 0.0, so the skip changes nothing."""
+    from controllers.preference.objective import _PHI_ZERO, _normal_cdf_one
+
+    x = np.concatenate([np.linspace(_PHI_ZERO, -1e4, 20000), -np.logspace(4, 300, 200), [-np.inf]])
+    assert all(_normal_cdf_one(v) == 0.0 and not math.copysign(1.0, _normal_cdf_one(v)) < 0 for v in x)
+    assert _normal_cdf_one(np.nextafter(_PHI_ZERO, 0.0)) >= 0.0 and _normal_cdf_one(-8.0) > 0.0

@@ -188,7 +188,7 @@ def _wall_gaps(st, ec, es, la, lb, ra, rb, hl, hw, out):  # pragma: no cover
     (:func:`~controllers.preference.geometry.nearest_d2`); numpy's operations (``tests/test_compiled.py``).
     """
     lt, rt = chain_table(la, lb), chain_table(ra, rb)
-    jl = jr = 0  # the nearest edges of the last corner: the first ones tried
+    jl, jr = np.zeros(4, np.int64), np.zeros(4, np.int64)  # each corner's nearest edges at the last step
     for b in range(st.shape[0]):
         for t in range(st.shape[1]):
             # the smallest of the eight signed distances ±sqrt(d2): sqrt is monotone, so the one of the
@@ -196,8 +196,8 @@ def _wall_gaps(st, ec, es, la, lb, ra, rb, hl, hw, out):  # pragma: no cover
             key, nan = np.inf, False
             for k in range(4):
                 px, py = _corner(st[b, t, 0], st[b, t, 1], ec[b, t], es[b, t], k, hl, hw)
-                _, _, d2l, sl, jl = nearest_d2(px, py, lt, jl)
-                _, _, d2r, sr, jr = nearest_d2(px, py, rt, jr)
+                _, _, d2l, sl, jl[k] = nearest_d2(px, py, lt, jl[k])
+                _, _, d2r, sr, jr[k] = nearest_d2(px, py, rt, jr[k])
                 kl = d2l if sl >= 0 else -d2l
                 kr = d2r if sr >= 0 else -d2r
                 nan = nan or d2l != d2l or d2r != d2r

@@ -101,6 +101,10 @@ def reward(
     return out
 
 
+_PHI_ZERO = -10.0
+"""Below it :func:`_normal_cdf_one` is exactly 0.0: ``poly · exp(-x²/2) < 2e-22`` rounds ``1 - it`` to 1.0."""
+
+
 @njit(cache=True)
 def _normal_cdf_one(x):  # pragma: no cover
     """Standard normal CDF Φ(x) of one number (Abramowitz & Stegun 7.1.26 for erf: |error| < 1.5e-7)."""
@@ -181,7 +185,9 @@ def _reward_rows(st, act, v, shrink, c_b_raw, prev, c_raw, grow, mob, spot, infe
                 # in a step or two, so a collision is absorbing (it counts at every later step too).
                 p_hit = 1.0 if cb_raw < 0 else 0.0
                 for j in range(n):
-                    p_hit = max(p_hit, _normal_cdf_one(-c_raw[b, t, j] / max(grow[t, j], 1e-6)))
+                    x = -c_raw[b, t, j] / max(grow[t, j], 1e-6)
+                    if not x < _PHI_ZERO:  # below it Φ(x) is 0.0 exactly: max(p_hit, 0.0) is p_hit
+                        p_hit = max(p_hit, _normal_cdf_one(x))
                 hit_so_far = max(hit_so_far, p_hit)
                 hit = hit_so_far
             r = r - collide * hit
