@@ -654,6 +654,13 @@ def test_segment_and_polygon_boundary_clearance_are_numpys_bit_for_bit(seed):
         for s in (states, states[0], states[:, ::-1]):
             same(reward.boundary_clearance(s, seg), np_wall_clearance(s, walls))
             same(reward.boundary_clearance(s, poly_scene), np_polygon_clearance(s, a, b))
+    # a repeated vertex: a zero-length edge's 0 / 0 is numpy's NaN, not an error
+    a, b, _ = reward.boundary_edges(np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 0.0], [10.0, 10.0], [0.0, 10.0]]))
+    states = np.random.default_rng(9).uniform(-2, 12, (4, 6, 5))
+    with np.errstate(invalid="ignore"):
+        want = np_polygon_clearance(states, a, b)
+    assert np.isnan(want).all()
+    np.testing.assert_array_equal(reward.boundary_clearance(states, _scene(a=a, b=b, convex=False)), want)
 
 
 def test_the_collision_probability_is_zero_where_the_reward_skips_it():

@@ -206,12 +206,13 @@ def _wall_gaps(st, ec, es, la, lb, ra, rb, hl, hw, out):  # pragma: no cover
             out[b, t] = np.nan if nan else (d if key >= 0 else -d)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _polygon_gaps(st, ec, es, ax, ay, by, ex, ey, elen, hl, hw, out):  # pragma: no cover
     """:func:`boundary_clearance` in a non-convex polygon, compiled: states ``[B, T, 5]``, ``out`` ``[B, T]``.
 
     Per corner the distance to the nearest edge, signed by a crossing-number inside test; the smallest
-    over the corners. Each operation in numpy's order (``tests/test_compiled.py``).
+    over the corners. Each operation in numpy's order, a zero-length edge's 0 / 0 its NaN
+    (``tests/test_compiled.py``).
     """
     m = ax.shape[0]
     for b in range(st.shape[0]):
