@@ -1,15 +1,20 @@
-"""Warming a controller up before step 0: a few decisions in a made-up lot."""
+"""Warming a controller up before step 0: a few decisions in made-up lots and on a made-up road."""
 
 from __future__ import annotations
 
+import copy
+
+import msgspec
+import numpy as np
+
 from controllers.base import Controller
-from cosim.core.bus import SCHEMA_VERSION, Observation, Vehicle, VehicleSpec
+from cosim.core.bus import SCHEMA_VERSION, Observation, Place, Vehicle, VehicleSpec
 from cosim.core.dynamics import VehicleParams
 from networks.geometry import lot_place, parking_lot
 
 
 def warm_up(ctrl: Controller, decisions: int = 3) -> None:
-    """A few dummy decisions in a made-up lot (imports, caches, compiled loops, first numpy/torch calls), then reset.
+    """A few dummy decisions in made-up places (imports, caches, compiled loops, first numpy/torch calls), then reset.
 
     The controller process declares its liveliness token after construction, so this cost is paid
     before step 0 instead of in the first step's latency (a first decision that compiles or loads the
@@ -27,4 +32,22 @@ def warm_up(ctrl: Controller, decisions: int = 3) -> None:
     ctrl.reset(obs)
     for _ in range(decisions):
         ctrl.act(obs)
+    ctrl.reset(obs)
+    # the loops only other places use: a lot whose boundary is not convex, a road segment (an exit goal with
+    # side walls, a car ahead), the same alone. On a shallow copy with a generator of its own, so that the
+    # controller's own draws and state are those of the lot's decisions alone
+    notched = msgspec.structs.replace(obs, boundary=((0.0, 0.0), (21.0, 0.0), (21.0, 19.0), (5.0, 19.0),
+                                                     (5.0, 17.0), (0.0, 17.0)))
+    seg = ((0.0, 0.0), (50.0, 0.0), (50.0, -6.0), (0.0, -6.0))
+    ahead = Vehicle("warm-car", "human", 25.0, -3.0, 5.0, 0.0, 0.0, p.length, p.width)
+    road = Observation(SCHEMA_VERSION, "warm-up", 0, 0.0, 0.1, "warm", (8.0, -3.0, 7.5, 0.0, 0.0), (50.0, -3.0, 0.0),
+                       "exit", ((50.0, 0.0), (100.0, 0.0), (100.0, -6.0), (50.0, -6.0), (0.0, -6.0), (0.0, 0.0)),
+                       (ahead,), spec, place=Place(seg, ((50.0, -6.0), (50.0, 0.0)), 6.0, seg))
+    scratch = copy.copy(ctrl)
+    if isinstance(getattr(scratch, "rng", None), np.random.Generator):
+        scratch.rng = np.random.default_rng(0)
+    for o in (notched, road, msgspec.structs.replace(road, others=())):
+        scratch.reset(o)
+        for _ in range(decisions):
+            scratch.act(o)
     ctrl.reset(obs)

@@ -670,3 +670,17 @@ def test_the_collision_probability_is_zero_where_the_reward_skips_it():
     x = np.concatenate([np.linspace(_PHI_ZERO, -1e4, 20000), -np.logspace(4, 300, 200), [-np.inf]])
     assert all(_normal_cdf_one(v) == 0.0 and not math.copysign(1.0, _normal_cdf_one(v)) < 0 for v in x)
     assert _normal_cdf_one(np.nextafter(_PHI_ZERO, 0.0)) >= 0.0 and _normal_cdf_one(-8.0) > 0.0
+
+
+def test_the_warm_up_reaches_the_road_and_polygon_loops():
+    """A controller's warm-up decides on a road and in a non-convex lot too: their compiled loops load before
+    step 0, not in a run's first decision (run alone, nothing else has called them)."""
+    from controllers.aif import AIFController
+    from controllers.aif.candidates import _cruise_block
+    from controllers.preference.clearance import _polygon_gaps, _wall_gaps
+    from controllers.preference.geometry import _road_frame
+    from controllers.warmup import warm_up
+
+    warm_up(AIFController(0))
+    for loop in (_wall_gaps, _polygon_gaps, _cruise_block, _road_frame):
+        assert loop.signatures, loop
