@@ -146,3 +146,56 @@ def test_gain_estimates_stay_positive_and_bounded():
         mon.observe(s, a, n, np.zeros(3), p, 0.1, k)
     assert any(e["kind"] == "vfe_refined" for e in mon.events)
     assert np.all(mon.gains >= 0.3 - 1e-12) and np.all(mon.gains <= 2.0 + 1e-12)
+
+
+def test_the_planner_keeps_the_trained_noise_after_a_gain_fit():
+    """Fitted gains make a deterministic plant's residuals ≈ 0: the monitor's σ shrinks, the planner's stays σ_0."""
+    p = VehicleParams()
+    for floor in (True, False):
+        mon = VFEMonitor(NOISE, VFEConfig(noise_floor=floor))
+        for k, (s, a, n) in enumerate(slow_transitions([0.7, 0.6])):
+            mon.observe(s, a, n, np.zeros(3), p, 0.1, k)
+        assert any(e["kind"] == "vfe_refined" for e in mon.events)
+        assert np.all(mon.noise_std < 0.6 * NOISE)
+        np.testing.assert_array_equal(mon.planning_noise_std, mon.noise_std0 if floor else mon.noise_std)
+
+
+def _decision(gains, invert, speed=0.8):
+    from controllers.testing import make_observation, parked_cars
+
+    lot = parking_lot("t", 3)
+    spots = {s.id: s for s in lot.spots}
+    from controllers.predictor import load_predictor
+
+    c = AIFController(0, load_predictor(None), AIFConfig(invert_gains=invert))
+    c.vfe.theta[:2] = np.log(gains)
+    p = VehicleParams()
+    ego = make_state(12.0, 9.5, speed, 0.3)
+    obs = make_observation(lot, ego, spots["B1"], parked_cars([spots["B0"]], p), 0, 0.1, p)
+    c.reset(obs)
+    a = c.act(obs)
+    return c, a
+
+
+def test_the_predictors_proposals_reach_the_plant_as_intended_under_estimated_gains():
+    """With ``invert_gains`` a prior candidate's command times the gains is what the nominal controller commands."""
+    g = np.array([0.7, 0.6])
+    nominal, _ = _decision([1.0, 1.0], True)
+    inverted, _ = _decision(g, True)
+    scaled, _ = _decision(g, False)
+    rows = nominal.last_rollout[0][:AIFConfig().n_prior, 0]  # the first action of each prior candidate
+    inside = np.abs(rows / g) < [VehicleParams().max_accel, VehicleParams().max_steer]  # not clipped
+    assert inside.sum() >= 10
+    got = inverted.last_rollout[0][:AIFConfig().n_prior, 0] * g
+    np.testing.assert_allclose(got[inside], rows[inside], rtol=1e-9, atol=1e-12)
+    # without the inversion the same proposals are commanded as they are, and the plant gets g times them
+    np.testing.assert_allclose(scaled.last_rollout[0][:AIFConfig().n_prior, 0], rows, rtol=1e-9, atol=1e-12)
+
+
+def test_braking_is_commanded_over_the_throttle_gain():
+    c, _ = _decision([0.7, 0.6], True)
+    p = VehicleParams()
+    np.testing.assert_allclose(c._command(np.array([-0.7, 0.0]), p), [-1.0, 0.0])
+    np.testing.assert_allclose(c._command(np.array([-p.max_accel, 0.0]), p), [-p.max_accel, 0.0])  # within bounds
+    off, _ = _decision([0.7, 0.6], False)
+    np.testing.assert_array_equal(off._command(np.array([-0.7, 0.0]), p), [-0.7, 0.0])

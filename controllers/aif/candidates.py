@@ -126,8 +126,11 @@ def generate(ego: np.ndarray, goal: np.ndarray, scene: Scene, p: VehicleParams, 
     x, y, v, h = xyvh = np.empty((4, B))
     xyvh.T[:] = ego[0], ego[1], speed_one(ego), ego[4]
     # the rollout's constants, in the order _rollout takes them
+    # the commands that give the plant what a candidate intends: the intended action over the gains
+    # (AIFConfig.invert_gains; within the command bounds, so gain · bound is the most the plant gets)
+    inv = 1.0 / np.asarray(gains, dtype=float) if cfg.invert_gains else np.ones(2)
     model = (*map(float, (gains[0], gains[1], p.max_accel, p.max_steer, p.wheelbase / 2, dt,
-                          0.5 * (dt - control_dt), p.max_reverse_speed, p.max_speed, max(dt, 0.5))),)
+                          0.5 * (dt - control_dt), p.max_reverse_speed, p.max_speed, max(dt, 0.5), inv[0])),)
     prim_v = np.ascontiguousarray(prims[:, :, 0])
     for t0 in range(0, T, rq):
         t1 = min(T, t0 + rq)
@@ -136,12 +139,13 @@ def generate(ego: np.ndarray, goal: np.ndarray, scene: Scene, p: VehicleParams, 
             mean, std = (np.repeat(q, K, axis=0) for q in (mean0, std0))
         else:
             mean, std = pred.heads(_as_states(x, y, v, h, K), goals, noise=False)[:2]
-        _sample_block(mean, std, xi[t0 // rq], low, high, acts, t0, t1)
+        _sample_block(mean * inv, std * inv, xi[t0 // rq], low, high, acts, t0, t1)
         # every candidate but the cruise ones knows its actions (or its closed loop) for the block
         _rollout(x, y, v, h, acts, states, 0, C0, t0, t1, blk.stop, P0, prim_v, *model)
         if len(cruise):  # the cruise candidates steer by where they are: one step at a time
             for t in range(t0, t1):
-                acts[C0:, t] = _cruise_action(x[C0:], y[C0:], v[C0:], h[C0:], cruise, scene, p, dt)
+                acts[C0:, t] = np.clip(_cruise_action(x[C0:], y[C0:], v[C0:], h[C0:], cruise, scene, p, dt) * inv,
+                                       low, high)
                 _rollout(x, y, v, h, acts, states, C0, B, t, t + 1, -1, B, prim_v, *model)
     ch, sh = _velocities(states)  # the speeds in states[..., 2] become (vx, vy)
     return Candidates(blk, acts, states, (ch, sh), mean0, std0, noise_var)
@@ -149,27 +153,27 @@ def generate(ego: np.ndarray, goal: np.ndarray, scene: Scene, p: VehicleParams, 
 
 @njit(cache=True)
 def _rollout(x, y, v, h, acts, states, r0, r1, t0, t1, stop, p0, prim_v,
-             g_thr, g_steer, max_a, max_s, lr, dt, half_lag, v_rev, v_max, tau):  # pragma: no cover
+             g_thr, g_steer, max_a, max_s, lr, dt, half_lag, v_rev, v_max, tau, inv_thr):  # pragma: no cover
     """Roll candidates ``r0:r1`` from planning step ``t0`` to ``t1`` through the bicycle model's kernel.
 
     ``x, y, v, h`` ``[B]`` are each candidate's state now (advanced in place); ``states[b, t]`` gets
     ``(x, y, v, ·, h)`` after step ``t``. Row ``stop`` brakes to a stand, rows ``p0:`` of ``prim_v`` track
-    their target speed with time constant ``tau``; their throttle is written into ``acts``. The actions are
-    scaled by the VFE monitor's gains. A planning step of ``k`` control periods moves at the speed of its
-    middle, ``v + thr · half_lag`` (``half_lag = (dt − dt_c) / 2``): explicit Euler over the ``k`` periods
-    travels ``k·dt_c·v + dt_c²·thr·k(k−1)/2`` on a straight line, so a coarse step brakes, and reaches, as
-    far as the plant does. ``tests/test_aif_run.py`` compares the rollouts with
-    :func:`cosim.core.dynamics.rollout`.
+    their target speed with time constant ``tau``; their throttle, the intended one times ``inv_thr``, is
+    written into ``acts``. The actions are scaled by the VFE monitor's gains. A planning step of ``k``
+    control periods moves at the speed of its middle, ``v + thr · half_lag`` (``half_lag = (dt − dt_c) / 2``):
+    explicit Euler over the ``k`` periods travels ``k·dt_c·v + dt_c²·thr·k(k−1)/2`` on a straight line, so a
+    coarse step brakes, and reaches, as far as the plant does. ``tests/test_aif_run.py`` compares the
+    rollouts with :func:`cosim.core.dynamics.rollout`.
     """
     for b in range(r0, r1):
         xb, yb, vb, hb = x[b], y[b], v[b], h[b]
         steer, beta, sin_b = np.nan, 0.0, 0.0
         for t in range(t0, t1):
             if b == stop:
-                acts[b, t, 0] = min(max(-vb / dt, -max_a), max_a)
+                acts[b, t, 0] = min(max(-vb / dt * inv_thr, -max_a), max_a)
                 acts[b, t, 1] = 0.0
             elif b >= p0 and b - p0 < prim_v.shape[0]:
-                acts[b, t, 0] = min(max((prim_v[b - p0, t] - vb) / tau, -max_a), max_a)
+                acts[b, t, 0] = min(max((prim_v[b - p0, t] - vb) / tau * inv_thr, -max_a), max_a)
             if acts[b, t, 1] != steer:  # most candidates hold their steering for a block
                 steer = acts[b, t, 1]
                 beta = _slip(steer * g_steer, max_s)

@@ -112,6 +112,11 @@ class AIFConfig:
     """Extra seconds per AV in view with a smaller id, so that one AV moves first [s]."""
     unstick_time: float = 3.0
     """How long the growing margin stays off once dropped [s]."""
+    invert_gains: bool = True
+    """Command the action a candidate intends divided by the VFE monitor's action gains (within the command
+    bounds): the predictor's proposals, the stop, the manoeuvres' speed tracking and the braking then act on
+    the plant as they would on the nominal model, instead of only being rolled out weaker (docs/mismatch.md).
+    The identity while the gains are 1."""
     pref: PreferenceConfig = field(default_factory=PreferenceConfig)
     """Preference C_β (eq. 29–31)."""
     efe: EFEConfig = field(default_factory=lambda: EFEConfig(gamma=0.5, terminal=10.0))

@@ -106,6 +106,7 @@ class AIFController(Controller):
             self.vfe.observe(self.prev_ego, self.prev_action, ego, goal, p, obs.dt, obs.step)
         self.prev_ego = ego
         if cfg.hold_when_parked and (a := hold(obs, ego, p)) is not None:
+            a = self._command(a, p)
             self.prev_action = a
             return Action(float(a[0]), float(a[1]))
         if (st := cfg.steps(obs.dt)) != self._steps:  # another period than the last: the plan in its counts
@@ -119,18 +120,20 @@ class AIFController(Controller):
             return a
         # Σ(S) from the predictor, scaled by what the VFE monitor learned; per planning step the variance
         # of k control periods
-        noise_scale2 = (self.vfe.noise_std / np.maximum(self.vfe.noise_std0, 1e-9)) ** 2 * k
+        noise_scale2 = (self.vfe.planning_noise_std / np.maximum(self.vfe.noise_std0, 1e-9)) ** 2 * k
         gains = self.vfe.gains
         c = generate(ego, goal, scene, p, obs.dt, self.plan[::k], self.rng, self.pred, gains, noise_scale2, cfg,
                      self._steps.requery)
-        prior_nll = action_nll(c.actions[:, 0], c.prior_mean, c.prior_std)  # −log p(a_0 | S_0; φ)
+        # −log p(a_0 | S_0; φ) of the action the plant gets: the predictor models the vehicle's action
+        first = c.actions[:, 0] * gains if cfg.invert_gains else c.actions[:, 0]
+        prior_nll = action_nll(first, c.prior_mean, c.prior_std)
         res = expected_free_energy(c.states, c.actions, self.prev_action, scene, pref, cfg.efe, c.noise_var,
                                    prior_nll, float(gains[1]), Heading.of(c.states, *c.heading))
         self.last = res
         self.last_rollout = (c.actions, c.states)
         idx, seq = self._select(res.G, c)
         if idx == c.blocks.stop and cfg.selection == "argmin":
-            a = braking_action(ego, p, obs.dt)  # the stop candidate, at the control period
+            a = self._command(braking_action(ego, p, obs.dt), p)  # the stop candidate, at the control period
         else:
             a = np.clip(seq[0], p.action_low, p.action_high)
         fine = np.repeat(seq, k, axis=0)
@@ -149,9 +152,19 @@ class AIFController(Controller):
         if not self._waiting:
             self.behaviour.events.append({"kind": "give_way", "step": obs.step, "conflict_in_s": round(w[1], 3)})
         self._waiting = True
-        a = braking_action(ego, p, obs.dt)
+        a = self._command(braking_action(ego, p, obs.dt), p)
         self.prev_action = a
         return Action(float(a[0]), float(a[1]))
+
+    def _command(self, intended: np.ndarray, p: Any) -> np.ndarray:
+        """The command that gives the plant ``intended`` under the VFE monitor's gains (``invert_gains``).
+
+        ``intended`` over the gains, clipped to the command bounds; ``intended`` itself while the gains are 1.
+        """
+        g = self.vfe.gains
+        if not self.cfg.invert_gains or (g == 1.0).all():
+            return intended
+        return np.clip(intended / g, p.action_low, p.action_high)
 
     def _select(self, G: np.ndarray, c: Candidates) -> tuple[int, np.ndarray]:
         """The chosen candidate's row (its path is sent along) and the action sequence to follow."""

@@ -75,6 +75,12 @@ class VFEConfig:
     """ρ: precision of the Gaussian prior on θ around the trained values (the KL term of eq. 28)."""
     cooldown: int = 20
     """Steps after a refinement before the monitor may trigger again."""
+    noise_floor: bool = True
+    """The planner's σ (:attr:`VFEMonitor.planning_noise_std`) is at least the trained σ_0: the buffer covers
+    the last 20 s of one manoeuvre, so residuals that fitted gains make ≈ 0 there are no evidence of a
+    smaller noise elsewhere (an over-confident planner takes tighter gaps). The monitor's own likelihood
+    keeps the fitted σ (the score test and the gains' fit stay as sharp as the buffer allows); a plant
+    noisier than trained still raises both."""
     refine_predictor: bool = False
     """Also run the predictor's own ``refine`` (its action model) on the buffer, one step per decision."""
 
@@ -153,6 +159,11 @@ class VFEMonitor:
     def noise_std(self) -> np.ndarray:
         """State noise std σ_θ ``[5]``."""
         return np.exp(self.theta[2:])
+
+    @property
+    def planning_noise_std(self) -> np.ndarray:
+        """The state noise std the planner's rollouts use ``[5]``: σ_θ, at least σ_0 with ``noise_floor``."""
+        return np.maximum(self.noise_std, self.noise_std0) if self.cfg.noise_floor else self.noise_std
 
     @property
     def refining(self) -> bool:
