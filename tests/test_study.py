@@ -61,6 +61,15 @@ GOOD = 'scenarios = ["parking-6x4"]\ncontrollers = ["reference"]\nseeds = { firs
         (GOOD + "[grid]\ndemand_scale = [1.0]\n", "grid.demand_scale", "1", "scenarios with human flows"),
         (GOOD + "[grid]\navs = [3]\n", "grid.avs", "3", "at most 2"),
         (GOOD + "colour = 1\n", "colour", "1", "one of the fields"),
+        (GOOD + "[grid]\nplant = [{ steer_gain = -0.5 }]\n", "grid.plant[0].steer_gain", "-0.5",
+         "a positive number"),
+        (GOOD + "[grid]\nplant = [{}, { throttle_gain = nan }]\n", "grid.plant[1].throttle_gain", "nan",
+         "a positive number"),
+        (GOOD + "[grid]\nplant = [{ wheel = 1 }]\n", "grid.plant[0].wheel", "1", "one of the fields throttle_gain"),
+        (GOOD + "[grid]\nplant = [0.6]\n", "grid.plant[0]", "0.6", "a table of plant mismatch fields"),
+        (GOOD + "[grid]\nplant = [{ delay_steps = 1.5 }]\n", "grid.plant[0].delay_steps", "1.5", "an integer"),
+        (GOOD + "[grid]\nplant = [{ delay_steps = 5000 }]\n", "'plant.delay_steps'", "5000", "shorter than the run"),
+        (GOOD + "[grid]\nplant = [{}, {}]\n", "grid.plant", "[{}, {}]", "distinct tables"),
     ],
 )
 def test_a_bad_study_file_is_one_line_naming_file_field_value_and_expectation(tmp_path, capsys, body, field, value,
@@ -109,6 +118,36 @@ def test_a_scenario_variant_keeps_the_files_fields_and_applies_the_axes(tmp_path
                          "grid": {"demand_scale": [0.5]}}, "s.toml", tmp_path).cells()[0]
     v = tomllib.loads(spec.derived_scenario(scaled))
     assert [f["vehs_per_hour"] for f in v["flow"]] == [f["vehs_per_hour"] / 2 for f in orig["flow"]]
+
+
+def test_the_plant_axis_sets_the_scenarios_plant_table_per_cell(tmp_path):
+    import tomllib
+
+    st = spec.parse({"scenarios": ["parking-6x4"], "controllers": ["aif", "aif:vfe=off"], "seeds": [1, 2],
+                     "grid": {"plant": [{}, {"throttle_gain": 0.7, "steer_gain": 0.6}]}}, "s.toml", tmp_path)
+    names = [c.name for c in st.cells()]
+    assert names == ["parking-6x4-plant-nominal-aif", "parking-6x4-plant-nominal-aif_vfe-off",
+                     "parking-6x4-plant-throttle_gain0.7-steer_gain0.6-aif",
+                     "parking-6x4-plant-throttle_gain0.7-steer_gain0.6-aif_vfe-off"]
+    assert len(st.episodes()) == 8
+    nominal, mismatch = (tomllib.loads(spec.derived_scenario(st.cells()[i])) for i in (0, 2))
+    assert "plant" not in nominal
+    assert mismatch["plant"] == {"throttle_gain": 0.7, "steer_gain": 0.6}
+    orig = tomllib.loads(st.files["parking-6x4"].read_text())
+    assert {k: v for k, v in mismatch.items() if k not in ("plant", "name")} == {
+        k: v for k, v in orig.items() if k != "name"}
+    # a scenario file with its own [plant]: the axis's table replaces it, {} is the nominal plant
+    own = study_file(tmp_path, st.files["parking-6x4"].read_text() + "\n[plant]\ndrag = 0.2\n", "lot.toml")
+    st = spec.parse({"scenarios": [str(own)], "controllers": ["aif"], "seeds": [1],
+                     "grid": {"plant": [{}, {"delay_steps": 2}]}}, "s.toml", tmp_path)
+    assert [tomllib.loads(spec.derived_scenario(c)).get("plant") for c in st.cells()] == [None, {"delay_steps": 2}]
+
+
+def test_studies_mismatch_is_the_grid_of_docs_mismatch():
+    st = spec.load(ROOT / "studies" / "mismatch.toml")
+    assert st.grid["plant"] == ("nominal", "throttle_gain=0.7,steer_gain=0.6")
+    assert {c.scenario for c in st.cells()} == {"parking-6x4", "parking-10x6"}
+    assert {"aif", "aif:vfe=off"} <= set(st.controllers)
 
 
 def test_the_toml_writer_round_trips_tables_and_inline_tables():

@@ -69,7 +69,8 @@ def cells(rows: list[dict]) -> list[dict]:
         first = rs[0]
         out.append({
             "cell": cell, "scenario": first["scenario"], "controller": first["controller"],
-            "axes": {k: first.get(k) for k in ("demand_scale", "demand_vph", "avs") if first.get(k) is not None},
+            "axes": {k: first.get(k) for k in ("demand_scale", "demand_vph", "avs", "plant")
+                     if first.get(k) is not None},
             "episodes": len(eps_ok), "failed": len(eps_failed), "failed_seeds": eps_failed,
             "collision_episodes": coll, "collision_ci95": wilson(coll, len(by_ep)),
             "all_reached": sum(1 for e in by_ep.values() if all(r["reached"] for r in e)),

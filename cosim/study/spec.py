@@ -8,6 +8,7 @@ Example::
     seeds = { first = 1, count = 100 }             # or a list: [1, 2, 7]
     [grid]                                         # optional axes applied to every scenario
     demand_scale = [0.5, 1.0, 2.0]                 # multiplies every flow's vehs_per_hour
+    plant = [{}, { steer_gain = 0.6, throttle_gain = 0.7 }]   # [plant] tables ({}: nominal)
     [episode]
     deadline_ms = 250
     timeout_s = 600
@@ -39,9 +40,11 @@ AXES = {
     "demand_scale": "x",
     "demand_vph": "d",
     "avs": "av",
+    "plant": "plant-",
 }
 """Grid axes → their tag in cell names: ``demand_scale`` multiplies every flow, ``demand_vph`` sets the total
-human demand [veh/h] split over the flows in proportion to the file's, ``avs`` the AV count."""
+human demand [veh/h] split over the flows in proportion to the file's, ``avs`` the AV count, ``plant`` the
+scenario's ``[plant]`` table (the plant mismatch, docs/mismatch.md; ``{}`` the nominal plant)."""
 EPISODE_FIELDS = {"deadline_ms", "timeout_s", "retries", "steps", "fallback", "cpus"}
 
 
@@ -71,14 +74,15 @@ class Cell:
     """The scenario's name (a built-in name or the file's stem)."""
     source: Path
     """The scenario file."""
-    axes: tuple[tuple[str, float | int], ...]
-    """(axis, value) in the order of :data:`AXES`."""
+    axes: tuple[tuple[str, float | int | str], ...]
+    """(axis, value) in the order of :data:`AXES`; a ``plant`` value is its :func:`plant_value` text."""
     controller: str
 
     @property
     def variant(self) -> str:
         """The scenario variant's name: the scenario, then each axis's tag and value."""
-        return self.scenario + "".join(f"-{AXES[k]}{_num(v)}" for k, v in self.axes)
+        return self.scenario + "".join(f"-{AXES[k]}{_plant_tag(v) if k == 'plant' else _num(v)}"
+                                       for k, v in self.axes)
 
     @property
     def name(self) -> str:
@@ -127,8 +131,34 @@ class Study:
         return [Episode(c, s) for s in self.seeds for c in cells]
 
 
-def _num(v: float | int) -> str:
+def _num(v: float | int | str) -> str:
     return f"{v:g}" if isinstance(v, float) else str(v)
+
+
+def plant_value(table: dict) -> str:
+    """A ``[plant]`` table as the plant axis's value (``nominal`` for an empty table).
+
+    ``field=value`` joined by ``,`` in the order of :data:`~cosim.core.mismatch.MISMATCH_FIELDS`.
+    """
+    from cosim.core.mismatch import MISMATCH_FIELDS
+
+    return ",".join(f"{k}={_num(table[k])}" for k in MISMATCH_FIELDS if k in table) or "nominal"
+
+
+def plant_table(value: str) -> dict:
+    """The ``[plant]`` table of a :func:`plant_value` (``delay_steps`` an integer, the others numbers)."""
+    if value == "nominal":
+        return {}
+    out: dict = {}
+    for part in value.split(","):
+        k, _, v = part.partition("=")
+        out[k] = int(v) if k == "delay_steps" else float(v)
+    return out
+
+
+def _plant_tag(value: str) -> str:
+    """The plant value in a folder name: ``steer_gain0.6-throttle_gain0.7`` (no ``,`` or ``=``)."""
+    return value.replace("=", "").replace(",", "-")
 
 
 class _Reader:
@@ -142,7 +172,7 @@ class _Reader:
         ok = isinstance(v, (int, float) if kind is float else int) and not isinstance(v, bool)
         ok = ok and (kind is int or math.isfinite(v)) and (not positive or v > 0)
         if not ok:
-            what = "a positive" if positive else "a"
+            what = "a positive" if positive else ("an" if kind is int else "a")
             raise self.fail(fld, v, f"{what} {'number' if kind is float else 'integer'}")
         return float(v) if kind is float else v
 
@@ -243,6 +273,9 @@ def parse(raw: dict, source: str, base: Path,
             raise r.fail(f"grid.{k}", vs, f"a known axis ({', '.join(AXES)})")
         if not isinstance(vs, list) or not vs:
             raise r.fail(f"grid.{k}", vs, "a non-empty list of values")
+        if k == "plant":
+            grid[k] = _plant_axis(r, vs)
+            continue
         kind = int if k == "avs" else float
         vals = tuple(r.number(f"grid.{k}[{i}]", v, kind) for i, v in enumerate(vs))
         if kind is float:
@@ -280,6 +313,38 @@ def parse(raw: dict, source: str, base: Path,
     return study
 
 
+def _plant_axis(r: _Reader, vs: list) -> tuple[str, ...]:
+    """The plant axis's values (:func:`plant_value`), each a table of known mismatch fields and numbers.
+
+    The limits that depend on the vehicle and the run (steering offset, drag, delay) are the scenario's own
+    checks, made on each derived scenario.
+    """
+    from cosim.core.mismatch import MISMATCH_FIELDS
+
+    vals = []
+    for i, t in enumerate(vs):
+        where = f"grid.plant[{i}]"
+        if not isinstance(t, dict):
+            raise r.fail(where, t, "a table of plant mismatch fields ({} for the nominal plant)")
+        for f, v in t.items():
+            if f not in MISMATCH_FIELDS:
+                raise r.fail(f"{where}.{f}", v, f"one of the fields {', '.join(MISMATCH_FIELDS)}")
+            if f == "delay_steps":
+                r.number(f"{where}.{f}", v, int, positive=False)
+                if v < 0:
+                    raise r.fail(f"{where}.{f}", v, "a non-negative integer")
+            elif f in ("throttle_gain", "steer_gain"):
+                r.number(f"{where}.{f}", v, float)
+            else:
+                r.number(f"{where}.{f}", v, float, positive=False)
+                if f == "drag" and v < 0:
+                    raise r.fail(f"{where}.{f}", v, "a non-negative number [1/s]")
+        vals.append(plant_value(t))
+    if len(set(vals)) < len(vals):
+        raise r.fail("grid.plant", vs, "distinct tables")
+    return tuple(vals)
+
+
 def derived_scenario(cell: Cell, source: str = "") -> str:
     """The cell's scenario file as TOML text: the original's fields, the grid axes applied, paths absolute.
 
@@ -308,6 +373,10 @@ def derived_scenario(cell: Cell, source: str = "") -> str:
             ids = [a["id"] for a in d["av"]]
             if len(set(ids)) < len(ids):
                 raise UserError(f"{where}: grid.avs = {v}: the added AV ids clash with {f}'s ({ids})")
+        elif k == "plant":  # the whole [plant] table; an AV's own [av.plant] still overrides it
+            d.pop("plant", None)
+            if (t := plant_table(str(v))):
+                d["plant"] = t
     if cell.axes:
         d["name"] = cell.variant
     if "route_files" in d:
