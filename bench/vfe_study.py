@@ -4,6 +4,7 @@
     python bench/vfe_study.py --seeds 50 --controllers aif aif:vfe=off --out runs/vfe
     python bench/vfe_study.py --levels nominal steer_gain=0.6,throttle_gain=0.7 --scenarios parking-6x4
     python bench/vfe_study.py --report /tmp/vfe-study                               # table from finished runs
+    python bench/vfe_study.py --study runs/mismatch                                 # a cosim study's folder
     python bench/vfe_study.py --plot RUN_DIR                                        # RUN_DIR/vfe.png
     python bench/vfe_study.py --z2 RUN_DIR                                          # the monitor's view
 
@@ -127,10 +128,46 @@ def time_to_estimate(events: list[dict], truth: np.ndarray, tol: float = TOLERAN
 
 def cell(out: Path, scenario: str, level: str, controller: str, seeds: list[int]) -> dict | None:
     """Aggregate the finished episodes of one (scenario, level, controller)."""
+    return aggregate([run_dir(out, scenario, level, controller, seed) for seed in seeds], scenario, level,
+                     controller)
+
+
+def level_of(config: dict) -> str:
+    """A run's plant mismatch as a level spec (``nominal`` or the fields off their defaults)."""
+    from cosim.core.mismatch import MISMATCH_FIELDS, Mismatch
+
+    plant, d = config["scenario"]["plant"], Mismatch()
+    return ",".join(f"{k}={plant[k]:g}" for k in MISMATCH_FIELDS if plant[k] != getattr(d, k)) or "nominal"
+
+
+def study_cells(folder: Path) -> list[dict]:
+    """The table of a ``cosim study`` folder (``CELL/sSEED`` run folders), one row per (scenario, plant,
+    controller), in the order the cells' folders sort; the scenario is the variant's name before ``-plant-``.
+
+    Only seeds every cell has finished count, so that a study stopped early compares the same starts.
+    """
+    runs: dict[tuple[str, str, str], dict[int, Path]] = {}
+    for summary in sorted(folder.glob("*/s*/summary.json")):
+        d = summary.parent
+        try:
+            config = json.loads((d / "config.json").read_text(encoding="utf-8"))
+            if json.loads(summary.read_text(encoding="utf-8")).get("interrupted"):
+                continue
+        except (OSError, ValueError):
+            continue
+        key = (config["scenario"]["name"].split("-plant-")[0], level_of(config), config["controller"])
+        runs.setdefault(key, {})[int(config["seed"])] = d
+    common = set.intersection(*(set(v) for v in runs.values())) if runs else set()
+    return [r for key, v in sorted(runs.items())
+            if (r := aggregate([v[s] for s in sorted(common)], *key)) is not None]
+
+
+def aggregate(dirs: list[Path], scenario: str, level: str, controller: str) -> dict | None:
+    """Aggregate finished run folders of one (scenario, level, controller)."""
     avs = reached = contact_eps = eps = triggered = fallback = 0
+    clean = 0
     found: list[float] = []
-    for seed in seeds:
-        d = run_dir(out, scenario, level, controller, seed)
+    for d in dirs:
         try:
             s = json.loads((d / "summary.json").read_text(encoding="utf-8"))
             config = json.loads((d / "config.json").read_text(encoding="utf-8"))
@@ -140,6 +177,7 @@ def cell(out: Path, scenario: str, level: str, controller: str, seeds: list[int]
             continue
         eps += 1
         contact_eps += s["collisions"] > 0
+        clean += sum(bool(a["reached"]) and s["collisions"] == 0 for a in s["avs"])
         fallback += s["fallback_steps"]
         ev = vfe_events(d)
         for a in s["avs"]:
@@ -154,7 +192,8 @@ def cell(out: Path, scenario: str, level: str, controller: str, seeds: list[int]
     if not eps:
         return None
     return {"scenario": scenario, "level": level, "controller": controller, "episodes": eps, "avs": avs,
-            "success": reached / avs, "contact_episodes": contact_eps,
+            "success": reached / avs, "contact_episodes": contact_eps, "reached": reached,
+            "reached_in_clean_episodes": clean,
             "fallback_steps": fallback, "triggered": triggered,
             "found": len(found), "within_target": sum(t <= TARGET_S for t in found),
             "median_time_to_estimate_s": float(np.median(found)) if found else None}
@@ -162,14 +201,19 @@ def cell(out: Path, scenario: str, level: str, controller: str, seeds: list[int]
 
 def markdown(rows: list[dict]) -> str:
     """The study table, one row per cell."""
-    lines = ["| scenario | plant | controller | episodes | AV success | contact episodes | AV runs triggered "
+    from cosim.study.report import wilson
+
+    lines = ["| scenario | plant | controller | episodes | AV success [95 % CI] | parked in a contact-free episode "
+             "| contact episodes | AV runs triggered "
              f"| estimate within {TOLERANCE:.0%} (of triggered) | median time to it [s] | within {TARGET_S:g} s "
              "| fallback steps |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in rows:
         med = "—" if r["median_time_to_estimate_s"] is None else f"{r['median_time_to_estimate_s']:.1f}"
+        lo, hi = wilson(r["reached"], r["avs"])
         lines.append(f"| {r['scenario']} | {r['level']} | {r['controller']} | {r['episodes']} "
-                     f"| {100 * r['success']:.0f} % ({r['avs']} AVs) | {r['contact_episodes']} "
+                     f"| {100 * r['success']:.0f} % [{100 * lo:.0f}, {100 * hi:.0f}] ({r['avs']} AVs) "
+                     f"| {100 * r['reached_in_clean_episodes'] / r['avs']:.0f} % | {r['contact_episodes']} "
                      f"| {r['triggered']}/{r['avs']} | {r['found']}/{r['triggered']} | {med} "
                      f"| {r['within_target']}/{r['triggered']} | {r['fallback_steps']} |")
     return "\n".join(lines)
@@ -273,6 +317,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--steps", type=int, default=None, help="passed to cosim run (default: the scenario's)")
     ap.add_argument("--out", type=Path, default=Path("runs/vfe"))
     ap.add_argument("--report", type=Path, default=None, help="only summarise the runs in this folder")
+    ap.add_argument("--study", type=Path, default=None, metavar="DIR",
+                    help="summarise a cosim study folder (e.g. of studies/mismatch.toml) and stop")
     ap.add_argument("--plot", type=Path, default=None, metavar="RUN_DIR", help="draw RUN_DIR/vfe.png and stop")
     ap.add_argument("--z2", type=Path, default=None, metavar="RUN_DIR",
                     help="print the VFE monitor's z² of RUN_DIR's transitions under the trained noise and stop")
@@ -282,6 +328,11 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.plot is not None:
         print(plot(args.plot))
+        return 0
+    if args.study is not None:
+        rows = study_cells(args.study)
+        (args.study / "vfe_results.json").write_text(json.dumps(rows, indent=1), encoding="utf-8")
+        print(markdown(rows))
         return 0
     for level in args.levels:
         level_table(level)

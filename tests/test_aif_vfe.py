@@ -199,3 +199,19 @@ def test_braking_is_commanded_over_the_throttle_gain():
     np.testing.assert_allclose(c._command(np.array([-p.max_accel, 0.0]), p), [-p.max_accel, 0.0])  # within bounds
     off, _ = _decision([0.7, 0.6], False)
     np.testing.assert_array_equal(off._command(np.array([-0.7, 0.0]), p), [-0.7, 0.0])
+
+
+def test_the_turn_radius_ratio_is_the_plants_at_full_lock():
+    """Heading change per metre at full lock on the kernel: nominal over steer gain 0.6 is the ratio."""
+    from controllers.aif.candidates import turn_radius_ratio
+
+    p = VehicleParams()
+
+    def turn_per_metre(gain):
+        s = make_state(0.0, 0.0, 1.0, 0.0)
+        for _ in range(10):
+            s = step(s, np.array([0.0, gain * p.max_steer]), p, 0.1)
+        return s[4] / 1.0  # 1 m at 1 m/s
+
+    assert turn_radius_ratio(1.0, p.max_steer) == 1.0 and turn_radius_ratio(1.5, p.max_steer) == 1.0
+    assert math.isclose(turn_radius_ratio(0.6, p.max_steer), turn_per_metre(1.0) / turn_per_metre(0.6), rel_tol=1e-6)

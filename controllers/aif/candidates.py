@@ -99,7 +99,10 @@ def generate(ego: np.ndarray, goal: np.ndarray, scene: Scene, p: VehicleParams, 
     dt = scene.dt
     low, high = p.action_low, p.action_high
     K, L = cfg.n_prior, cfg.n_local
-    prims = _primitives(p.max_steer, T, cfg.primitive_speeds, cfg.two_phase)  # [M, T, 2]: target speed, steer
+    speeds = cfg.primitive_speeds
+    if cfg.invert_gains and gains[1] < 1.0:  # a wider turning circle: as far round in the horizon, faster
+        speeds = tuple(min(v * turn_radius_ratio(float(gains[1]), p.max_steer), p.max_speed) for v in speeds)
+    prims = _primitives(p.max_steer, T, speeds, cfg.two_phase)  # [M, T, 2]: target speed, steer
     cruise = _cruise_targets(ego, scene, p, cfg) if scene.walls is not None else np.zeros((0, 2))
     blk = Blocks.of(K, L, len(prims), len(cruise))
     B, P0, C0 = blk.total, blk.manoeuvres.start, blk.cruise.start
@@ -149,6 +152,18 @@ def generate(ego: np.ndarray, goal: np.ndarray, scene: Scene, p: VehicleParams, 
                 _rollout(x, y, v, h, acts, states, C0, B, t, t + 1, -1, B, prim_v, *model)
     ch, sh = _velocities(states)  # the speeds in states[..., 2] become (vx, vy)
     return Candidates(blk, acts, states, (ch, sh), mean0, std0, noise_var)
+
+
+def turn_radius_ratio(steer_gain: float, max_steer: float) -> float:
+    """The vehicle's minimum turning radius at full lock under ``steer_gain`` over the nominal one [-].
+
+    The centre's radius is ``(L/2) / sin β`` with ``tan β = ½ tan δ`` (the kinematic bicycle); the wheel
+    angle is ``min(steer_gain · max_steer, max_steer)``.
+    """
+    def sin_beta(d: float) -> float:
+        return math.sin(math.atan(0.5 * math.tan(d)))
+
+    return sin_beta(max_steer) / sin_beta(min(steer_gain * max_steer, max_steer))
 
 
 @njit(cache=True)

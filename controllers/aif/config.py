@@ -116,7 +116,10 @@ class AIFConfig:
     """Command the action a candidate intends divided by the VFE monitor's action gains (within the command
     bounds): the predictor's proposals, the stop, the manoeuvres' speed tracking and the braking then act on
     the plant as they would on the nominal model, instead of only being rolled out weaker (docs/mismatch.md).
-    The identity while the gains are 1."""
+    A steering gain below 1 widens the turning circle, which no command within the bounds undoes: the
+    manoeuvres' target speeds then scale by the ratio of the minimum turning radii (at most ``max_speed``),
+    so that a held full-lock manoeuvre turns as far in the horizon as on the nominal vehicle. The identity
+    while the gains are 1."""
     pref: PreferenceConfig = field(default_factory=PreferenceConfig)
     """Preference C_β (eq. 29–31)."""
     efe: EFEConfig = field(default_factory=lambda: EFEConfig(gamma=0.5, terminal=10.0))
