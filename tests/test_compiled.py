@@ -623,16 +623,18 @@ def test_cruise_candidates_are_numpys_bit_for_bit(seed):
         x, y = _points_near(rng, c, B, 3.0)
         v, h = rng.uniform(-2, 15, B), rng.uniform(-np.pi, np.pi, B)
         targets = np.column_stack([rng.uniform(0, 14, B - c0), rng.normal(0, 2, B - c0)])
+        inv = np.array([1.0, 1.0]) if rng.random() < 0.5 else 1.0 / rng.uniform(0.5, 1.0, 2)  # the VFE's gains
         model = (1.0, rng.uniform(0.8, 1.2), P.max_accel, P.max_steer, P.wheelbase / 2, 0.2, 0.05,
-                 P.max_reverse_speed, P.max_speed, 0.5)
+                 P.max_reverse_speed, P.max_speed, 0.5, float(inv[0]))
         prim_v = np.zeros((0, T))
         got = [q.copy() for q in (x, y, v, h)] + [np.zeros((B, T, 2)), np.zeros((B, T, 5))]
         want = [q.copy() for q in got]
         cw = tuple(np.ascontiguousarray(w) for w in walls)
-        _cruise_block(*got, c0, targets, *cw, float(P.wheelbase), 2, 7, prim_v, *model)
+        _cruise_block(*got, c0, targets, *cw, float(P.wheelbase), float(inv[1]), 2, 7, prim_v, *model)
         wx, wy, wv, wh, wa, ws = want
         for t in range(2, 7):
-            wa[c0:, t] = np_cruise_action(wx[c0:], wy[c0:], wv[c0:], wh[c0:], targets, walls, P, 0.2)
+            wa[c0:, t] = np.clip(np_cruise_action(wx[c0:], wy[c0:], wv[c0:], wh[c0:], targets, walls, P, 0.2) * inv,
+                                 P.action_low, P.action_high)
             _rollout(wx, wy, wv, wh, wa, ws, c0, B, t, t + 1, -1, B, prim_v, *model)
         for g, w in zip(got, want, strict=True):
             same(g, w, trig=True)

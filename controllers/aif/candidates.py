@@ -100,7 +100,10 @@ def generate(ego: np.ndarray, goal: np.ndarray, scene: Scene, p: VehicleParams, 
     dt = scene.dt
     low, high = p.action_low, p.action_high
     K, L = cfg.n_prior, cfg.n_local
-    prims = _primitives(p.max_steer, T, cfg.primitive_speeds, cfg.two_phase)  # [M, T, 2]: target speed, steer
+    speeds = cfg.primitive_speeds
+    if cfg.invert_gains and gains[1] < 1.0:  # a wider turning circle: as far round in the horizon, faster
+        speeds = tuple(min(v * turn_radius_ratio(float(gains[1]), p.max_steer), p.max_speed) for v in speeds)
+    prims = _primitives(p.max_steer, T, speeds, cfg.two_phase)  # [M, T, 2]: target speed, steer
     cruise = _cruise_targets(ego, scene, p, cfg) if scene.walls is not None else np.zeros((0, 2))
     blk = Blocks.of(K, L, len(prims), len(cruise))
     B, P0, C0 = blk.total, blk.manoeuvres.start, blk.cruise.start
@@ -127,8 +130,11 @@ def generate(ego: np.ndarray, goal: np.ndarray, scene: Scene, p: VehicleParams, 
     x, y, v, h = xyvh = np.empty((4, B))
     xyvh.T[:] = ego[0], ego[1], speed_one(ego), ego[4]
     # the rollout's constants, in the order _rollout takes them
+    # the commands that give the plant what a candidate intends: the intended action over the gains
+    # (AIFConfig.invert_gains; within the command bounds, so gain · bound is the most the plant gets)
+    inv = 1.0 / np.asarray(gains, dtype=float) if cfg.invert_gains else np.ones(2)
     model = (*map(float, (gains[0], gains[1], p.max_accel, p.max_steer, p.wheelbase / 2, dt,
-                          0.5 * (dt - control_dt), p.max_reverse_speed, p.max_speed, max(dt, 0.5))),)
+                          0.5 * (dt - control_dt), p.max_reverse_speed, p.max_speed, max(dt, 0.5), inv[0])),)
     prim_v = np.ascontiguousarray(prims[:, :, 0])
     walls = tuple(np.ascontiguousarray(w, dtype=float) for w in scene.walls) if len(cruise) else ()
     for t0 in range(0, T, rq):
@@ -138,38 +144,51 @@ def generate(ego: np.ndarray, goal: np.ndarray, scene: Scene, p: VehicleParams, 
             mean, std = (np.repeat(q, K, axis=0) for q in (mean0, std0))
         else:
             mean, std = pred.heads(_as_states(x, y, v, h, K), goals, noise=False)[:2]
-        _sample_block(mean, std, xi[t0 // rq], low, high, acts, t0, t1)
+        _sample_block(mean * inv, std * inv, xi[t0 // rq], low, high, acts, t0, t1)
         # every candidate but the cruise ones knows its actions (or its closed loop) for the block
         _rollout(x, y, v, h, acts, states, 0, C0, t0, t1, blk.stop, P0, prim_v, *model)
         if len(cruise):  # the cruise candidates steer by where they are: one step at a time
-            _cruise_block(x, y, v, h, acts, states, C0, cruise, *walls, float(p.wheelbase), t0, t1, prim_v, *model)
+            _cruise_block(x, y, v, h, acts, states, C0, cruise, *walls, float(p.wheelbase), float(inv[1]), t0, t1,
+                          prim_v, *model)
     ch, sh = _velocities(states)  # the speeds in states[..., 2] become (vx, vy)
     return Candidates(blk, acts, states, (ch, sh), mean0, std0, noise_var)
 
 
+def turn_radius_ratio(steer_gain: float, max_steer: float) -> float:
+    """The vehicle's minimum turning radius at full lock under ``steer_gain`` over the nominal one [-].
+
+    The centre's radius is ``(L/2) / sin β`` with ``tan β = ½ tan δ`` (the kinematic bicycle); the wheel
+    angle is ``min(steer_gain · max_steer, max_steer)``.
+    """
+    def sin_beta(d: float) -> float:
+        return math.sin(math.atan(0.5 * math.tan(d)))
+
+    return sin_beta(max_steer) / sin_beta(min(steer_gain * max_steer, max_steer))
+
+
 @njit(cache=True)
 def _rollout(x, y, v, h, acts, states, r0, r1, t0, t1, stop, p0, prim_v,
-             g_thr, g_steer, max_a, max_s, lr, dt, half_lag, v_rev, v_max, tau):  # pragma: no cover
+             g_thr, g_steer, max_a, max_s, lr, dt, half_lag, v_rev, v_max, tau, inv_thr):  # pragma: no cover
     """Roll candidates ``r0:r1`` from planning step ``t0`` to ``t1`` through the bicycle model's kernel.
 
     ``x, y, v, h`` ``[B]`` are each candidate's state now (advanced in place); ``states[b, t]`` gets
     ``(x, y, v, ·, h)`` after step ``t``. Row ``stop`` brakes to a stand, rows ``p0:`` of ``prim_v`` track
-    their target speed with time constant ``tau``; their throttle is written into ``acts``. The actions are
-    scaled by the VFE monitor's gains. A planning step of ``k`` control periods moves at the speed of its
-    middle, ``v + thr · half_lag`` (``half_lag = (dt − dt_c) / 2``): explicit Euler over the ``k`` periods
-    travels ``k·dt_c·v + dt_c²·thr·k(k−1)/2`` on a straight line, so a coarse step brakes, and reaches, as
-    far as the plant does. ``tests/test_aif_run.py`` compares the rollouts with
-    :func:`cosim.core.dynamics.rollout`.
+    their target speed with time constant ``tau``; their throttle, the intended one times ``inv_thr``, is
+    written into ``acts``. The actions are scaled by the VFE monitor's gains. A planning step of ``k``
+    control periods moves at the speed of its middle, ``v + thr · half_lag`` (``half_lag = (dt − dt_c) / 2``):
+    explicit Euler over the ``k`` periods travels ``k·dt_c·v + dt_c²·thr·k(k−1)/2`` on a straight line, so a
+    coarse step brakes, and reaches, as far as the plant does. ``tests/test_aif_run.py`` compares the
+    rollouts with :func:`cosim.core.dynamics.rollout`.
     """
     for b in range(r0, r1):
         xb, yb, vb, hb = x[b], y[b], v[b], h[b]
         steer, beta, sin_b = np.nan, 0.0, 0.0
         for t in range(t0, t1):
             if b == stop:
-                acts[b, t, 0] = min(max(-vb / dt, -max_a), max_a)
+                acts[b, t, 0] = min(max(-vb / dt * inv_thr, -max_a), max_a)
                 acts[b, t, 1] = 0.0
             elif b >= p0 and b - p0 < prim_v.shape[0]:
-                acts[b, t, 0] = min(max((prim_v[b - p0, t] - vb) / tau, -max_a), max_a)
+                acts[b, t, 0] = min(max((prim_v[b - p0, t] - vb) / tau * inv_thr, -max_a), max_a)
             if acts[b, t, 1] != steer:  # most candidates hold their steering for a block
                 steer = acts[b, t, 1]
                 beta = _slip(steer * g_steer, max_s)
@@ -228,22 +247,23 @@ def _cruise_targets(ego: np.ndarray, scene: Scene, p: VehicleParams, cfg: AIFCon
 
 
 @njit(cache=True)
-def _cruise_block(x, y, v, h, acts, states, c0, targets, la, lb, ra, rb, wheelbase, t0, t1, prim_v,
-                  g_thr, g_steer, max_a, max_s, lr, dt, half_lag, v_rev, v_max, tau):  # pragma: no cover
+def _cruise_block(x, y, v, h, acts, states, c0, targets, la, lb, ra, rb, wheelbase, inv_steer, t0, t1, prim_v,
+                  g_thr, g_steer, max_a, max_s, lr, dt, half_lag, v_rev, v_max, tau, inv_thr):  # pragma: no cover
     """The cruise candidates (rows ``c0:``) from planning step ``t0`` to ``t1``, compiled.
 
-    One step at a time: each step's actions by where they are (:func:`_cruise_action`), then
-    :func:`_rollout` of that step.
+    One step at a time: each step's actions by where they are (:func:`_cruise_action`), commanded over
+    the gains (times ``inv_thr``, ``inv_steer``, within the action bounds), then :func:`_rollout` of that step.
     """
     B = x.shape[0]
     lt, rt = chain_table(la, lb), chain_table(ra, rb)
     for t in range(t0, t1):
         for b in range(c0, B):
-            acts[b, t, 0], acts[b, t, 1] = _cruise_action(x[b], y[b], v[b], h[b], targets[b - c0, 0],
-                                                          targets[b - c0, 1], lt, rt, wheelbase,
-                                                          max_s, max_a, dt)
+            thr, steer = _cruise_action(x[b], y[b], v[b], h[b], targets[b - c0, 0], targets[b - c0, 1], lt, rt,
+                                        wheelbase, max_s, max_a, dt)
+            acts[b, t, 0] = _clip(thr * inv_thr, -max_a, max_a)
+            acts[b, t, 1] = _clip(steer * inv_steer, -max_s, max_s)
         _rollout(x, y, v, h, acts, states, c0, B, t, t + 1, -1, B, prim_v, g_thr, g_steer, max_a, max_s, lr, dt,
-                 half_lag, v_rev, v_max, tau)
+                 half_lag, v_rev, v_max, tau, inv_thr)
 
 
 @njit(cache=True)
