@@ -10,10 +10,11 @@ import numpy as np
 import pytest
 
 from controllers.aif import AIFConfig, AIFController
-from controllers.aif.behaviour import STAGING, Distances, SpotBehaviour
+from controllers.aif.behaviour import STAGING, Distances, SpotBehaviour, turn_radius
 from controllers.aif.controller import PeriodMismatch
 from controllers.mpc import MPPIController
 from controllers.place import spot_place
+from controllers.predictor import PredictorError, Resampled, load_predictor
 from controllers.preference import PreferenceConfig, Scene, in_spot, reward
 from controllers.testing import GoalSeekingPredictor, make_observation
 from cosim import scenario
@@ -42,12 +43,14 @@ def test_the_place_is_read_from_the_observation(lot):
 
 def test_distances_change_with_the_lot():
     cfg = AIFConfig()
-    d = {lot.name: Distances.of(cfg, spot_place(_obs(lot, make_state(4.0, lot.aisle_y, 0.0, 0.0))), P.length)
-         for lot in (BUILT_IN, NARROW, WIDE)}
-    # the built-in lot keeps the fitted values exactly
-    assert d["built-in"] == Distances(2.75, 4.5, 8.0, 3.0, 6.0)
-    assert d["narrow"] == Distances(2.5, 3.75, 7.0, 2.5, 5.75)
-    assert d["wide"] == Distances(4.0, 6.0, 20.0, 4.0, 7.25)
+    r = turn_radius(P.wheelbase, P.max_steer)
+    d = {lot.name: Distances.of(cfg, spot_place(_obs(lot, make_state(4.0, lot.aisle_y, 0.0, 0.0))), P.length,
+                                P.width, r) for lot in (BUILT_IN, NARROW, WIDE)}
+    # the built-in lot keeps the fitted values exactly; the turn-in pose a turning radius beyond the staging
+    # pose's 3.25 m out of the mouth, or the aisle's far side (the 7 m aisle: 7 - 0.9 - 0.6)
+    assert d["built-in"] == Distances(2.75, 4.5, 8.0, 3.0, 6.0, r, pytest.approx(r + 3.25))
+    assert d["narrow"] == Distances(2.5, 3.75, 7.0, 2.5, 5.75, r, pytest.approx(5.5))
+    assert d["wide"] == Distances(4.0, 6.0, 20.0, 4.0, 7.25, r, pytest.approx(r + 3.25))
     # an AV's length moves the staging pose: its near end stays reentry_clearance out of the mouth
     big = Distances.of(cfg, spot_place(_obs(WIDE, make_state(4.0, WIDE.aisle_y, 0.0, 0.0))), 5.0)
     assert big.reentry_distance == pytest.approx(4.0 + 2.5 + cfg.reentry_clearance)
@@ -84,13 +87,72 @@ def test_horizons_are_seconds():
     assert a.plan_dt == pytest.approx(0.2) and len(c.plan) == 20  # 20 planning steps of one 0.2 s period
 
 
-def test_a_predictor_of_another_period_is_refused():
+def test_a_predictor_of_a_period_that_does_not_divide_the_runs_is_refused():
     c = AIFController(0, GoalSeekingPredictor(dt=0.1))
-    obs = _obs(BUILT_IN, make_state(4.0, BUILT_IN.aisle_y, 1.0, 0.0), dt=0.2)
+    obs = _obs(BUILT_IN, make_state(4.0, BUILT_IN.aisle_y, 1.0, 0.0), dt=0.25)
     c.reset(obs)
-    with pytest.raises(PeriodMismatch, match=r"0\.1 s.*0\.2 s") as e:
+    with pytest.raises(PeriodMismatch, match=r"0\.1 s.*0\.25 s.*not an integer multiple") as e:
         c.act(obs)
     assert isinstance(e.value, UserError) and "\n" not in str(e.value)
+
+
+def test_a_predictor_runs_resampled_at_a_multiple_of_its_period():
+    pred = load_predictor()
+    r = Resampled(pred, 0.2)
+    assert (r.k, r.dt) == (2, pytest.approx(0.2))
+    # the action distribution is the predictor's (held over the period), the noise that of two periods
+    s, g = np.array([[4.0, 10.0, 1.0, 0.0, 0.0]]), np.array([[8.0, 2.75, -math.pi / 2]])
+    from controllers.aif.adapter import NumpyPredictor
+    m0, s0, n0 = NumpyPredictor(pred).heads(s, g)
+    m1, s1, n1 = NumpyPredictor(r).heads(s, g)
+    assert np.allclose(m0, m1) and np.allclose(s0, s1) and np.allclose(n1, n0 * math.sqrt(2))
+    assert np.allclose(r.state_noise_std.numpy(), pred.state_noise_std.numpy() * math.sqrt(2))
+    with pytest.raises(PredictorError, match="0.1 s cannot run at 0.15 s"):
+        Resampled(pred, 0.15)
+    # the AIF resamples by itself at a 0.2 s step
+    c = AIFController(0, pred)
+    obs = _obs(BUILT_IN, make_state(4.0, BUILT_IN.aisle_y, 1.0, 0.0), dt=0.2)
+    c.reset(obs)
+    c.act(obs)
+    assert isinstance(c.pred.pred, Resampled) and c.pred.pred.k == 2
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("direction", ["either", "forward"])
+def test_the_aif_parks_at_a_0_2_s_step_with_the_0_1_s_predictor(direction):
+    from controllers.testing import run_episode
+    s = NARROW.spot("B1")
+    ctrl = AIFController(1, load_predictor())
+    r = run_episode(ctrl, NARROW, make_state(14.0, NARROW.aisle_y, 0.0, 0.0), s, [NARROW.spot("B0"),
+                    NARROW.spot("B2")], steps=300, dt=0.2, direction=direction)
+    assert r.parked and not r.collided
+    assert parked(*r.states[-1][[0, 1, 4]], 0.0, (s.x, s.y, s.h), direction)
+
+
+def test_the_nose_in_turn_in_pose_is_a_quarter_turn_from_the_spots_axis():
+    # an AV in the aisle facing along it, nose-in asked: it heads for the turn-in pose first
+    s = NARROW.spot("B1")
+    for h in (0.0, math.pi):
+        obs = _obs(NARROW, make_state(s.x + 6.0, NARROW.aisle_y, 0.0, h), direction="forward")
+        b = SpotBehaviour(AIFConfig())
+        stage = b.subgoal(np.asarray(obs.ego), np.asarray(obs.goal), obs)
+        assert b.target == STAGING and b.events[-1]["cause"] == "turn_in"
+        r = turn_radius(P.wheelbase, P.max_steer)
+        assert r == pytest.approx(1.35 / math.sin(math.atan(0.5)))
+        e = 1.0 if h == 0.0 else -1.0
+        assert math.cos(stage[2] - h) == pytest.approx(1.0)  # facing along the aisle, the way the AV faces
+        assert stage[0] == pytest.approx(s.x - e * r)  # a turning radius before the spot's axis
+        mouth = s.y + s.depth / 2
+        assert mouth + r < stage[1] <= mouth + NARROW.aisle_width - P.width / 2  # the aisle's far side
+        # the quarter circle from it ends on the axis facing the spot, out of the mouth
+        end = (stage[0] + e * r, stage[1] - r)
+        assert end[0] == pytest.approx(s.x) and end[1] > mouth
+    # either way round, or facing the spot already: no turn-in
+    for direction, h in (("either", 0.0), ("forward", s.h)):
+        obs = _obs(NARROW, make_state(s.x + 6.0, NARROW.aisle_y, 0.0, h), direction=direction)
+        b = SpotBehaviour(AIFConfig())
+        b.subgoal(np.asarray(obs.ego), np.asarray(obs.goal), obs)
+        assert b.target != STAGING
 
 
 @pytest.mark.parametrize("direction, ok_fwd, ok_rev", [("either", True, True), ("forward", True, False),

@@ -50,20 +50,41 @@ class Distances:
     """Getting nowhere within this of the spot's centre is ``near`` (the spot's width)."""
     reentry_distance: float
     """The staging pose's distance from the spot's centre toward the aisle."""
+    turn_radius: float = 0.0
+    """The AV's centre's turning circle at full lock (:func:`turn_radius`)."""
+    turn_in: float = 0.0
+    """Nose-in: the turn-in pose's distance from the spot's mouth into the aisle (:meth:`SpotBehaviour.turn_in`)."""
 
     @classmethod
-    def of(cls, cfg: AIFConfig, place: SpotPlace, length: float) -> Distances:
-        """Each ``None`` of ``cfg`` derived from ``place`` and the AV's ``length`` [m] (AIFConfig's docstrings)."""
+    def of(cls, cfg: AIFConfig, place: SpotPlace, length: float, width: float = 0.0,
+           radius: float = 0.0) -> Distances:
+        """Each ``None`` of ``cfg`` derived from ``place`` and the AV's ``length``, ``width``, turning ``radius`` [m].
+
+        AIFConfig's docstrings give the derivations; ``turn_in`` is the far side of the aisle (the AV's side
+        ``pref.margin`` from the opposite row), at most a turning radius beyond the on-axis staging pose's
+        ``length / 2 + reentry_clearance``: a quarter circle from there ends on the spot's axis, in the aisle.
+        """
         half = place.depth / 2
         out = half + length / 2 + cfg.reentry_clearance  # the AV's near end this far out of the mouth
         room = half + place.aisle - length / 2 - cfg.reentry_clearance  # its far end as far from the opposite row
         stage = out if out <= room else half + place.aisle / 2
+        turn_in = min(place.aisle - width / 2 - cfg.pref.margin, radius + length / 2 + cfg.reentry_clearance)
+
         def pick(v: float | None, d: float) -> float:
             return d if v is None else v
 
         return cls(pick(cfg.approach_row, half), pick(cfg.approach_lateral, 1.5 * place.width),
                    pick(cfg.approach_aisle, place.aisle), pick(cfg.reentry_radius, place.width),
-                   pick(cfg.reentry_distance, stage))
+                   pick(cfg.reentry_distance, stage), radius, max(turn_in, 0.0))
+
+
+def turn_radius(wheelbase: float, max_steer: float) -> float:
+    """Radius [m] of the circle the centre (half-way between the axles) drives at full lock.
+
+    The bicycle model's slip angle ``β = atan(tan(δ) / 2)`` turns the centre on ``(L / 2) / sin β``.
+    """
+    beta = math.atan(0.5 * math.tan(max_steer))
+    return 0.5 * wheelbase / max(math.sin(beta), 1e-6)
 
 
 class Dwell:
@@ -99,6 +120,8 @@ class SpotBehaviour:
         self._staging: tuple[np.ndarray, float] | None = None
         self._unstuck_until = -math.inf
         self._pref_unstuck = dataclasses.replace(cfg.pref, other_growth=0.0)
+        self._fresh = True
+        self._turning_in = False
 
     @property
     def target(self) -> str:
@@ -115,16 +138,18 @@ class SpotBehaviour:
         self._staging = None
         self._still.reset()
         self._unstuck_until = -math.inf
+        self._fresh = True
 
     def plan_for(self, ego: np.ndarray, goal: np.ndarray, obs: Observation) -> tuple[np.ndarray, PreferenceConfig]:
         """The pose to plan toward now and the preference to plan with, after this decision's transitions.
 
         ``goal`` itself (the same object) while the target is ``SPOT``; a staging pose is planned toward with
-        ``reentry_lateral`` for the funnel (it lies out in the aisle, not in a space).
+        ``reentry_lateral`` for the funnel (it lies out in the aisle, not in a space), a turn-in pose with the
+        funnel along the aisle (the AV lines up with the aisle's far side before it reaches the pose).
         """
         pref = self.preference(ego, obs)
         sub = self.subgoal(ego, goal, obs)
-        if sub is not goal:
+        if sub is not goal and not self._turning_in:
             pref = dataclasses.replace(pref, lateral=self.cfg.reentry_lateral)
         return sub, pref
 
@@ -153,26 +178,56 @@ class SpotBehaviour:
         t = float(obs.t)
         if self._staging is not None:
             stage, until = self._staging
-            if t < until and not in_spot(ego, stage, c.reentry_reached[0], c.reentry_reached[1], np.inf):
+            if t < until and not in_spot(ego, stage, c.reentry_reached[0], c.reentry_reached[1], np.inf,
+                                         obs.place.direction):
                 return stage
             self._staging = None
             self.events.append({"kind": "reentry_end", "step": obs.step, "reached": t < until})
-        d = Distances.of(c, spot_place(obs), obs.vehicle.length)
+        v = obs.vehicle
+        d = Distances.of(c, spot_place(obs), v.length, v.width, turn_radius(v.wheelbase, v.max_steer))
         ahead, side, _ = enu_to_lot(tuple(goal), ego[0], ego[1], ego[4])  # the AV's centre in the spot's frame
         in_row = d.approach_row > 0 and (ahead > -d.approach_row and abs(side) > d.approach_lateral
                                          or ahead < -d.approach_row - d.approach_aisle)
         dist = float(np.hypot(ego[0] - goal[0], ego[1] - goal[1]))
         near = dist <= d.reentry_radius
         still = self._near_still.update(t, ego)
+        nose_in = obs.place.direction == "forward" and c.turn_in
+        fresh, self._fresh = self._fresh, False
+        # nose-in from the aisle along it: the turn into the spot needs a turning radius of run-up (turn_in)
+        askew = abs(math.remainder(float(ego[4]) - float(goal[2]), math.tau)) > math.pi / 4
         if in_row:
             cause = "row"
+        elif fresh and nose_in and askew and ahead < -d.approach_row:
+            cause = "turn_in"
         elif still >= (c.reentry_after if near else c.reentry_far_after) - 1e-9:
             cause = "near" if near else "far"
         else:
             return goal
         self._near_still.reset()
-        stage = goal - np.array([d.reentry_distance * np.cos(goal[2]), d.reentry_distance * np.sin(goal[2]), 0.0])
+        self._turning_in = nose_in and cause != "near"
+        if self._turning_in:
+            stage = self.turn_in(ego, goal, d)
+        else:
+            stage = goal - np.array([d.reentry_distance * np.cos(goal[2]), d.reentry_distance * np.sin(goal[2]),
+                                     0.0])
         self._staging = (stage, t + c.reentry_timeout)
         self.events.append({"kind": "reentry_start", "step": obs.step, "staging": stage.round(3).tolist(),
                             "position_error_m": round(dist, 3), "cause": cause})
         return stage
+
+    @staticmethod
+    def turn_in(ego: np.ndarray, goal: np.ndarray, d: Distances) -> np.ndarray:
+        """The nose-in turn-in pose: in the aisle, heading along it, a quarter circle of full lock from the axis.
+
+        ``d.turn_in`` out from the mouth and ``d.turn_radius`` back along the aisle from the spot's axis, facing
+        the aisle's way nearer the AV's heading (no turning round): a full-lock quarter turn from there ends
+        on the axis facing the spot, ``d.turn_in − d.turn_radius`` out of the mouth, and drives straight in.
+        """
+        h = float(goal[2])
+        u = np.array([math.cos(h), math.sin(h)])  # aisle → space
+        e = np.array([-u[1], u[0]])  # along the aisle
+        if math.cos(float(ego[4])) * e[0] + math.sin(float(ego[4])) * e[1] < 0:
+            e = -e
+        half = d.approach_row  # half the spot's depth
+        xy = goal[:2] - (half + d.turn_in) * u - d.turn_radius * e
+        return np.array([xy[0], xy[1], math.atan2(e[1], e[0])])

@@ -98,8 +98,7 @@ class AIFController(Controller):
         cfg = self.cfg
         trained = getattr(self.pred.pred, "dt", None)
         if trained is not None and abs(float(trained) - float(obs.dt)) > 1e-9:
-            raise PeriodMismatch(f"the predictor was trained at a {float(trained):g} s period, the run steps "
-                                 f"{float(obs.dt):g} s (train one at the run's step length)")
+            self._resample(float(obs.dt))
         ego, p = ego_of(obs), params_of(obs)
         goal = np.asarray(obs.goal, dtype=float)
         if self.prev_ego is not None:
@@ -139,6 +138,22 @@ class AIFController(Controller):
         # the intended path goes out with the command: the other AVs plan around it (cosim.core.bus.Vehicle.plan)
         path = tuple(map(tuple, c.states[idx, :MAX_PLAN][:, (0, 1, 4)].tolist())) if cfg.share_plan else ()
         return Action(float(a[0]), float(a[1]), path, dt if path else 0.0)
+
+    def _resample(self, period: float) -> None:
+        """Run the predictor at ``period`` [s], an integer multiple of its training period, else PeriodMismatch.
+
+        :class:`controllers.predictor.Resampled` (docs/predictor.md): the action held for the whole period,
+        the state noise of as many training periods; the VFE monitor starts from that noise.
+        """
+        from controllers.predictor.resample import Resampled, multiple
+
+        base = self.pred.pred.pred if isinstance(self.pred.pred, Resampled) else self.pred.pred
+        if multiple(period, float(base.dt)) is None:
+            raise PeriodMismatch(f"the predictor was trained at a {float(base.dt):g} s period, the run steps "
+                                 f"{period:g} s (not an integer multiple: train one at the run's step length)")
+        self.pred = NumpyPredictor(base if abs(float(base.dt) - period) <= 1e-9 else Resampled(base, period))
+        self.vfe = VFEMonitor(self.pred.state_noise_std, self.cfg.vfe, self.pred if self.cfg.vfe.refine_predictor
+                              else None)
 
     def _give_way(self, obs: Observation, ego: np.ndarray, scene: Scene, p: Any) -> Action | None:
         """Braking while a crossing vehicle's gap is too short (:mod:`controllers.aif.junction`), else None."""

@@ -15,6 +15,7 @@ from .checkpoint import DEFAULT_MODEL, load_predictor, save_checkpoint
 from .errors import PredictorError
 from .forward import Dataset, LotSpec, SamplerConfig, collect, load_dataset, save_dataset
 from .model import ModelConfig, MotionPredictor, goal_features
+from .resample import Resampled
 from .reverse import Transitions, reverse_dataset, reverse_state, reversed_actions
 from .train import TrainConfig, refine, train
 
@@ -25,6 +26,7 @@ __all__ = [
     "ModelConfig",
     "MotionPredictor",
     "PredictorError",
+    "Resampled",
     "SamplerConfig",
     "TrainConfig",
     "Transitions",

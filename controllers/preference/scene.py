@@ -48,7 +48,8 @@ class Scene:
     (:func:`road_walls`): a segment is a lot whose far side is the way on."""
     directed: bool = False
     """A spot goal with a direction (``Place.direction`` not ``either``): ``goal[2]`` is the heading to end
-    with (the spot's axis, reversed for ``reverse``) and the wrong way round costs more than sideways."""
+    with (the spot's axis, reversed for ``reverse``; a staging pose's likewise) and the wrong way round costs
+    more than sideways."""
 
     @classmethod
     def from_observation(cls, obs: Observation, max_others: int = 8, dt: float | None = None,
@@ -80,9 +81,9 @@ class Scene:
         bnd = tuple(map(tuple, obs.boundary))
         a, b, convex = cached_edges(bnd)
         walls = cached_walls(bnd, tuple(obs.goal)) if obs.goal_kind == "exit" else None
-        own = goal is None or np.array_equal(goal, obs.goal)  # the goal itself, not a staging pose
         goal = np.asarray(obs.goal if goal is None else goal, dtype=float)
-        directed = own and obs.goal_kind == "spot" and obs.place.direction != "either"
+        # a staging pose faces the spot's way too: reached the wrong way round, the AV cannot turn in
+        directed = obs.goal_kind == "spot" and obs.place.direction != "either"
         if directed and obs.place.direction == "reverse":
             goal = np.array([goal[0], goal[1], goal[2] + np.pi])
         dt = float(obs.dt if dt is None else dt)
