@@ -147,9 +147,10 @@ def test_the_nose_in_turn_in_pose_is_a_quarter_turn_from_the_spots_axis():
         # the quarter circle from it ends on the axis facing the spot, out of the mouth
         end = (stage[0] + e * r, stage[1] - r)
         assert end[0] == pytest.approx(s.x) and end[1] > mouth
-    # either way round, or facing the spot already: no turn-in
-    for direction, h in (("either", 0.0), ("forward", s.h)):
-        obs = _obs(NARROW, make_state(s.x + 6.0, NARROW.aisle_y, 0.0, h), direction=direction)
+    # either way round, facing the spot already, or an aisle with room to turn anywhere: no turn-in
+    for lot, direction, h in ((NARROW, "either", 0.0), (NARROW, "forward", s.h), (WIDE, "forward", 0.0),
+                              (BUILT_IN, "forward", 0.0)):
+        obs = _obs(lot, make_state(lot.spot("B1").x + 6.0, lot.aisle_y, 0.0, h), direction=direction)
         b = SpotBehaviour(AIFConfig())
         b.subgoal(np.asarray(obs.ego), np.asarray(obs.goal), obs)
         assert b.target != STAGING

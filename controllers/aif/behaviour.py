@@ -191,7 +191,9 @@ class SpotBehaviour:
         dist = float(np.hypot(ego[0] - goal[0], ego[1] - goal[1]))
         near = dist <= d.reentry_radius
         still = self._near_still.update(t, ego)
-        nose_in = obs.place.direction == "forward" and c.turn_in
+        # nose-in where the aisle is too narrow to turn onto the spot's axis but from its far side
+        nose_in = (obs.place.direction == "forward" and c.turn_in
+                   and d.turn_in < d.turn_radius + v.length / 2 + c.reentry_clearance - 1e-9)
         fresh, self._fresh = self._fresh, False
         # nose-in from the aisle along it: the turn into the spot needs a turning radius of run-up (turn_in)
         askew = abs(math.remainder(float(ego[4]) - float(goal[2]), math.tau)) > math.pi / 4
@@ -204,7 +206,8 @@ class SpotBehaviour:
         else:
             return goal
         self._near_still.reset()
-        self._turning_in = nose_in and cause != "near"
+        # facing the spot already (askew in its mouth after a turn): straight back onto the axis and in again
+        self._turning_in = nose_in and cause != "near" and askew
         if self._turning_in:
             stage = self.turn_in(ego, goal, d)
         else:
