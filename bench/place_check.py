@@ -5,14 +5,14 @@ builds each lot with ``networks.geometry.parking_lot``, parks cars (the goal's t
 2.5 m lots more, to 5), starts the AV at a random pose in the aisle facing along it (seeded) and drives it
 with the shipped predictor (``controllers.testing.run_episode``, the plant the bicycle model at the run's
 step; at 0.2 s the 0.1 s predictor resampled, :class:`controllers.predictor.Resampled`). Ends after 60 s.
-Prints one line per episode and a markdown table of success and contacts per lot, direction and step.
+Runs every lot, direction and step for seed 0, then seed 1, ...; prints one line per episode and, after each
+seed, a markdown table of success and contacts per lot, direction and step so far.
 """
 
 from __future__ import annotations
 
 import argparse
 import math
-import time
 
 import numpy as np
 
@@ -54,7 +54,7 @@ def setup(lot: Lot, p: VehicleParams, n_parked: int, seed: int) -> tuple[Spot, l
 
 
 def main() -> None:
-    """Run every lot, direction and step over the seeds; print each episode and the table."""
+    """Run every lot, direction and step seed by seed; print each episode and the table after each seed."""
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", type=int, default=20)
     ap.add_argument("--direction", nargs="+", default=["either", "forward"], choices=["either", "forward", "reverse"])
@@ -63,30 +63,29 @@ def main() -> None:
     ap.add_argument("--fitted", action="store_true", help="the built-in lots' distances instead of derived ones")
     args = ap.parse_args()
     pred = default_predictor()
-    rows = []
-    for li in args.lots:
-        name, (lot, p, n_parked) = list(LOTS.items())[li]
-        for dt in args.dt:
+    configs = [(li, dt, direction) for li in args.lots for dt in args.dt for direction in args.direction]
+    tally = {c: [0, 0, 0] for c in configs}  # parked, contacts, episodes
+    names = list(LOTS)
+    for seed in range(args.seeds):  # every configuration per seed: a cut-short run still covers them all
+        for c in configs:
+            li, dt, direction = c
+            lot, p, n_parked = LOTS[names[li]]
             model = pred if abs(dt - pred.dt) < 1e-9 else Resampled(pred, dt)
-            for direction in args.direction:
-                ok = contacts = 0
-                t0 = time.perf_counter()
-                for seed in range(args.seeds):
-                    spot, taken, start = setup(lot, p, n_parked, seed)
-                    ctrl = AIFController(seed, model, FITTED if args.fitted else None)
-                    r = run_episode(ctrl, lot, start, spot, taken, steps=round(DURATION / dt), dt=dt, params=p,
-                                    seed=seed, direction=direction)
-                    s = r.states[-1]
-                    good = r.parked and parked(s[0], s[1], s[4], 0.0, (spot.x, spot.y, spot.h), direction)
-                    ok += good
-                    contacts += r.collided
-                    print(f"  {name}, {direction}, {dt:g} s, seed {seed} {spot.id}: parked={good} "
-                          f"contact={r.collided} t={r.steps * dt:.1f} s", flush=True)
-                rows.append((name, direction, dt, ok, args.seeds, contacts, time.perf_counter() - t0))
-                print(f"{name}, {direction}, {dt:g} s: {ok}/{args.seeds} parked, {contacts} contacts", flush=True)
-    print("\n| lot | direction | step [s] | parked | contacts |\n|---|---|---|---|---|")
-    for name, direction, dt, ok, n, contacts, _ in rows:
-        print(f"| {name} | {direction} | {dt:g} | {ok}/{n} | {contacts} |")
+            spot, taken, start = setup(lot, p, n_parked, seed)
+            ctrl = AIFController(seed, model, FITTED if args.fitted else None)
+            r = run_episode(ctrl, lot, start, spot, taken, steps=round(DURATION / dt), dt=dt, params=p, seed=seed,
+                            direction=direction)
+            s = r.states[-1]
+            good = r.parked and parked(s[0], s[1], s[4], 0.0, (spot.x, spot.y, spot.h), direction)
+            t = tally[c]
+            t[0] += good
+            t[1] += r.collided
+            t[2] += 1
+            print(f"  {names[li]}, {direction}, {dt:g} s, seed {seed} {spot.id}: parked={good} "
+                  f"contact={r.collided} t={r.steps * dt:.1f} s", flush=True)
+        print(f"\nafter seed {seed}:\n| lot | direction | step [s] | parked | contacts |\n|---|---|---|---|---|")
+        for (li, dt, direction), (ok, contacts, n) in tally.items():
+            print(f"| {names[li]} | {direction} | {dt:g} | {ok}/{n} | {contacts} |", flush=True)
 
 
 if __name__ == "__main__":
