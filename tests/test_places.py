@@ -193,3 +193,26 @@ def test_any_table_builds_or_is_a_user_error(base, changes):
         assert str(e).startswith("f.toml: ") and "\n" not in str(e)
         return
     assert net.boundary.is_valid and net.boundary.area > 0
+
+
+@pytest.mark.slow
+def test_the_aif_runs_its_predictor_resampled_at_0_2_s_and_refuses_0_25_s(tmp_path):
+    # real processes: the controller wraps the 0.1 s predictor at 0.2 s; at 0.25 s it stops with one line
+    for dt, ok in ((0.2, True), (0.25, False)):
+        text = LOT.format(rows=1).replace("steps = 30", f"steps = 10\nstep_length = {dt}")
+        out = tmp_path / f"out-{dt}"
+        r = subprocess.run([sys.executable, "-m", "cosim", "run", str(write(tmp_path, text, f"s{dt}.toml")),
+                            "--controller", "aif", "--deadline-ms", "3000", "--out", str(out)],
+                           capture_output=True, text=True, timeout=300)
+        assert r.returncode == 0, r.stderr
+        events = [json.loads(line) for line in (out / "events.jsonl").read_text().splitlines()]
+        lost = [e for e in events if e["event"] == "controller_lost"]
+        if ok:
+            s = json.loads((out / "summary.json").read_text())
+            assert not lost and s["avs"][0]["fallback_steps"] == 0, r.stderr
+        else:
+            assert lost, r.stderr
+            log = (out / "controller-av0.log").read_text()
+            lines = [ln for ln in log.splitlines() if "not an integer multiple" in ln]
+            assert len(lines) == 1 and "0.1 s" in lines[0] and "0.25 s" in lines[0], log
+            assert "Traceback" not in log
