@@ -76,6 +76,10 @@ class AVSpec:
     """Its plant mismatch (``[av.plant]`` over ``[plant]``); None: the scenario's :attr:`Scenario.plant`."""
     direction: str = "either"
     """How it ends in its spot: ``either`` way, ``forward`` (nose-in) or ``reverse`` (tail-in)."""
+    route: tuple[str, ...] = ()
+    """SUMO networks: its own route (edge ids); empty: ``from``/``to``, or the ``[network]``'s route."""
+    ends: tuple[str, str] | None = None
+    """SUMO networks: its own first and last edge (``from``, ``to``; SUMO's router finds the route between)."""
 
 
 @dataclass(frozen=True)
@@ -231,7 +235,7 @@ def parse(raw: dict, source: str, network_names: list[str] | None = None) -> Sce
         where = f"av[{i}]."
         if not isinstance(a, dict):
             raise r.fail(f"av[{i}]", a, "a table")
-        r.unknown(a, {"id", "goal", "start", "plant", "direction"}, where)
+        r.unknown(a, {"id", "goal", "start", "plant", "direction", "from", "to", "route"}, where)
         vid = r.get(a, "id", str, where)
         if not checks.KEY_CHUNK.fullmatch(vid) or len(vid) > checks.KEY_CHUNK_MAX or vid in seen:
             raise r.fail(f"{where}id", vid, f"a unique id of 1 to {checks.KEY_CHUNK_MAX} letters, digits, '_', '.' "
@@ -252,7 +256,8 @@ def parse(raw: dict, source: str, network_names: list[str] | None = None) -> Sce
         direction = r.get(a, "direction", str, where, "either")
         if direction not in DIRECTIONS:
             raise r.fail(f"{where}direction", direction, " | ".join(f'"{d}"' for d in DIRECTIONS))
-        avs.append(AVSpec(vid, goal, pose, direction=direction))
+        route, ends = _av_route_fields(r, a, where)
+        avs.append(AVSpec(vid, goal, pose, direction=direction, route=route, ends=ends))
         av_plants.append(r.get(a, "plant", dict, where, None))
 
     parked = []
@@ -334,6 +339,21 @@ def parse(raw: dict, source: str, network_names: list[str] | None = None) -> Sce
     )
 
 
+def _av_route_fields(r: _Reader, a: dict, where: str) -> tuple[tuple[str, ...], tuple[str, str] | None]:
+    """An ``[[av]]``'s own route: ``route = [edges]`` or ``from``/``to`` (checked against the network later)."""
+    if "route" in a:
+        if "from" in a or "to" in a:
+            raise r.fail(f"{where}route", a["route"], "either route or from/to, not both")
+        edges = r.get(a, "route", list, where, expected="a list of edge ids")
+        if not edges or not all(isinstance(e, str) for e in edges):
+            raise r.fail(f"{where}route", edges, "a non-empty list of edge ids")
+        return tuple(edges), None
+    if "from" in a or "to" in a:
+        return (), (r.get(a, "from", str, where, expected="the AV's first edge"),
+                    r.get(a, "to", str, where, expected="the AV's last edge"))
+    return (), None
+
+
 def _plant(r: _Reader, d: dict, where: str, base: Mismatch, vehicle: VehicleParams, step_length: float,
            steps: int) -> Mismatch:
     """A ``[plant]`` table: its fields over ``base``, each checked against the vehicle and the run."""
@@ -369,11 +389,12 @@ def drivable(net: Any) -> Any:
 
     if net.kind != "road" or not net.segments:
         return net.boundary
-    ends = []
-    for pose, sign in ((net.segments[-1].exit_pose, 1.0), (net.segments[0].entry, -1.0)):
-        c, s = math.cos(pose.h), math.sin(pose.h)
-        ends.append(vehicle_polygon(pose.x + sign * 15 * c, pose.y + sign * 15 * s, pose.h, 30.0, 60.0))
-    return net.boundary.union(ends[0]).union(ends[1])
+    area = net.boundary
+    for segs in (net.segments, *getattr(net, "av_segments", {}).values()):  # each route's open ends
+        for pose, sign in ((segs[-1].exit_pose, 1.0), (segs[0].entry, -1.0)):
+            c, s = math.cos(pose.h), math.sin(pose.h)
+            area = area.union(vehicle_polygon(pose.x + sign * 15 * c, pose.y + sign * 15 * s, pose.h, 30.0, 60.0))
+    return area
 
 
 def validate(scen: Scenario, net: Any) -> None:

@@ -29,11 +29,19 @@ __all__ = [
     "Parked",
     "backlog_by_flow",
     "insertion_backlog",
+    "av_route_id",
     "write_routes",
 ]
 
 AV_ROUTE_ID = "av_route"
 """``<route id>`` over ``Network.av_route``."""
+
+
+def av_route_id(av_id: str) -> str:
+    """The ``<route id>`` of an AV's own route (``Network.av_routes``)."""
+    return f"{AV_ROUTE_ID}.{av_id}"
+
+
 PARKED_MIN_GAP = 0.1
 """minGap of the parked types [m]: they are inserted on the aisle side by side before they park."""
 PARKED_UNTIL = 1e9
@@ -233,6 +241,8 @@ def write_routes(path: Path, network: Network, flows: Sequence[Flow], parked: Se
         ' minGap="0.5"/>'
     )
     lines.append(f'    <route id="{AV_ROUTE_ID}" edges="{" ".join(network.av_route)}"/>')
+    for av_id, edges in sorted(network.av_routes.items()):
+        lines.append(f'    <route id="{av_route_id(av_id)}" edges="{" ".join(edges)}"/>')
     departures = []
     taken = {network.parking_area(p.spot) for p in parked} if network.lot is not None else set()
     visits: list[tuple[float, str, Flow, Visit]] = []

@@ -251,6 +251,20 @@ class Network:
     """SUMO networks: edges, junctions and SUMO's router (flows between edges are checked against it)."""
     random_trips: RandomTrips | None = None
     """SUMO networks: background demand by ``randomTrips.py`` (written by ``write_routes``)."""
+    segment_length: float | None = None
+    """SUMO networks: the length [m] edges are cut into (:func:`networks.sumonet.route_segments`)."""
+    av_routes: dict[str, tuple[str, ...]] = field(default_factory=dict)
+    """SUMO networks: AV id → its own route (``[[av]]`` ``route`` or ``from``/``to``); others drive ``av_route``."""
+    av_segments: dict[str, tuple[Segment, ...]] = field(default_factory=dict, repr=False)
+    """AV id → the segments of its own route (:attr:`av_routes`); others drive :attr:`segments`."""
+
+    def segments_of(self, av_id: str) -> tuple[Segment, ...]:
+        """The segments AV ``av_id`` drives: those of its own route, or the network's :attr:`segments`."""
+        return self.av_segments.get(av_id, self.segments)
+
+    def route_of(self, av_id: str) -> tuple[str, ...]:
+        """The SUMO edges AV ``av_id`` is inserted on: its own route, or :attr:`av_route`."""
+        return self.av_routes.get(av_id, self.av_route)
 
     def roadside_spot(self, spot_id: str) -> RoadsideSpot:
         """Return the shoulder place ``spot_id``; ``KeyError`` naming the known ones otherwise."""

@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from shapely.geometry import LineString, Polygon
+from shapely.geometry import LineString, MultiPolygon, Polygon
 from shapely.ops import unary_union
 
 from cosim.core.dynamics import VehicleParams
@@ -56,6 +56,8 @@ SEGMENT_LENGTH = 50.0
 """Default length [m] of the pieces an edge is cut into."""
 UNMARKED_VERSION = "1"
 """Part of the cache key of :func:`unmarked_net`: changes with the rewrite's rules."""
+SLIVER_AREA = 1.0
+"""Holes [m²] smaller than this in the union of routes' segments are gaps between polygons, filled."""
 PEDESTRIAN_ONLY = "pedestrian"
 """``allow`` of a sidewalk lane: left out of the merged lane's width."""
 
@@ -412,7 +414,27 @@ def sumo_network(
         prebuilt=BuiltNetwork(Path(net_file), (), lateral_resolution),
         graph=graph,
         random_trips=random_trips,
+        segment_length=segment_length,
     )
+
+
+def with_av_routes(net: Network, routes: dict[str, list[str]], vehicle: VehicleParams = AV_PARAMS) -> Network:
+    """``net`` with AVs' own routes (AV id → edges, consecutive): each cut into its own segments.
+
+    The network's boundary becomes every route's segments together; AVs not in ``routes`` keep
+    ``net.segments``. ``ValueError`` naming the edge if an edge is narrower than the AV plus its margins.
+    """
+    if not routes:
+        return net
+    length = net.segment_length or SEGMENT_LENGTH
+    segs = {a: route_segments(net.graph, list(r), length, vehicle) for a, r in routes.items()}
+    parts = [net.boundary] + [s.polygon for ss in segs.values() for s in ss]
+    union = unary_union(parts).buffer(1e-6)
+    # slivers between neighbouring polygons filled; blocks that routes ring stay holes (no road there)
+    polys = [Polygon(g.exterior, [h for h in g.interiors if Polygon(h).area > SLIVER_AREA])
+             for g in getattr(union, "geoms", [union])]
+    boundary = polys[0] if len(polys) == 1 else MultiPolygon(polys)
+    return replace(net, boundary=boundary, av_routes={a: tuple(r) for a, r in routes.items()}, av_segments=segs)
 
 
 @functools.cache
@@ -526,4 +548,5 @@ def sumo_from_table(r: TableReader, name: str, description: str, base: Path, veh
         raise UserError(f"{r.source}: [network]: the AV's route: {e} (needs {need:g} m)") from None
 
 
-__all__ = ["RandomTrips", "RoadGraph", "random_trip_lines", "route_segments", "sumo_network", "unmarked_net"]
+__all__ = ["RandomTrips", "RoadGraph", "random_trip_lines", "route_segments", "sumo_network", "unmarked_net",
+           "with_av_routes"]

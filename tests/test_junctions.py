@@ -38,7 +38,7 @@ def _world(hx: float, hy: float, h: float, v: float) -> World:
 def _drive(av_y, human_x, steps):
     """AV north along x = 0 at ``av_y(t)``; a human east along y = 0 at ``human_x(t)``: the metrics after."""
     av = AV.at("av0", "exit", np.array(dynamics.make_state(0.0, av_y(0.0), 0.0, math.pi / 2)), AV_PARAMS)
-    m = JunctionMetrics([_junction()], ["av0"])
+    m = JunctionMetrics({"av0": [_junction()]})
     for k in range(steps + 1):
         t = k * DT
         y = av_y(t)
@@ -110,7 +110,7 @@ def test_wait_counts_only_near_the_junction():
 
 
 def test_humans_time_through_by_movement():
-    m = JunctionMetrics([_junction()], [])
+    m = JunctionMetrics({"av0": [_junction()]})
     for k in range(60):  # east at 10 m/s from x = -15: inside for x in [-10, 10], 2 s
         m.check(k * DT, DT, _world(-15.0 + 10.0 * k * DT, -3.0, 0.0, 10.0), ["human"], [])
     (tot,) = m.totals(DT)

@@ -249,3 +249,85 @@ def test_plot_draws_sumo_networks_and_tables(tmp_path):
     for name, table in [("t", {"kind": "t-junction", "turn": "right"}), *EXAMPLES.items()]:
         png = plot_network(networks.resolve(table, f"{name}.toml"), tmp_path / f"{name}.png")
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+
+
+AV_BAD = [
+    ("edge not in the network", 'from = "Z9Z9"\nto = "C2C3"', "'av[1].from' = 'Z9Z9'"),
+    ("route edge not in the network", 'route = ["A0B0", "nope"]', "'av[1].route[1]' = 'nope'"),
+    ("route edges not connected", 'route = ["A0B0", "C2C3"]', "'av[1].route[1]' = 'C2C3'"),
+    ("both route and from/to", 'route = ["A0B0"]\nfrom = "A0B0"\nto = "C2C3"', "'av[1].route'"),
+    ("from without to", 'from = "A0B0"', "missing field 'av[1].to'"),
+]
+
+
+@pytest.mark.parametrize(("case", "fields", "needle"), AV_BAD, ids=[b[0] for b in AV_BAD])
+def test_bad_av_route_is_one_line_exit_2(nets, tmp_path, case, fields, needle):
+    shutil.copy(nets / "grid.net.xml", tmp_path / "town.net.xml")
+    path = tmp_path / "s.toml"
+    path.write_text(sumo_toml("town.net.xml") + f'[[av]]\nid = "av1"\ngoal = "exit"\n{fields}\n')
+    r = cosim_run(tmp_path, path, "--controller", "reference", "--steps", "5")
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and str(path) in lines[0] and needle in lines[0], r.stderr
+
+
+def test_av_route_needs_a_sumo_network_and_a_route(tmp_path):
+    from networks.junctions import merge
+
+    path = tmp_path / "road.toml"
+    path.write_text('network = "unmarked-road"\n[[av]]\nid = "av0"\ngoal = "exit"\nfrom = "a"\nto = "b"\n')
+    r = cosim_run(tmp_path, path, "--controller", "reference", "--steps", "5")
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1 and "'av[0].from' = 'a'" in lines[0] and "SUMO network" in lines[0]
+    shutil.copy(merge("merge"), tmp_path / "m.net.xml")  # one-way: nothing leads back to the ramp
+    path = tmp_path / "m.toml"
+    path.write_text('[network]\nkind = "sumo"\nnet_file = "m.net.xml"\nunmarked = false\nroute = ["RM", "ME"]\n'
+                    '[[av]]\nid = "av0"\ngoal = "exit"\nfrom = "ME"\nto = "RM"\n')  # fmt: skip
+    r = cosim_run(tmp_path, path, "--controller", "reference", "--steps", "5")
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1 and "'av[0].to' = 'RM'" in lines[0] and "no route" in lines[0]
+
+
+def test_av_routes_get_their_own_segments():
+    from cosim.run.setup import with_av_routes
+    from cosim.scenario import parse
+
+    text = ('[network]\nkind = "crossroads"\nturn = "left"\n[[av]]\nid = "av0"\ngoal = "exit"\n'
+            '[[av]]\nid = "av1"\ngoal = "exit"\nfrom = "EC"\nto = "CN"\n'
+            '[[av]]\nid = "av2"\ngoal = "exit"\nroute = ["WC", "CE"]\n')  # fmt: skip
+    from cosim.scenario import tomllib
+
+    scen = parse(tomllib.loads(text), "x.toml")
+    net = with_av_routes(scen, networks.resolve(scen.network, "x.toml"))
+    assert net.route_of("av0") == ("SC", "CW") and net.route_of("av1") == ("EC", "CN")
+    assert net.route_of("av2") == ("WC", "CE") and net.segments_of("av0") is net.segments
+    for a in ("av1", "av2"):
+        segs = net.segments_of(a)
+        (j,) = [s for s in segs if s.kind == "junction"]
+        assert j.extra["from"] == net.route_of(a)[0] and j.extra["to"] == net.route_of(a)[1]
+        for s, nxt in zip(segs, segs[1:], strict=False):
+            assert nxt.entry == s.exit_pose
+        assert all(net.boundary.buffer(1e-3).contains(s.polygon) for s in segs)
+
+
+@pytest.mark.slow
+def test_two_avs_on_their_own_routes_reach_their_own_exits(tmp_path):
+    path = tmp_path / "x.toml"
+    path.write_text('steps = 400\n[network]\nkind = "crossroads"\nturn = "left"\n'
+                    '[[av]]\nid = "av0"\ngoal = "exit"\n'
+                    '[[av]]\nid = "av1"\ngoal = "exit"\nfrom = "EC"\nto = "CN"\n')  # fmt: skip
+    r = cosim_run(tmp_path, path, "--controller", "aif")
+    assert r.returncode == 0, r.stderr
+    s = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert all(a["reached"] for a in s["avs"]) and s["collisions"] == 0
+    last = {}
+    for row in (tmp_path / "out" / "trajectories.csv").read_text().splitlines()[1:]:
+        f = row.split(",")
+        if f[3] == "av":
+            last[f[2]] = (float(f[4]), float(f[5]))
+    # the last recorded pose: av0 beyond the west exit (x < 0), av1 beyond the north exit (y > 0)
+    net = networks.resolve({"kind": "crossroads"}, "x.toml")
+    west = net.graph.centre_line("CW").coords[0]
+    north = net.graph.centre_line("CN").coords[0]
+    assert last["av0"][0] < west[0] - 1.0 and abs(last["av0"][1] - west[1]) < 4.0
+    assert last["av1"][1] > north[1] + 1.0 and abs(last["av1"][0] - north[0]) < 4.0

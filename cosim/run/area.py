@@ -21,7 +21,7 @@ class Area:
         """Where a footprint is not a wall contact (prepared: ``contains`` runs every step)."""
         shapely.prepare(self.drivable)
         self._inside: dict[float, Any] = {}
-        self._bnd_cache: dict[int, tuple] = {}
+        self._bnd_cache: dict[tuple, tuple] = {}
 
     def deep_inside(self, radius: float) -> Any:
         """The drivable area shrunk by ``radius`` [m] plus DEEP_MARGIN (prepared, cached per radius).
@@ -34,24 +34,25 @@ class Area:
             self._inside[radius] = inner
         return self._inside[radius]
 
-    def boundary(self, segment: int) -> Any:
-        """The lot an AV on ``segment`` sees: the lot itself, or its segment plus the next one.
+    def boundary(self, segment: int, av_id: str = "") -> Any:
+        """The lot AV ``av_id`` on ``segment`` sees: the lot itself, or its segment plus the next one.
 
         On a road the lot is segment i plus its overlap into i+1, so the exit edge is a passage, not a wall.
         """
         if self.net.kind == "lot":
             return self.net.boundary
-        segs = self.net.segments
+        segs = self.net.segments_of(av_id)
         i = min(segment, len(segs) - 1)
         if i + 1 >= len(segs):
             return segs[i].polygon
         merged = segs[i].polygon.union(segs[i + 1].polygon)
         return merged if merged.geom_type == "Polygon" else segs[i].polygon
 
-    def boundary_tuple(self, segment: int) -> tuple:
+    def boundary_tuple(self, segment: int, av_id: str = "") -> tuple:
         """:meth:`boundary`'s exterior vertices, as an observation carries them (cached)."""
-        key = segment if self.net.kind == "road" else -1
+        own = av_id if av_id in self.net.av_segments else ""
+        key = (own, segment) if self.net.kind == "road" else ("", -1)
         if key not in self._bnd_cache:
-            coords = list(self.boundary(segment).exterior.coords)[:-1]
+            coords = list(self.boundary(segment, own).exterior.coords)[:-1]
             self._bnd_cache[key] = tuple((float(x), float(y)) for x, y in coords)
         return self._bnd_cache[key]

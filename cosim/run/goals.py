@@ -25,8 +25,8 @@ class Goals:
         if self.net.kind == "lot":
             s = self.net.lot.spot(av.goal_name)
             return (s.x, s.y, s.h), "spot"
-        seg = self.net.segments[min(av.segment, len(self.net.segments) - 1)]
-        e = seg.exit_pose
+        segs = self.net.segments_of(av.id)
+        e = segs[min(av.segment, len(segs) - 1)].exit_pose
         return (e.x, e.y, e.h), "exit"
 
     def errors(self, av: AV) -> tuple[float, float]:
@@ -41,7 +41,11 @@ class Goals:
         """Road segments the AV has completed (0 in a lot)."""
         if self.net.kind != "road":
             return 0
-        return min(av.segment, len(self.net.segments))
+        return min(av.segment, len(self.net.segments_of(av.id)))
+
+    def segments_total(self, av: AV) -> int:
+        """The segments of the AV's route (0 in a lot)."""
+        return len(self.net.segments_of(av.id)) if self.net.kind == "road" else 0
 
     def check(self, av: AV, k: int, t: float) -> None:
         """After step ``k``: has the AV parked, or crossed its segment's exit (perhaps the road's last)?"""
@@ -59,7 +63,7 @@ class Goals:
                     heading_error_deg=round(math.degrees(dh), 3),
                 )
             return
-        segs = self.net.segments
+        segs = self.net.segments_of(av.id)
         while av.segment < len(segs):
             e = segs[av.segment].exit_pose
             ahead = (s[0] - e.x) * math.cos(e.h) + (s[1] - e.y) * math.sin(e.h)
@@ -77,10 +81,11 @@ class Goals:
     def left_network(self, av: AV, k: int, t: float) -> None:
         """SUMO removed an AV (its driver model drove it off the end of its route)."""
         self.rec.event("av_left_network", k, t, av=av.id)
-        if self.net.kind == "road" and not av.reached and av.segment >= len(self.net.segments) - 1:
-            seg = self.net.segments[av.segment]
+        segs = self.net.segments_of(av.id)
+        if self.net.kind == "road" and not av.reached and av.segment >= len(segs) - 1:
+            seg = segs[av.segment]
             self.rec.event("segment_completed", k, t, av=av.id, segment=av.segment, kind=seg.kind)
-            av.segment = len(self.net.segments)
+            av.segment = len(segs)
             self._reached(av, k)
             self.rec.event("goal_reached", k, t, av=av.id)
 

@@ -96,25 +96,39 @@ class _Junction:
     """The last checked step's time [s]."""
 
 
+def _junction(seg: Segment) -> _Junction:
+    """A junction segment's conflict area: the cell centres inside its polygon."""
+    x0, y0, x1, y1 = seg.polygon.bounds
+    gx, gy = np.meshgrid(np.arange(x0 + PET_CELL / 2, x1, PET_CELL), np.arange(y0 + PET_CELL / 2, y1, PET_CELL))
+    pts = np.column_stack([gx.ravel(), gy.ravel()])
+    pts = pts[shapely.contains_xy(seg.polygon, pts[:, 0], pts[:, 1])]
+    return _Junction(seg, pts, (x0, y0, x1, y1))
+
+
 class JunctionMetrics:
     """Per step: the AVs' waits and PETs and the humans' times through the junction segments of the route."""
 
-    def __init__(self, segments: tuple[Segment, ...] | list[Segment], av_ids: list[str]) -> None:
+    def __init__(self, routes: dict[str, tuple[Segment, ...] | list[Segment]]) -> None:
         self.junctions: list[_Junction] = []
-        """The route's junction segments, in driving order."""
-        for seg in segments:
-            if seg.kind != "junction":
-                continue
-            x0, y0, x1, y1 = seg.polygon.bounds
-            gx, gy = np.meshgrid(np.arange(x0 + PET_CELL / 2, x1, PET_CELL), np.arange(y0 + PET_CELL / 2, y1, PET_CELL))
-            pts = np.column_stack([gx.ravel(), gy.ravel()])
-            pts = pts[shapely.contains_xy(seg.polygon, pts[:, 0], pts[:, 1])]
-            self.junctions.append(_Junction(seg, pts, (x0, y0, x1, y1)))
+        """The junction segments of the AVs' routes, each once (by junction and edges), in driving order."""
         self.ids: list[str] = []
         """Vehicle ids seen in a conflict area (``other_id`` indexes it)."""
         self._index: dict[str, int] = {}
-        self.at = {a: [_AVAtJunction() for _ in self.junctions] for a in av_ids}
-        """AV id → its accumulators per junction."""
+        self.on: dict[str, list[tuple[int, int]]] = {}
+        """AV id → (index into :attr:`junctions`, segment index on its route) per junction of its route."""
+        keys: dict[tuple, int] = {}
+        for av_id, segments in routes.items():
+            self.on[av_id] = []
+            for seg in segments:
+                if seg.kind != "junction":
+                    continue
+                key = (seg.extra.get("junction"), seg.extra.get("from"), seg.extra.get("to"), seg.polygon.wkb)
+                if key not in keys:
+                    keys[key] = len(self.junctions)
+                    self.junctions.append(_junction(seg))
+                self.on[av_id].append((keys[key], seg.index))
+        self.at = {a: [_AVAtJunction() for _ in on] for a, on in self.on.items()}
+        """AV id → its accumulators per junction of its route."""
 
     def _id(self, vid: str) -> int:
         if vid not in self._index:
@@ -141,7 +155,9 @@ class JunctionMetrics:
             names = [a.id for a in avs] + [world.ids[i] for i in near_w.tolist()]
             occ = _occupancy(jn.cells, rows) if len(rows) else np.zeros((0, len(jn.cells)), dtype=bool)
             for i, av in enumerate(avs):
-                self._av(self.at[av.id][j], jn, av, t, dt, occ, i, names)
+                for n, (jj, idx) in enumerate(self.on.get(av.id, ())):
+                    if jj == j:
+                        self._av(self.at[av.id][n], jn, idx, av, t, dt, occ, i, names)
 
     def _humans(self, jn: _Junction, t: float, world: World, kinds: list[str], w_rows: np.ndarray) -> None:
         jn.t_last = t
@@ -162,11 +178,10 @@ class JunctionMetrics:
         return [(vid, movement(v[1], v[3]), round(v[2] - v[0] + dt, 6))
                 for vid, v in sorted(jn.visits.items(), key=lambda kv: (kv[1][0], kv[0])) if v[2] < jn.t_last]
 
-    def _av(self, acc: _AVAtJunction, jn: _Junction, av: AV, t: float, dt: float, occ: np.ndarray, i: int,
-            names: list[str]) -> None:
+    def _av(self, acc: _AVAtJunction, jn: _Junction, idx: int, av: AV, t: float, dt: float, occ: np.ndarray,
+            i: int, names: list[str]) -> None:
         s = av.plant.state
         x, y, h = float(s[0]), float(s[1]), float(s[4])
-        idx = jn.seg.index
         centre_in = bool(shapely.contains_xy(jn.seg.polygon, x, y))
         # waiting: slow in the junction segment, or in the one before and close to the polygon
         near = av.segment == idx or (av.segment == idx - 1 and jn.seg.polygon.distance(shapely.Point(x, y)) < APPROACH)
@@ -216,10 +231,11 @@ class JunctionMetrics:
     def av_entries(self, av_id: str, dt: float) -> list[dict]:
         """The AV's ``junctions`` list of summary.json (step length ``dt`` [s])."""
         out = []
-        for j, (jn, acc) in enumerate(zip(self.junctions, self.at.get(av_id, []), strict=False)):
+        for (j, idx), acc in zip(self.on.get(av_id, []), self.at.get(av_id, []), strict=True):
+            jn = self.junctions[j]
             same = self.human_times(j, dt).get(acc.move, []) if acc.move else []
             out.append({
-                "segment": jn.seg.index,
+                "segment": idx,
                 "junction": jn.seg.extra.get("junction"),
                 "waited_s": round(acc.waited, 6),
                 "min_pet_s": None if math.isinf(acc.pet) else acc.pet,

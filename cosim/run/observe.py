@@ -28,7 +28,8 @@ def place_of(net: Any, av: AV) -> Place:
     """The static place around ``av``'s goal: its spot, mouth and aisle (a lot) or its segment and exit edge."""
     if net.kind == "lot":
         return lot_place(net.lot, av.goal_name, av.direction)
-    return segment_place(net.segments[min(av.segment, len(net.segments) - 1)])
+    segs = net.segments_of(av.id)
+    return segment_place(segs[min(av.segment, len(segs) - 1)])
 
 
 class Observer:
@@ -59,10 +60,11 @@ class Observer:
                 p, link = o.plant, o.link
                 others.append(Vehicle(o.id, "av", *map(float, p.state), p.params.length, p.params.width,
                                       link.plan, link.plan_t0, link.plan_dt))
-        bnd = self.area.boundary_tuple(av.segment)
+        bnd = self.area.boundary_tuple(av.segment, av.id)
         if kind == "exit":
             # the segment as a lot: its "spot" is the free place on the exit edge closest to its middle
-            seg = self.net.segments[min(av.segment, len(self.net.segments) - 1)]
+            segs = self.net.segments_of(av.id)
+            seg = segs[min(av.segment, len(segs) - 1)]
             lv = lot_view(seg, state, others, REACH, av_length=av.plant.params.length,
                           av_width=av.plant.params.width)
             goal = (lv.goal.x, lv.goal.y, lv.goal.h)

@@ -83,9 +83,21 @@ def plan(cfg: RunConfig) -> Plan:
         scen = load_scenario(cfg.scenario, networks.names())
         text = setup.read_text(scen.source)
     configmod.check(cfg)
-    net = networks.resolve(scen.network, scen.source)
+    net = setup.with_av_routes(scen, networks.resolve(scen.network, scen.source))
     validate(scen, net)
     return Plan(cfg, scen, net, text, replay, note)
+
+
+def _drawn_segments(net: Any, avs: dict) -> list:
+    """The segments of every AV's route, each once (trajectories.png)."""
+    out, seen = [], set()
+    for a in avs or [None]:
+        for seg in net.segments_of(a) if a is not None else net.segments:
+            key = seg.polygon.wkb
+            if key not in seen:
+                seen.add(key)
+                out.append(seg)
+    return out
 
 
 def _clear(out: Path) -> None:
@@ -149,7 +161,7 @@ def run(cfg: RunConfig) -> dict:
                 if live:
                     _start_controllers(cfg, scen, run_id, seed, bus_cfg, endpoints, tokens, out, avs, procs, source)
                 rec.event("start", 0, sim.time(), run_id=run_id, avs=list(avs))
-                junctions = JunctionMetrics(net.segments, list(avs))
+                junctions = JunctionMetrics({a: net.segments_of(a) for a in avs})
                 observer = Observer(net, area, goals, vehicle_spec(scen.vehicle), run_id, dt)
                 clock = Clock(sim=sim, rec=rec, source=source, avs=avs, view=view, observer=observer, goals=goals,
                               collisions=collisions, backlog=Backlog(rec, warn), rng=rng,
@@ -180,7 +192,7 @@ def run(cfg: RunConfig) -> dict:
                         scenario=scen.name, controller=cfg.controller, seed=seed, run_id=run_id, dt=dt,
                         recorded=clock.recorded if clock else 0, wall=time.perf_counter() - t_wall,
                         status=status, error=error, avs=list(avs.values()), goals=goals,
-                        n_segments=len(net.segments), humans=len(view.humans_seen) if view else 0,
+                        humans=len(view.humans_seen) if view else 0,
                         collisions=collisions, source=source, timings=clock.timings if clock else Timings(),
                         junctions=clock.junctions if clock else None,
                     )
@@ -191,7 +203,8 @@ def run(cfg: RunConfig) -> dict:
                     stack.close()  # undeclares the simulator's token: controllers stop
                     procmod.stop(procs)
         try:
-            plot_trajectories(out, net.boundary, list(net.lot.spots) if net.lot else [], list(net.segments), list(avs))
+            plot_trajectories(out, net.boundary, list(net.lot.spots) if net.lot else [], _drawn_segments(net, avs),
+                              list(avs))
         except Exception as e:  # a plot must never cost the run its data
             print(f"cosim: could not draw trajectories.png: {e}", file=sys.stderr)
     if user_error is not None:

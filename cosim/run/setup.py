@@ -85,11 +85,52 @@ def sumo_argv(built: Any, routes: Path, scen: Scenario, dt: float, seed: int) ->
     ]
 
 
+def with_av_routes(scen: Scenario, net: Any) -> Any:
+    """``net`` with the ``[[av]]`` tables' own routes (``route`` or ``from``/``to``), each checked and segmented.
+
+    :class:`UserError` naming the field: an edge not in the network, no route between ``from`` and ``to``,
+    a route on a network that is not a SUMO network, an edge too narrow for the AV.
+    """
+    from networks.segmenter import LATERAL_MARGIN
+    from networks.spec import TableReader
+    from networks.sumonet import av_route
+    from networks.sumonet import with_av_routes as segmented
+
+    routes: dict[str, list[str]] = {}
+    for i, a in enumerate(scen.avs):
+        if not a.route and a.ends is None:
+            continue
+        table = {"route": list(a.route)} if a.route else {"from": a.ends[0], "to": a.ends[1]}
+        r = TableReader(scen.source, table, f"av[{i}].")
+        if getattr(net, "graph", None) is None:
+            key = "route" if a.route else "from"
+            raise r.fail(key, table[key], f"only on a SUMO network ([network] kind \"sumo\" or a junction "
+                                          f"scene); {net.name} has one route for every AV")  # fmt: skip
+        routes[a.id] = av_route(r, net.graph)
+    try:
+        return segmented(net, routes, scen.vehicle)
+    except ValueError as e:
+        need = scen.vehicle.width + 2 * LATERAL_MARGIN
+        raise UserError(f"{scen.source}: [[av]]: an AV's route: {e} (needs {need:g} m)") from None
+
+
+def _queue(scen: Scenario, net: Any) -> list[int]:
+    """Each AV's place in the queue of AVs that start on the same edge (0: the first)."""
+    seen: dict[str, int] = {}
+    out = []
+    for a in scen.avs:
+        first = net.route_of(a.id)[0] if net.kind == "road" else ""
+        out.append(seen.get(first, 0))
+        seen[first] = out[-1] + 1
+    return out
+
+
 def sample_starts(scen: Scenario, net: Any, rng: np.random.Generator, parked_polys: list) -> dict[str, np.ndarray]:
     """Start states: given poses, or random inside the lot (paper Fig. 8), or the road's entry."""
     p = scen.vehicle
     placed = list(parked_polys)
     starts: dict[str, np.ndarray] = {}
+    queue = _queue(scen, net)
     for i, a in enumerate(scen.avs):
         if a.start is not None:
             st = dynamics.make_state(a.start.x, a.start.y, a.start.speed, a.start.h)
@@ -107,8 +148,8 @@ def sample_starts(scen: Scenario, net: Any, rng: np.random.Generator, parked_pol
                 raise UserError(f"{scen.source}: cannot place av[{i}] at random without overlap")
             st = dynamics.make_state(x, y, rng.uniform(0.0, 1.5), h)
         else:
-            e = net.segments[0].entry
-            d = 5.0 + 20.0 * i
+            e = net.segments_of(a.id)[0].entry
+            d = 5.0 + 20.0 * queue[i]
             st = dynamics.make_state(e.x + d * math.cos(e.h), e.y + d * math.sin(e.h), 5.0, e.h)
         placed.append(vehicle_polygon(st[0], st[1], st[4], p.length, p.width))
         starts[a.id] = np.asarray(st, dtype=float)
@@ -116,13 +157,17 @@ def sample_starts(scen: Scenario, net: Any, rng: np.random.Generator, parked_pol
 
 
 def insert_avs(sim: Any, scen: Scenario, net: Any, rng: np.random.Generator) -> dict[str, AV]:
-    """Let parked cars depart, insert the AVs on ``av_route`` and put them at their start poses."""
+    """Let parked cars depart, insert the AVs on their routes and put them at their start poses."""
+    from networks.demand import AV_ROUTE_ID, av_route_id
+
     sim.step()  # parked cars and early flows depart
     parked_polys = [net.lot.spot(p.spot).polygon() for p in scen.parked] if net.lot else []
     starts = sample_starts(scen, net, rng, parked_polys)
     avs: dict[str, AV] = {}
+    queue = _queue(scen, net)
     for i, a in enumerate(scen.avs):
-        sim.add_vehicle(a.id, "av_route", "av", depart_pos=5.0 + 5.5 * i)
+        route = av_route_id(a.id) if a.id in net.av_routes else AV_ROUTE_ID
+        sim.add_vehicle(a.id, route, "av", depart_pos=5.0 + 5.5 * queue[i])
         avs[a.id] = AV.at(a.id, a.goal, starts[a.id], scen.vehicle, a.direction)
     for k in range(WARMUP_STEPS + INSERT_RETRY_STEPS):
         if k >= WARMUP_STEPS and all(a in sim.ids() for a in avs):
@@ -139,7 +184,7 @@ def check_inserted(sim: Any, avs: dict[str, AV]) -> None:
     """FatalError if SUMO has not inserted every AV."""
     missing = [a for a in avs if a not in sim.ids()]
     if missing:
-        raise FatalError(f"SUMO could not insert the AVs {missing} on route av_route")
+        raise FatalError(f"SUMO could not insert the AVs {missing} on their routes")
 
 
 def replay_source(run_dir: Path, read_log: bool = True) -> tuple[Scenario, dict, dict[int, list[bytes]]]:

@@ -32,7 +32,7 @@ def _p(values: list[float]) -> dict:
     return {"p50": pct(values, 50), "p99": pct(values, 99)}
 
 
-def av_summary(av: AV, goals: Goals, n_segments: int, junctions: JunctionMetrics | None = None,
+def av_summary(av: AV, goals: Goals, junctions: JunctionMetrics | None = None,
                dt: float = 0.1) -> dict:
     """One AV's entry of ``avs``."""
     pos, dh = goals.errors(av)
@@ -50,7 +50,7 @@ def av_summary(av: AV, goals: Goals, n_segments: int, junctions: JunctionMetrics
         "heading_error_deg": round(math.degrees(dh), 3),
         "decision_ms": _p(t.decision_ms),
         "segments_completed": goals.segments_done(av),
-        "segments_total": n_segments,
+        "segments_total": goals.segments_total(av),
         "av_speed_mps": mean(t.speeds),
         "human_speed_mps": mean(t.human_speeds),
         "min_ttc_s": finite_or_none(t.min_ttc),
@@ -61,10 +61,10 @@ def av_summary(av: AV, goals: Goals, n_segments: int, junctions: JunctionMetrics
 
 
 def summary(*, scenario: str, controller: str, seed: int, run_id: str, dt: float, recorded: int, wall: float,
-            status: str, error: str | None, avs: list[AV], goals: Goals, n_segments: int, humans: int,
+            status: str, error: str | None, avs: list[AV], goals: Goals, humans: int,
             collisions: Collisions, source: Any, timings: Timings, junctions: JunctionMetrics | None = None) -> dict:
     """The summary.json contract (docs/architecture.md lists its fields)."""
-    per_av = [av_summary(av, goals, n_segments, junctions, dt) for av in avs]
+    per_av = [av_summary(av, goals, junctions, dt) for av in avs]
     out = {
         "scenario": scenario,
         "controller": controller,
