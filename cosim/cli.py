@@ -52,6 +52,7 @@ def _run(args: argparse.Namespace) -> int:
             run_id=args.run_id,
             fallback=args.fallback,
             force=args.force,
+            all_steps=args.all_steps,
         )
     )
 
@@ -170,6 +171,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--deadline-ms", type=float, default=250.0, help="per-step command deadline [ms] (default 250)")
     r.add_argument("--run-id", default=None, help="bus run id: letters, digits, '_', '.', '-' (default: random)")
     r.add_argument("--force", action="store_true", help="replace an earlier run in --out")
+    r.add_argument("--all-steps", action="store_true",
+                   help="run all --steps even when every AV is at its goal (AVs leave at their road's end): "
+                        "fixed-length runs whose traffic compares across controllers")
     r.add_argument(
         "--fallback",
         choices=["brake", "sumo"],

@@ -190,6 +190,27 @@ class RoadGraph:
         poly = Polygon(pts)
         return poly if poly.is_valid else poly.buffer(0)
 
+    def mouths(self, a: str, b: str, depth: float) -> list[Polygon]:
+        """The other edges' ends at the junction from ``a`` to ``b``, each ``depth`` [m] into the junction.
+
+        An incoming edge's band of its width from its end forward, an outgoing one's from its start back:
+        the places where the other approaches' vehicles wait to enter and where they leave.
+        """
+        node = self.net.getEdge(a).getToNode()
+        out = []
+        for e, at_end in [(e, True) for e in node.getIncoming()] + [(e, False) for e in node.getOutgoing()]:
+            if e.getID() in (a, b) or e.isSpecial():
+                continue
+            line = self.centre_line(e.getID())
+            p = line.coords[-1] if at_end else line.coords[0]
+            h = _heading(line, at_end)
+            c, s = math.cos(h), math.sin(h)
+            w = self.edge_width(e.getID()) / 2
+            d0, d1 = (0.0, depth) if at_end else (-depth, 0.0)
+            out.append(Polygon([(p[0] + c * d + k * s * w, p[1] + s * d - k * c * w)
+                                for d, k in ((d0, -1), (d1, -1), (d1, 1), (d0, 1))]))  # fmt: skip
+        return out
+
     def junction_id(self, a: str) -> str:
         """The id of the junction at the end of edge ``a``."""
         return self.net.getEdge(a).getToNode().getID()
@@ -261,7 +282,7 @@ def route_segments(
         if i > 0:
             prev, nxt = out[-1], pieces[i][0]
             add(_junction_segment(graph, route[i - 1], edge, prev.exit_pose, nxt.entry, prev.exit_width,
-                                  nxt.exit_width))  # fmt: skip
+                                  nxt.exit_width, vehicle))  # fmt: skip
             # the edge's first piece starts where the junction ends: the same pose object
             pieces[i][0] = replace(nxt, entry=out[-1].exit_pose)
         for s in pieces[i]:
@@ -270,9 +291,13 @@ def route_segments(
 
 
 def _junction_segment(
-    graph: RoadGraph, a: str, b: str, entry: Pose, exit_pose: Pose, w_in: float, w_out: float
+    graph: RoadGraph, a: str, b: str, entry: Pose, exit_pose: Pose, w_in: float, w_out: float,
+    vehicle: VehicleParams = AV_PARAMS,
 ) -> Segment:
-    """The crossing from edge ``a`` onto edge ``b``: junction shape plus the internal lanes' band."""
+    """The crossing from edge ``a`` onto edge ``b``: junction shape plus the internal lanes' band.
+
+    The other edges' mouths (:meth:`RoadGraph.mouths`, one ``vehicle`` length deep) are left out.
+    """
     pts = [(entry.x, entry.y)]
     for lane in graph.via(a, b):
         pts += [tuple(map(float, p[:2])) for p in lane.getShape()]
@@ -290,7 +315,9 @@ def _junction_segment(
         parts.append(Polygon(corners))
     shape = graph.junction_shape(a)
     if shape is not None:
-        parts.append(shape)
+        # the junction without the other approaches' mouths (their waiting and leaving places), so the
+        # AV is in its exit edge's band before it leaves the polygon; its own path's band stays
+        parts.append(shape.difference(unary_union(graph.mouths(a, b, vehicle.length))))
     poly = unary_union(parts)
     # cut away what lies behind the entry edge and beyond the exit edge: the edges' own segments are there
     for p, sign in ((entry, -1.0), (exit_pose, 1.0)):

@@ -199,3 +199,17 @@ def test_aif_waits_for_crossing_cars(tmp_path):
     (j,) = av["junctions"]
     assert j["waited_s"] > 0 and j["min_pet_s"] > 0
     assert any(e["event"] == "controller_event" and e["detail"].get("kind") == "give_way" for e in events)
+
+
+@pytest.mark.slow
+def test_all_steps_runs_the_full_length_with_the_av_gone(tmp_path):
+    """``--all-steps``: the run goes on after the AV's exit, without it; a plain run stops there."""
+    s, events, out = _run(tmp_path, "unmarked-crossroads", "sumo", "--steps", "600", "--all-steps")
+    (reached,) = [e for e in events if e["event"] == "goal_reached"]
+    assert s["avs"][0]["reached"] and reached["step"] < 500 and s["steps"] == 600
+    av_steps = [int(r.split(",")[0]) for r in (out / "trajectories.csv").read_text().splitlines()[1:]
+                if r.split(",")[2] == "av0"]  # fmt: skip
+    assert max(av_steps) <= reached["step"] + 1
+    assert json.loads((out / "config.json").read_text())["all_steps"] is True
+    short, _, _ = _run(tmp_path / "short", "unmarked-crossroads", "sumo", "--steps", "600")
+    assert short["steps"] == reached["step"] or abs(short["steps"] - reached["step"]) <= 1

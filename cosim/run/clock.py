@@ -220,10 +220,10 @@ class Clock:
                 self.rec.event("av_left_network", k, t, av=vid)
         self.goals.leaving.clear()
 
-    def loop(self, steps: int, procs: list[Any]) -> None:
-        """Tick until ``steps`` or every AV is at its goal; log controller processes that exit."""
+    def loop(self, steps: int, procs: list[Any], all_steps: bool = False) -> None:
+        """Tick until ``steps`` or (unless ``all_steps``) every AV is at its goal; log controllers that exit."""
         exited: set[int] = set()
-        while self.k < steps and not all(a.reached for a in self.avs.values()):
+        while self.k < steps and (all_steps or not all(a.reached for a in self.avs.values())):
             self.tick()
             for p in procs:
                 if p.pid not in exited and p.poll() is not None:

@@ -51,6 +51,8 @@ class RunConfig:
     """Reuse ``out`` even if it holds an earlier run (its files are replaced)."""
     partial: bool = False
     """Replay: a truncated ``bus.log`` replays its complete steps instead of stopping with an error."""
+    all_steps: bool = False
+    """Run every one of the steps (the time limit) even when every AV is at its goal (fixed-length runs)."""
 
 
 def check(cfg: RunConfig) -> None:

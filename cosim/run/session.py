@@ -77,7 +77,7 @@ def plan(cfg: RunConfig) -> Plan:
         note = {"from": str(run_dir.resolve()), "partial": not scan.complete(), "steps": steps,
                 **({} if scan.complete() else {"problem": scan.problem, "last_complete_step": scan.last_step})}
         cfg = replace(cfg, seed=old["seed"], steps=steps, controller=f"replay:{old['controller']}",
-                      run_id=old["run_id"], authority=False)
+                      run_id=old["run_id"], authority=False, all_steps=old.get("all_steps", False))
         text = old.get("scenario_toml")
     else:
         scen = load_scenario(cfg.scenario, networks.names())
@@ -167,7 +167,7 @@ def run(cfg: RunConfig) -> dict:
                               collisions=collisions, backlog=Backlog(rec, warn), rng=rng,
                               noise=np.asarray(scen.process_noise, dtype=float), dt=dt, fallback=cfg.fallback,
                               mismatch=mismatch, junctions=junctions)
-                clock.loop(steps, procs)
+                clock.loop(steps, procs, cfg.all_steps)
             except KeyboardInterrupt:
                 status = "interrupted"
                 rec.event("interrupted", _step(clock), _step(clock) * dt)

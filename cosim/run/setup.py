@@ -56,6 +56,7 @@ def resolved_config(cfg: RunConfig, scen: Scenario, run_id: str, seed: int, step
         "deadline_ms": cfg.deadline_ms,
         "external": cfg.external,
         "gui": cfg.gui,
+        "all_steps": cfg.all_steps,
         "bus": asdict(bus),
         "schema_version": SCHEMA_VERSION,
         "scenario_toml": scenario_text,
