@@ -211,6 +211,66 @@ class RoadGraph:
                                 for d, k in ((d0, -1), (d1, -1), (d1, 1), (d0, 1))]))  # fmt: skip
         return out
 
+    def fringe(self) -> tuple[list[str], list[str]]:
+        """The edges where vehicles enter the network and those where they leave it.
+
+        The fringe nodes are the dead ends (one neighbour), or without any the nodes on the convex hull of
+        all nodes (a grid's outer ring); entries lead from a fringe node inwards, exits to one.
+        """
+        from shapely.geometry import MultiPoint, Point
+
+        nodes = self.net.getNodes()
+
+        def neighbours(node: Any) -> set[str]:
+            return ({e.getFromNode().getID() for e in node.getIncoming()}
+                    | {e.getToNode().getID() for e in node.getOutgoing()})  # fmt: skip
+
+        fringe = {n.getID() for n in nodes if len(neighbours(n)) <= 1}
+        if not fringe:
+            hull = MultiPoint([n.getCoord()[:2] for n in nodes]).convex_hull.exterior
+            fringe = {n.getID() for n in nodes if hull.distance(Point(n.getCoord()[:2])) < 1.0}
+        edges = self.net.getEdges(withInternal=False)
+        entries = sorted(e.getID() for e in edges
+                         if e.getFromNode().getID() in fringe and e.getToNode().getID() not in fringe)  # fmt: skip
+        exits = sorted(e.getID() for e in edges
+                       if e.getToNode().getID() in fringe and e.getFromNode().getID() not in fringe)  # fmt: skip
+        return entries, exits
+
+    def spread_routes(self, first: tuple[str, ...], n: int) -> list[tuple[str, str]]:
+        """``n`` AVs' (from, to): the first drives ``first``, the others enter at other fringe edges.
+
+        The other entries in order of their bearing round the network's centre from the first's, taken
+        evenly spaced; each AV takes, of the exits it reaches by a route at least half as long (in edges)
+        as its longest, the k-th by turn (the heading change from its entry edge to the exit edge, right
+        first): the AVs come from different approaches and make different movements. With fewer entries
+        than AVs, entries repeat (the AVs queue on them).
+        """
+        entries, exits = self.fringe()
+        pts = np.array([n.getCoord()[:2] for n in self.net.getNodes()])
+        cx, cy = pts.mean(axis=0)
+
+        def bearing(e: str) -> float:
+            x, y = self.centre_line(e).coords[0]
+            return math.atan2(y - cy, x - cx)
+
+        b0 = bearing(first[0])
+        others = sorted((e for e in entries if e != first[0]), key=lambda e: ((bearing(e) - b0) % (2 * math.pi), e))
+        others = others or [first[0]]
+        out = [(first[0], first[-1])]
+        for k in range(1, n):
+            a = others[(k * len(others)) // n % len(others)]
+            h_in = _heading(self.centre_line(a), True)
+            back = self.net.getEdge(a).getFromNode().getID()  # a U-turn back to the entry's own arm
+            routes = {b: self.route(a, b) for b in exits if self.net.getEdge(b).getToNode().getID() != back}
+            routes = {b: r for b, r in routes.items() if r is not None}
+            if not routes:
+                raise ValueError(f"edge {a!r}: no exit of the network is reachable from it")
+            longest = max(len(r) for r in routes.values())
+            far = [b for b, r in routes.items() if 2 * len(r) >= longest]
+            turn = sorted(far, key=lambda b: (_wrap(_heading(self.centre_line(b), False) - h_in), b))
+            out.append((a, turn[k % len(turn)]))
+        return out
+
     def junction_id(self, a: str) -> str:
         """The id of the junction at the end of edge ``a``."""
         return self.net.getEdge(a).getToNode().getID()
@@ -240,6 +300,11 @@ def _clean(pts: list) -> LineString:
     if len(out) < 2:
         out.append((out[0][0] + 1e-3, out[0][1]))
     return LineString(out)
+
+
+def _wrap(a: float) -> float:
+    """An angle in [-pi, pi) [rad]."""
+    return (a + math.pi) % (2 * math.pi) - math.pi
 
 
 def _heading(line: LineString, at_end: bool) -> float:

@@ -237,6 +237,8 @@ class JunctionMetrics:
             out.append({
                 "segment": idx,
                 "junction": jn.seg.extra.get("junction"),
+                "from": jn.seg.extra.get("from"),
+                "to": jn.seg.extra.get("to"),
                 "waited_s": round(acc.waited, 6),
                 "min_pet_s": None if math.isinf(acc.pet) else acc.pet,
                 "pet_with": acc.pet_with,
@@ -255,6 +257,8 @@ class JunctionMetrics:
             out.append({
                 "segment": jn.seg.index,
                 "junction": jn.seg.extra.get("junction"),
+                "from": jn.seg.extra.get("from"),
+                "to": jn.seg.extra.get("to"),
                 "humans_through": len(times),
                 "human_time_mean_s": round(float(np.mean(times)), 4) if times else None,
                 "human_time_median_s": round(float(np.median(times)), 4) if times else None,
