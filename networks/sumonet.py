@@ -56,6 +56,8 @@ SEGMENT_LENGTH = 50.0
 """Default length [m] of the pieces an edge is cut into."""
 UNMARKED_VERSION = "1"
 """Part of the cache key of :func:`unmarked_net`: changes with the rewrite's rules."""
+SLIVER = 0.01
+"""Half the width [m] below which a strip of a cut polygon is a numerical sliver, dropped."""
 SLIVER_AREA = 1.0
 """Holes [m²] smaller than this in the union of routes' segments are gaps between polygons, filled."""
 PEDESTRIAN_ONLY = "pedestrian"
@@ -190,26 +192,31 @@ class RoadGraph:
         poly = Polygon(pts)
         return poly if poly.is_valid else poly.buffer(0)
 
+    def mouth(self, edge: str, at_end: bool, depth: float, side: float = 0.0) -> Polygon:
+        """The band of ``edge`` from its end ``depth`` [m] on (``at_end``), or up to its start.
+
+        ``side`` [m] wider on each side than the edge.
+        """
+        line = self.centre_line(edge)
+        p = line.coords[-1] if at_end else line.coords[0]
+        h = _heading(line, at_end)
+        c, s = math.cos(h), math.sin(h)
+        w = self.edge_width(edge) / 2 + side
+        d0, d1 = (0.0, depth) if at_end else (-depth, 0.0)
+        return Polygon([(p[0] + c * d + k * s * w, p[1] + s * d - k * c * w)
+                        for d, k in ((d0, -1), (d1, -1), (d1, 1), (d0, 1))])  # fmt: skip
+
     def mouths(self, a: str, b: str, depth: float) -> list[Polygon]:
         """The other edges' ends at the junction from ``a`` to ``b``, each ``depth`` [m] into the junction.
 
-        An incoming edge's band of its width from its end forward, an outgoing one's from its start back:
-        the places where the other approaches' vehicles wait to enter and where they leave.
+        An incoming edge's band from its end forward, an outgoing one's from its start back, ``depth``
+        wider on each side (the junction's rounded corners between two arms): the places where the
+        other approaches' vehicles wait to enter and where they leave.
         """
         node = self.net.getEdge(a).getToNode()
-        out = []
-        for e, at_end in [(e, True) for e in node.getIncoming()] + [(e, False) for e in node.getOutgoing()]:
-            if e.getID() in (a, b) or e.isSpecial():
-                continue
-            line = self.centre_line(e.getID())
-            p = line.coords[-1] if at_end else line.coords[0]
-            h = _heading(line, at_end)
-            c, s = math.cos(h), math.sin(h)
-            w = self.edge_width(e.getID()) / 2
-            d0, d1 = (0.0, depth) if at_end else (-depth, 0.0)
-            out.append(Polygon([(p[0] + c * d + k * s * w, p[1] + s * d - k * c * w)
-                                for d, k in ((d0, -1), (d1, -1), (d1, 1), (d0, 1))]))  # fmt: skip
-        return out
+        ends = [(e, True) for e in node.getIncoming()] + [(e, False) for e in node.getOutgoing()]
+        return [self.mouth(e.getID(), at_end, depth, depth) for e, at_end in ends
+                if e.getID() not in (a, b) and not e.isSpecial()]
 
     def fringe(self) -> tuple[list[str], list[str]]:
         """The edges where vehicles enter the network and those where they leave it.
@@ -381,8 +388,12 @@ def _junction_segment(
     shape = graph.junction_shape(a)
     if shape is not None:
         # the junction without the other approaches' mouths (their waiting and leaving places), so the
-        # AV is in its exit edge's band before it leaves the polygon; its own path's band stays
-        parts.append(shape.difference(unary_union(graph.mouths(a, b, vehicle.length))))
+        # AV is in its exit edge's band before it leaves the polygon; its own mouths and path band stay
+        d = vehicle.length
+        own = [graph.mouth(a, True, d), graph.mouth(b, False, d)]
+        rest = shape.difference(unary_union(graph.mouths(a, b, d)))
+        parts.append(rest.buffer(-SLIVER, join_style="mitre").buffer(SLIVER, join_style="mitre"))  # no slivers
+        parts += [shape.intersection(m) for m in own]
     poly = unary_union(parts)
     # cut away what lies behind the entry edge and beyond the exit edge: the edges' own segments are there
     for p, sign in ((entry, -1.0), (exit_pose, 1.0)):

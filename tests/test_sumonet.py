@@ -331,3 +331,46 @@ def test_two_avs_on_their_own_routes_reach_their_own_exits(tmp_path):
     north = net.graph.centre_line("CN").coords[0]
     assert last["av0"][0] < west[0] - 1.0 and abs(last["av0"][1] - west[1]) < 4.0
     assert last["av1"][1] > north[1] + 1.0 and abs(last["av1"][0] - north[0]) < 4.0
+
+
+JUNCTION_TABLES = [{"kind": "crossroads", "turn": t} for t in ("left", "straight", "right")] + [
+    {"kind": "t-junction", "turn": t} for t in ("left", "right")] + [{"kind": "roundabout"}, {"kind": "merge"}]
+
+
+@pytest.mark.parametrize("table", JUNCTION_TABLES, ids=lambda t: "-".join(map(str, t.values())))
+def test_junction_polygon_leaves_the_other_mouths_out(table):
+    """The other approaches' mouths (where their vehicles wait and leave) are out of the AV's junction polygon,
+    its own entry and exit mouths in: it is in its exit edge's band before it leaves the junction."""
+    from networks.vtypes import AV_PARAMS
+
+    net = networks.resolve(table, "x.toml")
+    g, depth = net.graph, AV_PARAMS.length / 2
+    for j in (s for s in net.segments if s.kind == "junction"):
+        a, b = j.extra["from"], j.extra["to"]
+        node = g.net.getEdge(a).getToNode()
+        shape = g.junction_shape(a)
+        for e, at_end in [(e, True) for e in node.getIncoming()] + [(e, False) for e in node.getOutgoing()]:
+            if e.isSpecial():  # internal lanes
+                continue
+            mouth = g.mouth(e.getID(), at_end, depth).intersection(shape)
+            if mouth.area < 1.0:
+                continue
+            share = j.polygon.intersection(mouth).area / mouth.area
+            if e.getID() in (a, b):
+                assert share > 0.99, (j.extra, e.getID(), share)
+            else:  # the AV's own path band (as wide as its wider edge) may cover a part: a ramp runs alongside
+                assert share < 0.35, (j.extra, e.getID(), share)
+        assert j.polygon.geom_type == "Polygon" and j.polygon.is_valid
+
+
+def test_spread_routes_take_other_approaches_and_movements():
+    net = networks.resolve({"kind": "crossroads", "turn": "left"}, "x.toml")
+    routes = net.graph.spread_routes(net.av_route, 3)
+    assert routes[0] == ("SC", "CW")
+    assert len({a for a, _ in routes}) == 3  # three approaches
+    entries, exits = net.graph.fringe()
+    assert all(a in entries and b in exits and net.graph.route(a, b) for a, b in routes)
+    assert all(a[0] != b[1] for a, b in routes)  # no U-turn back to the own arm
+    town = networks.resolve({"kind": "town", "size": 4}, "x.toml")
+    t_routes = town.graph.spread_routes(town.av_route, 3)
+    assert len({a for a, _ in t_routes}) == 3 and all(len(town.graph.route(a, b)) >= 2 for a, b in t_routes[1:])
