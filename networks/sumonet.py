@@ -394,7 +394,8 @@ def _junction_segment(
         rest = shape.difference(unary_union(graph.mouths(a, b, d)))
         parts.append(rest.buffer(-SLIVER, join_style="mitre").buffer(SLIVER, join_style="mitre"))  # no slivers
         parts += [shape.intersection(m) for m in own]
-    poly = unary_union(parts)
+    # closed: the parts touch along lines (own mouths against the rest), which must not leave cracks
+    poly = unary_union(parts).buffer(SLIVER, join_style="mitre").buffer(-SLIVER, join_style="mitre")
     # cut away what lies behind the entry edge and beyond the exit edge: the edges' own segments are there
     for p, sign in ((entry, -1.0), (exit_pose, 1.0)):
         c, s = math.cos(p.h), math.sin(p.h)
