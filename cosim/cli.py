@@ -54,6 +54,7 @@ def _run(args: argparse.Namespace) -> int:
             fallback=args.fallback,
             force=args.force,
             plot=not args.no_plot,
+            all_steps=args.all_steps,
         )
     )
 
@@ -174,6 +175,9 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     r.add_argument("--force", action="store_true", help="replace an earlier run in --out")
     r.add_argument("--no-plot", action="store_true",
                    help="skip trajectories.png (about a third of a short run's CPU); cosim plot RUN draws it later")
+    r.add_argument("--all-steps", action="store_true",
+                   help="run all --steps even when every AV is at its goal (AVs leave at their road's end): "
+                        "fixed-length runs whose traffic compares across controllers")
     r.add_argument(
         "--fallback",
         choices=["brake", "sumo"],

@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from shapely.geometry import LineString, Polygon
+from shapely.geometry import LineString, MultiPolygon, Polygon
 from shapely.ops import unary_union
 
 from cosim.core.dynamics import VehicleParams
@@ -56,6 +56,10 @@ SEGMENT_LENGTH = 50.0
 """Default length [m] of the pieces an edge is cut into."""
 UNMARKED_VERSION = "1"
 """Part of the cache key of :func:`unmarked_net`: changes with the rewrite's rules."""
+SLIVER = 0.01
+"""Half the width [m] below which a strip of a cut polygon is a numerical sliver, dropped."""
+SLIVER_AREA = 1.0
+"""Holes [m²] smaller than this in the union of routes' segments are gaps between polygons, filled."""
 PEDESTRIAN_ONLY = "pedestrian"
 """``allow`` of a sidewalk lane: left out of the merged lane's width."""
 
@@ -188,6 +192,92 @@ class RoadGraph:
         poly = Polygon(pts)
         return poly if poly.is_valid else poly.buffer(0)
 
+    def mouth(self, edge: str, at_end: bool, depth: float, side: float = 0.0) -> Polygon:
+        """The band of ``edge`` from its end ``depth`` [m] on (``at_end``), or up to its start.
+
+        ``side`` [m] wider on each side than the edge.
+        """
+        line = self.centre_line(edge)
+        p = line.coords[-1] if at_end else line.coords[0]
+        h = _heading(line, at_end)
+        c, s = math.cos(h), math.sin(h)
+        w = self.edge_width(edge) / 2 + side
+        d0, d1 = (0.0, depth) if at_end else (-depth, 0.0)
+        return Polygon([(p[0] + c * d + k * s * w, p[1] + s * d - k * c * w)
+                        for d, k in ((d0, -1), (d1, -1), (d1, 1), (d0, 1))])  # fmt: skip
+
+    def mouths(self, a: str, b: str, depth: float) -> list[Polygon]:
+        """The other edges' ends at the junction from ``a`` to ``b``, each ``depth`` [m] into the junction.
+
+        An incoming edge's band from its end forward, an outgoing one's from its start back, ``depth``
+        wider on each side (the junction's rounded corners between two arms): the places where the
+        other approaches' vehicles wait to enter and where they leave.
+        """
+        node = self.net.getEdge(a).getToNode()
+        ends = [(e, True) for e in node.getIncoming()] + [(e, False) for e in node.getOutgoing()]
+        return [self.mouth(e.getID(), at_end, depth, depth) for e, at_end in ends
+                if e.getID() not in (a, b) and not e.isSpecial()]
+
+    def fringe(self) -> tuple[list[str], list[str]]:
+        """The edges where vehicles enter the network and those where they leave it.
+
+        The fringe nodes are the dead ends (one neighbour), or without any the nodes on the convex hull of
+        all nodes (a grid's outer ring); entries lead from a fringe node inwards, exits to one.
+        """
+        from shapely.geometry import MultiPoint, Point
+
+        nodes = self.net.getNodes()
+
+        def neighbours(node: Any) -> set[str]:
+            return ({e.getFromNode().getID() for e in node.getIncoming()}
+                    | {e.getToNode().getID() for e in node.getOutgoing()})  # fmt: skip
+
+        fringe = {n.getID() for n in nodes if len(neighbours(n)) <= 1}
+        if not fringe:
+            hull = MultiPoint([n.getCoord()[:2] for n in nodes]).convex_hull.exterior
+            fringe = {n.getID() for n in nodes if hull.distance(Point(n.getCoord()[:2])) < 1.0}
+        edges = self.net.getEdges(withInternal=False)
+        entries = sorted(e.getID() for e in edges
+                         if e.getFromNode().getID() in fringe and e.getToNode().getID() not in fringe)  # fmt: skip
+        exits = sorted(e.getID() for e in edges
+                       if e.getToNode().getID() in fringe and e.getFromNode().getID() not in fringe)  # fmt: skip
+        return entries, exits
+
+    def spread_routes(self, first: tuple[str, ...], n: int) -> list[tuple[str, str]]:
+        """``n`` AVs' (from, to): the first drives ``first``, the others enter at other fringe edges.
+
+        The other entries in order of their bearing round the network's centre from the first's, taken
+        evenly spaced; each AV takes, of the exits it reaches by a route at least half as long (in edges)
+        as its longest, the k-th by turn (the heading change from its entry edge to the exit edge, right
+        first): the AVs come from different approaches and make different movements. With fewer entries
+        than AVs, entries repeat (the AVs queue on them).
+        """
+        entries, exits = self.fringe()
+        pts = np.array([n.getCoord()[:2] for n in self.net.getNodes()])
+        cx, cy = pts.mean(axis=0)
+
+        def bearing(e: str) -> float:
+            x, y = self.centre_line(e).coords[0]
+            return math.atan2(y - cy, x - cx)
+
+        b0 = bearing(first[0])
+        others = sorted((e for e in entries if e != first[0]), key=lambda e: ((bearing(e) - b0) % (2 * math.pi), e))
+        others = others or [first[0]]
+        out = [(first[0], first[-1])]
+        for k in range(1, n):
+            a = others[(k * len(others)) // n % len(others)]
+            h_in = _heading(self.centre_line(a), True)
+            back = self.net.getEdge(a).getFromNode().getID()  # a U-turn back to the entry's own arm
+            routes = {b: self.route(a, b) for b in exits if self.net.getEdge(b).getToNode().getID() != back}
+            routes = {b: r for b, r in routes.items() if r is not None}
+            if not routes:
+                raise ValueError(f"edge {a!r}: no exit of the network is reachable from it")
+            longest = max(len(r) for r in routes.values())
+            far = [b for b, r in routes.items() if 2 * len(r) >= longest]
+            turn = sorted(far, key=lambda b: (_wrap(_heading(self.centre_line(b), False) - h_in), b))
+            out.append((a, turn[k % len(turn)]))
+        return out
+
     def junction_id(self, a: str) -> str:
         """The id of the junction at the end of edge ``a``."""
         return self.net.getEdge(a).getToNode().getID()
@@ -217,6 +307,11 @@ def _clean(pts: list) -> LineString:
     if len(out) < 2:
         out.append((out[0][0] + 1e-3, out[0][1]))
     return LineString(out)
+
+
+def _wrap(a: float) -> float:
+    """An angle in [-pi, pi) [rad]."""
+    return (a + math.pi) % (2 * math.pi) - math.pi
 
 
 def _heading(line: LineString, at_end: bool) -> float:
@@ -259,7 +354,7 @@ def route_segments(
         if i > 0:
             prev, nxt = out[-1], pieces[i][0]
             add(_junction_segment(graph, route[i - 1], edge, prev.exit_pose, nxt.entry, prev.exit_width,
-                                  nxt.exit_width))  # fmt: skip
+                                  nxt.exit_width, vehicle))  # fmt: skip
             # the edge's first piece starts where the junction ends: the same pose object
             pieces[i][0] = replace(nxt, entry=out[-1].exit_pose)
         for s in pieces[i]:
@@ -268,9 +363,13 @@ def route_segments(
 
 
 def _junction_segment(
-    graph: RoadGraph, a: str, b: str, entry: Pose, exit_pose: Pose, w_in: float, w_out: float
+    graph: RoadGraph, a: str, b: str, entry: Pose, exit_pose: Pose, w_in: float, w_out: float,
+    vehicle: VehicleParams = AV_PARAMS,
 ) -> Segment:
-    """The crossing from edge ``a`` onto edge ``b``: junction shape plus the internal lanes' band."""
+    """The crossing from edge ``a`` onto edge ``b``: junction shape plus the internal lanes' band.
+
+    The other edges' mouths (:meth:`RoadGraph.mouths`, one ``vehicle`` length deep) are left out.
+    """
     pts = [(entry.x, entry.y)]
     for lane in graph.via(a, b):
         pts += [tuple(map(float, p[:2])) for p in lane.getShape()]
@@ -288,8 +387,15 @@ def _junction_segment(
         parts.append(Polygon(corners))
     shape = graph.junction_shape(a)
     if shape is not None:
-        parts.append(shape)
-    poly = unary_union(parts)
+        # the junction without the other approaches' mouths (their waiting and leaving places), so the
+        # AV is in its exit edge's band before it leaves the polygon; its own mouths and path band stay
+        d = vehicle.length
+        own = [graph.mouth(a, True, d), graph.mouth(b, False, d)]
+        rest = shape.difference(unary_union(graph.mouths(a, b, d)))
+        parts.append(rest.buffer(-SLIVER, join_style="mitre").buffer(SLIVER, join_style="mitre"))  # no slivers
+        parts += [shape.intersection(m) for m in own]
+    # closed: the parts touch along lines (own mouths against the rest), which must not leave cracks
+    poly = unary_union(parts).buffer(SLIVER, join_style="mitre").buffer(-SLIVER, join_style="mitre")
     # cut away what lies behind the entry edge and beyond the exit edge: the edges' own segments are there
     for p, sign in ((entry, -1.0), (exit_pose, 1.0)):
         c, s = math.cos(p.h), math.sin(p.h)
@@ -412,7 +518,27 @@ def sumo_network(
         prebuilt=BuiltNetwork(Path(net_file), (), lateral_resolution),
         graph=graph,
         random_trips=random_trips,
+        segment_length=segment_length,
     )
+
+
+def with_av_routes(net: Network, routes: dict[str, list[str]], vehicle: VehicleParams = AV_PARAMS) -> Network:
+    """``net`` with AVs' own routes (AV id → edges, consecutive): each cut into its own segments.
+
+    The network's boundary becomes every route's segments together; AVs not in ``routes`` keep
+    ``net.segments``. ``ValueError`` naming the edge if an edge is narrower than the AV plus its margins.
+    """
+    if not routes:
+        return net
+    length = net.segment_length or SEGMENT_LENGTH
+    segs = {a: route_segments(net.graph, list(r), length, vehicle) for a, r in routes.items()}
+    parts = [net.boundary] + [s.polygon for ss in segs.values() for s in ss]
+    union = unary_union(parts).buffer(1e-6)
+    # slivers between neighbouring polygons filled; blocks that routes ring stay holes (no road there)
+    polys = [Polygon(g.exterior, [h for h in g.interiors if Polygon(h).area > SLIVER_AREA])
+             for g in getattr(union, "geoms", [union])]
+    boundary = polys[0] if len(polys) == 1 else MultiPolygon(polys)
+    return replace(net, boundary=boundary, av_routes={a: tuple(r) for a, r in routes.items()}, av_segments=segs)
 
 
 @functools.cache
@@ -526,4 +652,5 @@ def sumo_from_table(r: TableReader, name: str, description: str, base: Path, veh
         raise UserError(f"{r.source}: [network]: the AV's route: {e} (needs {need:g} m)") from None
 
 
-__all__ = ["RandomTrips", "RoadGraph", "random_trip_lines", "route_segments", "sumo_network", "unmarked_net"]
+__all__ = ["RandomTrips", "RoadGraph", "random_trip_lines", "route_segments", "sumo_network", "unmarked_net",
+           "with_av_routes"]

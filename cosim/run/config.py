@@ -53,6 +53,8 @@ class RunConfig:
     """Replay: a truncated ``bus.log`` replays its complete steps instead of stopping with an error."""
     plot: bool = True
     """Draw ``trajectories.png`` at the end (a study's thousands of runs may skip it: ``cosim plot`` later)."""
+    all_steps: bool = False
+    """Run every one of the steps (the time limit) even when every AV is at its goal (fixed-length runs)."""
 
 
 def check(cfg: RunConfig) -> None:

@@ -78,15 +78,27 @@ def plan(cfg: RunConfig) -> Plan:
         note = {"from": str(run_dir.resolve()), "partial": not scan.complete(), "steps": steps,
                 **({} if scan.complete() else {"problem": scan.problem, "last_complete_step": scan.last_step})}
         cfg = replace(cfg, seed=old["seed"], steps=steps, controller=f"replay:{old['controller']}",
-                      run_id=old["run_id"], authority=False)
+                      run_id=old["run_id"], authority=False, all_steps=old.get("all_steps", False))
         text = old.get("scenario_toml")
     else:
         scen = load_scenario(cfg.scenario, networks.names())
         text = setup.read_text(scen.source)
     configmod.check(cfg)
-    net = networks.resolve(scen.network, scen.source)
+    net = setup.with_av_routes(scen, networks.resolve(scen.network, scen.source))
     validate(scen, net)
     return Plan(cfg, scen, net, text, replay, note)
+
+
+def _drawn_segments(net: Any, avs: dict) -> list:
+    """The segments of every AV's route, each once (trajectories.png)."""
+    out, seen = [], set()
+    for a in avs or [None]:
+        for seg in net.segments_of(a) if a is not None else net.segments:
+            key = seg.polygon.wkb
+            if key not in seen:
+                seen.add(key)
+                out.append(seg)
+    return out
 
 
 def _clear(out: Path) -> None:
@@ -150,13 +162,13 @@ def run(cfg: RunConfig) -> dict:
                 if live:
                     _start_controllers(cfg, scen, run_id, seed, bus_cfg, endpoints, tokens, out, avs, procs, source)
                 rec.event("start", 0, sim.time(), run_id=run_id, avs=list(avs))
-                junctions = JunctionMetrics(net.segments, list(avs))
+                junctions = JunctionMetrics({a: net.segments_of(a) for a in avs})
                 observer = Observer(net, area, goals, vehicle_spec(scen.vehicle), run_id, dt)
                 clock = Clock(sim=sim, rec=rec, source=source, avs=avs, view=view, observer=observer, goals=goals,
                               collisions=collisions, backlog=Backlog(rec, warn), rng=rng,
                               noise=np.asarray(scen.process_noise, dtype=float), dt=dt, fallback=cfg.fallback,
                               mismatch=mismatch, junctions=junctions)
-                clock.loop(steps, procs)
+                clock.loop(steps, procs, cfg.all_steps)
             except KeyboardInterrupt:
                 status = "interrupted"
                 rec.event("interrupted", _step(clock), _step(clock) * dt)
@@ -181,7 +193,7 @@ def run(cfg: RunConfig) -> dict:
                         scenario=scen.name, controller=cfg.controller, seed=seed, run_id=run_id, dt=dt,
                         recorded=clock.recorded if clock else 0, wall=time.perf_counter() - t_wall,
                         status=status, error=error, avs=list(avs.values()), goals=goals,
-                        n_segments=len(net.segments), humans=len(view.humans_seen) if view else 0,
+                        humans=len(view.humans_seen) if view else 0,
                         collisions=collisions, source=source, timings=clock.timings if clock else Timings(),
                         junctions=clock.junctions if clock else None,
                     )
@@ -194,7 +206,8 @@ def run(cfg: RunConfig) -> dict:
         try:
             if cfg.plot:
                 spots = list(net.lot.spots) if net.lot else []
-                plot_trajectories(out, net.boundary, spots, list(net.segments), list(avs), network_background(net))
+                plot_trajectories(out, net.boundary, spots, _drawn_segments(net, avs), list(avs),
+                                  network_background(net))
         except Exception as e:  # a plot must never cost the run its data
             print(f"cosim: could not draw trajectories.png: {e}", file=sys.stderr)
     if user_error is not None:
