@@ -1,0 +1,86 @@
+"""The users' roads study (studies/user-roads.toml): each scenario variant parses, builds and runs."""
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import tomllib
+
+import networks
+from cosim import scenario
+from cosim.core.dynamics import VehicleParams
+from cosim.study import spec
+from networks.segmenter import LATERAL_MARGIN
+
+ROOT = Path(__file__).resolve().parents[1]
+STUDY = ROOT / "studies" / "user-roads.toml"
+BUILTIN_CURVE_RADIUS = 80.0
+"""Radius of the built-in ``unmarked-curve``'s bends [m]."""
+
+
+def variants(tmp_path: Path) -> dict[str, Path]:
+    """Write each aif cell's scenario variant as the study runs it; name → file."""
+    st = spec.load(STUDY)
+    out = {}
+    for cell in st.cells():
+        if cell.controller == "aif":
+            p = tmp_path / f"{cell.variant}.toml"
+            p.write_text(spec.derived_scenario(cell, str(STUDY)))
+            out[cell.scenario] = p
+    return out
+
+
+def test_the_study_has_four_user_roads_with_aif_and_the_sumo_baseline():
+    st = spec.load(STUDY)
+    assert set(st.controllers) == {"aif", "sumo"}
+    assert len(st.scenarios) == 4 and len(st.cells()) == 8
+    for s in st.scenarios:
+        raw = tomllib.loads(st.files[s].read_text())
+        assert raw["network"]["kind"] == "road", s  # a [network] table, not a built-in name
+
+
+def test_each_user_road_parses_and_builds_with_netconvert(tmp_path):
+    car = VehicleParams()
+    files = variants(tmp_path)
+    nets = {}
+    for name, path in files.items():
+        scen = scenario.load(path, networks.names())
+        assert isinstance(scen.network, dict) and scen.network["kind"] == "road"
+        net = networks.resolve(scen.network, scen.source)
+        built = net.build(tmp_path / "cache")
+        assert built.net_file.is_file() and built.net_file.stat().st_size > 0
+        assert "east" in net.flows_from_to
+        for a, b in zip(net.segments, net.segments[1:], strict=False):
+            assert a.exit_pose == b.entry
+        nets[name] = (scen, net)
+    layouts = {n: s.network.get("layout", "two-lane") for n, (s, _) in nets.items()}
+    assert "shared" in layouts.values()
+    assert all("west" in net.flows_from_to for _, net in nets.values())  # oncoming traffic everywhere
+    bands = {n: min(seg.exit_width for seg in net.segments) for n, (_, net) in nets.items()}
+    narrowest = car.width + 2 * LATERAL_MARGIN
+    assert min(bands.values()) == pytest.approx(narrowest)  # as narrow as the validation allows
+    assert max(bands.values()) > 6.0  # wider than the built-ins' 6 m lane
+    radii = [1 / abs(k) for s, _ in nets.values() for _, k in s.network["pieces"] if k]
+    assert min(radii) < BUILTIN_CURVE_RADIUS / 1.5
+    types = {f.type for s, _ in nets.values() for f in s.flows}
+    assert {"car", "truck", "motorcycle", "bicycle"} <= types
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["user-s-curve", "user-shared", "user-narrow", "user-wide"])
+def test_each_user_road_runs_with_libsumo(tmp_path, name):
+    path = variants(tmp_path)[name]
+    out = tmp_path / "out"
+    r = subprocess.run(
+        [sys.executable, "-m", "cosim", "run", str(path), "--controller", "sumo", "--seed", "1", "--steps", "150",
+         "--no-plot", "--out", str(out)],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    s = json.loads((out / "summary.json").read_text())
+    assert s["steps"] == 150 and s["fallback_steps"] == 0
+    assert s["segments_total"] == len(networks.resolve(tomllib.loads(path.read_text())["network"], str(path)).segments)
+    assert s["segments_completed"] >= 1 and math.isfinite(s["av_speed_mps"]) and s["av_speed_mps"] > 1.0
