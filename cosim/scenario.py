@@ -359,6 +359,11 @@ def _plant(r: _Reader, d: dict, where: str, base: Mismatch, vehicle: VehiclePara
         out["drag"] = v
     return Mismatch(**out)
 
+
+END_OVERLAP = 1e-3
+"""How far the open ends' boxes reach back into the road, more than float error in their union [m]."""
+
+
 def drivable(net: Any) -> Any:
     """Where a footprint is not a wall contact: the lot, or the road with its open ends.
 
@@ -372,7 +377,10 @@ def drivable(net: Any) -> Any:
     ends = []
     for pose, sign in ((net.segments[-1].exit_pose, 1.0), (net.segments[0].entry, -1.0)):
         c, s = math.cos(pose.h), math.sin(pose.h)
-        ends.append(vehicle_polygon(pose.x + sign * 15 * c, pose.y + sign * 15 * s, pose.h, 30.0, 60.0))
+        # reaching END_OVERLAP into the road: a box ending on the road's end edge leaves float slivers (a
+        # notch a footprint crossing the end "touches") where that edge is not axis-aligned
+        m = 15 - END_OVERLAP / 2
+        ends.append(vehicle_polygon(pose.x + sign * m * c, pose.y + sign * m * s, pose.h, 30.0 + END_OVERLAP, 60.0))
     return net.boundary.union(ends[0]).union(ends[1])
 
 

@@ -84,3 +84,21 @@ def test_each_user_road_runs_with_libsumo(tmp_path, name):
     assert s["steps"] == 150 and s["fallback_steps"] == 0
     assert s["segments_total"] == len(networks.resolve(tomllib.loads(path.read_text())["network"], str(path)).segments)
     assert s["segments_completed"] >= 1 and math.isfinite(s["av_speed_mps"]) and s["av_speed_mps"] > 1.0
+
+
+def test_a_footprint_crossing_a_slanted_road_end_touches_no_boundary():
+    from cosim.scenario import drivable
+    from networks.geometry import vehicle_polygon
+
+    path = ROOT / "studies" / "roads" / "user-wide.toml"
+    net = networks.resolve(tomllib.loads(path.read_text())["network"], str(path))
+    end = net.segments[-1].exit_pose
+    assert abs(math.sin(end.h)) > 0.1  # the road ends at a slant
+    area = drivable(net)
+    car = VehicleParams()
+    c, s = math.cos(end.h), math.sin(end.h)
+    for ahead in (-3.0, -1.0, 0.0, 1.0, 3.0):  # the AV's centre that far past the exit, in its lane's middle
+        fp = vehicle_polygon(end.x + ahead * c, end.y + ahead * s, end.h, car.length, car.width)
+        assert area.contains(fp), ahead
+    off = vehicle_polygon(end.x - 10 * c + 8 * s, end.y - 10 * s - 8 * c, end.h, car.length, car.width)
+    assert not area.contains(off)  # beside the lane before the end: outside
