@@ -7,6 +7,7 @@ import math
 from typing import TYPE_CHECKING
 
 import numpy as np
+from numba import njit
 
 if TYPE_CHECKING:
     from controllers.preference.scene import Scene
@@ -99,19 +100,148 @@ def chain_nearest(
 
     The distance is positive on the left of the nearest edge (inside a counter-clockwise polygon).
     """
-    e = cb - ca
-    el2 = np.maximum(e[:, 0] ** 2 + e[:, 1] ** 2, 1e-12)
-    dx, dy = px[..., None] - ca[:, 0], py[..., None] - ca[:, 1]
-    t = np.clip((dx * e[:, 0] + dy * e[:, 1]) / el2, 0.0, 1.0)
-    rx, ry = dx - t * e[:, 0], dy - t * e[:, 1]
-    d2 = rx * rx + ry * ry
-    j = np.argmin(d2, -1)[..., None]
-    qx = np.take_along_axis(ca[:, 0] + t * e[:, 0], j, -1)[..., 0]
-    qy = np.take_along_axis(ca[:, 1] + t * e[:, 1], j, -1)[..., 0]
-    ex, ey = e[j[..., 0], 0], e[j[..., 0], 1]
-    side = ex * (py - qy) - ey * (px - qx)  # > 0: left of the edge (inside of a CCW polygon)
-    dist = np.sqrt(np.take_along_axis(d2, j, -1)[..., 0])
-    return qx, qy, np.where(side >= 0, dist, -dist)
+    px, py = np.broadcast_arrays(np.asarray(px, dtype=float), np.asarray(py, dtype=float))
+    out = np.empty((3, px.size))
+    _chain_nearest(np.ascontiguousarray(px).ravel(), np.ascontiguousarray(py).ravel(), _chain(ca), _chain(cb),
+                   out)
+    return out[0].reshape(px.shape), out[1].reshape(px.shape), out[2].reshape(px.shape)
+
+
+def _chain(c: np.ndarray) -> np.ndarray:
+    """Edge points ``[m, 2]`` as a C-contiguous float64 array for a compiled loop (a view where they are one)."""
+    return np.ascontiguousarray(c, dtype=float)
+
+
+@njit(cache=True)
+def chain_table(ca, cb):  # pragma: no cover
+    """A polyline's edges ``ca → cb`` ``[m, 2]`` as ``[m, 9]`` rows for :func:`nearest_in`, compiled.
+
+    Per edge its start ``(ax, ay)``, its vector ``(ex, ey) = b - a``, ``max(|e|², 1e-12)`` (numpy's
+    operations) and its bounding box ``(x_lo, x_hi, y_lo, y_hi)``.
+    """
+    tab = np.empty((ca.shape[0], 9))
+    for i in range(ca.shape[0]):
+        e0, e1 = cb[i, 0] - ca[i, 0], cb[i, 1] - ca[i, 1]
+        el2 = e0 ** 2 + e1 ** 2
+        tab[i, 0], tab[i, 1], tab[i, 2], tab[i, 3] = ca[i, 0], ca[i, 1], e0, e1
+        tab[i, 4] = el2 if el2 >= 1e-12 or math.isnan(el2) else 1e-12
+        tab[i, 5], tab[i, 6] = min(ca[i, 0], cb[i, 0]), max(ca[i, 0], cb[i, 0])
+        tab[i, 7], tab[i, 8] = min(ca[i, 1], cb[i, 1]), max(ca[i, 1], cb[i, 1])
+    return tab
+
+
+@njit(cache=True, inline="always")
+def _edge_d2(px, py, tab, i):  # pragma: no cover
+    """Squared distance of ``(px, py)`` to edge ``i`` of a :func:`chain_table`, and its ``t``.
+
+    As numpy computes them: ``t = clip((d·e) / el², 0, 1)`` (the division only where it is not clipped),
+    ``d2 = |d - t e|²``.
+    """
+    dx, dy = px - tab[i, 0], py - tab[i, 1]
+    e0, e1, el2 = tab[i, 2], tab[i, 3], tab[i, 4]
+    dot = dx * e0 + dy * e1
+    if dot <= 0.0:
+        t = 0.0
+    elif dot >= el2:
+        t = 1.0
+    elif dot == dot:
+        t = dot / el2
+    else:
+        t = dot  # NaN, kept as numpy's clip keeps it
+    rx, ry = dx - t * e0, dy - t * e1
+    return rx * rx + ry * ry, t
+
+
+_PRUNE_EDGES = 4
+"""Polylines of more edges skip the edges whose bounding box is farther than the best one so far."""
+
+
+@njit(cache=True)
+def nearest_in(px, py, tab, guess):  # pragma: no cover
+    """:func:`chain_nearest` of one point on :func:`chain_table` rows: ``(qx, qy, signed distance, edge)``.
+
+    The distance is ``sqrt`` of :func:`nearest_d2`'s, negative where its side is not ``>= 0``.
+    """
+    qx, qy, d2, side, j = nearest_d2(px, py, tab, guess)
+    dist = math.sqrt(d2)
+    return qx, qy, (dist if side >= 0 else -dist), j
+
+
+@njit(cache=True, inline="always")
+def nearest_d2(px, py, tab, guess):  # pragma: no cover
+    """The nearest point of a polyline (:func:`chain_table` rows) to one point: ``(qx, qy, d2, side, edge)``.
+
+    numpy's result (:func:`chain_nearest`): the first edge of the smallest squared distance ``d2`` (the first
+    NaN if any), its point, and the side ``e × (p - q)`` (``>= 0``: on the left). Edge ``guess`` is tried
+    first; on longer polylines an edge whose bounding box is farther (with a margin far above rounding)
+    cannot be the nearest and is skipped. ``tests/test_compiled.py``.
+    """
+    m = tab.shape[0]
+    if m <= _PRUNE_EDGES:  # every edge in order: the first smallest
+        j, best, tj, nan = 0, np.inf, 0.0, False
+        for i in range(m):
+            d2, t = _edge_d2(px, py, tab, i)
+            if d2 < best:
+                j, best, tj = i, d2, t
+            nan = nan or d2 != d2
+    else:
+        j = guess if 0 <= guess < m else 0
+        best, tj = _edge_d2(px, py, tab, j)
+        nan = best != best
+        for i in range(m):
+            if i == j or nan:
+                continue
+            bx = max(max(tab[i, 5] - px, px - tab[i, 6]), 0.0)
+            by = max(max(tab[i, 7] - py, py - tab[i, 8]), 0.0)
+            if bx * bx + by * by > best * (1.0 + 1e-6) + 1e-6:
+                continue
+            d2, t = _edge_d2(px, py, tab, i)
+            if d2 < best or (d2 == best and i < j):
+                j, best, tj = i, d2, t
+            elif d2 != d2:
+                nan = True
+    if nan:  # numpy's argmin: the first NaN
+        for i in range(m):
+            d2, t = _edge_d2(px, py, tab, i)
+            if d2 != d2:
+                j, best, tj = i, d2, t
+                break
+    e0, e1 = tab[j, 2], tab[j, 3]
+    qx, qy = tab[j, 0] + tj * e0, tab[j, 1] + tj * e1
+    side = e0 * (py - qy) - e1 * (px - qx)  # > 0: left of the edge (inside of a CCW polygon)
+    return qx, qy, best, side, j
+
+
+@njit(cache=True)
+def _chain_nearest(px, py, ca, cb, out):  # pragma: no cover
+    """:func:`chain_nearest` of points ``[N]`` into ``out`` ``[3, N]``, compiled (:func:`nearest_in`)."""
+    tab, j = chain_table(ca, cb), 0
+    for k in range(px.shape[0]):
+        out[0, k], out[1, k], out[2, k], j = nearest_in(px[k], py[k], tab, j)
+
+
+@njit(cache=True)
+def frame_one(px, py, lt, rt):  # pragma: no cover
+    """:func:`road_frame` of one point on the walls' :func:`chain_table` rows, compiled.
+
+    ``(cx, cy, nx, ny, lat, half)`` in numpy's operations.
+    """
+    lx, ly, _, _ = nearest_in(px, py, lt, 0)
+    rx, ry, _, _ = nearest_in(px, py, rt, 0)
+    wx, wy = lx - rx, ly - ry
+    w = np.hypot(wx, wy)
+    w = w if w >= 1e-9 or math.isnan(w) else 1e-9
+    nx, ny = wx / w, wy / w
+    cx, cy = 0.5 * (lx + rx), 0.5 * (ly + ry)
+    return cx, cy, nx, ny, (px - cx) * nx + (py - cy) * ny, 0.5 * w
+
+
+@njit(cache=True)
+def _road_frame(px, py, la, lb, ra, rb, out):  # pragma: no cover
+    """:func:`road_frame` of points ``[N]`` into ``out`` ``[6, N]``, compiled (:func:`frame_one`)."""
+    lt, rt = chain_table(la, lb), chain_table(ra, rb)
+    for k in range(px.shape[0]):
+        out[0, k], out[1, k], out[2, k], out[3, k], out[4, k], out[5, k] = frame_one(px[k], py[k], lt, rt)
 
 
 def road_frame(
@@ -120,17 +250,15 @@ def road_frame(
     """Local road frame at points ``[...]`` from the walls (requires ``scene.walls``).
 
     Returns the centre ``(cx, cy)``, the unit left normal ``(nx, ny)`` (the road's heading is
-    ``atan2(-nx, ny)``), the lateral offset from the centre [m] and the half width [m].
+    ``atan2(-nx, ny)``), the lateral offset from the centre [m] and the half width [m]: from the nearest
+    points on the left and the right wall (:func:`chain_nearest`), the centre half-way, the normal along
+    the right-to-left chord.
     """
-    la, lb, ra, rb = scene.walls
-    lx, ly, _ = chain_nearest(px, py, la, lb)
-    rx, ry, _ = chain_nearest(px, py, ra, rb)
-    wx, wy = lx - rx, ly - ry
-    w = np.maximum(np.hypot(wx, wy), 1e-9)
-    nx, ny = wx / w, wy / w
-    cx, cy = 0.5 * (lx + rx), 0.5 * (ly + ry)
-    lat = (px - cx) * nx + (py - cy) * ny
-    return cx, cy, nx, ny, lat, 0.5 * w
+    px, py = np.broadcast_arrays(np.asarray(px, dtype=float), np.asarray(py, dtype=float))
+    out = np.empty((6, px.size))
+    _road_frame(np.ascontiguousarray(px).ravel(), np.ascontiguousarray(py).ravel(),
+                *(_chain(w) for w in scene.walls), out)
+    return tuple(q.reshape(px.shape) for q in out)
 
 
 def boundary_edges(verts: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
