@@ -379,6 +379,11 @@ def _plant(r: _Reader, d: dict, where: str, base: Mismatch, vehicle: VehiclePara
         out["drag"] = v
     return Mismatch(**out)
 
+
+END_OVERLAP = 1e-3
+"""How far the open ends' boxes reach back into the road, more than float error in their union [m]."""
+
+
 def drivable(net: Any) -> Any:
     """Where a footprint is not a wall contact: the lot, or the road with its open ends.
 
@@ -393,7 +398,11 @@ def drivable(net: Any) -> Any:
     for segs in (net.segments, *getattr(net, "av_segments", {}).values()):  # each route's open ends
         for pose, sign in ((segs[-1].exit_pose, 1.0), (segs[0].entry, -1.0)):
             c, s = math.cos(pose.h), math.sin(pose.h)
-            area = area.union(vehicle_polygon(pose.x + sign * 15 * c, pose.y + sign * 15 * s, pose.h, 30.0, 60.0))
+            # reaching END_OVERLAP into the road: a box ending on the road's end edge leaves float slivers (a
+            # notch a footprint crossing the end "touches") where that edge is not axis-aligned
+            m = 15 - END_OVERLAP / 2
+            area = area.union(vehicle_polygon(pose.x + sign * m * c, pose.y + sign * m * s, pose.h,
+                                              30.0 + END_OVERLAP, 60.0))
     return area
 
 
