@@ -239,8 +239,9 @@ def test_an_episode_whose_controller_crashes_is_recorded_failed_and_the_study_go
 
 @pytest.mark.slow
 def test_ctrl_c_stops_cleanly_and_the_next_call_resumes(tmp_path):
+    # episodes long enough (400 steps, seconds each) that the second one is running when the signal comes
     body = ('name = "resume"\nscenarios = ["parking-6x4"]\ncontrollers = ["reference"]\n'
-            "seeds = { first = 1, count = 3 }\n[episode]\nsteps = 40\ntimeout_s = 300\nretries = 0\n")
+            "seeds = { first = 1, count = 3 }\n[episode]\nsteps = 400\ntimeout_s = 300\nretries = 0\n")
     f, out = study_file(tmp_path, body), tmp_path / "out"
     p = subprocess.Popen([sys.executable, "-m", "cosim", "study", str(f), "--out", str(out), "--workers", "1",
                           "--no-progress"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV)

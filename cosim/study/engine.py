@@ -15,7 +15,9 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import signal
 import sys
+import threading
 import time
 import uuid
 from dataclasses import dataclass
@@ -223,8 +225,12 @@ class Engine:
         pending = [(ep, 1) for ep in todo]
         flight: dict = {}
         failed = 0
+        # Ctrl-C sets a flag the loop checks between waits (at most a second apart): a KeyboardInterrupt
+        # raised inside Ray's own calls can leave its task bookkeeping half done
+        interrupted = threading.Event()
+        previous = signal.signal(signal.SIGINT, lambda *_: interrupted.set())
         try:
-            while pending or flight:
+            while (pending or flight) and not interrupted.is_set():
                 while pending and len(flight) < workers:
                     ep, attempt = pending.pop(0)
                     t = self.task(ep, attempt)
@@ -248,6 +254,8 @@ class Engine:
                         bar.note(f"cosim study: {ep.key} failed after {attempt} attempt(s): {err}")
                     else:
                         pending.insert(0, (ep, attempt + 1))
+            if interrupted.is_set():
+                raise KeyboardInterrupt
         except KeyboardInterrupt:
             bar.close()
             print(f"cosim study: stopping {len(flight)} running episode(s); run the same command to resume",
@@ -259,6 +267,7 @@ class Engine:
                 ray.cancel(ref, force=True)
             return 130
         finally:
+            signal.signal(signal.SIGINT, previous)
             bar.close()
             ray.shutdown()
         done = len(todo) - failed
