@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from controllers.aif import AIFConfig, AIFController
-from controllers.aif.behaviour import STAGING, Distances, SpotBehaviour, turn_radius
+from controllers.aif.behaviour import STAGING, Distances, SpotBehaviour, turn_radius, turn_slip
 from controllers.aif.controller import PeriodMismatch
 from controllers.mpc import MPPIController
 from controllers.place import spot_place
@@ -19,15 +19,17 @@ from controllers.preference import PreferenceConfig, Scene, in_spot, reward
 from controllers.testing import GoalSeekingPredictor, make_observation
 from cosim import scenario
 from cosim.core.bus import Observation, decode
-from cosim.core.dynamics import VehicleParams, make_state
+from cosim.core.dynamics import VehicleParams, make_state, step_one
 from cosim.core.errors import UserError
 from cosim.recorder import read_bus_log
-from networks.geometry import lot_place, parked, parking_lot
+from networks.geometry import lot_place, parked, parking_lot, vehicle_polygon
 
 P = VehicleParams()
 BUILT_IN = parking_lot("built-in", 3)
 NARROW = parking_lot("narrow", 4, spot_width=2.5, spot_depth=5.0, aisle_width=7.0)
 WIDE = parking_lot("wide", 3, spot_width=4.0, spot_depth=8.0, aisle_width=20.0)
+BUILT_IN_10x6 = parking_lot("parking-10x6", 5)
+"""parking-10x6's geometry (networks/__init__.py)."""
 
 
 def _obs(lot, ego, spot="B1", direction="either", dt=0.1):
@@ -43,14 +45,24 @@ def test_the_place_is_read_from_the_observation(lot):
 
 def test_distances_change_with_the_lot():
     cfg = AIFConfig()
-    r = turn_radius(P.wheelbase, P.max_steer)
+    r, b = turn_radius(P.wheelbase, P.max_steer), turn_slip(P.max_steer)
     d = {lot.name: Distances.of(cfg, spot_place(_obs(lot, make_state(4.0, lot.aisle_y, 0.0, 0.0))), P.length,
-                                P.width, r) for lot in (BUILT_IN, NARROW, WIDE)}
+                                P.width, r, b) for lot in (BUILT_IN, NARROW, WIDE)}
     # the built-in lot keeps the fitted values exactly; the turn-in pose a turning radius beyond the staging
-    # pose's 3.25 m out of the mouth, or the aisle's far side (the 7 m aisle: 7 - 0.9 - 0.6)
-    assert d["built-in"] == Distances(2.75, 4.5, 8.0, 3.0, 6.0, r, pytest.approx(r + 3.25))
-    assert d["narrow"] == Distances(2.5, 3.75, 7.0, 2.5, 5.75, r, pytest.approx(5.5))
-    assert d["wide"] == Distances(4.0, 6.0, 20.0, 4.0, 7.25, r, pytest.approx(r + 3.25))
+    # pose's 3.25 m out of the mouth, or the aisle's far side less the rear's swing (its outer corner 0.9 m
+    # behind and 3.6 m aside of the turn's centre, which is R cos β = 2.7 m toward the spot) and 0.6 m;
+    # back-in, the front's swing (3.6 m ahead and aside of the turn's centre)
+    rear, front = math.hypot(0.9, 3.6) - 2.7, math.hypot(3.6, 3.6) - 2.7
+    assert r * math.sin(b) == pytest.approx(1.35) and r * math.cos(b) == pytest.approx(2.7)
+    assert d["built-in"] == Distances(2.75, 4.5, 8.0, 3.0, 6.0, r, pytest.approx(r + 3.25), b,
+                                      pytest.approx(8.0 - 0.6 - front))
+    assert d["narrow"] == Distances(2.5, 3.75, 7.0, 2.5, 5.75, r, pytest.approx(7.0 - 0.6 - rear), b,
+                                    pytest.approx(7.0 - 0.6 - front))
+    assert d["wide"] == Distances(4.0, 6.0, 20.0, 4.0, 7.25, r, pytest.approx(r + 3.25), b, pytest.approx(r + 3.25))
+    # an aisle where the reverse turn would end with the tail in the spot's mouth: no back-in
+    tight = parking_lot("tight", 3, spot_width=2.5, spot_depth=5.0, aisle_width=5.5)
+    assert Distances.of(cfg, spot_place(_obs(tight, make_state(4.0, tight.aisle_y, 0.0, 0.0))), P.length, P.width,
+                        r, b).back_in == 0.0
     # an AV's length moves the staging pose: its near end stays reentry_clearance out of the mouth
     big = Distances.of(cfg, spot_place(_obs(WIDE, make_state(4.0, WIDE.aisle_y, 0.0, 0.0))), 5.0)
     assert big.reentry_distance == pytest.approx(4.0 + 2.5 + cfg.reentry_clearance)
@@ -129,31 +141,61 @@ def test_the_aif_parks_at_a_0_2_s_step_with_the_0_1_s_predictor(direction):
     assert parked(*r.states[-1][[0, 1, 4]], 0.0, (s.x, s.y, s.h), direction)
 
 
-def test_the_nose_in_turn_in_pose_is_a_quarter_turn_from_the_spots_axis():
-    # an AV in the aisle facing along it, nose-in asked: it heads for the turn-in pose first
+def _quarter_turn(pose, back, steer):
+    """The bicycle model from ``pose`` at full lock ``steer`` until its heading has turned 90°: end, footprints."""
+    state = make_state(pose[0], pose[1], -1.0 if back else 1.0, pose[2])
+    polys = []
+    while abs(math.remainder(state[4] - pose[2], math.tau)) < math.pi / 2 - 1e-3:
+        state = step_one(state, (0.0, steer), P, 0.005)
+        polys.append(vehicle_polygon(state[0], state[1], state[4], P.length, P.width))
+    return state, polys
+
+
+def _turn_in(lot, x, h, direction):
+    obs = _obs(lot, make_state(x, lot.aisle_y, 0.0, h), direction=direction)
+    b = SpotBehaviour(AIFConfig())
+    stage = b.subgoal(np.asarray(obs.ego), np.asarray(obs.goal), obs)
+    return b, stage
+
+
+@pytest.mark.parametrize("direction, ahead, back", [("forward", 6.0, False), ("forward", -6.0, False),
+                                                     ("either", 6.0, False), ("either", 1.0, True),
+                                                     ("either", -1.0, True), ("either", -6.0, True)])
+def test_the_turn_in_pose_is_a_quarter_turn_from_the_spots_axis(direction, ahead, back):
+    # an AV in the narrow aisle facing along it, ``ahead`` metres before the spot's axis the way it faces:
+    # nose-in it heads for the front-in pose; either way round for the one it reaches driving on (back-in
+    # past the axis, front-in before it), or the nearer one behind it
     s = NARROW.spot("B1")
+    mouth, far = s.y + s.depth / 2, s.y + s.depth / 2 + NARROW.aisle_width
     for h in (0.0, math.pi):
-        obs = _obs(NARROW, make_state(s.x + 6.0, NARROW.aisle_y, 0.0, h), direction="forward")
-        b = SpotBehaviour(AIFConfig())
-        stage = b.subgoal(np.asarray(obs.ego), np.asarray(obs.goal), obs)
-        assert b.target == STAGING and b.events[-1]["cause"] == "turn_in"
-        r = turn_radius(P.wheelbase, P.max_steer)
-        assert r == pytest.approx(1.35 / math.sin(math.atan(0.5)))
         e = 1.0 if h == 0.0 else -1.0
+        b, stage = _turn_in(NARROW, s.x - e * ahead, h, direction)
+        assert b.target == STAGING and b.events[-1]["cause"] == "turn_in"
         assert math.cos(stage[2] - h) == pytest.approx(1.0)  # facing along the aisle, the way the AV faces
-        assert stage[0] == pytest.approx(s.x - e * r)  # a turning radius before the spot's axis
-        mouth = s.y + s.depth / 2
-        assert mouth + r < stage[1] <= mouth + NARROW.aisle_width - P.width / 2  # the aisle's far side
-        # the quarter circle from it ends on the axis facing the spot, out of the mouth
-        end = (stage[0] + e * r, stage[1] - r)
-        assert end[0] == pytest.approx(s.x) and end[1] > mouth
-    # either way round, facing the spot already, or an aisle with room to turn anywhere: no turn-in
-    for lot, direction, h in ((NARROW, "either", 0.0), (NARROW, "forward", s.h), (WIDE, "forward", 0.0),
-                              (BUILT_IN, "forward", 0.0)):
-        obs = _obs(lot, make_state(lot.spot("B1").x + 6.0, lot.aisle_y, 0.0, h), direction=direction)
-        b = SpotBehaviour(AIFConfig())
-        b.subgoal(np.asarray(obs.ego), np.asarray(obs.goal), obs)
-        assert b.target != STAGING
+        assert (stage[0] - s.x) * e > 0 if back else (stage[0] - s.x) * e < 0  # past or before the axis
+        # the bicycle model at full lock (toward the spot's side) from it: a quarter turn ends on the axis,
+        # facing the aisle (back-in) or the spot, its near end out of the mouth; the footprint clear of the
+        # neighbours' parked cars and pref.margin short of the aisle's far side
+        end, polys = _quarter_turn(stage, back, -e * P.max_steer)
+        assert end[0] == pytest.approx(s.x, abs=0.02)
+        assert math.cos(end[4] - s.h) == pytest.approx(-1.0 if back else 1.0, abs=1e-5)
+        assert end[1] - P.length / 2 > mouth if back else end[1] > mouth
+        cars = [vehicle_polygon(n.x, n.y, n.h, P.length, P.width) for n in map(NARROW.spot, ("B0", "B2"))]
+        assert not any(p.intersects(c) for p in polys for c in cars)
+        assert max(p.bounds[3] for p in polys) <= far - AIFConfig().pref.margin + 0.01  # Euler steps
+
+
+@pytest.mark.parametrize("lot", [BUILT_IN, BUILT_IN_10x6, WIDE, NARROW], ids=lambda lot: lot.name)
+@pytest.mark.parametrize("direction", ["either", "forward"])
+def test_no_turn_in_off_a_wide_aisle_or_facing_the_spot(lot, direction):
+    # the built-in lots' 8 m aisle and wider ones have room to turn onto the axis: no turn-in pose; nor in
+    # the narrow aisle for an AV already facing the spot (either way round for ``either``)
+    s = lot.spot("B1")
+    headings = (s.h, s.h + math.pi) if direction == "either" else (s.h,)
+    for h in headings + ((0.0, math.pi) if lot is not NARROW else ()):
+        for ahead in (-6.0, 1.0, 6.0):
+            b, _ = _turn_in(lot, s.x + ahead, h, direction)
+            assert b.target != STAGING
 
 
 @pytest.mark.parametrize("direction, ok_fwd, ok_rev", [("either", True, True), ("forward", True, False),

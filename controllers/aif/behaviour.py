@@ -28,6 +28,7 @@ from controllers.aif.config import AIFConfig
 from controllers.place import SpotPlace, spot_place
 from controllers.preference import PreferenceConfig, in_spot
 from cosim.core.bus import Observation
+from cosim.core.dynamics import speed_one
 from cosim.core.frames import enu_to_lot
 
 SPOT, STAGING = "spot", "staging"
@@ -54,28 +55,43 @@ class Distances:
     """The AV's centre's turning circle at full lock (:func:`turn_radius`)."""
     turn_in: float = 0.0
     """Nose-in: the turn-in pose's distance from the spot's mouth into the aisle (:meth:`SpotBehaviour.turn_in`)."""
+    turn_slip: float = 0.0
+    """The centre's slip angle β at full lock [rad] (:func:`turn_slip`): its velocity is β off its heading."""
+    back_in: float = 0.0
+    """Back-in: the turn-in pose's distance from the mouth, the front's swing ``pref.margin`` short of the
+    aisle's far side; 0 where the reverse turn would not end with the tail out of the mouth [m]."""
 
     @classmethod
     def of(cls, cfg: AIFConfig, place: SpotPlace, length: float, width: float = 0.0,
-           radius: float = 0.0) -> Distances:
+           radius: float = 0.0, slip: float = 0.0) -> Distances:
         """Each ``None`` of ``cfg`` derived from ``place`` and the AV's ``length``, ``width``, turning ``radius`` [m].
 
-        AIFConfig's docstrings give the derivations; ``turn_in`` is the far side of the aisle (the AV's side
-        ``pref.margin`` from the opposite row), at most a turning radius beyond the on-axis staging pose's
-        ``length / 2 + reentry_clearance``: a quarter circle from there ends on the spot's axis, in the aisle.
+        AIFConfig's docstrings give the derivations. At full lock (slip angle ``slip`` [rad]) the turn's centre
+        lies ``R cos β`` aside and ``R sin β`` back of the AV's centre. ``turn_in`` is the far side of the
+        aisle (the AV's outer side, or its rear's outer corner's swing ``hypot(length / 2 − R sin β, width / 2 +
+        R cos β) − R cos β`` as it turns, ``pref.margin`` from the opposite row), at most a turning radius
+        beyond the on-axis staging pose's ``length / 2 + reentry_clearance``. ``back_in`` likewise, reversing:
+        the front's outer corner swings ``hypot(length / 2 + R sin β, width / 2 + R cos β) − R cos β`` out.
         """
         half = place.depth / 2
         out = half + length / 2 + cfg.reentry_clearance  # the AV's near end this far out of the mouth
         room = half + place.aisle - length / 2 - cfg.reentry_clearance  # its far end as far from the opposite row
         stage = out if out <= room else half + place.aisle / 2
-        turn_in = min(place.aisle - width / 2 - cfg.pref.margin, radius + length / 2 + cfg.reentry_clearance)
+        sb, cb = radius * math.sin(slip), radius * math.cos(slip)
+        # forward at full lock the rear's outer corner swings out beyond the side the AV starts with
+        swing = max(width / 2, math.hypot(length / 2 - sb, width / 2 + cb) - cb) if radius > 0 else width / 2
+        turn_in = min(place.aisle - swing - cfg.pref.margin, radius + length / 2 + cfg.reentry_clearance)
+
+        turn_in = max(turn_in, 0.0)
+        back = min(turn_in, place.aisle - cfg.pref.margin - math.hypot(length / 2 + sb, width / 2 + cb) + cb)
+        back = back if radius > 0 and back - (cb - sb) >= length / 2 else 0.0
 
         def pick(v: float | None, d: float) -> float:
             return d if v is None else v
 
         return cls(pick(cfg.approach_row, half), pick(cfg.approach_lateral, 1.5 * place.width),
                    pick(cfg.approach_aisle, place.aisle), pick(cfg.reentry_radius, place.width),
-                   pick(cfg.reentry_distance, stage), radius, max(turn_in, 0.0))
+                   pick(cfg.reentry_distance, stage), radius, turn_in, slip, back)
 
 
 def turn_radius(wheelbase: float, max_steer: float) -> float:
@@ -85,6 +101,11 @@ def turn_radius(wheelbase: float, max_steer: float) -> float:
     """
     beta = math.atan(0.5 * math.tan(max_steer))
     return 0.5 * wheelbase / max(math.sin(beta), 1e-6)
+
+
+def turn_slip(max_steer: float) -> float:
+    """The centre's slip angle at full lock [rad]: ``β = atan(tan(δ) / 2)`` (half-way between the axles)."""
+    return math.atan(0.5 * math.tan(max_steer))
 
 
 class Dwell:
@@ -178,25 +199,29 @@ class SpotBehaviour:
         t = float(obs.t)
         if self._staging is not None:
             stage, until = self._staging
-            if t < until and not in_spot(ego, stage, c.reentry_reached[0], c.reentry_reached[1], np.inf,
-                                         obs.place.direction):
+            # a turn-in pose faces along the aisle the way the AV drives: reached only that way round
+            way = "forward" if self._turning_in else obs.place.direction
+            if t < until and not in_spot(ego, stage, c.reentry_reached[0], c.reentry_reached[1], np.inf, way):
                 return stage
             self._staging = None
             self.events.append({"kind": "reentry_end", "step": obs.step, "reached": t < until})
         v = obs.vehicle
-        d = Distances.of(c, spot_place(obs), v.length, v.width, turn_radius(v.wheelbase, v.max_steer))
+        d = Distances.of(c, spot_place(obs), v.length, v.width, turn_radius(v.wheelbase, v.max_steer),
+                         turn_slip(v.max_steer))
         ahead, side, _ = enu_to_lot(tuple(goal), ego[0], ego[1], ego[4])  # the AV's centre in the spot's frame
         in_row = d.approach_row > 0 and (ahead > -d.approach_row and abs(side) > d.approach_lateral
                                          or ahead < -d.approach_row - d.approach_aisle)
         dist = float(np.hypot(ego[0] - goal[0], ego[1] - goal[1]))
         near = dist <= d.reentry_radius
         still = self._near_still.update(t, ego)
-        # nose-in where the aisle is too narrow to turn onto the spot's axis but from its far side
-        nose_in = (obs.place.direction == "forward" and c.turn_in
+        # nose-in (or either way) where the aisle is too narrow to turn onto the spot's axis but from its far side
+        nose_in = (obs.place.direction in ("forward", "either") and c.turn_in
                    and d.turn_in < d.turn_radius + v.length / 2 + c.reentry_clearance - 1e-9)
         fresh, self._fresh = self._fresh, False
-        # nose-in from the aisle along it: the turn into the spot needs a turning radius of run-up (turn_in)
-        askew = abs(math.remainder(float(ego[4]) - float(goal[2]), math.tau)) > math.pi / 4
+        # from the aisle along it: the turn into the spot needs a turning radius of run-up (turn_in); either
+        # way round, askew is more than 45° off both ways along the axis
+        off = math.remainder(float(ego[4]) - float(goal[2]), math.tau)
+        askew = abs(off if obs.place.direction == "forward" else math.remainder(off, math.pi)) > math.pi / 4
         if in_row:
             cause = "row"
         elif fresh and nose_in and askew and ahead < -d.approach_row:
@@ -209,7 +234,8 @@ class SpotBehaviour:
         # facing the spot already (askew in its mouth after a turn): straight back onto the axis and in again
         self._turning_in = nose_in and cause != "near" and askew
         if self._turning_in:
-            stage = self.turn_in(ego, goal, d)
+            back = obs.place.direction == "either" and self.backs_in(ego, goal, d, v.max_accel)
+            stage = self.turn_in(ego, goal, d, back)
         else:
             stage = goal - np.array([d.reentry_distance * np.cos(goal[2]), d.reentry_distance * np.sin(goal[2]),
                                      0.0])
@@ -219,18 +245,51 @@ class SpotBehaviour:
         return stage
 
     @staticmethod
-    def turn_in(ego: np.ndarray, goal: np.ndarray, d: Distances) -> np.ndarray:
-        """The nose-in turn-in pose: in the aisle, heading along it, a quarter circle of full lock from the axis.
-
-        ``d.turn_in`` out from the mouth and ``d.turn_radius`` back along the aisle from the spot's axis, facing
-        the aisle's way nearer the AV's heading (no turning round): a full-lock quarter turn from there ends
-        on the axis facing the spot, ``d.turn_in − d.turn_radius`` out of the mouth, and drives straight in.
-        """
+    def _aisle_way(ego: np.ndarray, goal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Unit vectors: the spot's axis (aisle → space), and along the aisle the way nearer the AV's heading."""
         h = float(goal[2])
-        u = np.array([math.cos(h), math.sin(h)])  # aisle → space
-        e = np.array([-u[1], u[0]])  # along the aisle
+        u = np.array([math.cos(h), math.sin(h)])
+        e = np.array([-u[1], u[0]])
         if math.cos(float(ego[4])) * e[0] + math.sin(float(ego[4])) * e[1] < 0:
             e = -e
+        return u, e
+
+    @classmethod
+    def backs_in(cls, ego: np.ndarray, goal: np.ndarray, d: Distances, max_accel: float) -> bool:
+        """Either way round: back in unless the AV stops at or short of the front-in turn-in pose.
+
+        Where it stops (braking at ``max_accel`` [m/s²] from its speed), measured along the aisle the way it
+        faces: the front-in pose lies before the spot's axis, the back-in one past it; the AV takes the
+        nearer one it reaches driving on, or the nearer one behind it. Never where ``d.back_in`` is 0.
+        """
+        if d.back_in <= 0:
+            return False
+        _, e = cls._aisle_way(ego, goal)
+        v = speed_one(ego)
+        s = float((ego[0] - goal[0]) * e[0] + (ego[1] - goal[1]) * e[1]) + v * abs(v) / (2 * max(max_accel, 1e-6))
+        along = cls._turn(d)[0]
+        return s > -along + 1e-9
+
+    @classmethod
+    def turn_in(cls, ego: np.ndarray, goal: np.ndarray, d: Distances, back: bool = False) -> np.ndarray:
+        """The turn-in pose: in the aisle, heading along it, a quarter turn of full lock from the spot's axis.
+
+        Facing the aisle's way nearer the AV's heading (no turning round). A quarter turn at full lock moves
+        the centre ``a = R (cos β − sin β)`` along its first heading and ``b = R (cos β + sin β)`` across (its
+        velocity is β off the heading). Nose-in: ``d.turn_in`` out from the mouth and ``a`` before the axis;
+        the turn forward ends on the axis facing the spot, ``d.turn_in − b`` out of the mouth, and drives
+        straight in. Back-in (``back``): ``d.back_in`` out and ``b`` past the axis; the turn in reverse ends
+        on the axis facing the aisle, ``d.back_in − a`` out, and reverses straight in.
+        """
+        u, e = cls._aisle_way(ego, goal)
         half = d.approach_row  # half the spot's depth
-        xy = goal[:2] - (half + d.turn_in) * u - d.turn_radius * e
+        a, b = cls._turn(d)
+        out, along = (d.back_in, b) if back else (d.turn_in, -a)
+        xy = goal[:2] - (half + out) * u + along * e
         return np.array([xy[0], xy[1], math.atan2(e[1], e[0])])
+
+    @staticmethod
+    def _turn(d: Distances) -> tuple[float, float]:
+        """A full-lock quarter turn's moves of the centre [m]: along its first heading, and across it."""
+        r, beta = d.turn_radius, d.turn_slip
+        return r * (math.cos(beta) - math.sin(beta)), r * (math.cos(beta) + math.sin(beta))
