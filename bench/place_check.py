@@ -1,6 +1,7 @@
 """Users' lots: the AIF in lots of other sizes than the built-ins, in process (no scenario table needed).
 
-``python bench/place_check.py [--seeds 20] [--direction either forward] [--dt 0.1 0.2] [--lots ...]``
+``python bench/place_check.py [--seeds 20] [--direction either forward] [--dt 0.1 0.2] [--lots ...]
+[--fitted] [--no-turn-in]``
 builds each lot with ``networks.geometry.parking_lot``, parks cars (the goal's two neighbours, and in the
 2.5 m lots more, to 5), starts the AV at a random pose in the aisle facing along it (seeded) and drives it
 with the shipped predictor (``controllers.testing.run_episode``, the plant the bicycle model at the run's
@@ -12,6 +13,7 @@ seed, a markdown table of success and contacts per lot, direction and step so fa
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 
 import numpy as np
@@ -61,7 +63,10 @@ def main() -> None:
     ap.add_argument("--dt", nargs="+", type=float, default=[0.1, 0.2], help="step lengths [s]")
     ap.add_argument("--lots", nargs="+", type=int, default=list(range(len(LOTS))), help="indices into LOTS")
     ap.add_argument("--fitted", action="store_true", help="the built-in lots' distances instead of derived ones")
+    ap.add_argument("--no-turn-in", action="store_true", help="without the turn-in poses (AIFConfig.turn_in)")
     args = ap.parse_args()
+    cfg = FITTED if args.fitted else AIFConfig()
+    cfg = dataclasses.replace(cfg, turn_in=not args.no_turn_in)
     pred = default_predictor()
     configs = [(li, dt, direction) for li in args.lots for dt in args.dt for direction in args.direction]
     tally = {c: [0, 0, 0] for c in configs}  # parked, contacts, episodes
@@ -72,7 +77,7 @@ def main() -> None:
             lot, p, n_parked = LOTS[names[li]]
             model = pred if abs(dt - pred.dt) < 1e-9 else Resampled(pred, dt)
             spot, taken, start = setup(lot, p, n_parked, seed)
-            ctrl = AIFController(seed, model, FITTED if args.fitted else None)
+            ctrl = AIFController(seed, model, cfg)
             r = run_episode(ctrl, lot, start, spot, taken, steps=round(DURATION / dt), dt=dt, params=p, seed=seed,
                             direction=direction)
             s = r.states[-1]
