@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from controllers.aif import AIFConfig, AIFController
-from controllers.aif.behaviour import STAGING, Distances, SpotBehaviour, turn_radius, turn_slip
+from controllers.aif.behaviour import STAGING, Distances, SpotBehaviour
 from controllers.aif.controller import PeriodMismatch
 from controllers.mpc import MPPIController
 from controllers.place import spot_place
@@ -19,7 +19,7 @@ from controllers.preference import PreferenceConfig, Scene, in_spot, reward
 from controllers.testing import GoalSeekingPredictor, make_observation
 from cosim import scenario
 from cosim.core.bus import Observation, decode
-from cosim.core.dynamics import VehicleParams, make_state, step_one
+from cosim.core.dynamics import VehicleParams, make_state, slip_angle, step_one, turning_radius
 from cosim.core.errors import UserError
 from cosim.recorder import read_bus_log
 from networks.geometry import lot_place, parked, parking_lot, vehicle_polygon
@@ -45,7 +45,7 @@ def test_the_place_is_read_from_the_observation(lot):
 
 def test_distances_change_with_the_lot():
     cfg = AIFConfig()
-    r, b = turn_radius(P.wheelbase, P.max_steer), turn_slip(P.max_steer)
+    r, b = turning_radius(P.max_steer, P), slip_angle(P.max_steer)
     d = {lot.name: Distances.of(cfg, spot_place(_obs(lot, make_state(4.0, lot.aisle_y, 0.0, 0.0))), P.length,
                                 P.width, r, b) for lot in (BUILT_IN, NARROW, WIDE)}
     # the built-in lot keeps the fitted values exactly; the turn-in pose a turning radius beyond the staging

@@ -28,7 +28,7 @@ from controllers.aif.config import AIFConfig
 from controllers.place import SpotPlace, spot_place
 from controllers.preference import PreferenceConfig, in_spot
 from cosim.core.bus import Observation
-from cosim.core.dynamics import speed_one
+from cosim.core.dynamics import slip_angle, speed_one, turning_radius
 from cosim.core.frames import enu_to_lot
 
 SPOT, STAGING = "spot", "staging"
@@ -52,11 +52,11 @@ class Distances:
     reentry_distance: float
     """The staging pose's distance from the spot's centre toward the aisle."""
     turn_radius: float = 0.0
-    """The AV's centre's turning circle at full lock (:func:`turn_radius`)."""
+    """The AV's centre's turning circle at full lock (:func:`cosim.core.dynamics.turning_radius`)."""
     turn_in: float = 0.0
     """Nose-in: the turn-in pose's distance from the spot's mouth into the aisle (:meth:`SpotBehaviour.turn_in`)."""
     turn_slip: float = 0.0
-    """The centre's slip angle β at full lock [rad] (:func:`turn_slip`): its velocity is β off its heading."""
+    """The centre's slip angle β at full lock [rad] (:func:`cosim.core.dynamics.slip_angle`), velocity to heading."""
     back_in: float = 0.0
     """Back-in: the turn-in pose's distance from the mouth, the front's swing ``pref.margin`` short of the
     aisle's far side; 0 where the reverse turn would not end with the tail out of the mouth [m]."""
@@ -92,20 +92,6 @@ class Distances:
         return cls(pick(cfg.approach_row, half), pick(cfg.approach_lateral, 1.5 * place.width),
                    pick(cfg.approach_aisle, place.aisle), pick(cfg.reentry_radius, place.width),
                    pick(cfg.reentry_distance, stage), radius, turn_in, slip, back)
-
-
-def turn_radius(wheelbase: float, max_steer: float) -> float:
-    """Radius [m] of the circle the centre (half-way between the axles) drives at full lock.
-
-    The bicycle model's slip angle ``β = atan(tan(δ) / 2)`` turns the centre on ``(L / 2) / sin β``.
-    """
-    beta = math.atan(0.5 * math.tan(max_steer))
-    return 0.5 * wheelbase / max(math.sin(beta), 1e-6)
-
-
-def turn_slip(max_steer: float) -> float:
-    """The centre's slip angle at full lock [rad]: ``β = atan(tan(δ) / 2)`` (half-way between the axles)."""
-    return math.atan(0.5 * math.tan(max_steer))
 
 
 class Dwell:
@@ -206,8 +192,8 @@ class SpotBehaviour:
             self._staging = None
             self.events.append({"kind": "reentry_end", "step": obs.step, "reached": t < until})
         v = obs.vehicle
-        d = Distances.of(c, spot_place(obs), v.length, v.width, turn_radius(v.wheelbase, v.max_steer),
-                         turn_slip(v.max_steer))
+        d = Distances.of(c, spot_place(obs), v.length, v.width, turning_radius(v.max_steer, v),
+                         slip_angle(v.max_steer))
         ahead, side, _ = enu_to_lot(tuple(goal), ego[0], ego[1], ego[4])  # the AV's centre in the spot's frame
         in_row = d.approach_row > 0 and (ahead > -d.approach_row and abs(side) > d.approach_lateral
                                          or ahead < -d.approach_row - d.approach_aisle)

@@ -23,7 +23,7 @@ from controllers.aif.config import AIFConfig
 from controllers.planning import ar1_map, perturb
 from controllers.preference import Scene, road_frame
 from controllers.preference.geometry import chain_table, frame_one
-from cosim.core.dynamics import VehicleParams, compiled, speed_one
+from cosim.core.dynamics import VehicleParams, compiled, slip_angle, speed_one
 
 _KERNEL = compiled()
 _slip, _advance_one, _wrap = _KERNEL.slip, _KERNEL.advance, _KERNEL.wrap
@@ -160,10 +160,7 @@ def turn_radius_ratio(steer_gain: float, max_steer: float) -> float:
     The centre's radius is ``(L/2) / sin β`` with ``tan β = ½ tan δ`` (the kinematic bicycle); the wheel
     angle is ``min(steer_gain · max_steer, max_steer)``.
     """
-    def sin_beta(d: float) -> float:
-        return math.sin(math.atan(0.5 * math.tan(d)))
-
-    return sin_beta(max_steer) / sin_beta(min(steer_gain * max_steer, max_steer))
+    return math.sin(slip_angle(max_steer)) / math.sin(slip_angle(min(steer_gain * max_steer, max_steer)))
 
 
 @njit(cache=True)

@@ -346,9 +346,14 @@ def _compiled_rollout() -> Any:
     return njit(cache=True)(_rollout_loop)
 
 
+def slip_angle(steer: float) -> float:
+    """The centre's slip angle [rad] at steering ``steer`` [rad]: ``β = atan(tan(δ) / 2)`` (mid-wheelbase)."""
+    return math.atan(0.5 * math.tan(steer))
+
+
 def turning_radius(steer: float, p: VehicleParams) -> float:
     """Radius [m] of the circle the centre drives at constant steering ``steer`` [rad] (``inf`` at 0)."""
-    beta = math.atan(0.5 * math.tan(steer))
+    beta = slip_angle(steer)
     if beta == 0:
         return math.inf
     return (p.wheelbase / 2) / abs(math.sin(beta))
