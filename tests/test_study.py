@@ -239,9 +239,9 @@ def test_an_episode_whose_controller_crashes_is_recorded_failed_and_the_study_go
 
 @pytest.mark.slow
 def test_ctrl_c_stops_cleanly_and_the_next_call_resumes(tmp_path):
-    # episodes long enough (400 steps, seconds each) that the second one is running when the signal comes
+    # episodes long enough (1500 steps, seconds each) that the second one is running when the signal comes
     body = ('name = "resume"\nscenarios = ["parking-6x4"]\ncontrollers = ["reference"]\n'
-            "seeds = { first = 1, count = 3 }\n[episode]\nsteps = 400\ntimeout_s = 300\nretries = 0\n")
+            "seeds = { first = 1, count = 3 }\n[episode]\nsteps = 1500\ntimeout_s = 300\nretries = 0\n")
     f, out = study_file(tmp_path, body), tmp_path / "out"
     p = subprocess.Popen([sys.executable, "-m", "cosim", "study", str(f), "--out", str(out), "--workers", "1",
                           "--no-progress"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV)
@@ -251,7 +251,7 @@ def test_ctrl_c_stops_cleanly_and_the_next_call_resumes(tmp_path):
             time.sleep(0.5)
         first = records(out)
         assert len(first) == 1, p.stderr.read() if p.poll() is not None else "no episode finished"
-        time.sleep(3)  # the second episode is running
+        time.sleep(1)  # the second episode is running
         p.send_signal(signal.SIGINT)
         _, err = p.communicate(timeout=120)
     finally:
