@@ -2,6 +2,9 @@
 
 Frame: SUMO network coordinates = ENU, metres. netconvert runs with ``--offset.disable-normalization`` so
 the ``.net.xml`` coordinates equal the numbers in :mod:`networks.geometry`.
+
+Over 400 lines: the definition, its plain-XML source and its cached build change together (the cache key
+is the source's content).
 """
 
 from __future__ import annotations

@@ -12,6 +12,9 @@ Frame: the ``.net.xml``'s own coordinates (ENU metres). Steps:
   at the outgoing edge's start, so the exit of each segment is exactly the entry of the next.
 - :func:`sumo_network` makes the :class:`~networks.network.Network` (kind ``road``: the AV drives it
   segment by segment to the route's end).
+
+Over 400 lines: the whole way from a ``.net.xml`` to a place (the rebuild, the graph and its router, the
+cut into segments, the scenario table that names edges and routes) is in one module.
 """
 
 from __future__ import annotations

@@ -15,6 +15,9 @@ Example::
     retries = 1
 
 Every mistake is a :class:`UserError` naming the file, the field, the value and what was expected.
+
+Over 400 lines: the study format and its validation stay together, so every rule a study file must
+follow is in one module.
 """
 
 from __future__ import annotations
