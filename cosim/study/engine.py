@@ -105,7 +105,7 @@ class Engine:
         e = self.study.episode
         rid = f"{self.study.name}-{ep.cell.name}-s{ep.seed}-a{attempt}-{uuid.uuid4().hex[:8]}"
         return EpisodeTask(ep.key, self.scenarios[ep.cell.name], ep.cell.controller, ep.seed, rid, e.deadline_ms,
-                           e.timeout_s, e.steps, e.fallback, time.time())
+                           e.timeout_s, e.steps, e.fallback, time.time(), e.all_steps)
 
     def record(self, ep: Episode, task: EpisodeTask, res: dict | None, attempt: int, error: str | None,
                final: bool) -> str | None:

@@ -37,6 +37,8 @@ class EpisodeTask:
     fallback: str
     submitted_at: float
     """Wall clock of the driver when the task was submitted [s since the epoch]."""
+    all_steps: bool = False
+    """``cosim run --all-steps``: the whole time limit, the AVs gone after their goals."""
 
 
 RUN_SUBDIR = "run"
@@ -59,7 +61,8 @@ def argv(task: EpisodeTask, folder: Path) -> list[str]:
     a = [sys.executable, "-m", "cosim", "run", str(folder / "scenario.toml"), "--controller", task.controller,
          "--seed", str(task.seed), "--out", str(folder / RUN_SUBDIR), "--run-id", task.run_id,
          "--deadline-ms", repr(task.deadline_ms), "--fallback", task.fallback]
-    return a + (["--steps", str(task.steps)] if task.steps is not None else [])
+    a += ["--steps", str(task.steps)] if task.steps is not None else []
+    return a + (["--all-steps"] if task.all_steps else [])
 
 
 def run(task: EpisodeTask) -> dict:

@@ -45,7 +45,7 @@ AXES = {
 """Grid axes → their tag in cell names: ``demand_scale`` multiplies every flow, ``demand_vph`` sets the total
 human demand [veh/h] split over the flows in proportion to the file's, ``avs`` the AV count, ``plant`` the
 scenario's ``[plant]`` table (the plant mismatch, docs/mismatch.md; ``{}`` the nominal plant)."""
-EPISODE_FIELDS = {"deadline_ms", "timeout_s", "retries", "steps", "fallback", "cpus"}
+EPISODE_FIELDS = {"deadline_ms", "timeout_s", "retries", "steps", "all_steps", "fallback", "cpus"}
 
 
 @dataclass(frozen=True)
@@ -60,6 +60,8 @@ class EpisodeSettings:
     """Failed attempts run again this many times before the episode is recorded as failed."""
     steps: int | None = None
     """Time limit passed to ``cosim run --steps`` (None: the scenario's) [steps]."""
+    all_steps: bool = False
+    """``cosim run --all-steps``: every episode runs its whole time limit, the AVs gone after their goals."""
     fallback: str = "brake"
     """``cosim run --fallback``."""
     cpus: float = 1.0
@@ -116,14 +118,24 @@ class Study:
     episode: EpisodeSettings = field(default_factory=EpisodeSettings)
     files: dict[str, Path] = field(default_factory=dict)
     """Scenario name → its file."""
+    own_grid: dict[str, dict[str, tuple]] = field(default_factory=dict)
+    """Scenario name → its own axes (a ``scenarios`` entry's ``grid``), replacing the study's same axes."""
+
+    def grid_of(self, scenario: str) -> dict[str, tuple]:
+        """The axes of one scenario: the study's ``[grid]`` with the scenario's own axes replacing them."""
+        return {**self.grid, **self.own_grid.get(scenario, {})}
 
     def cells(self) -> list[Cell]:
         """Every cell: scenarios × grid values × controllers."""
-        combos: list[tuple] = [()]
-        for k in AXES:
-            if k in self.grid:
-                combos = [(*c, (k, v)) for c in combos for v in self.grid[k]]
-        return [Cell(s, self.files[s], c, ctl) for s in self.scenarios for c in combos for ctl in self.controllers]
+        out = []
+        for s in self.scenarios:
+            grid = self.grid_of(s)
+            combos: list[tuple] = [()]
+            for k in AXES:
+                if k in grid:
+                    combos = [(*c, (k, v)) for c in combos for v in grid[k]]
+            out += [Cell(s, self.files[s], c, ctl) for c in combos for ctl in self.controllers]
+        return out
 
     def episodes(self) -> list[Episode]:
         """Every episode, seed-major (every cell gets a seed before any gets the next)."""
@@ -213,11 +225,29 @@ def parse(raw: dict, source: str, base: Path,
         raise r.fail("name", name, "a non-empty string without '/'")
 
     scen = raw.get("scenarios")
-    if not isinstance(scen, list) or not scen or not all(isinstance(s, str) and s for s in scen):
-        raise r.fail("scenarios", scen, "a non-empty list of built-in scenario names or scenario files")
+    expected = ("a non-empty list of built-in scenario names or scenario files (or tables "
+                "{ scenario = NAME_OR_FILE, grid = { AXIS = [...] } })")
+    if not isinstance(scen, list) or not scen or not all(
+        (isinstance(s, str) and s) or isinstance(s, dict) for s in scen
+    ):
+        raise r.fail("scenarios", scen, expected)
     builtins = builtin_scenarios()
     files: dict[str, Path] = {}
+    own_raw: dict[str, tuple[str, Any]] = {}
     for i, s in enumerate(scen):
+        if isinstance(s, dict):
+            for k in s:
+                if k not in ("scenario", "grid"):
+                    raise r.fail(f"scenarios[{i}].{k}", s[k], "only the fields scenario, grid")
+            table = s
+            s = table.get("scenario")
+            if not isinstance(s, str) or not s:
+                raise r.fail(f"scenarios[{i}].scenario", s, "a built-in scenario name or a scenario file")
+            if not isinstance(table.get("grid", {}), dict):
+                raise r.fail(f"scenarios[{i}].grid", table["grid"], "a table of axes")
+            own = (f"scenarios[{i}].grid", table.get("grid", {}))
+        else:
+            own = None
         if s in builtins:
             f, n = builtins[s], s
         else:
@@ -233,6 +263,8 @@ def parse(raw: dict, source: str, base: Path,
         except UserError as e:
             raise UserError(f"{source}: scenarios[{i}] = {_show(s)}: {e}") from None
         files[n] = f.resolve()
+        if own is not None:
+            own_raw[n] = own
 
     ctls = raw.get("controllers")
     if not isinstance(ctls, list) or not ctls or not all(isinstance(c, str) for c in ctls) or len(set(ctls)) < len(
@@ -267,24 +299,12 @@ def parse(raw: dict, source: str, base: Path,
     grid_raw = raw.get("grid", {})
     if not isinstance(grid_raw, dict):
         raise r.fail("grid", grid_raw, "a table of axes")
-    grid: dict[str, tuple] = {}
-    for k, vs in grid_raw.items():
-        if k not in AXES:
-            raise r.fail(f"grid.{k}", vs, f"a known axis ({', '.join(AXES)})")
-        if not isinstance(vs, list) or not vs:
-            raise r.fail(f"grid.{k}", vs, "a non-empty list of values")
-        if k == "plant":
-            grid[k] = _plant_axis(r, vs)
-            continue
-        kind = int if k == "avs" else float
-        vals = tuple(r.number(f"grid.{k}[{i}]", v, kind) for i, v in enumerate(vs))
-        if kind is float:
-            vals = tuple(int(v) if k == "demand_vph" and v == int(v) else v for v in vals)
-        if len(set(vals)) < len(vals):
-            raise r.fail(f"grid.{k}", vs, "distinct values")
-        grid[k] = vals
-    if "demand_scale" in grid and "demand_vph" in grid:
-        raise r.fail("grid.demand_vph", grid_raw["demand_vph"], "either demand_scale or demand_vph, not both")
+    grid = _grid(r, "grid", grid_raw)
+    own_grid = {n: _grid(r, where, g) for n, (where, g) in own_raw.items()}
+    for n, g in own_grid.items():
+        both = {**grid, **g}
+        if "demand_scale" in both and "demand_vph" in both:
+            raise r.fail(f"{own_raw[n][0]}", own_raw[n][1], "either demand_scale or demand_vph, not both")
 
     ep_raw = raw.get("episode", {})
     if not isinstance(ep_raw, dict):
@@ -296,6 +316,9 @@ def parse(raw: dict, source: str, base: Path,
     retries = ep_raw.get("retries", d.retries)
     if isinstance(retries, bool) or not isinstance(retries, int) or retries < 0:
         raise r.fail("episode.retries", retries, "a non-negative integer")
+    all_steps = ep_raw.get("all_steps", d.all_steps)
+    if not isinstance(all_steps, bool):
+        raise r.fail("episode.all_steps", all_steps, "true or false")
     fallback = ep_raw.get("fallback", d.fallback)
     if fallback not in ("brake", "sumo"):
         raise r.fail("episode.fallback", fallback, '"brake" or "sumo"')
@@ -304,16 +327,40 @@ def parse(raw: dict, source: str, base: Path,
         timeout_s=r.number("episode.timeout_s", ep_raw.get("timeout_s", d.timeout_s), float),
         retries=retries,
         steps=None if "steps" not in ep_raw else r.number("episode.steps", ep_raw["steps"], int),
+        all_steps=all_steps,
         fallback=fallback,
         cpus=r.number("episode.cpus", ep_raw.get("cpus", d.cpus), float),
     )
-    study = Study(name, source, tuple(files), tuple(ctls), seeds, grid, episode, files)
+    study = Study(name, source, tuple(files), tuple(ctls), seeds, grid, episode, files, own_grid)
     for c in study.cells():  # every variant must be a valid scenario
         derived_scenario(c, source)
     return study
 
 
-def _plant_axis(r: _Reader, vs: list) -> tuple[str, ...]:
+def _grid(r: _Reader, where: str, grid_raw: dict) -> dict[str, tuple]:
+    """The axes of a ``grid`` table (``where``: its place in the study file), each validated."""
+    grid: dict[str, tuple] = {}
+    for k, vs in grid_raw.items():
+        if k not in AXES:
+            raise r.fail(f"{where}.{k}", vs, f"a known axis ({', '.join(AXES)})")
+        if not isinstance(vs, list) or not vs:
+            raise r.fail(f"{where}.{k}", vs, "a non-empty list of values")
+        if k == "plant":
+            grid[k] = _plant_axis(r, vs, where)
+            continue
+        kind = int if k == "avs" else float
+        vals = tuple(r.number(f"{where}.{k}[{i}]", v, kind) for i, v in enumerate(vs))
+        if kind is float:
+            vals = tuple(int(v) if k == "demand_vph" and v == int(v) else v for v in vals)
+        if len(set(vals)) < len(vals):
+            raise r.fail(f"{where}.{k}", vs, "distinct values")
+        grid[k] = vals
+    if "demand_scale" in grid and "demand_vph" in grid:
+        raise r.fail(f"{where}.demand_vph", grid_raw["demand_vph"], "either demand_scale or demand_vph, not both")
+    return grid
+
+
+def _plant_axis(r: _Reader, vs: list, where: str = "grid") -> tuple[str, ...]:
     """The plant axis's values (:func:`plant_value`), each a table of known mismatch fields and numbers.
 
     The limits that depend on the vehicle and the run (steering offset, drag, delay) are the scenario's own
@@ -323,25 +370,25 @@ def _plant_axis(r: _Reader, vs: list) -> tuple[str, ...]:
 
     vals = []
     for i, t in enumerate(vs):
-        where = f"grid.plant[{i}]"
+        at = f"{where}.plant[{i}]"
         if not isinstance(t, dict):
-            raise r.fail(where, t, "a table of plant mismatch fields ({} for the nominal plant)")
+            raise r.fail(at, t, "a table of plant mismatch fields ({} for the nominal plant)")
         for f, v in t.items():
             if f not in MISMATCH_FIELDS:
-                raise r.fail(f"{where}.{f}", v, f"one of the fields {', '.join(MISMATCH_FIELDS)}")
+                raise r.fail(f"{at}.{f}", v, f"one of the fields {', '.join(MISMATCH_FIELDS)}")
             if f == "delay_steps":
-                r.number(f"{where}.{f}", v, int, positive=False)
+                r.number(f"{at}.{f}", v, int, positive=False)
                 if v < 0:
-                    raise r.fail(f"{where}.{f}", v, "a non-negative integer")
+                    raise r.fail(f"{at}.{f}", v, "a non-negative integer")
             elif f in ("throttle_gain", "steer_gain"):
-                r.number(f"{where}.{f}", v, float)
+                r.number(f"{at}.{f}", v, float)
             else:
-                r.number(f"{where}.{f}", v, float, positive=False)
+                r.number(f"{at}.{f}", v, float, positive=False)
                 if f == "drag" and v < 0:
-                    raise r.fail(f"{where}.{f}", v, "a non-negative number [1/s]")
+                    raise r.fail(f"{at}.{f}", v, "a non-negative number [1/s]")
         vals.append(plant_value(t))
     if len(set(vals)) < len(vals):
-        raise r.fail("grid.plant", vs, "distinct tables")
+        raise r.fail(f"{where}.plant", vs, "distinct tables")
     return tuple(vals)
 
 
