@@ -92,6 +92,128 @@ def cells(rows: list[dict]) -> list[dict]:
     return out
 
 
+BASELINE = "sumo"
+"""The controller whose cells are the humans' junction delay baseline (SUMO's own driver in the AV's place)."""
+TIME_RATIO_TARGET = 1.5
+"""The AV's time through a junction over the median human's on the same movement that the target allows."""
+
+
+def _jkey(j: dict) -> tuple:
+    """A junction segment across runs and AVs: the junction and the edges it joins (segment indices differ)."""
+    return j.get("junction"), j.get("from"), j.get("to")
+
+
+def _episodes(rows: list[dict]) -> dict[tuple[str, int], list[dict]]:
+    """(cell, seed) → the ok rows of that episode (one per AV), in table order."""
+    out: dict[tuple[str, int], list[dict]] = {}
+    for r in rows:
+        if r["status"] == "ok":
+            out.setdefault((r["cell"], r["seed"]), []).append(r)
+    return out
+
+
+def human_medians(rows: list[dict]) -> dict[tuple, float]:
+    """(variant, junction, movement) → the humans' median time through [s], pooled over the variant's episodes.
+
+    Pooled over every ok episode of every controller of the scenario variant: the median of each episode's
+    per-movement median (``episode_junctions``).
+    """
+    pooled: dict[tuple, list[float]] = {}
+    for ep in _episodes(rows).values():
+        for j in ep[0].get("episode_junctions") or []:
+            for m in j.get("human_time_by_movement") or []:
+                if m.get("time_s") is not None:
+                    pooled.setdefault((ep[0]["variant"], _jkey(j), m["movement"]), []).append(m["time_s"])
+    return {k: float(median(v)) for k, v in pooled.items()}
+
+
+def delay_pairs(rows: list[dict], baseline: str = BASELINE) -> dict[str, list[float]]:
+    """Cell → the humans' mean time through each junction over that in the baseline's episode.
+
+    Pairs each ok episode of a cell with the ok episode of the cell with the same scenario variant, the
+    baseline controller and the same seed; one ratio per junction segment both episodes measured. Cells of
+    the baseline, and cells without one, get no entry.
+    """
+    eps = _episodes(rows)
+    base = {(ep[0]["variant"], seed): ep[0] for (_, seed), ep in eps.items() if ep[0]["controller"] == baseline}
+    out: dict[str, list[float]] = {}
+    for (cell, seed), ep in eps.items():
+        r = ep[0]
+        b = base.get((r["variant"], seed))
+        if r["controller"] == baseline or b is None:
+            continue
+        theirs = {_jkey(j): j.get("human_time_mean_s") for j in b.get("episode_junctions") or []}
+        ratios = out.setdefault(cell, [])
+        for j in r.get("episode_junctions") or []:
+            mine, ref = j.get("human_time_mean_s"), theirs.get(_jkey(j))
+            if mine and ref:
+                ratios.append(mine / ref)
+    return out
+
+
+def junction_cells(rows: list[dict], baseline: str = BASELINE) -> list[dict]:
+    """Per cell with junction segments (in table order): the figures of the junction targets.
+
+    Routes completed, AV contacts by kind, the largest wait, the smallest PET, the AV's time through each
+    junction over the pooled median human's on the same movement (:func:`human_medians`), the humans'
+    junction delay against the baseline's same-seed episode (:func:`delay_pairs`), the decision p50.
+    """
+    meds = human_medians(rows)
+    delays = delay_pairs(rows, baseline)
+    order: dict[str, list[dict]] = {}
+    for r in rows:
+        if r["status"] == "ok" and r.get("episode_junctions") is not None:
+            order.setdefault(r["cell"], []).append(r)
+    out = []
+    for cell, rs in order.items():
+        ratios = []
+        for r in rs:
+            for j in r.get("junctions") or []:
+                med = meds.get((r["variant"], _jkey(j), j.get("movement")))
+                if med and j.get("time_through_s"):
+                    ratios.append(j["time_through_s"] / med)
+        pets = [r["junction_min_pet_s"] for r in rs if r.get("junction_min_pet_s") is not None]
+        waits = [r["junction_wait_max_s"] for r in rs if r.get("junction_wait_max_s") is not None]
+        d = delays.get(cell)
+        out.append({
+            "cell": cell, "controller": rs[0]["controller"], "variant": rs[0]["variant"],
+            "episodes": len({r["seed"] for r in rs}), "av_episodes": len(rs),
+            "reached": sum(1 for r in rs if r["reached"]),
+            "contacts": {k: sum(r.get(f"contacts_{k}") or 0 for r in rs) for k in results.CONTACT_KINDS},
+            "wait_max_s": max(waits, default=None),
+            "min_pet_s": min(pets, default=None),
+            "median_min_pet_s": _med(pets),
+            "time_ratio_median": _med(ratios), "time_ratio_max": max(ratios, default=None),
+            "time_ratio_within": sum(1 for x in ratios if x <= TIME_RATIO_TARGET), "passages": len(ratios),
+            "baseline": rs[0]["controller"] == baseline,
+            "delay_ratio_median": _med(d or []), "delay_ratio_max": max(d or [], default=None),
+            "delay_pairs": len(d or []),
+            "decision_p50_ms": _med([r["decision_p50_ms"] for r in rs]),
+        })
+    return out
+
+
+def junction_markdown(js: list[dict]) -> str:
+    """The junction table: one row per cell of :func:`junction_cells` (empty text when there are none)."""
+    if not js:
+        return ""
+    lines = ["| cell | episodes | routes completed | AV contacts vehicle / AV / boundary | max wait [s] "
+             "| min PET (median) [s] | time through / human median: median (max), ≤ 1.5× "
+             f"| humans' junction time / {BASELINE}'s: median (max) [pairs] | decision p50 [ms] |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for c in js:
+        k = c["contacts"]
+        delay = ("baseline" if c["baseline"] else "—" if not c["delay_pairs"] else
+                 f"{c['delay_ratio_median']:.2f} ({c['delay_ratio_max']:.2f}) [{c['delay_pairs']}]")
+        lines.append(
+            f"| {c['cell']} | {c['episodes']} | {c['reached']}/{c['av_episodes']} "
+            f"({_pct(c['reached'], c['av_episodes'])}) | {k['vehicle']} / {k['av']} / {k['boundary']} "
+            f"| {_f(c['wait_max_s'])} | {_f(c['min_pet_s'])} ({_f(c['median_min_pet_s'])}) "
+            f"| {_f(c['time_ratio_median'], '{:.2f}')} ({_f(c['time_ratio_max'], '{:.2f}')}), "
+            f"{c['time_ratio_within']}/{c['passages']} | {delay} | {_f(c['decision_p50_ms'])} |")
+    return "\n".join(lines) + "\n"
+
+
 def _f(x: float | None, fmt: str = "{:.1f}") -> str:
     return "—" if x is None else fmt.format(x)
 
@@ -182,8 +304,12 @@ def main(folder: Path) -> int:
     """``cosim report``: print the tables, write ``report.md`` and the plots into `folder`."""
     if not (folder / results.TABLE).is_file():
         raise UserError(f"{folder}: not a study folder (no {results.TABLE}; made by cosim study)")
-    cs = cells(results.read_table(folder))
+    rows = results.read_table(folder)
+    cs = cells(rows)
     text = markdown(cs)
+    junctions = junction_markdown(junction_cells(rows))
+    if junctions:
+        text += "\n" + junctions
     (folder / "report.md").write_text(text)
     print(text, end="")
     for p in plots(cs, folder) if cs else []:

@@ -29,6 +29,14 @@ AV_FIELDS = ("reached", "time_to_goal_s", "collisions", "fallback_steps", "segme
              "min_clearance_m", "position_error_m", "heading_error_deg")
 """Per-AV summary fields copied into the table as they are (further scalar fields are copied too)."""
 _SKIP = {"id", "goal", "decision_ms", "controller_pid"}
+CONTACT_KINDS = ("vehicle", "av", "boundary")
+"""Kinds of an AV's contacts (``collision`` events): a human or parked vehicle, another AV, the boundary."""
+JUNCTION_FIELDS = ("segment", "junction", "from", "to", "movement", "waited_s", "min_pet_s", "pet_with",
+                   "time_through_s", "human_median_time_s", "humans_same_movement")
+"""Fields of an AV's junction passage (its summary's ``junctions`` entries), kept in the ``junctions`` column."""
+EPISODE_JUNCTION_FIELDS = ("segment", "junction", "from", "to", "humans_through", "human_time_mean_s",
+                           "human_time_median_s")
+"""Fields of an episode's junction totals (summary.json ``junctions``), kept in ``episode_junctions``."""
 
 
 def complete_summary(folder: Path) -> dict | None:
@@ -97,6 +105,57 @@ def _av_ids(folder: Path) -> list[str]:
         return []
 
 
+def contact_kinds(folder: Path, av_ids: list[str]) -> dict[str, dict[str, int]]:
+    """Per AV its contacts by kind (:data:`CONTACT_KINDS`), counted from the run's ``collision`` events."""
+    out = {a: dict.fromkeys(CONTACT_KINDS, 0) for a in av_ids}
+    try:
+        lines = (folder / "events.jsonl").read_text(errors="replace").splitlines()
+    except OSError:
+        return out
+    for ln in lines:
+        if '"collision"' not in ln:
+            continue
+        try:
+            e = json.loads(ln)
+        except ValueError:
+            continue
+        if e.get("event") != "collision" or e.get("av") not in out:
+            continue
+        other = e.get("other")
+        kind = "boundary" if other == "boundary" else "av" if other in out else "vehicle"
+        out[e["av"]][kind] += 1
+    return out
+
+
+def junction_columns(summary: dict, av: dict) -> dict[str, Any]:
+    """The junction columns of one AV's row (empty for a run without junction segments).
+
+    ``junctions``: the AV's passages (:data:`JUNCTION_FIELDS`); ``episode_junctions``: the episode's humans
+    per junction segment (:data:`EPISODE_JUNCTION_FIELDS` and ``human_time_by_movement``, a list of
+    {``movement``, ``time_s``}: the humans' median time through per movement); and over the AV's passages
+    the largest wait, the smallest PET and the largest time through over the run's median human's on the
+    same movement.
+    """
+    if not summary.get("junctions") and not av.get("junctions"):
+        return {}
+    own = [{k: j.get(k) for k in JUNCTION_FIELDS} for j in av.get("junctions") or []]
+    eps = [{**{k: j.get(k) for k in EPISODE_JUNCTION_FIELDS},
+            "human_time_by_movement": [{"movement": m, "time_s": t}
+                                       for m, t in (j.get("human_time_by_movement_s") or {}).items()]}
+           for j in summary.get("junctions") or []]
+    ratios = [j["time_through_s"] / j["human_median_time_s"] for j in own
+              if j["time_through_s"] and j["human_median_time_s"]]
+    pets = [j["min_pet_s"] for j in own if j["min_pet_s"] is not None]
+    return {
+        "junction_passages": len(own),
+        "junction_wait_max_s": max((j["waited_s"] or 0.0 for j in own), default=None),
+        "junction_min_pet_s": min(pets, default=None),
+        "junction_time_ratio_max": max(ratios, default=None),
+        "junctions": own,
+        "episode_junctions": eps,
+    }
+
+
 def rows(ep: Episode, folder: Path) -> list[dict[str, Any]]:
     """The table rows of one recorded episode (one per AV; a failed one's metrics are empty)."""
     rec = read_record(folder) or {}
@@ -117,6 +176,7 @@ def rows(ep: Episode, folder: Path) -> list[dict[str, Any]]:
                     steps=s.get("steps"), sim_time_s=s.get("sim_time_s"))
     out = []
     avs = s["avs"] if s is not None else [{"id": i} for i in _av_ids(folder)]
+    kinds = contact_kinds(folder, [a["id"] for a in avs]) if s is not None else {}
     for a in avs:
         r = {**base, "av": a["id"], **{k: None for k in AV_FIELDS}, "decision_p50_ms": None,
              "decision_p99_ms": None, "controller_errors": None}
@@ -127,6 +187,8 @@ def rows(ep: Episode, folder: Path) -> list[dict[str, Any]]:
             for k, v in a.items():
                 if k not in _SKIP and (v is None or isinstance(v, (bool, int, float, str))):
                     r[k] = v
+            r.update({f"contacts_{k}": n for k, n in kinds[a["id"]].items()})
+            r.update(junction_columns(s, a))
         out.append(r)
     return out
 
