@@ -38,7 +38,7 @@ from cosim.run.world import WorldView
 from cosim.scenario import Scenario, validate
 from cosim.scenario import load as load_scenario
 from cosim.sumo import start as start_sumo
-from cosim.viz.plot import network_background
+from cosim.viz.plot import drawn_segments, network_background
 
 DEADLINE_WARN = 0.05
 """Deadline misses above this share of the AVs' driving steps are a warning on the terminal."""
@@ -87,18 +87,6 @@ def plan(cfg: RunConfig) -> Plan:
     net = setup.with_av_routes(scen, networks.resolve(scen.network, scen.source))
     validate(scen, net)
     return Plan(cfg, scen, net, text, replay, note)
-
-
-def _drawn_segments(net: Any, avs: dict) -> list:
-    """The segments of every AV's route, each once (trajectories.png)."""
-    out, seen = [], set()
-    for a in avs or [None]:
-        for seg in net.segments_of(a) if a is not None else net.segments:
-            key = seg.polygon.wkb
-            if key not in seen:
-                seen.add(key)
-                out.append(seg)
-    return out
 
 
 def _clear(out: Path) -> None:
@@ -206,7 +194,7 @@ def run(cfg: RunConfig) -> dict:
         try:
             if cfg.plot:
                 spots = list(net.lot.spots) if net.lot else []
-                plot_trajectories(out, net.boundary, spots, _drawn_segments(net, avs), list(avs),
+                plot_trajectories(out, net.boundary, spots, drawn_segments(net, list(avs)), list(avs),
                                   network_background(net))
         except Exception as e:  # a plot must never cost the run its data
             print(f"cosim: could not draw trajectories.png: {e}", file=sys.stderr)

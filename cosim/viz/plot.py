@@ -334,17 +334,59 @@ def network_background(net: Any) -> list[Any]:
     return [g for g in lanes + junctions if not g.is_empty]
 
 
-def network_geometry(spec: str | dict, source: str = "config.json") -> tuple[Any, list[Any], list[Any], list[Any]]:
+def drawn_segments(net: Any, av_ids: Sequence[str] = ()) -> list[Any]:
+    """The segments of every AV's route, each once: an AV's own (``Network.segments_of``) or the network's."""
+    out, seen = [], set()
+    for a in av_ids or [None]:
+        for seg in net.segments_of(a) if a is not None else net.segments:
+            key = seg.polygon.wkb
+            if key not in seen:
+                seen.add(key)
+                out.append(seg)
+    return out
+
+
+def with_recorded_routes(net: Any, avs: Sequence[dict], vehicle: dict | None = None) -> Any:
+    """``net`` with the recorded AVs' own routes (config.json's ``route`` or ``ends``), each segmented.
+
+    ``avs`` are config.json's ``scenario.avs``; ``vehicle`` its ``scenario.vehicle`` (the AV's size sets the
+    segments' margins). AVs without a route of their own keep the network's.
+    """
+    if getattr(net, "graph", None) is None:
+        return net
+    from cosim.core.dynamics import VehicleParams
+    from networks.sumonet import with_av_routes
+
+    routes = {}
+    for a in avs:
+        if a.get("route"):
+            routes[a["id"]] = list(a["route"])
+        elif a.get("ends"):
+            path = net.graph.route(*a["ends"])
+            if path is not None:
+                routes[a["id"]] = path
+    return with_av_routes(net, routes, VehicleParams(**vehicle)) if vehicle else with_av_routes(net, routes)
+
+
+def network_geometry(spec: str | dict, source: str = "config.json", avs: Sequence[dict] = (),
+                     vehicle: dict | None = None) -> tuple[Any, list[Any], list[Any], list[Any]]:
     """Boundary, spots (a lot's, or a road's shoulder places), segments and background of a run's network.
 
-    ``spec`` is the scenario's ``network`` field as recorded: a built-in name or a ``[network]`` table.
-    The background is :func:`network_background`.
+    ``spec`` is the scenario's ``network`` field as recorded: a built-in name or a ``[network]`` table;
+    ``avs`` and ``vehicle`` the recorded AVs and their size: the segments are every AV's route's
+    (:func:`with_recorded_routes`, :func:`drawn_segments`). The background is :func:`network_background`.
     """
     import networks
 
-    net = networks.resolve(spec, source)
+    net = with_recorded_routes(networks.resolve(spec, source), avs, vehicle)
     spots = list(net.lot.spots) if net.lot else [r.spot for r in net.roadside]
-    return net.boundary, spots, list(net.segments), network_background(net)
+    return net.boundary, spots, drawn_segments(net, [a["id"] for a in avs]), network_background(net)
+
+
+def run_geometry(run: RunFolder) -> tuple[Any, list[Any], list[Any], list[Any]]:
+    """:func:`network_geometry` of a run folder: its network with its AVs' own routes."""
+    scen = run.config["scenario"]
+    return network_geometry(run.network, run.source, scen.get("avs") or (), scen.get("vehicle"))
 
 
 def save_figure(fig: Any, path: Path, dpi: int = 110) -> Path:
@@ -359,7 +401,7 @@ def save_figure(fig: Any, path: Path, dpi: int = 110) -> Path:
 def plot_run(run_dir: Path | str, out: Path | None = None) -> Path:
     """Draw the picture of a run folder into ``out`` (default ``RUN_DIR/trajectories.png``)."""
     run = load(run_dir)
-    fig, _ = run_figure(run, *network_geometry(run.network, run.source))
+    fig, _ = run_figure(run, *run_geometry(run))
     return save_figure(fig, Path(out) if out else run.path / "trajectories.png")
 
 

@@ -104,7 +104,7 @@ def render(
         raise UserError(f"--follow {follow!r}: not an AV of this run; expected one of {', '.join(run.av_ids)}")
     if len(run) == 0:
         raise UserError(f"{run.path / 'trajectories.csv'}: no recorded steps to render")
-    boundary, spots, segments, background = plot.network_geometry(run.network, run.source)
+    boundary, spots, segments, background = plot.run_geometry(run)
     if follow is None and plot._panels(boundary.bounds)[0] > 1 and run.av_ids:
         follow = run.av_ids[0]
     writer_fps = fps
