@@ -47,6 +47,9 @@ def test_a_scenario_entry_with_its_own_grid_replaces_the_studys_axes(tmp_path):
     f.write_text('scenarios = [{ scenario = "unmarked-road", axes = 1 }]\ncontrollers = ["sumo"]\nseeds = [1]\n')
     with pytest.raises(UserError, match=r"scenarios\[0\]\.axes = 1: expected only the fields scenario, grid"):
         spec.load(f)
+    f.write_text('scenarios = ["unmarked-road"]\ncontrollers = ["sumo"]\nseeds = [1]\n[episode]\nall_steps = 1\n')
+    with pytest.raises(UserError, match=r"s\.toml: episode\.all_steps = 1: expected true or false"):
+        spec.load(f)
 
 
 def _row(controller: str, seed: int, av: str, hum_mean: float, by_move: dict, passages: list[dict], **kw) -> dict:

@@ -3,7 +3,8 @@
 Example::
 
     name = "parking"
-    scenarios = ["parking-6x4", "parking-10x6"]    # built-in names or scenario files
+    scenarios = ["parking-6x4", "parking-10x6"]    # built-in names or scenario files, or tables
+                                                   # { scenario = "...", grid = { avs = [3] } }: own axes
     controllers = ["aif", "mpc"]
     seeds = { first = 1, count = 100 }             # or a list: [1, 2, 7]
     [grid]                                         # optional axes applied to every scenario
@@ -13,6 +14,7 @@ Example::
     deadline_ms = 250
     timeout_s = 600
     retries = 1
+    all_steps = false                              # cosim run --all-steps
 
 Every mistake is a :class:`UserError` naming the file, the field, the value and what was expected.
 """
