@@ -160,11 +160,12 @@ def _turn_in(lot, x, h, direction):
 
 @pytest.mark.parametrize("direction, ahead, back", [("forward", 6.0, False), ("forward", -6.0, False),
                                                      ("either", 6.0, False), ("either", 1.0, True),
-                                                     ("either", -1.0, True), ("either", -6.0, True)])
+                                                     ("either", -1.0, True), ("either", -6.0, True),
+                                                     ("reverse", 6.0, True), ("reverse", -6.0, True)])
 def test_the_turn_in_pose_is_a_quarter_turn_from_the_spots_axis(direction, ahead, back):
     # an AV in the narrow aisle facing along it, ``ahead`` metres before the spot's axis the way it faces:
-    # nose-in it heads for the front-in pose; either way round for the one it reaches driving on (back-in
-    # past the axis, front-in before it), or the nearer one behind it
+    # nose-in it heads for the front-in pose; tail-in for the back-in one; either way round for the one it
+    # reaches driving on (back-in past the axis, front-in before it), or the nearer one behind it
     s = NARROW.spot("B1")
     mouth, far = s.y + s.depth / 2, s.y + s.depth / 2 + NARROW.aisle_width
     for h in (0.0, math.pi):
@@ -186,16 +187,70 @@ def test_the_turn_in_pose_is_a_quarter_turn_from_the_spots_axis(direction, ahead
 
 
 @pytest.mark.parametrize("lot", [BUILT_IN, BUILT_IN_10x6, WIDE, NARROW], ids=lambda lot: lot.name)
-@pytest.mark.parametrize("direction", ["either", "forward"])
+@pytest.mark.parametrize("direction", ["either", "forward", "reverse"])
 def test_no_turn_in_off_a_wide_aisle_or_facing_the_spot(lot, direction):
     # the built-in lots' 8 m aisle and wider ones have room to turn onto the axis: no turn-in pose; nor in
-    # the narrow aisle for an AV already facing the spot (either way round for ``either``)
+    # the narrow aisle for an AV already facing the way it ends (either way round for ``either``)
     s = lot.spot("B1")
-    headings = (s.h, s.h + math.pi) if direction == "either" else (s.h,)
+    headings = {"either": (s.h, s.h + math.pi), "forward": (s.h,), "reverse": (s.h + math.pi,)}[direction]
     for h in headings + ((0.0, math.pi) if lot is not NARROW else ()):
         for ahead in (-6.0, 1.0, 6.0):
             b, _ = _turn_in(lot, s.x + ahead, h, direction)
             assert b.target != STAGING
+
+
+def test_no_back_in_pose_no_turn_in_for_a_tail_in_goal():
+    # an aisle where the reverse turn would end with the tail in the mouth: a reverse goal keeps the
+    # straight staging pose (no turn-in), a forward one still turns in
+    tight = parking_lot("tight", 3, spot_width=2.5, spot_depth=5.0, aisle_width=5.5)
+    s = tight.spot("B1")
+    b, _ = _turn_in(tight, s.x - 6.0, 0.0, "reverse")
+    assert b.target != STAGING
+    b, _ = _turn_in(tight, s.x - 6.0, 0.0, "forward")
+    assert b.target == STAGING and b.events[-1]["cause"] == "turn_in"
+
+
+@pytest.mark.parametrize("lot", [NARROW, BUILT_IN], ids=lambda lot: lot.name)
+def test_the_staging_pose_is_reached_only_lined_up_with_the_spot(lot):
+    # the footprint, moved along the spot's axis, within its sides: |y| + L/2 |sin ψ| + W/2 cos ψ <= w/2
+    s = lot.spot("B1")
+    half = (s.width - P.width) / 2  # the slack on each side
+    stage = np.array([s.x, s.y + 6.0, s.h])
+    tol = AIFConfig().reentry_clearance / 2
+
+    def ok(dy, dpsi, along=0.0, direction="either", flip=False):
+        ego = make_state(s.x + dy, stage[1] + along, 0.0, s.h + math.radians(dpsi) + (math.pi if flip else 0.0))
+        return SpotBehaviour.lined_up(ego, stage, s.width, P.length, P.width, tol, direction)
+
+    assert ok(0.0, 0.0) and ok(0.95 * half, 0.0) and ok(-0.95 * half, 0.0) and not ok(1.05 * half, 0.0)
+    psi = next(a for a in np.arange(0.0, 45.0, 0.05)
+               if P.length / 2 * math.sin(math.radians(a)) + P.width / 2 * math.cos(math.radians(a)) > s.width / 2)
+    assert ok(0.0, 0.95 * psi) and ok(0.0, -0.95 * psi) and not ok(0.0, psi + 0.1)
+    assert not ok(0.0, 0.0, along=1.1 * tol) and ok(0.0, 0.0, along=-0.9 * tol)
+    assert not ok(0.55 * half, 0.55 * psi)  # both at once add up
+    # the way round: either, facing the spot (forward), facing away (reverse)
+    assert ok(0.0, 0.0, flip=True) and ok(0.0, 0.0, direction="forward")
+    assert not ok(0.0, 0.0, direction="forward", flip=True)
+    assert ok(0.0, 0.0, direction="reverse", flip=True) and not ok(0.0, 0.0, direction="reverse")
+
+
+def test_a_reentry_does_not_end_reached_askew_off_the_axis():
+    # the end of a failed reverse turn off a 7 m aisle: 0.55 m off the axis and 8° askew near the staging
+    # pose is within 0.6 m and 10° of it but would enter against a side: the re-entry goes on; lined up
+    # it ends reached
+    s = NARROW.spot("B1")
+    t0 = NARROW.spot("T0")
+    b = SpotBehaviour(AIFConfig())
+    obs = _obs(NARROW, make_state(t0.x, t0.y, 0.0, t0.h))
+    stage = b.subgoal(np.asarray(obs.ego), np.asarray(obs.goal), obs)
+    assert b.target == STAGING and stage[0] == pytest.approx(s.x)
+    for ego, reached in ((make_state(s.x - 0.55, stage[1] + 0.2, 0.0, s.h + math.pi + math.radians(8)), False),
+                         (make_state(s.x - 0.1, stage[1] + 0.25, 0.0, s.h + math.pi + math.radians(2)), True)):
+        obs = make_observation(NARROW, ego, s, [], 10, 0.1, P)
+        assert in_spot(ego, stage, *AIFConfig().reentry_reached, np.inf)
+        b.subgoal(np.asarray(ego), np.asarray(obs.goal), obs)
+        assert (b.target == STAGING) != reached
+    assert b.events[-1] == {"kind": "reentry_end", "step": 10, "reached": True}
 
 
 @pytest.mark.parametrize("direction, ok_fwd, ok_rev", [("either", True, True), ("forward", True, False),

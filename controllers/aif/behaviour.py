@@ -187,7 +187,11 @@ class SpotBehaviour:
             stage, until = self._staging
             # a turn-in pose faces along the aisle the way the AV drives: reached only that way round
             way = "forward" if self._turning_in else obs.place.direction
-            if t < until and not in_spot(ego, stage, c.reentry_reached[0], c.reentry_reached[1], np.inf, way):
+            reached = in_spot(ego, stage, c.reentry_reached[0], c.reentry_reached[1], np.inf, way)
+            if reached and not self._turning_in:  # on the axis: lined up for the straight entry as well
+                reached = self.lined_up(ego, stage, spot_place(obs).width, obs.vehicle.length, obs.vehicle.width,
+                                        c.reentry_clearance / 2, way)
+            if t < until and not reached:
                 return stage
             self._staging = None
             self.events.append({"kind": "reentry_end", "step": obs.step, "reached": t < until})
@@ -200,14 +204,16 @@ class SpotBehaviour:
         dist = float(np.hypot(ego[0] - goal[0], ego[1] - goal[1]))
         near = dist <= d.reentry_radius
         still = self._near_still.update(t, ego)
-        # nose-in (or either way) where the aisle is too narrow to turn onto the spot's axis but from its far side
-        nose_in = (obs.place.direction in ("forward", "either") and c.turn_in
+        # where the aisle is too narrow to turn onto the spot's axis but from its far side; tail-in only where
+        # there is a back-in pose
+        direction = obs.place.direction
+        nose_in = (c.turn_in and (direction != "reverse" or d.back_in > 0)
                    and d.turn_in < d.turn_radius + v.length / 2 + c.reentry_clearance - 1e-9)
         fresh, self._fresh = self._fresh, False
-        # from the aisle along it: the turn into the spot needs a turning radius of run-up (turn_in); either
-        # way round, askew is more than 45° off both ways along the axis
-        off = math.remainder(float(ego[4]) - float(goal[2]), math.tau)
-        askew = abs(off if obs.place.direction == "forward" else math.remainder(off, math.pi)) > math.pi / 4
+        # from the aisle along it: the turn into the spot needs a turning radius of run-up (turn_in); askew is
+        # more than 45° off the way the AV ends (either way round: off both ways along the axis)
+        off = math.remainder(float(ego[4]) - float(goal[2]) - (math.pi if direction == "reverse" else 0.0), math.tau)
+        askew = abs(math.remainder(off, math.pi) if direction == "either" else off) > math.pi / 4
         if in_row:
             cause = "row"
         elif fresh and nose_in and askew and ahead < -d.approach_row:
@@ -220,7 +226,7 @@ class SpotBehaviour:
         # facing the spot already (askew in its mouth after a turn): straight back onto the axis and in again
         self._turning_in = nose_in and cause != "near" and askew
         if self._turning_in:
-            back = obs.place.direction == "either" and self.backs_in(ego, goal, d, v.max_accel)
+            back = direction == "reverse" or direction == "either" and self.backs_in(ego, goal, d, v.max_accel)
             stage = self.turn_in(ego, goal, d, back)
         else:
             stage = goal - np.array([d.reentry_distance * np.cos(goal[2]), d.reentry_distance * np.sin(goal[2]),
@@ -229,6 +235,29 @@ class SpotBehaviour:
         self.events.append({"kind": "reentry_start", "step": obs.step, "staging": stage.round(3).tolist(),
                             "position_error_m": round(dist, 3), "cause": cause})
         return stage
+
+    @staticmethod
+    def lined_up(ego: np.ndarray, stage: np.ndarray, spot_width: float, length: float, width: float,
+                 along_tol: float, direction: str = "either") -> bool:
+        """Whether the AV at ``ego`` stands at the staging pose ``stage`` lined up to drive straight in.
+
+        In the staging pose's frame (its heading the spot's axis): within ``along_tol`` [m] along the axis,
+        and the AV's footprint, offset ``y`` across the axis and turned ``ψ`` off it (either way round for
+        ``either``, facing away for ``reverse``), within the spot's sides once moved along it:
+        ``|y| + (length / 2) |sin ψ| + (width / 2) cos ψ <= spot_width / 2`` [m]. The spot's slack
+        (``spot_width − width``) bounds the offset when square, and the heading error it allows over the
+        car's length bounds ψ when centred; an AV off by more would enter against a side.
+        """
+        h = float(stage[2])
+        u = (math.cos(h), math.sin(h))
+        dx, dy = float(ego[0] - stage[0]), float(ego[1] - stage[1])
+        along, y = dx * u[0] + dy * u[1], dx * -u[1] + dy * u[0]
+        off = math.remainder(float(ego[4]) - h - (math.pi if direction == "reverse" else 0.0), math.tau)
+        if direction == "either":
+            off = math.remainder(off, math.pi)
+        if abs(along) > along_tol or abs(off) >= math.pi / 2:
+            return False
+        return abs(y) + length / 2 * abs(math.sin(off)) + width / 2 * math.cos(off) <= spot_width / 2 + 1e-9
 
     @staticmethod
     def _aisle_way(ego: np.ndarray, goal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
