@@ -199,15 +199,33 @@ def test_no_turn_in_off_a_wide_aisle_or_facing_the_spot(lot, direction):
             assert b.target != STAGING
 
 
-def test_no_back_in_pose_no_turn_in_for_a_tail_in_goal():
-    # an aisle where the reverse turn would end with the tail in the mouth: a reverse goal keeps the
-    # straight staging pose (no turn-in), a forward one still turns in
+@pytest.mark.parametrize("direction", ["either", "forward", "reverse"])
+def test_no_turn_in_where_the_quarter_turn_ends_in_the_mouth(direction):
+    # a 5.5 m aisle: from the far side the forward quarter turn ends with the centre 0.16 m inside the
+    # mouth, the reverse one with the tail in it: no turn-in pose
     tight = parking_lot("tight", 3, spot_width=2.5, spot_depth=5.0, aisle_width=5.5)
-    s = tight.spot("B1")
-    b, _ = _turn_in(tight, s.x - 6.0, 0.0, "reverse")
+    d = Distances.of(AIFConfig(), spot_place(_obs(tight, make_state(4.0, tight.aisle_y, 0.0, 0.0))), P.length,
+                     P.width, turning_radius(P.max_steer, P), slip_angle(P.max_steer))
+    assert d.turn_in < SpotBehaviour._turn(d)[1] and d.back_in == 0.0
+    b, _ = _turn_in(tight, tight.spot("B1").x - 6.0, 0.0, direction)
     assert b.target != STAGING
-    b, _ = _turn_in(tight, s.x - 6.0, 0.0, "forward")
-    assert b.target == STAGING and b.events[-1]["cause"] == "turn_in"
+
+
+@pytest.mark.parametrize("gain, turns_in", [(1.0, False), (0.8, True), (0.6, False)])
+def test_the_turn_in_pose_is_laid_out_for_the_estimated_steering_gain(gain, turns_in):
+    # the built-in 8 m aisle: room to turn onto the axis at full lock; at 0.8 of it the turn needs the
+    # aisle's far side (a turn-in pose, the quarter turn at 0.8 x max_steer ends on the axis out of the
+    # mouth); at 0.6 a quarter turn from anywhere in the aisle ends inside the mouth, and the reverse one
+    # with the tail in it: none
+    s = BUILT_IN.spot("B1")
+    obs = _obs(BUILT_IN, make_state(s.x - 6.0, BUILT_IN.aisle_y, 0.0, 0.0), direction="either")
+    b = SpotBehaviour(AIFConfig())
+    stage = b.subgoal(np.asarray(obs.ego), np.asarray(obs.goal), obs, steer_gain=gain)
+    assert (b.target == STAGING) == turns_in
+    if turns_in:
+        end, _ = _quarter_turn(stage, False, -gain * P.max_steer)
+        assert end[0] == pytest.approx(s.x, abs=0.02) and end[1] > s.y + s.depth / 2
+        assert math.cos(end[4] - s.h) == pytest.approx(1.0, abs=1e-5)
 
 
 @pytest.mark.parametrize("lot", [NARROW, BUILT_IN], ids=lambda lot: lot.name)

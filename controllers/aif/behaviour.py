@@ -147,15 +147,19 @@ class SpotBehaviour:
         self._unstuck_until = -math.inf
         self._fresh = True
 
-    def plan_for(self, ego: np.ndarray, goal: np.ndarray, obs: Observation) -> tuple[np.ndarray, PreferenceConfig]:
+    def plan_for(self, ego: np.ndarray, goal: np.ndarray, obs: Observation,
+                 steer_gain: float = 1.0) -> tuple[np.ndarray, PreferenceConfig]:
         """The pose to plan toward now and the preference to plan with, after this decision's transitions.
+
+        ``steer_gain``: the plant's steering gain as estimated (the VFE monitor's), which sets the turning
+        radius the turn-in poses are laid out for (:meth:`subgoal`).
 
         ``goal`` itself (the same object) while the target is ``SPOT``; a staging pose is planned toward with
         ``reentry_lateral`` for the funnel (it lies out in the aisle, not in a space), a turn-in pose with the
         funnel along the aisle (the AV lines up with the aisle's far side before it reaches the pose).
         """
         pref = self.preference(ego, obs)
-        sub = self.subgoal(ego, goal, obs)
+        sub = self.subgoal(ego, goal, obs, steer_gain)
         if sub is not goal and not self._turning_in:
             pref = dataclasses.replace(pref, lateral=self.cfg.reentry_lateral)
         return sub, pref
@@ -177,8 +181,12 @@ class SpotBehaviour:
             return self._pref_unstuck
         return c.pref
 
-    def subgoal(self, ego: np.ndarray, goal: np.ndarray, obs: Observation) -> np.ndarray:
-        """``goal``, or the staging pose while ``STAGING``."""
+    def subgoal(self, ego: np.ndarray, goal: np.ndarray, obs: Observation, steer_gain: float = 1.0) -> np.ndarray:
+        """``goal``, or the staging pose while ``STAGING``.
+
+        The turn-in geometry is the turning circle the AV achieves: at full lock the plant steers
+        ``min(steer_gain, 1) · max_steer`` (it clips at the stop whatever the gain).
+        """
         c = self.cfg
         if not c.reentry or obs.goal_kind != "spot":
             return goal
@@ -196,8 +204,8 @@ class SpotBehaviour:
             self._staging = None
             self.events.append({"kind": "reentry_end", "step": obs.step, "reached": t < until})
         v = obs.vehicle
-        d = Distances.of(c, spot_place(obs), v.length, v.width, turning_radius(v.max_steer, v),
-                         slip_angle(v.max_steer))
+        lock = min(float(steer_gain), 1.0) * v.max_steer
+        d = Distances.of(c, spot_place(obs), v.length, v.width, turning_radius(lock, v), slip_angle(lock))
         ahead, side, _ = enu_to_lot(tuple(goal), ego[0], ego[1], ego[4])  # the AV's centre in the spot's frame
         in_row = d.approach_row > 0 and (ahead > -d.approach_row and abs(side) > d.approach_lateral
                                          or ahead < -d.approach_row - d.approach_aisle)
@@ -207,7 +215,10 @@ class SpotBehaviour:
         # where the aisle is too narrow to turn onto the spot's axis but from its far side; tail-in only where
         # there is a back-in pose
         direction = obs.place.direction
-        nose_in = (c.turn_in and (direction != "reverse" or d.back_in > 0)
+        # nose-in only where the forward quarter turn ends with the centre out of the mouth
+        front = d.turn_in >= self._turn(d)[1] - 1e-9
+        nose_in = (c.turn_in and (front if direction == "forward" else d.back_in > 0 if direction == "reverse"
+                                  else front or d.back_in > 0)
                    and d.turn_in < d.turn_radius + v.length / 2 + c.reentry_clearance - 1e-9)
         fresh, self._fresh = self._fresh, False
         # from the aisle along it: the turn into the spot needs a turning radius of run-up (turn_in); askew is
@@ -226,7 +237,8 @@ class SpotBehaviour:
         # facing the spot already (askew in its mouth after a turn): straight back onto the axis and in again
         self._turning_in = nose_in and cause != "near" and askew
         if self._turning_in:
-            back = direction == "reverse" or direction == "either" and self.backs_in(ego, goal, d, v.max_accel)
+            back = direction == "reverse" or direction == "either" and (not front or self.backs_in(ego, goal, d,
+                                                                                                   v.max_accel))
             stage = self.turn_in(ego, goal, d, back)
         else:
             stage = goal - np.array([d.reentry_distance * np.cos(goal[2]), d.reentry_distance * np.sin(goal[2]),

@@ -113,7 +113,7 @@ class AIFController(Controller):
             self.plan = np.zeros((st.horizon * st.plan_step, 2))
         k = self._steps.plan_step
         dt = k * obs.dt
-        goal, pref = self.behaviour.plan_for(ego, goal, obs)
+        goal, pref = self.behaviour.plan_for(ego, goal, obs, float(self.vfe.gains[1]))
         scene = Scene.from_observation(obs, pref.max_others, dt, goal)
         if obs.goal_kind == "exit" and (a := self._give_way(obs, ego, scene, p)) is not None:
             return a
