@@ -234,17 +234,15 @@ def test_the_staging_pose_is_reached_only_lined_up_with_the_spot(lot):
     s = lot.spot("B1")
     half = (s.width - P.width) / 2  # the slack on each side
     stage = np.array([s.x, s.y + 6.0, s.h])
-    tol = AIFConfig().reentry_clearance / 2
 
-    def ok(dy, dpsi, along=0.0, direction="either", flip=False):
-        ego = make_state(s.x + dy, stage[1] + along, 0.0, s.h + math.radians(dpsi) + (math.pi if flip else 0.0))
-        return SpotBehaviour.lined_up(ego, stage, s.width, P.length, P.width, tol, direction)
+    def ok(dy, dpsi, direction="either", flip=False):
+        ego = make_state(s.x + dy, stage[1] + 0.3, 0.0, s.h + math.radians(dpsi) + (math.pi if flip else 0.0))
+        return SpotBehaviour.lined_up(ego, stage, s.width, P.length, P.width, direction)
 
     assert ok(0.0, 0.0) and ok(0.95 * half, 0.0) and ok(-0.95 * half, 0.0) and not ok(1.05 * half, 0.0)
     psi = next(a for a in np.arange(0.0, 45.0, 0.05)
                if P.length / 2 * math.sin(math.radians(a)) + P.width / 2 * math.cos(math.radians(a)) > s.width / 2)
     assert ok(0.0, 0.95 * psi) and ok(0.0, -0.95 * psi) and not ok(0.0, psi + 0.1)
-    assert not ok(0.0, 0.0, along=1.1 * tol) and ok(0.0, 0.0, along=-0.9 * tol)
     assert not ok(0.55 * half, 0.55 * psi)  # both at once add up
     # the way round: either, facing the spot (forward), facing away (reverse)
     assert ok(0.0, 0.0, flip=True) and ok(0.0, 0.0, direction="forward")

@@ -198,7 +198,7 @@ class SpotBehaviour:
             reached = in_spot(ego, stage, c.reentry_reached[0], c.reentry_reached[1], np.inf, way)
             if reached and not self._turning_in:  # on the axis: lined up for the straight entry as well
                 reached = self.lined_up(ego, stage, spot_place(obs).width, obs.vehicle.length, obs.vehicle.width,
-                                        c.reentry_clearance / 2, way)
+                                        way)
             if t < until and not reached:
                 return stage
             self._staging = None
@@ -250,12 +250,12 @@ class SpotBehaviour:
 
     @staticmethod
     def lined_up(ego: np.ndarray, stage: np.ndarray, spot_width: float, length: float, width: float,
-                 along_tol: float, direction: str = "either") -> bool:
-        """Whether the AV at ``ego`` stands at the staging pose ``stage`` lined up to drive straight in.
+                 direction: str = "either") -> bool:
+        """Whether the AV at ``ego`` is lined up with the spot to drive straight in from the staging pose ``stage``.
 
-        In the staging pose's frame (its heading the spot's axis): within ``along_tol`` [m] along the axis,
-        and the AV's footprint, offset ``y`` across the axis and turned ``ψ`` off it (either way round for
-        ``either``, facing away for ``reverse``), within the spot's sides once moved along it:
+        In the staging pose's frame (its heading the spot's axis), the AV's footprint, offset ``y`` across
+        the axis and turned ``ψ`` off it (either way round for ``either``, facing away for ``reverse``),
+        lies within the spot's sides once moved along it:
         ``|y| + (length / 2) |sin ψ| + (width / 2) cos ψ <= spot_width / 2`` [m]. The spot's slack
         (``spot_width − width``) bounds the offset when square, and the heading error it allows over the
         car's length bounds ψ when centred; an AV off by more would enter against a side.
@@ -263,11 +263,11 @@ class SpotBehaviour:
         h = float(stage[2])
         u = (math.cos(h), math.sin(h))
         dx, dy = float(ego[0] - stage[0]), float(ego[1] - stage[1])
-        along, y = dx * u[0] + dy * u[1], dx * -u[1] + dy * u[0]
+        y = dx * -u[1] + dy * u[0]
         off = math.remainder(float(ego[4]) - h - (math.pi if direction == "reverse" else 0.0), math.tau)
         if direction == "either":
             off = math.remainder(off, math.pi)
-        if abs(along) > along_tol or abs(off) >= math.pi / 2:
+        if abs(off) >= math.pi / 2:
             return False
         return abs(y) + length / 2 * abs(math.sin(off)) + width / 2 * math.cos(off) <= spot_width / 2 + 1e-9
 
