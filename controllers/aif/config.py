@@ -74,7 +74,8 @@ class AIFConfig:
     """Gap between the staging AV's near end and the spot's mouth [m]: room for the neighbours' corners as the
     AV turns in."""
     reentry_reached: tuple[float, float] = (0.6, 10.0)
-    """The staging pose counts as reached within this position [m] and axis heading [deg] error (any speed)."""
+    """The staging pose counts as reached within this position [m] and axis heading [deg] error (any speed) and,
+    on the spot's axis, lined up with the spot (:meth:`~controllers.aif.behaviour.SpotBehaviour.lined_up`)."""
     reentry_timeout: float = 10.0
     """Give up the staging pose after this long and head for the spot again [s]."""
     reentry_far_after: float = 8.0
@@ -95,14 +96,15 @@ class AIFConfig:
     """Farther than ``approach_row + approach_aisle`` in front of the spot's centre the AV is in the opposite row
     of spaces and heads for the staging pose first as well [m]; ``None``: the aisle's width."""
     turn_in: bool = True
-    """Spots with ``direction = "forward"`` or ``"either"`` off an aisle too narrow to turn onto the spot's axis
-    but from its far side (``Distances.turn_in`` short of a turning radius beyond the staging pose's distance
-    from the mouth): an AV in the aisle more than 45° off facing its spot (``either``: either way along the
-    axis), at the first decision or when it heads for a staging pose from a row or from far, heads for a
-    turn-in pose first (:meth:`~controllers.aif.behaviour.SpotBehaviour.turn_in`): the turn into a space
-    takes a turning radius of run-up along the aisle, which an AV already in front of the spot lacks.
-    ``either`` backs in from a pose past the spot's axis unless the AV stops short of the front-in pose
-    (:meth:`~controllers.aif.behaviour.SpotBehaviour.backs_in`)."""
+    """Spots off an aisle too narrow to turn onto the spot's axis but from its far side (``Distances.turn_in``
+    short of a turning radius beyond the staging pose's distance from the mouth): an AV in the aisle more
+    than 45° off the way it ends (``either``: either way along the axis), at the first decision or when it
+    heads for a staging pose from a row or from far, heads for a turn-in pose first
+    (:meth:`~controllers.aif.behaviour.SpotBehaviour.turn_in`): the turn into a space takes a turning radius
+    of run-up along the aisle, which an AV already in front of the spot lacks. ``forward`` turns in forward,
+    ``reverse`` backs in from a pose past the spot's axis, ``either`` backs in unless the AV stops short of
+    the front-in pose (:meth:`~controllers.aif.behaviour.SpotBehaviour.backs_in`); only where the turn ends
+    out of the mouth."""
     reentry_lateral: float = 1.0
     """``PreferenceConfig.lateral`` while heading for a staging pose [-]: a plain distance. The spot's funnel
     (``lateral`` = 3) lines a car up with the space's sides; a staging pose is out in the aisle, and with the
