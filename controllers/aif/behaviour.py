@@ -147,15 +147,19 @@ class SpotBehaviour:
         self._unstuck_until = -math.inf
         self._fresh = True
 
-    def plan_for(self, ego: np.ndarray, goal: np.ndarray, obs: Observation) -> tuple[np.ndarray, PreferenceConfig]:
+    def plan_for(self, ego: np.ndarray, goal: np.ndarray, obs: Observation,
+                 steer_gain: float = 1.0) -> tuple[np.ndarray, PreferenceConfig]:
         """The pose to plan toward now and the preference to plan with, after this decision's transitions.
+
+        ``steer_gain``: the plant's steering gain as estimated (the VFE monitor's), which sets the turning
+        radius the turn-in poses are laid out for (:meth:`subgoal`).
 
         ``goal`` itself (the same object) while the target is ``SPOT``; a staging pose is planned toward with
         ``reentry_lateral`` for the funnel (it lies out in the aisle, not in a space), a turn-in pose with the
         funnel along the aisle (the AV lines up with the aisle's far side before it reaches the pose).
         """
         pref = self.preference(ego, obs)
-        sub = self.subgoal(ego, goal, obs)
+        sub = self.subgoal(ego, goal, obs, steer_gain)
         if sub is not goal and not self._turning_in:
             pref = dataclasses.replace(pref, lateral=self.cfg.reentry_lateral)
         return sub, pref
@@ -177,8 +181,12 @@ class SpotBehaviour:
             return self._pref_unstuck
         return c.pref
 
-    def subgoal(self, ego: np.ndarray, goal: np.ndarray, obs: Observation) -> np.ndarray:
-        """``goal``, or the staging pose while ``STAGING``."""
+    def subgoal(self, ego: np.ndarray, goal: np.ndarray, obs: Observation, steer_gain: float = 1.0) -> np.ndarray:
+        """``goal``, or the staging pose while ``STAGING``.
+
+        The turn-in geometry is the turning circle the AV achieves: at full lock the plant steers
+        ``min(steer_gain, 1) · max_steer`` (it clips at the stop whatever the gain).
+        """
         c = self.cfg
         if not c.reentry or obs.goal_kind != "spot":
             return goal
@@ -187,27 +195,36 @@ class SpotBehaviour:
             stage, until = self._staging
             # a turn-in pose faces along the aisle the way the AV drives: reached only that way round
             way = "forward" if self._turning_in else obs.place.direction
-            if t < until and not in_spot(ego, stage, c.reentry_reached[0], c.reentry_reached[1], np.inf, way):
+            reached = in_spot(ego, stage, c.reentry_reached[0], c.reentry_reached[1], np.inf, way)
+            if reached and not self._turning_in:  # on the axis: lined up for the straight entry as well
+                reached = self.lined_up(ego, stage, spot_place(obs).width, obs.vehicle.length, obs.vehicle.width,
+                                        way)
+            if t < until and not reached:
                 return stage
             self._staging = None
             self.events.append({"kind": "reentry_end", "step": obs.step, "reached": t < until})
         v = obs.vehicle
-        d = Distances.of(c, spot_place(obs), v.length, v.width, turning_radius(v.max_steer, v),
-                         slip_angle(v.max_steer))
+        lock = min(float(steer_gain), 1.0) * v.max_steer
+        d = Distances.of(c, spot_place(obs), v.length, v.width, turning_radius(lock, v), slip_angle(lock))
         ahead, side, _ = enu_to_lot(tuple(goal), ego[0], ego[1], ego[4])  # the AV's centre in the spot's frame
         in_row = d.approach_row > 0 and (ahead > -d.approach_row and abs(side) > d.approach_lateral
                                          or ahead < -d.approach_row - d.approach_aisle)
         dist = float(np.hypot(ego[0] - goal[0], ego[1] - goal[1]))
         near = dist <= d.reentry_radius
         still = self._near_still.update(t, ego)
-        # nose-in (or either way) where the aisle is too narrow to turn onto the spot's axis but from its far side
-        nose_in = (obs.place.direction in ("forward", "either") and c.turn_in
+        # where the aisle is too narrow to turn onto the spot's axis but from its far side; tail-in only where
+        # there is a back-in pose
+        direction = obs.place.direction
+        # nose-in only where the forward quarter turn ends with the centre out of the mouth
+        front = d.turn_in >= self._turn(d)[1] - 1e-9
+        nose_in = (c.turn_in and (front if direction == "forward" else d.back_in > 0 if direction == "reverse"
+                                  else front or d.back_in > 0)
                    and d.turn_in < d.turn_radius + v.length / 2 + c.reentry_clearance - 1e-9)
         fresh, self._fresh = self._fresh, False
-        # from the aisle along it: the turn into the spot needs a turning radius of run-up (turn_in); either
-        # way round, askew is more than 45° off both ways along the axis
-        off = math.remainder(float(ego[4]) - float(goal[2]), math.tau)
-        askew = abs(off if obs.place.direction == "forward" else math.remainder(off, math.pi)) > math.pi / 4
+        # from the aisle along it: the turn into the spot needs a turning radius of run-up (turn_in); askew is
+        # more than 45° off the way the AV ends (either way round: off both ways along the axis)
+        off = math.remainder(float(ego[4]) - float(goal[2]) - (math.pi if direction == "reverse" else 0.0), math.tau)
+        askew = abs(math.remainder(off, math.pi) if direction == "either" else off) > math.pi / 4
         if in_row:
             cause = "row"
         elif fresh and nose_in and askew and ahead < -d.approach_row:
@@ -220,7 +237,8 @@ class SpotBehaviour:
         # facing the spot already (askew in its mouth after a turn): straight back onto the axis and in again
         self._turning_in = nose_in and cause != "near" and askew
         if self._turning_in:
-            back = obs.place.direction == "either" and self.backs_in(ego, goal, d, v.max_accel)
+            back = direction == "reverse" or direction == "either" and (not front or self.backs_in(ego, goal, d,
+                                                                                                   v.max_accel))
             stage = self.turn_in(ego, goal, d, back)
         else:
             stage = goal - np.array([d.reentry_distance * np.cos(goal[2]), d.reentry_distance * np.sin(goal[2]),
@@ -229,6 +247,29 @@ class SpotBehaviour:
         self.events.append({"kind": "reentry_start", "step": obs.step, "staging": stage.round(3).tolist(),
                             "position_error_m": round(dist, 3), "cause": cause})
         return stage
+
+    @staticmethod
+    def lined_up(ego: np.ndarray, stage: np.ndarray, spot_width: float, length: float, width: float,
+                 direction: str = "either") -> bool:
+        """Whether the AV at ``ego`` is lined up with the spot to drive straight in from the staging pose ``stage``.
+
+        In the staging pose's frame (its heading the spot's axis), the AV's footprint, offset ``y`` across
+        the axis and turned ``ψ`` off it (either way round for ``either``, facing away for ``reverse``),
+        lies within the spot's sides once moved along it:
+        ``|y| + (length / 2) |sin ψ| + (width / 2) cos ψ <= spot_width / 2`` [m]. The spot's slack
+        (``spot_width − width``) bounds the offset when square, and the heading error it allows over the
+        car's length bounds ψ when centred; an AV off by more would enter against a side.
+        """
+        h = float(stage[2])
+        u = (math.cos(h), math.sin(h))
+        dx, dy = float(ego[0] - stage[0]), float(ego[1] - stage[1])
+        y = dx * -u[1] + dy * u[0]
+        off = math.remainder(float(ego[4]) - h - (math.pi if direction == "reverse" else 0.0), math.tau)
+        if direction == "either":
+            off = math.remainder(off, math.pi)
+        if abs(off) >= math.pi / 2:
+            return False
+        return abs(y) + length / 2 * abs(math.sin(off)) + width / 2 * math.cos(off) <= spot_width / 2 + 1e-9
 
     @staticmethod
     def _aisle_way(ego: np.ndarray, goal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
