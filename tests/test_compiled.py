@@ -382,7 +382,7 @@ def test_plan_track_is_numpys_bit_for_bit():
             v = Vehicle("av1", "av", *rng.normal(0, 10, 4), float(rng.uniform(-np.pi, np.pi)), 4.5, 1.8,
                         plan=plan, plan_t0=float(rng.uniform(0, 2)), plan_dt=0.2)
             now = float(rng.uniform(0, 2 + 0.2 * m))
-            got, want = scene._plan_track(v, now), np_plan_track(v, now)
+            got, want = scene.plan_track(v, now), np_plan_track(v, now)
             assert (got is None) == (want is None)
             if want is not None:
                 same(got[0], want[0])

@@ -26,7 +26,7 @@ from controllers.aif.behaviour import SpotBehaviour
 from controllers.aif.candidates import Candidates, generate
 from controllers.aif.config import AIFConfig
 from controllers.aif.efe import EFEResult, action_nll, expected_free_energy, policy_posterior
-from controllers.aif.junction import must_yield
+from controllers.aif.junction import must_yield, tracks_of
 from controllers.aif.vfe import VFEMonitor
 from controllers.base import Action, Controller, ego_of, params_of
 from controllers.planning import hold
@@ -115,7 +115,7 @@ class AIFController(Controller):
         dt = k * obs.dt
         goal, pref = self.behaviour.plan_for(ego, goal, obs)
         scene = Scene.from_observation(obs, pref.max_others, dt, goal)
-        if obs.goal_kind == "exit" and (a := self._give_way(obs, ego, scene, p)) is not None:
+        if obs.goal_kind == "exit" and (a := self._give_way(obs, ego, p)) is not None:
             return a
         # Σ(S) from the predictor, scaled by what the VFE monitor learned; per planning step the variance
         # of k control periods
@@ -158,9 +158,9 @@ class AIFController(Controller):
         self.vfe = VFEMonitor(self.pred.state_noise_std, self.cfg.vfe, self.pred if self.cfg.vfe.refine_predictor
                               else None)
 
-    def _give_way(self, obs: Observation, ego: np.ndarray, scene: Scene, p: Any) -> Action | None:
+    def _give_way(self, obs: Observation, ego: np.ndarray, p: Any) -> Action | None:
         """Braking while a crossing vehicle's gap is too short (:mod:`controllers.aif.junction`), else None."""
-        w = must_yield(ego, np.asarray(obs.goal, dtype=float), scene.others, scene.mobile, p)
+        w = must_yield(ego, np.asarray(obs.goal, dtype=float), tracks_of(obs), p)
         if w is None:
             self._waiting = False
             return None

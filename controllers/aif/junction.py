@@ -2,32 +2,88 @@
 
 The AV's path is the chord from its centre to the goal (a segment's exit), continued along the goal's
 heading by its stopping distance plus its length (a segment's exit lies before the conflict it leads
-into). A crossing vehicle moves at constant velocity along its heading, as :class:`~controllers.
-preference.Scene` predicts it. Where its ray meets the AV's path, both occupy the conflict during an
-interval: the other's at its speed, the AV's as if it sped up at full throttle from its speed now (the
-soonest it could be there and gone). When the two intervals, each widened by :data:`SAFETY_GAP`, overlap
-and the AV can still stop before the conflict, it yields: it brakes.
+into). Each other vehicle moves along a :class:`Track`: at constant velocity along its heading, as
+:class:`~controllers.preference.Scene` predicts it, and, for an AV that sends its intended path, along
+that path too. It crosses where its track meets a piece of the AV's path at an angle between
+:data:`CROSSING`'s bounds (the angle to the path's piece, not to the AV's heading: an oncoming car crosses
+the chord of a left turn). There both occupy the conflict during an interval: the other's along its track,
+the AV's as if it sped up at full throttle from its speed now (the soonest it could be there and gone).
+When the two intervals, each widened by :data:`SAFETY_GAP`, overlap and the AV can still stop before the
+conflict, it yields: it brakes.
+
+Between AVs the smaller id (string order) goes first: an AV waits for a smaller id's tracks as for a
+human's, and for a larger id's only once that one can no longer stop before the conflict. Both AVs know
+both ids, so they agree without talking; the one that waits stops short of the conflict, out of the
+other's way.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
+from controllers.preference.scene import plan_track
+from cosim.core.bus import Observation
 from cosim.core.dynamics import VehicleParams
 
 CROSSING = (math.radians(30.0), math.radians(150.0))
-"""Another vehicle crosses when its heading differs from the AV's by more than the first, less than the
-second [rad]: not following, not oncoming."""
+"""A track crosses a piece of the AV's path when their directions differ by more than the first, less than
+the second [rad]: not following, not oncoming."""
 MOVING = 0.5
-"""Slower than this [m/s] a vehicle is stopped (giving way): it does not cross."""
+"""Slower than this [m/s] a vehicle without a plan is stopped (giving way): it does not cross."""
 SAFETY_GAP = 1.0
 """Time [s] the AV keeps between the other leaving the conflict and itself entering it (and back)."""
 MARGIN = 0.5
 """Clearance [m] added on each side of both footprints in the conflict."""
 LOOK_AHEAD = 8.0
 """Crossing vehicles reaching the conflict later than this [s] are not considered."""
+
+
+@dataclass(frozen=True)
+class Track:
+    """Where another vehicle's centre is predicted to be: ``xy`` ``[m, 2]`` [m] at ``t`` ``[m]`` [s] from now.
+
+    ``t[0]`` is 0 (the vehicle now); before it the first piece runs on backwards (the vehicle's tail may
+    still be in a conflict its centre has passed). Past the last point a ray runs on at its last speed, a
+    plan holds its last point (:meth:`Scene.other_poses`).
+    """
+
+    t: np.ndarray
+    """Times [s] from now, increasing, the first 0."""
+    xy: np.ndarray
+    """Centre positions [m] at ``t``."""
+    length: float
+    """The vehicle's length [m]."""
+    width: float
+    """The vehicle's width [m]."""
+    held: bool = False
+    """A plan: the vehicle stays at its last point."""
+    first: bool = True
+    """Whether the AV waits for it as for any vehicle; ``False`` for an AV with a larger id, which waits for
+    this AV, so the AV waits for it only once it can no longer stop before the conflict."""
+
+    @classmethod
+    def ray(cls, x: float, y: float, vx: float, vy: float, length: float, width: float,
+            first: bool = True) -> Track:
+        """Constant velocity from ``(x, y)`` for :data:`LOOK_AHEAD` seconds."""
+        return cls(np.array([0.0, LOOK_AHEAD]), np.array([[x, y], [x + vx * LOOK_AHEAD, y + vy * LOOK_AHEAD]]),
+                   length, width, False, first)
+
+    def time_at(self, s: float, cum: np.ndarray) -> float:
+        """Time [s] at which the centre is ``s`` [m] along the track (``cum`` its cumulative lengths)."""
+        t = self.t
+        if s <= cum[0]:
+            v = (cum[1] - cum[0]) / (t[1] - t[0])
+            return t[0] + (s - cum[0]) / v if v > 1e-9 else -math.inf
+        if s >= cum[-1]:
+            if self.held:
+                return math.inf
+            v = (cum[-1] - cum[-2]) / (t[-1] - t[-2])
+            return t[-1] + (s - cum[-1]) / v if v > 1e-9 else math.inf
+        i = int(np.searchsorted(cum, s, side="left"))
+        return float(t[i - 1] + (t[i] - t[i - 1]) * (s - cum[i - 1]) / (cum[i] - cum[i - 1]))
 
 
 def _time_to(s: float, v: float, a: float, v_max: float) -> float:
@@ -42,59 +98,97 @@ def _time_to(s: float, v: float, a: float, v_max: float) -> float:
     return (-v + math.sqrt(v * v + 2 * a * s)) / a
 
 
-def must_yield(ego: np.ndarray, goal: np.ndarray, others: np.ndarray, mobile: np.ndarray | None,
-               p: VehicleParams) -> tuple[int, float] | None:
-    """The crossing vehicle the AV must wait for, as ``(row of others, its time to the conflict [s])``.
+def _crossing(path: list[tuple[float, float]], tr: Track, cum: np.ndarray) -> tuple[float, float, float] | None:
+    """The first crossing of ``tr`` with the AV's ``path`` along the path: ``(s_av, s_other, sin)`` or None.
 
-    ``ego`` ``[5]`` the AV's state, ``goal`` ``[3]`` its exit pose, ``others`` ``[n, 7]`` (x, y, vx, vy, h,
-    length, width), ``mobile`` which of them may move. ``None`` when no crossing vehicle needs a wait.
+    ``s_av`` [m] along the path, ``s_other`` [m] along the track (negative: behind its first point), ``sin``
+    of the crossing angle. The earliest along the track on the path's first piece it crosses.
     """
-    if not len(others):
+    s0 = 0.0
+    for (ax, ay), (bx, by) in zip(path[:-1], path[1:], strict=True):
+        ex, ey = bx - ax, by - ay
+        seg = math.hypot(ex, ey)
+        if seg < 1e-9:
+            continue
+        best = None
+        for k in range(len(tr.t) - 1):
+            (px, py), (qx_, qy_) = tr.xy[k], tr.xy[k + 1]
+            dx, dy = qx_ - px, qy_ - py
+            piece = math.hypot(dx, dy)
+            if piece < 1e-9:
+                continue
+            ux, uy = dx / piece, dy / piece
+            dh = abs(math.remainder(math.atan2(uy, ux) - math.atan2(ey, ex), 2 * math.pi))
+            den = ux * ey - uy * ex
+            if not CROSSING[0] < dh < CROSSING[1] or abs(den) < 1e-9:
+                continue
+            # p + r u = a + q e  (r along the track's piece [m], q in [0, 1] along the AV's piece)
+            wx, wy = ax - px, ay - py
+            r = (wx * ey - wy * ex) / den
+            q = (wx * uy - wy * ux) / den
+            if 0.0 <= q <= 1.0 and (r <= piece or k == len(tr.t) - 2 and not tr.held) and (r >= 0 or k == 0):
+                best = (s0 + q * seg, float(cum[k]) + r, max(abs(den) / seg, 0.3))
+                break
+        if best is not None:
+            return best
+        s0 += seg
+    return None
+
+
+def must_yield(ego: np.ndarray, goal: np.ndarray, tracks: list[Track], p: VehicleParams) -> tuple[int, float] | None:
+    """The crossing vehicle the AV must wait for, as ``(index in tracks, its time to the conflict [s])``.
+
+    ``ego`` ``[5]`` the AV's state, ``goal`` ``[3]`` its exit pose, ``tracks`` the other vehicles' predicted
+    tracks (:func:`tracks_of`). ``None`` when no crossing vehicle needs a wait.
+    """
+    if not tracks:
         return None
-    x, y, h = float(ego[0]), float(ego[1]), float(ego[4])
+    x, y = float(ego[0]), float(ego[1])
     v = math.hypot(float(ego[2]), float(ego[3]))
     brake = v * v / (2 * p.max_accel)
     gx, gy, gh = (float(g) for g in goal[:3])
     ext = brake + p.length
     path = [(x, y), (gx, gy), (gx + ext * math.cos(gh), gy + ext * math.sin(gh))]
     best = None
-    for j in range(len(others)):
-        ox, oy, ovx, ovy, oh, ol, ow = (float(c) for c in others[j])
-        vo = math.hypot(ovx, ovy)
-        if (mobile is not None and not mobile[j]) or vo < MOVING:
+    for j, tr in enumerate(tracks):
+        cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(tr.xy, axis=0).T))])
+        c = _crossing(path, tr, cum)
+        if c is None:
             continue
-        dh = abs(math.remainder(oh - h, 2 * math.pi))
-        if not CROSSING[0] < dh < CROSSING[1]:
+        s_av, s_o, sin_c = c  # a shallow crossing takes longer to clear
+        clr_av = p.length / 2 + (tr.width / 2 + MARGIN) / sin_c  # AV centre distance to clear the other's band
+        clr_o = tr.length / 2 + (p.width / 2 + MARGIN) / sin_c
+        o_in, o_out = tr.time_at(s_o - clr_o, cum), tr.time_at(s_o + clr_o, cum)
+        if o_out < 0 or o_in > LOOK_AHEAD:
             continue
-        ux, uy = ovx / vo, ovy / vo
-        s0 = 0.0
-        for (ax, ay), (bx, by) in zip(path[:-1], path[1:], strict=True):
-            ex, ey = bx - ax, by - ay
-            seg = math.hypot(ex, ey)
-            den = ux * ey - uy * ex
-            if seg < 1e-9 or abs(den) < 1e-9:
-                s0 += seg
+        if s_av - clr_av < brake:  # cannot stop before it any more: committed
+            continue
+        if not tr.first:  # it waits for this AV unless it can no longer stop before the conflict
+            v_o = float(cum[1] / tr.t[1]) if len(cum) > 1 and tr.t[1] > 0 else 0.0
+            if s_o - clr_o >= v_o * v_o / (2 * p.max_accel):
                 continue
-            # ox + r u = a + q e  (r along the other's ray [m], q in [0, 1] along the AV's piece)
-            qx, qy = ax - ox, ay - oy
-            r = (qx * ey - qy * ex) / den
-            q = (qx * uy - qy * ux) / den
-            if 0.0 <= q <= 1.0:
-                s_av = s0 + q * seg
-                sin_c = max(abs(den) / seg, 0.3)  # a shallow crossing takes longer to clear
-                clr_av = p.length / 2 + (ow / 2 + MARGIN) / sin_c  # AV centre distance to clear the other's band
-                clr_o = ol / 2 + (p.width / 2 + MARGIN) / sin_c
-                o_in, o_out = (r - clr_o) / vo, (r + clr_o) / vo
-                if o_out < 0 or o_in > LOOK_AHEAD:
-                    break
-                if s_av - clr_av < brake:  # cannot stop before it any more: committed
-                    break
-                av_in = _time_to(s_av - clr_av, v, p.max_accel, p.max_speed)
-                av_out = _time_to(s_av + clr_av, v, p.max_accel, p.max_speed)
-                if av_in < o_out + SAFETY_GAP and o_in < av_out + SAFETY_GAP:
-                    t = max(o_in, 0.0)
-                    if best is None or t < best[1]:
-                        best = (j, t)
-                break
-            s0 += seg
+        av_in = _time_to(s_av - clr_av, v, p.max_accel, p.max_speed)
+        av_out = _time_to(s_av + clr_av, v, p.max_accel, p.max_speed)
+        if av_in < o_out + SAFETY_GAP and o_in < av_out + SAFETY_GAP:
+            t = max(o_in, 0.0)
+            if best is None or t < best[1]:
+                best = (j, t)
     return best
+
+
+def tracks_of(obs: Observation) -> list[Track]:
+    """The tracks of every vehicle in ``obs`` that may move: a ray each while it moves, an AV's plan as well.
+
+    A ray from a vehicle slower than :data:`MOVING` is left out (it gives way); a plan is kept (the AV
+    means to go). AVs with a larger id than ``obs.av`` wait for this one (``Track.first`` false).
+    """
+    out = []
+    for o in obs.others:
+        if o.kind == "parked":
+            continue
+        first = not (o.kind == "av" and o.id > obs.av)
+        if math.hypot(o.vx, o.vy) >= MOVING:
+            out.append(Track.ray(o.x, o.y, o.vx, o.vy, o.length, o.width, first))
+        if o.plan and (pl := plan_track(o, obs.t)) is not None:
+            out.append(Track(pl[0], np.ascontiguousarray(pl[1][:, :2]), o.length, o.width, True, first))
+    return out

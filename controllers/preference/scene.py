@@ -73,7 +73,7 @@ class Scene:
             if any(o.plan for o in obs.others):
                 # an AV with a plan counts twice: along its plan, and at constant velocity (it may replan,
                 # as this AV does every step); the penalty is the sum, a collision either one
-                tracks = [None if held is not None and held[j] else _plan_track(obs.others[j], obs.t)
+                tracks = [None if held is not None and held[j] else plan_track(obs.others[j], obs.t)
                           for j in order.tolist()]
                 twice = [i for i, tr in enumerate(tracks) if tr is not None]
                 plans = tuple(tracks) + (None,) * len(twice)
@@ -153,7 +153,7 @@ def followers(ego: np.ndarray, others: np.ndarray, p: VehicleParams) -> np.ndarr
     return behind & same_way & corridor
 
 
-def _plan_track(v: Vehicle, now: float) -> tuple[np.ndarray, np.ndarray] | None:
+def plan_track(v: Vehicle, now: float) -> tuple[np.ndarray, np.ndarray] | None:
     """``(times [m], poses [m, 3])`` from ``v``'s pose now through the future poses of its plan, or ``None``."""
     if not v.plan:
         return None
@@ -164,7 +164,7 @@ def _plan_track(v: Vehicle, now: float) -> tuple[np.ndarray, np.ndarray] | None:
 
 @njit(cache=True)
 def _track(plan, t_first, plan_dt, x, y, h):  # pragma: no cover
-    """:func:`_plan_track`'s arrays, compiled: the pose now at time 0, then the plan's poses still ahead.
+    """:func:`plan_track`'s arrays, compiled: the pose now at time 0, then the plan's poses still ahead.
 
     The plan's pose ``i`` is at ``t_first + plan_dt · i`` [s] from now; headings unwrapped (:func:`unwrap`).
     """

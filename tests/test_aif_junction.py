@@ -1,0 +1,116 @@
+"""The AIF's gap acceptance at junctions (`controllers.aif.junction`): pure logic on made-up crossings.
+
+A 4-way crossroads at the origin, right-hand traffic, 3 m from the centre line: the AV from the south at
+(3, -10) heading north. Turning left its goal is the west exit (-10, 3) heading west.
+"""
+
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from controllers.aif.junction import Track, must_yield, tracks_of
+from cosim.core.bus import SCHEMA_VERSION, Observation, Vehicle, VehicleSpec
+from cosim.core.dynamics import VehicleParams, make_state
+
+P = VehicleParams()
+LEFT = np.array([-10.0, 3.0, math.pi])
+STRAIGHT_SOUTH = np.array([-3.0, -10.0, -math.pi / 2])
+
+
+def _ego(x, y, h, v):
+    return make_state(x, y, h, v)
+
+
+def test_a_left_turn_waits_for_an_oncoming_car_coming_straight():
+    """The oncoming car's ray is parallel to the AV's heading but crosses the left turn's chord."""
+    ego = _ego(3.0, -10.0, math.pi / 2, 4.0)
+    oncoming = Track.ray(-3.0, 14.0, 0.0, -8.0, 4.5, 1.8)
+    assert must_yield(ego, LEFT, [oncoming], P) is not None
+    # far away it is no conflict
+    assert must_yield(ego, LEFT, [Track.ray(-3.0, 120.0, 0.0, -8.0, 4.5, 1.8)], P) is None
+
+
+def test_going_straight_does_not_wait_for_an_oncoming_left_turner_before_it_turns():
+    ego = _ego(-3.0, 10.0, -math.pi / 2, 4.0)
+    turner = Track.ray(3.0, -10.0, 0.0, 4.0, 4.5, 1.8)
+    assert must_yield(ego, STRAIGHT_SOUTH, [turner], P) is None
+
+
+def _left_turn_plan(first):
+    """The left turner's plan as a track: north to the middle, then west, 5 m/s."""
+    pts = [(3.0, -10.0), (3.0, -5.0), (1.0, 0.0), (-3.0, 2.5), (-8.0, 3.0), (-13.0, 3.0)]
+    return Track(np.arange(len(pts), dtype=float), np.array(pts), 4.5, 1.8, True, first)
+
+
+def test_an_av_waits_for_a_smaller_ids_plan_and_not_for_a_larger_ids_it_can_stop():
+    """Seen by the AV going straight south: the left turner's plan crosses its path in about 2 s."""
+    ego = _ego(-3.0, 12.0, -math.pi / 2, 3.0)
+    assert must_yield(ego, STRAIGHT_SOUTH, [_left_turn_plan(True)], P) is not None
+    assert must_yield(ego, STRAIGHT_SOUTH, [_left_turn_plan(False)], P) is None
+
+
+def test_an_av_waits_for_a_larger_ids_plan_once_it_cannot_stop():
+    ego = _ego(-3.0, 12.0, -math.pi / 2, 3.0)
+    fast = Track(np.array([0.0, 0.5, 1.0]), np.array([[4.0, -4.0], [0.0, 1.0], [-6.0, 3.0]]), 4.5, 1.8, True,
+                 False)  # 13 m/s, 1 m before the conflict: cannot stop short of it
+    assert must_yield(ego, STRAIGHT_SOUTH, [fast], P) is not None
+
+
+def test_a_plan_that_holds_short_of_the_conflict_is_no_conflict():
+    ego = _ego(-3.0, 12.0, -math.pi / 2, 3.0)
+    waits = Track(np.array([0.0, 1.0, 2.0]), np.array([[3.0, -12.0], [3.0, -10.0], [3.0, -9.5]]), 4.5, 1.8, True)
+    assert must_yield(ego, STRAIGHT_SOUTH, [waits], P) is None
+
+
+def test_time_along_a_track():
+    tr = Track(np.array([0.0, 1.0, 3.0]), np.array([[0.0, 0.0], [2.0, 0.0], [4.0, 0.0]]), 4.5, 1.8, True)
+    cum = np.array([0.0, 2.0, 4.0])
+    assert tr.time_at(1.0, cum) == 0.5 and tr.time_at(3.0, cum) == 2.0
+    assert tr.time_at(-1.0, cum) == -0.5  # behind: the first piece runs on backwards
+    assert tr.time_at(5.0, cum) == math.inf  # a plan holds its last point
+    ray = Track.ray(0.0, 0.0, 2.0, 0.0, 4.5, 1.8)
+    assert math.isclose(ray.time_at(20.0, np.array([0.0, 16.0])), 10.0)
+
+
+def test_tracks_of_orders_avs_by_id_and_leaves_out_what_does_not_move():
+    spec = VehicleSpec(P.length, P.width, P.wheelbase, P.max_accel, P.max_steer, P.max_speed, P.max_reverse_speed)
+    plan = ((3.0, -8.0, 1.57), (3.0, -6.0, 1.57))
+    others = (Vehicle("av0", "av", 3.0, -10.0, 0.0, 5.0, math.pi / 2, 4.5, 1.8, plan, 0.2, 0.2),
+              Vehicle("av2", "av", -10.0, -3.0, 5.0, 0.0, 0.0, 4.5, 1.8),
+              Vehicle("h", "human", 10.0, 3.0, -5.0, 0.0, math.pi, 4.5, 1.8),
+              Vehicle("stopped", "human", 20.0, 3.0, 0.0, 0.0, math.pi, 4.5, 1.8),
+              Vehicle("p", "parked", 30.0, 3.0, 3.0, 0.0, math.pi, 4.5, 1.8))
+    obs = Observation(SCHEMA_VERSION, "t", 0, 0.0, 0.1, "av1", tuple(map(float, _ego(-3, 10, -1.57, 2.0))),
+                      tuple(STRAIGHT_SOUTH), "exit", ((-20.0, -20.0), (20.0, -20.0), (20.0, 20.0), (-20.0, 20.0)),
+                      others, spec)
+    tr = tracks_of(obs)
+    assert [(t.held, t.first) for t in tr] == [(False, True), (True, True), (False, False), (False, True)]
+    assert tr[1].t[0] == 0.0 and tuple(tr[1].xy[0]) == (3.0, -10.0) and len(tr[1].t) == 3
+
+
+@pytest.mark.slow
+def test_three_avs_cross_a_crossroads_without_touching_each_other(tmp_path):
+    """Real libsumo, zenoh and controller processes: `unmarked-crossroads` with the AV from the south turning
+    left, a second AV coming straight from the north and a third turning left from the west (the routes of
+    `bench/junctions.py --avs 3`). The left turner and the AV coming straight reach the conflict together."""
+    from cosim.scenario import resolve
+
+    text = resolve("unmarked-crossroads").read_text()
+    text += '\n[[av]]\nid = "av1"\ngoal = "exit"\nfrom = "NC"\nto = "CS"\n'
+    text += '\n[[av]]\nid = "av2"\ngoal = "exit"\nfrom = "WC"\nto = "CN"\n'
+    scen = tmp_path / "crossroads-left-3av.toml"
+    scen.write_text(text)
+    out = tmp_path / "run"
+    r = subprocess.run([sys.executable, "-m", "cosim", "run", str(scen), "--seed", "1", "--steps", "170",
+                        "--deadline-ms", "1000", "--no-plot", "--out", str(out)],
+                       capture_output=True, text=True, timeout=150)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    events = [json.loads(line) for line in (out / "events.jsonl").read_text().splitlines()]
+    contacts = [e for e in events if e["event"] == "collision"]
+    assert contacts == [], contacts
+    s = json.loads((out / "summary.json").read_text())
+    assert s["fallback_steps"] == 0 and s["segments_completed"] >= 6, s
