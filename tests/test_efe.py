@@ -238,6 +238,20 @@ def test_followers_are_behind_the_av_its_way_in_its_corridor():
     assert speeds("exit") == [0.0, 0.0] + [13.0] * 5 and speeds("spot") == [13.0] * 7
 
 
+def test_followers_are_measured_along_their_own_path_not_the_avs_heading():
+    """A car in the AV's lane 58 m behind while the AV points 4° off the road, and one 17 m behind an AV
+    standing 39° askew in a queue: both paths run into the AV from behind, so both follow it. A car whose
+    path passes 3 m beside the askew AV does not."""
+    def car(i, x, y, vx):
+        return Vehicle(f"c{i}", "human", x, y, vx, 0.0, 0.0, 4.5, 1.8)
+
+    off = make_state(700.0, -2.25, math.radians(-4.0), 0.0)
+    assert scene_mod.followers(off, others_array(road_obs([car(0, 642.0, -2.0, 14.0)])), P).tolist() == [True]
+    askew = make_state(700.0, -2.25, math.radians(39.0), 0.0)
+    cars = [car(1, 683.0, -3.0, 3.0), car(2, 683.0, -6.5, 3.0)]
+    assert scene_mod.followers(askew, others_array(road_obs(cars)), P).tolist() == [True, False]
+
+
 def test_road_collision_cost_is_the_expected_one():
     # Beside a human car at a constant separating gap c for 5 planning steps: on a road the collision term at
     # step τ is λ_collide · max_τ'≤τ Φ(-c / (g τ' dt)), the probability of overlap under the other's spread

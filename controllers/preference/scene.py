@@ -126,30 +126,38 @@ def _along_plan(dt, ts, poses, x, y, h, j):  # pragma: no cover
         h[t, j] = interp(tau, ts, poses[:, 2])
 
 
-FOLLOWER_HEADING = math.radians(30.0)
-"""A vehicle behind the AV heading within this of the AV's heading counts as following it (:func:`followers`)."""
+FOLLOWER_HEADING = math.radians(45.0)
+"""A vehicle whose path meets the AV at less than this to the AV's heading meets it from behind, at more
+(beyond the diagonal) from the side [rad] (:func:`followers`)."""
 
 
 def followers(ego: np.ndarray, others: np.ndarray, p: VehicleParams) -> np.ndarray:
-    """``[n]`` bool: the other vehicle follows the AV — wholly behind it, heading its way, in its corridor.
+    """``[n]`` bool: the other vehicle follows the AV — its constant-velocity path runs into the AV from behind.
 
-    Behind: its centre more than the two half lengths behind the AV's along the AV's heading. Its way:
-    headings within :data:`FOLLOWER_HEADING`. In the corridor: the lateral offset of the centres below the
-    two half widths (the two overlap side by side). On a road the follower keeps the gap (the rear vehicle's
-    duty in traffic law, and the rule of responsibility-sensitive safety), so :class:`Scene` holds it where
-    it is: extrapolated at constant velocity it "runs into" every candidate that brakes, and braking for an
-    obstacle ahead scores worse than driving into it (docs/controllers.md); left out altogether, nothing
-    stops the AV reversing into it. A vehicle behind in another corridor moves as predicted: the AV must
-    not cut in front of it.
+    Measured in the other's frame (the direction of its velocity, its heading while it stands), the frame of
+    its prediction: the AV wholly ahead of it, the AV's footprint across that direction overlapping its
+    width, the AV's heading within :data:`FOLLOWER_HEADING` of it. The AV's own heading would make its
+    corridor swing with every manoeuvre: a few degrees off the road puts a car in its lane 50 m behind
+    metres aside, and an AV standing askew in a queue has no follower at all. On a road the follower keeps
+    the gap (the rear vehicle's duty in traffic law, and the rule of responsibility-sensitive safety), so
+    :class:`Scene` holds it where it is: extrapolated at constant velocity it "runs into" every candidate
+    that brakes, and braking then scores no better than driving into a stopped car ahead
+    (docs/controllers.md); left out altogether, nothing stops the AV reversing into it. A vehicle whose
+    path passes beside the AV moves as predicted: the AV must not cut in front of it.
     """
     if not len(others):
         return np.zeros(0, dtype=bool)
-    c, s = math.cos(ego[4]), math.sin(ego[4])
-    dx, dy = others[:, 0] - ego[0], others[:, 1] - ego[1]
+    speed = np.hypot(others[:, 2], others[:, 3])
+    way = np.where(speed > 1e-6, np.arctan2(others[:, 3], others[:, 2]), others[:, 4])
+    c, s = np.cos(way), np.sin(way)
+    dx, dy = ego[0] - others[:, 0], ego[1] - others[:, 1]
     u, w = c * dx + s * dy, c * dy - s * dx
-    behind = u < -(p.length + others[:, 5]) / 2
-    same_way = np.cos(others[:, 4] - ego[4]) > math.cos(FOLLOWER_HEADING)
-    corridor = np.abs(w) < (p.width + others[:, 6]) / 2
+    rel = ego[4] - way
+    ca, sa = np.abs(np.cos(rel)), np.abs(np.sin(rel))
+    along, across = p.length * ca + p.width * sa, p.length * sa + p.width * ca  # the AV's extent in that frame
+    behind = u > (others[:, 5] + along) / 2
+    same_way = np.cos(rel) > math.cos(FOLLOWER_HEADING)
+    corridor = np.abs(w) < (others[:, 6] + across) / 2
     return behind & same_way & corridor
 
 
