@@ -42,7 +42,8 @@ def warm_up(ctrl: Controller, decisions: int = 3) -> None:
     ahead = Vehicle("warm-car", "human", 25.0, -3.0, 5.0, 0.0, 0.0, p.length, p.width)
     road = Observation(SCHEMA_VERSION, "warm-up", 0, 0.0, 0.1, "warm", (8.0, -3.0, 7.5, 0.0, 0.0), (50.0, -3.0, 0.0),
                        "exit", ((50.0, 0.0), (100.0, 0.0), (100.0, -6.0), (50.0, -6.0), (0.0, -6.0), (0.0, 0.0)),
-                       (ahead,), spec, place=Place(seg, ((50.0, -6.0), (50.0, 0.0)), 6.0, seg))
+                       (ahead,), spec, place=Place(seg, ((50.0, -6.0), (50.0, 0.0)), 6.0, seg,
+                                   ends=((0.0, -3.0, 0.0), (100.0, -3.0, 0.0))))
     scratch = copy.copy(ctrl)
     if isinstance(getattr(scratch, "rng", None), np.random.Generator):
         scratch.rng = np.random.default_rng(0)

@@ -35,10 +35,47 @@ def test_road_walls_leave_both_ends_open(name, joined):
         e = seg.exit_pose
         walls = road_walls(a, b, np.array([e.x, e.y, e.h]))
         assert walls is not None, (name, i)
+        # the ends as an observation carries them find the same walls
+        ends = np.array([[p.x, p.y, p.h] for p in (seg.entry, (nxt or seg).exit_pose)])
+        assert all(np.array_equal(u, v) for u, v in zip(walls, road_walls(a, b, np.zeros(3), ends), strict=True))
         for p in (seg.entry, e, (nxt or seg).exit_pose):
             for ca, cb in (walls[:2], walls[2:]):
                 d = _chain_nearest(np.array([p.x]), np.array([p.y]), ca, cb)[2][0]
                 assert d > 1.0, (name, i, joined, p, d)
+
+
+# a left turn whose right wall runs round two other approaches' mouths (72 m) and whose left wall is the
+# inner corner (20 m): entered from the south at y = -10 (the entry edge in two collinear pieces), left to
+# the west at x = -10
+UNEQUAL = [(0.0, -10.0), (3.5, -10.0), (6.0, -10.0), (6.0, -6.0), (16.0, -6.0), (16.0, 6.0), (6.0, 6.0),
+           (6.0, 16.0), (-6.0, 16.0), (-6.0, 6.0), (-10.0, 6.0), (-10.0, 0.0), (0.0, 0.0)]
+
+
+@pytest.mark.parametrize("joined", [False, True])
+def test_road_walls_of_very_unequal_walls_end_at_the_entry_and_exit(joined):
+    """The ends are the edges on the lines across the entry's and the far end's poses, however long each
+    wall is: the inner corner is the left wall, the way round the mouths the right one."""
+    verts = list(UNEQUAL)
+    far = np.array([-10.0, 3.0, math.pi])
+    if joined:  # the next segment west of the exit: the exit is inside, the far end 30 m on
+        verts[10:12] = [(-40.0, 6.0), (-40.0, 0.0)]
+        far = np.array([-40.0, 3.0, math.pi])
+    a, b, _ = boundary_edges(np.array(verts))
+    ends = np.array([[3.0, -10.0, math.pi / 2], far])
+    la, lb, ra, rb = road_walls(a, b, np.array([-10.0, 3.0, math.pi]), ends)
+    assert la.tolist() == [list(verts[11]), [0.0, 0.0]] and lb[-1].tolist() == [0.0, -10.0]
+    assert ra[0].tolist() == [6.0, -10.0] and rb[-1].tolist() == list(verts[10])
+    assert len(ra) == 8  # every edge round the mouths, none of the entry's two pieces
+
+
+def test_road_walls_without_ends_found_guess_them_from_the_goal():
+    """Ends whose lines no edge lies on (an observation of another place) leave the guess from the goal."""
+    a, b, _ = boundary_edges(np.array([(0.0, 0.0), (40.0, 0.0), (40.0, 6.0), (0.0, 6.0)]))
+    goal = np.array([40.0, 3.0, 0.0])
+    guessed = road_walls(a, b, goal)
+    assert guessed is not None and len(guessed[0]) == len(guessed[2]) == 1
+    stray = np.array([[5.0, 3.0, 0.0], [35.0, 3.0, 0.0]])
+    assert all(np.array_equal(u, v) for u, v in zip(guessed, road_walls(a, b, goal, stray), strict=True))
 
 
 @pytest.mark.slow

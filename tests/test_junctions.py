@@ -126,6 +126,42 @@ def test_movement_names():
     assert movement(-math.pi / 2, math.pi / 2) == "S-back"
 
 
+@pytest.mark.parametrize("table", [
+    {"kind": "crossroads", "turn": "left"}, {"kind": "crossroads", "turn": "straight"},
+    {"kind": "crossroads", "turn": "right"}, {"kind": "t-junction", "turn": "left"},
+    {"kind": "t-junction", "turn": "right"}, {"kind": "roundabout"}, {"kind": "merge"},
+], ids=lambda t: "-".join(map(str, t.values())))
+def test_walls_of_junction_scenes_end_at_the_entry_and_exit(table):
+    """Each segment's lot as the AV observes it (netconvert's network, :class:`Area`'s boundary and ends):
+    every edge outside the two walls lies on the entry's or the far end's line, and the middle of each end
+    is at least the narrowest road's half width from both walls (open)."""
+    import networks
+    from controllers.preference import boundary_edges, road_walls
+    from controllers.preference.geometry import ON_LINE, chain_nearest
+    from cosim.run.area import Area
+
+    net = networks.resolve(table, "x.toml")
+    area = Area(net)
+    assert any(s.kind == "junction" for s in net.segments)
+    half = min(s.exit_width for s in net.segments) / 2  # the narrowest end's
+    for i, seg in enumerate(net.segments):
+        a, b, _ = boundary_edges(np.asarray(area.boundary_tuple(i)))
+        ends = np.array(area.ends(i))
+        assert np.allclose(ends[0], [seg.entry.x, seg.entry.y, seg.entry.h])
+        walls = road_walls(a, b, np.array([seg.exit_pose.x, seg.exit_pose.y, seg.exit_pose.h]), ends)
+        assert walls is not None, i
+        in_walls = {tuple(p) for p in np.vstack([walls[0], walls[2]])}
+        rest = [k for k in range(len(a)) if tuple(a[k]) not in in_walls]
+        assert rest, i
+        for k in rest:
+            off = [max(abs((q[0] - x) * math.cos(h) + (q[1] - y) * math.sin(h)) for q in (a[k], b[k]))
+                   for x, y, h in ends]  # fmt: skip
+            assert min(off) <= ON_LINE, (i, seg.kind, a[k], b[k])
+        for x, y, _ in ends:
+            for wa, wb in (walls[:2], walls[2:]):
+                assert chain_nearest(np.array([x]), np.array([y]), wa, wb)[2][0] > half - 0.1, (i, seg.kind)
+
+
 def _run(tmp_path, scenario, controller, *extra):
     out = tmp_path / f"run-{controller}"
     r = subprocess.run([sys.executable, "-m", "cosim", "run", str(scenario), "--controller", controller,

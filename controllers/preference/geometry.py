@@ -22,33 +22,84 @@ def cached_edges(boundary: tuple) -> tuple[np.ndarray, np.ndarray, bool]:
 
 
 @functools.lru_cache(maxsize=16)
-def cached_walls(boundary: tuple, goal: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+def cached_walls(boundary: tuple, goal: tuple, ends: tuple = ()) -> tuple[np.ndarray, ...] | None:
     """:func:`road_walls` of an exit's segment, cached like :func:`cached_edges`."""
     a, b, _ = cached_edges(boundary)
-    walls = road_walls(a, b, np.asarray(goal, dtype=float))
+    walls = road_walls(a, b, np.asarray(goal, dtype=float), np.asarray(ends, dtype=float).reshape(-1, 3))
     if walls is not None:
         for w in walls:
             w.flags.writeable = False
     return walls
 
 
+ON_LINE = 0.01
+"""A boundary edge whose two ends are this close to an end's line lies on it [m] (above the segmenter's and
+shapely's rounding of vertices, 1 mm, far below a road's width)."""
+
+
+def end_edges(a: np.ndarray, b: np.ndarray, pose: np.ndarray) -> np.ndarray | None:
+    """The edges (CCW edges ``a → b``) of a road lot's open end at ``pose = (x, y, h)``, in walk order.
+
+    The end is the line through the pose across its heading; its edges are the run of consecutive edges
+    lying on that line (both ends within :data:`ON_LINE`) nearest the pose's point (the run through it).
+    ``None`` when no edge, or every edge, lies on the line.
+    """
+    m = len(a)
+    c, s = math.cos(float(pose[2])), math.sin(float(pose[2]))
+    da = (a[:, 0] - pose[0]) * c + (a[:, 1] - pose[1]) * s  # along the heading: off the line
+    db = (b[:, 0] - pose[0]) * c + (b[:, 1] - pose[1]) * s
+    on = (np.abs(da) <= ON_LINE) & (np.abs(db) <= ON_LINE)
+    if not on.any():
+        return None
+    if on.all():
+        return None
+    # runs of consecutive on-line edges, walked from an edge that is off the line
+    start = (int(np.flatnonzero(~on)[0]) + 1) % m
+    runs: list[list[int]] = []
+    for k in (start + np.arange(m)) % m:
+        if on[k]:
+            if runs and runs[-1][-1] == (k - 1) % m:
+                runs[-1].append(int(k))
+            else:
+                runs.append([int(k)])
+    px, py = float(pose[0]), float(pose[1])
+
+    def gap(run: list[int]) -> float:
+        """Distance of the pose's point to the run's edges [m]."""
+        e = b[run] - a[run]
+        t = np.clip(((px - a[run, 0]) * e[:, 0] + (py - a[run, 1]) * e[:, 1])
+                    / np.maximum(e[:, 0] ** 2 + e[:, 1] ** 2, 1e-12), 0, 1)
+        return float(np.min(np.hypot(a[run, 0] + t * e[:, 0] - px, a[run, 1] + t * e[:, 1] - py)))
+
+    return np.array(min(runs, key=gap))
+
+
 def road_walls(
-    a: np.ndarray, b: np.ndarray, goal: np.ndarray
+    a: np.ndarray, b: np.ndarray, goal: np.ndarray, ends: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
     """Split a road's lot (CCW edges ``a → b``) into its left and right walls, both ends left open.
 
     The lot is a band along the road: the current segment, or the segment joined with the next one
-    (then the goal's exit line crosses it inside). The line through the goal across its heading meets
-    the right wall and the left wall (the nearest crossings on either side; when the goal lies on an
-    edge, that edge is the far end). Walking counter-clockwise from the right crossing to the left one
-    passes the far end, from the left to the right one the near end (the entry); each end is the edge
-    half-way along its walk (exact when both walls are equally long, right while they differ by less
-    than the end's width). Counter-clockwise, the edges after the far end are the left wall (traversed
-    backwards), those after the entry the right wall. ``None`` when the polygon is not such a band.
+    (then the goal's exit line crosses it inside). With the lot's ``ends`` ``[2, 3]`` (``Place.ends``: the
+    entry's and the far end's poses) each end is the run of edges on the line across that pose
+    (:func:`end_edges`): exact however unequal the walls are (a junction's walls run past other approaches'
+    mouths and round corners of different lengths). Counter-clockwise, the edges after the far end are the
+    left wall (traversed backwards), those after the entry the right wall.
+
+    Without ends (a hand-made observation) they are guessed from the goal: the line through the goal
+    across its heading meets the right wall and the left wall (the nearest crossings on either side; when
+    the goal lies on an edge, that edge is the far end). Walking counter-clockwise from the right crossing
+    to the left one passes the far end, from the left to the right one the near end; each end is the edge
+    half-way along its walk (right while the walls differ by less than the end's width). ``None`` when
+    the polygon is not such a band.
     """
     m = len(a)
     if m < 4:
         return None
+    if ends is not None and len(ends) == 2:
+        near_run, far_run = end_edges(a, b, ends[0]), end_edges(a, b, ends[1])
+        if near_run is not None and far_run is not None and not set(near_run.tolist()) & set(far_run.tolist()):
+            return _split(a, b, int(near_run[0]), int(near_run[-1]), int(far_run[0]), int(far_run[-1]))
     e = b - a
     elen = np.hypot(e[:, 0], e[:, 1])
     gx, gy, gh = float(goal[0]), float(goal[1]), float(goal[2])
@@ -86,8 +137,14 @@ def road_walls(
         far, near = mid_edge(p_r, p_l), mid_edge(p_l, p_r)
     if far == near:
         return None
-    lw = (far + 1 + np.arange((near - far - 1) % m)) % m
-    rw = (near + 1 + np.arange((far - near - 1) % m)) % m
+    return _split(a, b, near, near, far, far)
+
+
+def _split(a: np.ndarray, b: np.ndarray, n0: int, n1: int, f0: int, f1: int) -> tuple[np.ndarray, ...] | None:
+    """The walls between the near end (edges ``n0..n1``, CCW) and the far end (``f0..f1``); ``None`` if one is empty."""
+    m = len(a)
+    lw = (f1 + 1 + np.arange((n0 - f1 - 1) % m)) % m
+    rw = (n1 + 1 + np.arange((f0 - n1 - 1) % m)) % m
     if len(lw) == 0 or len(rw) == 0:
         return None
     return a[lw], b[lw], a[rw], b[rw]

@@ -44,8 +44,8 @@ class Scene:
     (then it is extrapolated at constant velocity). Empty: none has a plan."""
     walls: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
     """Exits only: the segment's side walls as edge start/end points, ``(left_a, left_b, right_a,
-    right_b)``, counter-clockwise (inside on the left of each edge). The entry and exit edges are open
-    (:func:`road_walls`): a segment is a lot whose far side is the way on."""
+    right_b)``, counter-clockwise (inside on the left of each edge). The entry and the far end are open
+    (:func:`road_walls`, from ``Place.ends``): a segment is a lot whose far side is the way on."""
     directed: bool = False
     """A spot goal with a direction (``Place.direction`` not ``either``): ``goal[2]`` is the heading to end
     with (the spot's axis, reversed for ``reverse``; a staging pose's likewise) and the wrong way round costs
@@ -80,7 +80,7 @@ class Scene:
                 others, mobile = np.concatenate([others, others[twice]]), np.concatenate([mobile, mobile[twice]])
         bnd = tuple(map(tuple, obs.boundary))
         a, b, convex = cached_edges(bnd)
-        walls = cached_walls(bnd, tuple(obs.goal)) if obs.goal_kind == "exit" else None
+        walls = cached_walls(bnd, tuple(obs.goal), tuple(obs.place.ends)) if obs.goal_kind == "exit" else None
         goal = np.asarray(obs.goal if goal is None else goal, dtype=float)
         # a staging pose faces the spot's way too: reached the wrong way round, the AV cannot turn in
         directed = obs.goal_kind == "spot" and obs.place.direction != "either"

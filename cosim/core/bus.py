@@ -90,6 +90,10 @@ class Place(msgspec.Struct, array_like=True, frozen=True):
     """Static obstacles inside the drivable area other than vehicles, as polygons [m]."""
     direction: str = "either"
     """One of :data:`DIRECTIONS`: which way round the AV ends in its spot (``either`` on roads)."""
+    ends: tuple[tuple[float, float, float], ...] = ()
+    """A road: the observed boundary's two open ends as poses ``(x, y, h)`` [m, rad], each the middle of its
+    edge with the road's heading there: the segment's entry, then the far end (the next segment's exit when
+    the boundary joins it, else the segment's own). Empty in a lot."""
 
 
 class Observation(msgspec.Struct, frozen=True, tag="obs"):
@@ -175,12 +179,15 @@ def _plan_ok(plan: tuple[tuple[float, float, float], ...], plan_dt: float) -> bo
 
 
 def _place_ok(p: Place) -> bool:
-    """A place is finite, its mouth two corners or none, its direction one of :data:`DIRECTIONS`."""
+    """A place is finite, its mouth two corners or none, its ends two or none, its direction in :data:`DIRECTIONS`."""
     if p.direction not in DIRECTIONS or len(p.mouth) not in (0, 2):
         raise BadMessage("malformed", f"place with direction {p.direction!r} and {len(p.mouth)} mouth corners "
                                       f"(expected one of {DIRECTIONS} and 2 corners or none)")
+    if len(p.ends) not in (0, 2):
+        raise BadMessage("malformed", f"place with {len(p.ends)} ends (expected 2 or none)")
     pts = (*p.spot, *p.mouth, *p.aisle, *(q for o in p.obstacles for q in o))
-    return math.isfinite(p.aisle_width) and _finite(c for q in pts for c in q)
+    return (math.isfinite(p.aisle_width) and _finite(c for q in pts for c in q)
+            and _finite(c for e in p.ends for c in e))
 
 
 def decode(data: bytes, kind: type[Observation] | type[Command]) -> Any:

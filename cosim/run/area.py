@@ -41,12 +41,24 @@ class Area:
         """
         if self.net.kind == "lot":
             return self.net.boundary
+        return self._joined(segment, av_id)[0]
+
+    def ends(self, segment: int, av_id: str = "") -> tuple[tuple[float, float, float], ...]:
+        """The open ends of :meth:`boundary` on a road (``Place.ends``): its segment's entry, its far exit."""
+        if self.net.kind == "lot":
+            return ()
+        segs = self.net.segments_of(av_id)
+        first, last = segs[min(segment, len(segs) - 1)].entry, self._joined(segment, av_id)[1].exit_pose
+        return tuple((float(p.x), float(p.y), float(p.h)) for p in (first, last))
+
+    def _joined(self, segment: int, av_id: str) -> tuple[Any, Any]:
+        """The road lot of :meth:`boundary` and the segment whose exit is its far end."""
         segs = self.net.segments_of(av_id)
         i = min(segment, len(segs) - 1)
         if i + 1 >= len(segs):
-            return segs[i].polygon
+            return segs[i].polygon, segs[i]
         merged = segs[i].polygon.union(segs[i + 1].polygon)
-        return merged if merged.geom_type == "Polygon" else segs[i].polygon
+        return (merged, segs[i + 1]) if merged.geom_type == "Polygon" else (segs[i].polygon, segs[i])
 
     def boundary_tuple(self, segment: int, av_id: str = "") -> tuple:
         """:meth:`boundary`'s exterior vertices, as an observation carries them (cached)."""

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
+import msgspec
 import numpy as np
 
 from cosim import sumo
@@ -86,8 +87,11 @@ class Observer:
         )
 
     def _place(self, av: AV) -> Place:
-        """:func:`place_of`, once per AV and segment (it is static)."""
+        """:func:`place_of` with the boundary's open ends, once per AV and segment (it is static)."""
         key = (av.id, av.segment)
         if key not in self._places:
-            self._places[key] = place_of(self.net, av)
+            place = place_of(self.net, av)
+            if self.net.kind != "lot":
+                place = msgspec.structs.replace(place, ends=self.area.ends(av.segment, av.id))
+            self._places[key] = place
         return self._places[key]
