@@ -536,17 +536,70 @@ def np_cruise_action(x, y, v, h, targets, walls, p, dt):
     return np.stack([thr, steer], -1)
 
 
-def np_wall_clearance(states, walls):
+def np_wall_signed(px, py, ca, cb):
+    """A point's signed distance to a wall (inside on the left); at a vertex between two edges inside when
+    on the left of either at a right turn, of both at a left turn."""
+    e = cb - ca
+    m = len(ca)
+    el2 = np.maximum(e[:, 0] ** 2 + e[:, 1] ** 2, 1e-12)
+    dx, dy = px[..., None] - ca[:, 0], py[..., None] - ca[:, 1]
+    t = np.clip((dx * e[:, 0] + dy * e[:, 1]) / el2, 0.0, 1.0)
+    rx, ry = dx - t * e[:, 0], dy - t * e[:, 1]
+    d2 = rx * rx + ry * ry
+    j = np.argmin(d2, -1)
+    tj = np.take_along_axis(t, j[..., None], -1)[..., 0]
+    qx, qy = ca[j, 0] + tj * e[j, 0], ca[j, 1] + tj * e[j, 1]
+    side = e[j, 0] * (py - qy) - e[j, 1] * (px - qx)
+    i1 = np.where((tj == 1.0) & (j + 1 < m), j, np.where((tj == 0.0) & (j > 0), j - 1, -1))
+    ia, ib = np.clip(i1, 0, m - 1), np.clip(i1 + 1, 0, m - 1)
+    s1 = e[ia, 0] * (py - qy) - e[ia, 1] * (px - qx)
+    s2 = e[ib, 0] * (py - qy) - e[ib, 1] * (px - qx)
+    turn = e[ia, 0] * e[ib, 1] - e[ia, 1] * e[ib, 0]
+    inside = np.where(i1 >= 0, np.where(turn < 0, (s1 >= 0) | (s2 >= 0), (s1 >= 0) & (s2 >= 0)), side >= 0)
+    dist = np.sqrt(np.take_along_axis(d2, j[..., None], -1)[..., 0])
+    return np.where(inside, dist, -dist)
+
+
+def np_shape_terms(states, best, verts, ea, ee, elen):
+    """The corners' clearance ``best`` with the vertices' signed distances to the rectangle and the
+    separating-axis gaps of the edges crossing it with both ends outside."""
+    hl, hw = P.length / 2, P.width / 2
+    xb, yb = states[..., 0, None], states[..., 1, None]
+    c, s = np.cos(states[..., 4])[..., None], np.sin(states[..., 4])[..., None]
+    dx, dy = verts[:, 0] - xb, verts[:, 1] - yb
+    du, dw = np.abs(c * dx + s * dy) - hl, np.abs(c * dy - s * dx) - hw
+    vg = np.where((du <= 0) & (dw <= 0), np.maximum(du, dw), np.hypot(np.maximum(du, 0.0), np.maximum(dw, 0.0)))
+    x0, y0, ex, ey = ea[:, 0], ea[:, 1], ee[:, 0], ee[:, 1]
+    u0, w0 = c * (x0 - xb) + s * (y0 - yb), c * (y0 - yb) - s * (x0 - xb)
+    u1, w1 = u0 + (c * ex + s * ey), w0 + (c * ey - s * ex)
+    gu = np.maximum(np.minimum(u0, u1) - hl, -hl - np.maximum(u0, u1))
+    gw = np.maximum(np.minimum(w0, w1) - hw, -hw - np.maximum(w0, w1))
+    out0 = (np.abs(u0) > hl) | (np.abs(w0) > hw)
+    out1 = (np.abs(u1) > hl) | (np.abs(w1) > hw)
+    cc = np.abs(ex * (y0 - yb) - ey * (x0 - xb))
+    gn = (cc - hl * np.abs(ex * s - ey * c) - hw * np.abs(ex * c + ey * s)) / np.where(elen > 0, elen, 1.0)
+    g = np.where(elen > 0, np.maximum(np.maximum(gu, gw), gn), np.maximum(gu, gw))
+    eg = np.where(out0 & out1 & (gu < 0) & (gw < 0) & (g < 0), g, np.inf)
+    return np.where(np.isnan(best), best, np.minimum(np.minimum(best, vg.min(-1)), eg.min(-1)))
+
+
+def np_wall_clearance(states, walls, shapes=True):
     hl, hw = P.length / 2, P.width / 2
     ax, ay = np.array([1.0, 1.0, -1.0, -1.0]) * hl, np.array([-1.0, 1.0, 1.0, -1.0]) * hw
     ex, ey = states[..., 0, None], states[..., 1, None]
     ec, es = np.cos(states[..., 4])[..., None], np.sin(states[..., 4])[..., None]
     px, py = ex + ec * ax - es * ay, ey + es * ax + ec * ay
     la, lb, ra, rb = walls
-    return np.minimum(np_chain_nearest(px, py, la, lb)[2], np_chain_nearest(px, py, ra, rb)[2]).min(-1)
+    best = np.minimum(np_wall_signed(px, py, la, lb), np_wall_signed(px, py, ra, rb)).min(-1)
+    if not shapes:  # the corners alone
+        return best
+    verts = np.concatenate([la, lb[-1:], ra, rb[-1:]])
+    ea, eb = np.concatenate([la, ra]), np.concatenate([lb, rb])
+    ee = eb - ea
+    return np_shape_terms(states, best, verts, ea, ee, np.hypot(ee[:, 0], ee[:, 1]))
 
 
-def np_polygon_clearance(states, a, b):
+def np_polygon_clearance(states, a, b, shapes=True):
     hl, hw = P.length / 2, P.width / 2
     e = b - a
     elen = np.hypot(e[:, 0], e[:, 1])
@@ -561,7 +614,8 @@ def np_polygon_clearance(states, a, b):
     straddle = (y0 > py) != (y1 > py)
     xcross = a[:, 0] + (py - y0) * e[:, 0] / np.where(e[:, 1] == 0, 1e-12, e[:, 1])
     inside = (np.sum(straddle & (px < xcross), -1) % 2) == 1
-    return np.where(inside, dist, -dist).min(-1)
+    best = np.where(inside, dist, -dist).min(-1)
+    return np_shape_terms(states, best, a, a, e, elen) if shapes else best
 
 
 def _band(rng, m: int):
@@ -663,6 +717,46 @@ def test_segment_and_polygon_boundary_clearance_are_numpys_bit_for_bit(seed):
         want = np_polygon_clearance(states, a, b)
     assert np.isnan(want).all()
     np.testing.assert_array_equal(reward.boundary_clearance(states, _scene(a=a, b=b, convex=False)), want)
+
+
+def _spiky_road(rng):
+    """A straight road 4-10 m wide whose walls have triangular spikes into it (kerb corners, narrow posts):
+    its walls (inside on the left of each edge) and polygon (counter-clockwise)."""
+    def wall(y0, sign):
+        pts, x = [(0.0, y0)], 0.0
+        while x < 60.0:
+            w = rng.uniform(0.2, 4.0)
+            pts += [(x + rng.uniform(1, 6), y0), (x + rng.uniform(1, 6) + w / 2, y0 + sign * rng.uniform(0.3, 3.0))]
+            pts.append((pts[-1][0] + w / 2, y0))
+            x = pts[-1][0]
+        return np.array(pts)
+
+    half = rng.uniform(2.0, 5.0)
+    right, left = wall(-half, 1.0), wall(half, -1.0)[::-1]
+    return (left[:-1], left[1:], right[:-1], right[1:]), np.concatenate([right, left]), half
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_boundary_vertices_and_crossing_edges_are_numpys_bit_for_bit(seed):
+    """Footprints among spikes of a segment's walls and of a polygon: the vertices' and crossing edges' terms
+    decide many of the clearances, the compiled loops' prune among them included."""
+    rng = np.random.default_rng(400 + seed)
+    decided = [0, 0]
+    for _ in range(15):
+        walls, poly, half = _spiky_road(rng)
+        a, b, convex = reward.boundary_edges(poly)
+        assert not convex
+        B, T = int(rng.integers(1, 30)), int(rng.integers(1, 20))
+        states = np.stack([rng.uniform(5, 55, (B, T)), rng.uniform(-half, half, (B, T)), rng.normal(0, 3, (B, T)),
+                           rng.normal(0, 3, (B, T)), rng.normal(0, 0.6, (B, T))], -1)
+        seg = dataclasses.replace(_scene(a=a, b=b, convex=False), walls=walls)
+        poly_scene = _scene(a=a, b=b, convex=False)
+        for s in (states, states[0], states[:, ::-1]):
+            same(reward.boundary_clearance(s, seg), np_wall_clearance(s, walls))
+            same(reward.boundary_clearance(s, poly_scene), np_polygon_clearance(s, a, b))
+        decided[0] += int((np_wall_clearance(states, walls) < np_wall_clearance(states, walls, False)).sum())
+        decided[1] += int((np_polygon_clearance(states, a, b) < np_polygon_clearance(states, a, b, False)).sum())
+    assert min(decided) > 50, decided
 
 
 def test_the_collision_probability_is_zero_where_the_reward_skips_it():

@@ -7,6 +7,7 @@ from unittest import mock
 import numpy as np
 import pytest
 from references import goal_terms
+from shapely.geometry import Point, Polygon
 
 import controllers.preference.clearance as clearance_mod
 import controllers.preference.objective as reward_mod
@@ -105,6 +106,93 @@ def test_boundary_clearance_convex_and_general():
     a, _, convex = boundary_edges(np.array([(0, 0), (0, 1), (1, 1), (1, 0)], float))
     assert convex and a[1, 0] == 1.0
     assert not boundary_edges(np.array([(0, 0), (2, 0), (2, 1), (1, 1), (1, 2), (0, 2)], float))[2]
+
+
+def _footprint(x, y, h):
+    """The ego's rectangle at ``(x, y)`` heading ``h`` as a shapely polygon."""
+    from shapely.geometry import Polygon
+
+    c, s, hl, hw = math.cos(h), math.sin(h), P.length / 2, P.width / 2
+    return Polygon([(x + c * u - s * w, y + s * u + c * w) for u, w in ((hl, -hw), (hl, hw), (-hl, hw), (-hl, -hw))])
+
+
+# a square lot with a notch poking up from its bottom edge: the notch's tip (10, 3) is a reflex vertex
+NOTCHED = np.array([(0, 0), (9, 0), (10, 3), (11, 0), (20, 0), (20, 20), (0, 20)], float)
+
+
+def test_a_boundary_vertex_inside_the_footprint_is_a_contact():
+    a, b, convex = boundary_edges(NOTCHED)
+    assert not convex
+    sc = Scene(np.zeros(3), True, P, 0.2, np.zeros((0, 7)), a, b, False)
+    # every corner inside the lot, the notch's tip 0.4 m deep inside the footprint's lower side
+    s = make_state(10.0, 2.5, 0.0, 0.0)
+    assert all(Polygon(NOTCHED).covers(Point(q)) for q in _footprint(10.0, 2.5, 0.0).exterior.coords)
+    assert boundary_clearance(s[None, None], sc)[0, 0] == pytest.approx(-0.4, abs=1e-12)
+    # above the tip: the distance of the two shapes is the tip's to the footprint's side, 0.6 m
+    s = make_state(10.0, 4.5, 0.0, 0.0)
+    assert boundary_clearance(s[None, None], sc)[0, 0] == pytest.approx(0.6, abs=1e-12)
+
+
+def test_the_boundary_clearance_is_the_distance_of_the_two_shapes():
+    """Footprints inside the notched lot or an L: the distance of the footprint to the boundary (shapely's);
+    footprints that overlap the outside: negative."""
+    ell = np.array([(0, 0), (20, 0), (20, 10), (10, 10), (10, 20), (0, 20)], float)
+    rng = np.random.default_rng(11)
+    for verts, centre in ((NOTCHED, (10.0, 3.0)), (ell, (10.0, 10.0))):
+        a, b, _ = boundary_edges(verts)
+        sc = Scene(np.zeros(3), True, P, 0.2, np.zeros((0, 7)), a, b, False)
+        poly = Polygon(verts)
+        states = np.array([make_state(centre[0] + rng.normal(0, 3), centre[1] + rng.normal(0, 3), 0.0,
+                                      rng.uniform(-math.pi, math.pi)) for _ in range(400)])
+        got = boundary_clearance(states, sc)
+        inside = 0
+        for st, c in zip(states, got, strict=True):
+            fp = _footprint(st[0], st[1], st[4])
+            if poly.contains(fp):
+                inside += 1
+                assert c == pytest.approx(fp.exterior.distance(poly.exterior), abs=1e-9)
+            else:
+                assert c < 0
+        assert 50 < inside < 350
+
+
+def test_a_wall_vertex_inside_the_footprint_is_a_contact():
+    """A segment's wall with a bump (the inner corner of a kerb): its vertex inside the footprint's side."""
+    right = np.array([(0.0, 0.0), (9.0, 0.0), (10.0, 3.0), (11.0, 0.0), (30.0, 0.0)])
+    left = np.array([(30.0, 8.0), (0.0, 8.0)])
+    walls = (left[:-1], left[1:], right[:-1], right[1:])
+    z = np.zeros((0, 2))
+    sc = dataclasses.replace(Scene(np.zeros(3), False, P, 0.2, np.zeros((0, 7)), np.ones((4, 2)), z, False),
+                             walls=walls)
+    s = np.array([make_state(10.0, 2.5, 0.0, 0.0), make_state(10.0, 4.5, 0.0, 0.0)])[:, None]
+    np.testing.assert_allclose(boundary_clearance(s, sc)[:, 0], [-0.4, 0.6], atol=1e-12)
+
+
+def test_the_wall_clearance_is_the_distance_of_the_footprint_to_the_walls():
+    """On a segment with a bump and a narrow post on its walls: footprints on the road are their distance to
+    the walls (shapely's), footprints over a wall negative."""
+    from shapely.geometry import LineString
+
+    right = np.array([(0.0, 0.0), (9.0, 0.0), (10.0, 3.0), (11.0, 0.0), (20.0, 0.0), (20.2, 2.5), (20.4, 0.0),
+                      (40.0, 0.0)])
+    left = np.array([(40.0, 8.0), (25.0, 8.0), (22.0, 5.5), (19.0, 8.0), (0.0, 8.0)])
+    walls = (left[:-1], left[1:], right[:-1], right[1:])
+    z = np.zeros((0, 2))
+    sc = dataclasses.replace(Scene(np.zeros(3), False, P, 0.2, np.zeros((0, 7)), np.ones((4, 2)), z, False),
+                             walls=walls)
+    road, lines = Polygon(np.concatenate([right, left])), (LineString(right), LineString(left))
+    rng = np.random.default_rng(12)
+    states = np.array([make_state(rng.uniform(6, 34), rng.uniform(0, 8), 0.0, rng.normal(0, 0.8))
+                       for _ in range(600)])
+    on_road = 0
+    for st, c in zip(states, boundary_clearance(states[:, None], sc)[:, 0], strict=True):
+        fp = _footprint(st[0], st[1], st[4])
+        if road.contains(fp):
+            on_road += 1
+            assert c == pytest.approx(min(fp.exterior.distance(q) for q in lines), abs=1e-9)
+        else:
+            assert c < 0
+    assert 50 < on_road < 550
 
 
 def test_spot_heading_either_way_and_success_test():

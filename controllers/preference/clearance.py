@@ -12,7 +12,7 @@ import numpy as np
 from numba import njit
 
 from controllers.kernels import rollouts, rows
-from controllers.preference.geometry import chain_table, nearest_d2
+from controllers.preference.geometry import _edge_d2, chain_table, nearest_d2
 from controllers.preference.heading import Heading
 from controllers.preference.scene import Scene
 from cosim.core.dynamics import VehicleParams
@@ -143,7 +143,9 @@ def boundary_clearance(states: np.ndarray, scene: Scene, heading: Heading | None
     """Signed distance [m] of the ego's rectangle to the boundary: ``[..., T]`` (< 0: partly outside).
 
     Convex boundary: the smallest distance of the rectangle's support to each edge line (exact).
-    Otherwise: the corners' distances to the nearest edge, signed by a crossing-number inside test.
+    Otherwise the distance of the two shapes: the smallest of the corners' distances to the nearest edge,
+    signed by an inside test, and the boundary vertices' signed distances to the rectangle (negative inside
+    it), so a vertex poking into the rectangle's side counts as a contact.
     """
     lead = states.shape[:-1]
     if len(scene.edges_a) == 0:
@@ -154,7 +156,8 @@ def boundary_clearance(states: np.ndarray, scene: Scene, heading: Heading | None
     out = np.empty(lead)
     st, ec, es = rollouts(states), rows(heading.cos, lead), rows(heading.sin, lead)
     if scene.walls is not None:
-        # a segment: the corners' signed distances to the side walls; the entry and exit are open
+        # a segment: the corners' signed distances to the side walls and the walls' vertices' to the
+        # rectangle; the entry and exit are open
         _wall_gaps(st, ec, es, *(np.ascontiguousarray(w, dtype=float) for w in scene.walls), hl, hw,
                    out.reshape(-1, lead[-1]))
         return out
@@ -180,30 +183,117 @@ def _corner(xb, yb, c_e, s_e, k, hl, hw):  # pragma: no cover
     return xb + c_e * ax - s_e * ay, yb + s_e * ax + c_e * ay
 
 
+@njit(cache=True, inline="always")
+def _vertex_gap(vx, vy, xb, yb, c_e, s_e, hl, hw):  # pragma: no cover
+    """Signed distance of point ``(vx, vy)`` to the rectangle at ``(xb, yb)`` heading ``(c_e, s_e)`` (< 0 inside)."""
+    dx, dy = vx - xb, vy - yb
+    du = abs(c_e * dx + s_e * dy) - hl
+    dw = abs(c_e * dy - s_e * dx) - hw
+    if du <= 0.0 and dw <= 0.0:
+        return max(du, dw)
+    return np.hypot(max(du, 0.0), max(dw, 0.0))
+
+
+@njit(cache=True, inline="always")
+def _edge_overlap(x0, y0, ex, ey, elen, xb, yb, c_e, s_e, hl, hw):  # pragma: no cover
+    """Separating-axis gap of an edge crossing the rectangle with both ends outside it (< 0), else ``inf``.
+
+    The edge is ``(x0, y0) + s (ex, ey)``, ``s`` in [0, 1]; the gap is the smallest push that separates the
+    two. Where an end is inside, that vertex's depth (:func:`_vertex_gap`) is the contact's.
+    """
+    u0, w0 = c_e * (x0 - xb) + s_e * (y0 - yb), c_e * (y0 - yb) - s_e * (x0 - xb)
+    u1, w1 = u0 + (c_e * ex + s_e * ey), w0 + (c_e * ey - s_e * ex)
+    if not ((abs(u0) > hl or abs(w0) > hw) and (abs(u1) > hl or abs(w1) > hw)):
+        return np.inf
+    gu = max(min(u0, u1) - hl, -hl - max(u0, u1))
+    gw = max(min(w0, w1) - hw, -hw - max(w0, w1))
+    if not (gu < 0.0 and gw < 0.0):
+        return np.inf
+    g = max(gu, gw)
+    if elen > 0.0:  # on the edge's normal: the corner's distance from the edge's line minus the support
+        c = abs(ex * (y0 - yb) - ey * (x0 - xb))
+        gn = (c - hl * abs(ex * s_e - ey * c_e) - hw * abs(ex * c_e + ey * s_e)) / elen
+        g = max(g, gn)
+    return g if g < 0.0 else np.inf
+
+
+@njit(cache=True, inline="always")
+def _near_box(vx, vy, xb, yb, bx, by, best):  # pragma: no cover
+    """Whether ``(vx, vy)`` may be nearer the rectangle than ``best`` (a NaN point is kept).
+
+    It is when within the rectangle's box ``(xb ± bx, yb ± by)`` grown by ``max(best, 0)`` and a margin far
+    above rounding; a point outside it is farther than ``best``, and outside the rectangle.
+    """
+    r = max(best, 0.0) * (1.0 + 1e-6) + 1e-6
+    return not (abs(vx - xb) > bx + r or abs(vy - yb) > by + r)
+
+
+@njit(cache=True, inline="always")
+def _wall_key(px, py, tab, guess):  # pragma: no cover
+    """A corner's squared distance to a wall, negative outside, and its nearest edge.
+
+    :func:`~controllers.preference.geometry.nearest_d2`; where the nearest point is a vertex between two
+    edges, the point is inside when on the left of either edge at a right turn (a bump of the wall into the
+    road) and of both at a left turn.
+    """
+    qx, qy, d2, side, j = nearest_d2(px, py, tab, guess)
+    _, t = _edge_d2(px, py, tab, j)
+    i1 = j if t == 1.0 and j + 1 < tab.shape[0] else (j - 1 if t == 0.0 and j > 0 else -1)
+    if i1 >= 0:
+        a0, a1, b0, b1 = tab[i1, 2], tab[i1, 3], tab[i1 + 1, 2], tab[i1 + 1, 3]
+        s1 = a0 * (py - qy) - a1 * (px - qx)
+        s2 = b0 * (py - qy) - b1 * (px - qx)
+        inside = (s1 >= 0 or s2 >= 0) if a0 * b1 - a1 * b0 < 0 else (s1 >= 0 and s2 >= 0)
+    else:
+        inside = side >= 0
+    return (d2 if inside else -d2), j
+
+
 @njit(cache=True)
 def _wall_gaps(st, ec, es, la, lb, ra, rb, hl, hw, out):  # pragma: no cover
     """:func:`boundary_clearance` in a segment, compiled: states ``[B, T, 5]``, ``out`` ``[B, T]``.
 
-    Per state the smallest over the four corners of the signed distance to the nearer wall
-    (:func:`~controllers.preference.geometry.nearest_d2`); numpy's operations (``tests/test_compiled.py``).
+    Per state the smallest of the four corners' signed distances to the nearer wall (:func:`_wall_key`)
+    and the walls' vertices' signed distances to the rectangle (those near it); numpy's operations
+    (``tests/test_compiled.py``).
     """
     lt, rt = chain_table(la, lb), chain_table(ra, rb)
     jl, jr = np.zeros(4, np.int64), np.zeros(4, np.int64)  # each corner's nearest edges at the last step
+    nl, nr = la.shape[0], ra.shape[0]
     for b in range(st.shape[0]):
         for t in range(st.shape[1]):
+            xb, yb, c_e, s_e = st[b, t, 0], st[b, t, 1], ec[b, t], es[b, t]
             # the smallest of the eight signed distances ±sqrt(d2): sqrt is monotone, so the one of the
             # smallest key (d2 on the inside, -d2 outside) and a single sqrt give numpy's minimum
             key, nan = np.inf, False
             for k in range(4):
-                px, py = _corner(st[b, t, 0], st[b, t, 1], ec[b, t], es[b, t], k, hl, hw)
-                _, _, d2l, sl, jl[k] = nearest_d2(px, py, lt, jl[k])
-                _, _, d2r, sr, jr[k] = nearest_d2(px, py, rt, jr[k])
-                kl = d2l if sl >= 0 else -d2l
-                kr = d2r if sr >= 0 else -d2r
-                nan = nan or d2l != d2l or d2r != d2r
+                px, py = _corner(xb, yb, c_e, s_e, k, hl, hw)
+                kl, jl[k] = _wall_key(px, py, lt, jl[k])
+                kr, jr[k] = _wall_key(px, py, rt, jr[k])
+                nan = nan or kl != kl or kr != kr
                 key = min(key, min(kl, kr))
             d = math.sqrt(abs(key))
-            out[b, t] = np.nan if nan else (d if key >= 0 else -d)
+            best = np.nan if nan else (d if key >= 0 else -d)
+            if not nan:
+                bx, by = hl * abs(c_e) + hw * abs(s_e), hl * abs(s_e) + hw * abs(c_e)
+                for i in range(nl + 1 + nr + 1):
+                    if i < nl:
+                        vx, vy = la[i, 0], la[i, 1]
+                    elif i == nl:
+                        vx, vy = lb[nl - 1, 0], lb[nl - 1, 1]
+                    elif i < nl + 1 + nr:
+                        vx, vy = ra[i - nl - 1, 0], ra[i - nl - 1, 1]
+                    else:
+                        vx, vy = rb[nr - 1, 0], rb[nr - 1, 1]
+                    if _near_box(vx, vy, xb, yb, bx, by, best):
+                        g = _vertex_gap(vx, vy, xb, yb, c_e, s_e, hl, hw)
+                        best = g if g < best or math.isnan(g) else best
+                for tab in (lt, rt):
+                    for i in range(tab.shape[0]):
+                        e0, e1 = tab[i, 2], tab[i, 3]
+                        g = _edge_overlap(tab[i, 0], tab[i, 1], e0, e1, np.hypot(e0, e1), xb, yb, c_e, s_e, hl, hw)
+                        best = g if g < best else best
+            out[b, t] = best
 
 
 @njit(cache=True, error_model="numpy")
@@ -211,15 +301,16 @@ def _polygon_gaps(st, ec, es, ax, ay, by, ex, ey, elen, hl, hw, out):  # pragma:
     """:func:`boundary_clearance` in a non-convex polygon, compiled: states ``[B, T, 5]``, ``out`` ``[B, T]``.
 
     Per corner the distance to the nearest edge, signed by a crossing-number inside test; the smallest
-    over the corners. Each operation in numpy's order, a zero-length edge's 0 / 0 its NaN
-    (``tests/test_compiled.py``).
+    over the corners and the vertices' signed distances to the rectangle (those near it). Each operation
+    in numpy's order, a zero-length edge's 0 / 0 its NaN (``tests/test_compiled.py``).
     """
     m = ax.shape[0]
     for b in range(st.shape[0]):
         for t in range(st.shape[1]):
+            xb, yb, c_e, s_e = st[b, t, 0], st[b, t, 1], ec[b, t], es[b, t]
             best = np.inf
             for k in range(4):
-                px, py = _corner(st[b, t, 0], st[b, t, 1], ec[b, t], es[b, t], k, hl, hw)
+                px, py = _corner(xb, yb, c_e, s_e, k, hl, hw)
                 dist = np.inf
                 crossings = 0
                 for i in range(m):
@@ -235,4 +326,12 @@ def _polygon_gaps(st, ec, es, ax, ay, by, ex, ey, elen, hl, hw, out):  # pragma:
                             crossings += 1
                 d = dist if crossings % 2 == 1 else -dist
                 best = d if k == 0 or d < best or math.isnan(d) else best
+            if not math.isnan(best):
+                bx, bb = hl * abs(c_e) + hw * abs(s_e), hl * abs(s_e) + hw * abs(c_e)
+                for i in range(m):
+                    if _near_box(ax[i], ay[i], xb, yb, bx, bb, best):
+                        g = _vertex_gap(ax[i], ay[i], xb, yb, c_e, s_e, hl, hw)
+                        best = g if g < best or math.isnan(g) else best
+                    g = _edge_overlap(ax[i], ay[i], ex[i], ey[i], elen[i], xb, yb, c_e, s_e, hl, hw)
+                    best = g if g < best else best
             out[b, t] = best
