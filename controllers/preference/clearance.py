@@ -218,6 +218,15 @@ def _edge_overlap(x0, y0, ex, ey, elen, xb, yb, c_e, s_e, hl, hw):  # pragma: no
 
 
 @njit(cache=True, inline="always")
+def _apart(x_lo, x_hi, y_lo, y_hi, xb, yb, bx, by):  # pragma: no cover
+    """Whether an edge's box misses the rectangle's box ``(xb ± bx, yb ± by)`` by more than rounding.
+
+    Then the edge (its box ``[x_lo, x_hi] × [y_lo, y_hi]``) cannot cross the rectangle.
+    """
+    return x_lo > xb + bx + 1e-6 or x_hi < xb - bx - 1e-6 or y_lo > yb + by + 1e-6 or y_hi < yb - by - 1e-6
+
+
+@njit(cache=True, inline="always")
 def _near_box(vx, vy, xb, yb, bx, by, best):  # pragma: no cover
     """Whether ``(vx, vy)`` may be nearer the rectangle than ``best`` (a NaN point is kept).
 
@@ -290,6 +299,8 @@ def _wall_gaps(st, ec, es, la, lb, ra, rb, hl, hw, out):  # pragma: no cover
                         best = g if g < best or math.isnan(g) else best
                 for tab in (lt, rt):
                     for i in range(tab.shape[0]):
+                        if _apart(tab[i, 5], tab[i, 6], tab[i, 7], tab[i, 8], xb, yb, bx, by):
+                            continue
                         e0, e1 = tab[i, 2], tab[i, 3]
                         g = _edge_overlap(tab[i, 0], tab[i, 1], e0, e1, np.hypot(e0, e1), xb, yb, c_e, s_e, hl, hw)
                         best = g if g < best else best
@@ -332,6 +343,8 @@ def _polygon_gaps(st, ec, es, ax, ay, by, ex, ey, elen, hl, hw, out):  # pragma:
                     if _near_box(ax[i], ay[i], xb, yb, bx, bb, best):
                         g = _vertex_gap(ax[i], ay[i], xb, yb, c_e, s_e, hl, hw)
                         best = g if g < best or math.isnan(g) else best
-                    g = _edge_overlap(ax[i], ay[i], ex[i], ey[i], elen[i], xb, yb, c_e, s_e, hl, hw)
-                    best = g if g < best else best
+                    x1, y1 = ax[i] + ex[i], ay[i] + ey[i]
+                    if not _apart(min(ax[i], x1), max(ax[i], x1), min(ay[i], y1), max(ay[i], y1), xb, yb, bx, bb):
+                        g = _edge_overlap(ax[i], ay[i], ex[i], ey[i], elen[i], xb, yb, c_e, s_e, hl, hw)
+                        best = g if g < best else best
             out[b, t] = best
