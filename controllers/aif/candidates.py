@@ -75,6 +75,11 @@ class Candidates:
     """``[1, 2]`` its std (at least 1e-3)."""
     noise_var: np.ndarray
     """``[5]`` the state noise variance per planning step (the predictor's Σ(S_0), VFE-scaled)."""
+    feedback: np.ndarray
+    """``[C, T, 4]`` the cruise candidates' closed loop linearised about their rollouts, per planning step
+    (:func:`cruise_feedback`): how the plant's slip angle answers a lateral and a heading error, how its
+    throttle and the step's mean speed answer a speed error; ``C = 0`` off a road. The variance
+    propagation steers their errors out with it (:func:`controllers.aif.efe.propagate_variance`)."""
 
 
 def generate(ego: np.ndarray, goal: np.ndarray, scene: Scene, p: VehicleParams, control_dt: float,
@@ -150,8 +155,41 @@ def generate(ego: np.ndarray, goal: np.ndarray, scene: Scene, p: VehicleParams, 
         if len(cruise):  # the cruise candidates steer by where they are: one step at a time
             _cruise_block(x, y, v, h, acts, states, C0, cruise, *walls, float(p.wheelbase), float(inv[1]), t0, t1,
                           prim_v, *model)
+    # the speed at the start of each planning step, before states[..., 2] becomes (vx, vy)
+    v0 = np.concatenate([np.full((len(cruise), 1), speed_one(ego)), states[C0:, :-1, 2]], 1)
+    fb = cruise_feedback(v0, acts[C0:], p, gains * inv, dt, control_dt)
     ch, sh = _velocities(states)  # the speeds in states[..., 2] become (vx, vy)
-    return Candidates(blk, acts, states, (ch, sh), mean0, std0, noise_var)
+    return Candidates(blk, acts, states, (ch, sh), mean0, std0, noise_var, fb)
+
+
+def cruise_feedback(v: np.ndarray, acts: np.ndarray, p: VehicleParams, loop_gain: np.ndarray, dt: float,
+                    control_dt: float) -> np.ndarray:
+    """The cruise candidates' closed loop (:func:`_cruise_action`) linearised per planning step: ``[C, T, 4]``.
+
+    Pure pursuit of a point a look-ahead ``l = max(6, 0.8 |v|)`` ahead steers the slip angle by
+    ``sin β = L sin α / l`` with ``α ≈ -e / l - δψ``: ``k_e = ∂β/∂e = -g_s L / l²`` [rad/m] and
+    ``k_ψ = ∂β/∂ψ = -g_s L / l`` [-]; the throttle tracks the target speed over ``τ = max(dt, 0.5)``:
+    ``k_v = ∂a/∂v = -g_a / τ`` [1/s]; the step moves at its middle's speed: ``m_v = 1 + k_v (dt - dt_c) / 2``
+    [-]. A command at its bound does not answer (its gain is 0). ``g = loop_gain``: the plant's response to
+    the intended action (the VFE monitor's gains times the commands' inversion).
+
+    Args:
+        v: ``[C, T]`` speed at the start of each planning step [m/s].
+        acts: ``[C, T, 2]`` the commands of each step.
+        p: the AV's parameters.
+        loop_gain: ``[2]`` (throttle, steer) plant response per intended unit [-].
+        dt: planning step [s].
+        control_dt: control period [s].
+    """
+    ld = np.maximum(6.0, 0.8 * np.abs(v))
+    free_s = np.abs(acts[..., 1]) < p.max_steer
+    free_a = np.abs(acts[..., 0]) < p.max_accel
+    out = np.empty((*v.shape, 4))
+    out[..., 0] = np.where(free_s, -loop_gain[1] * p.wheelbase / ld**2, 0.0)
+    out[..., 1] = np.where(free_s, -loop_gain[1] * p.wheelbase / ld, 0.0)
+    out[..., 2] = np.where(free_a, -loop_gain[0] / max(dt, 0.5), 0.0)
+    out[..., 3] = 1.0 + out[..., 2] * 0.5 * (dt - control_dt)
+    return out
 
 
 def turn_radius_ratio(steer_gain: float, max_steer: float) -> float:

@@ -127,7 +127,8 @@ class AIFController(Controller):
         first = c.actions[:, 0] * gains if cfg.invert_gains else c.actions[:, 0]
         prior_nll = action_nll(first, c.prior_mean, c.prior_std)
         res = expected_free_energy(c.states, c.actions, self.prev_action, scene, pref, cfg.efe, c.noise_var,
-                                   prior_nll, float(gains[1]), Heading.of(c.states, *c.heading))
+                                   prior_nll, float(gains[1]), Heading.of(c.states, *c.heading),
+                                   (c.blocks.cruise, c.feedback))
         self.last = res
         self.last_rollout = (c.actions, c.states)
         idx, seq = self._select(res.G, c)

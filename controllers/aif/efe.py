@@ -49,12 +49,17 @@ class EFEConfig:
 
 
 def propagate_variance(states: np.ndarray, noise_var: np.ndarray, dt: float, wheelbase: float,
-                       steer: np.ndarray, heading: Heading | None = None) -> np.ndarray:
+                       steer: np.ndarray, heading: Heading | None = None,
+                       feedback: tuple[slice, np.ndarray] | None = None) -> np.ndarray:
     """Diagonal variances ``[..., T, 5]`` of the predicted states (linearised, closed form).
 
     Each step adds the state noise Σ; speed noise turns into heading noise (yaw rate ∝ v) and into
-    position noise, heading noise turns into lateral position and velocity noise (∝ v). Cross terms
-    are dropped (a diagonal Gaussian), which keeps the propagation to a few cumulative sums.
+    position noise, heading noise turns into lateral position and velocity noise (∝ v). For a candidate
+    that holds its actions (open loop) cross terms are dropped (a diagonal Gaussian), which keeps the
+    propagation to a few cumulative sums. The rows of ``feedback`` are closed-loop policies (the cruise
+    candidates' pure pursuit and speed tracking): their errors are propagated through the linearised
+    closed loop with the full covariance (:func:`_propagate_closed`), so a heading error is steered out
+    instead of integrating into an ever wider lateral spread.
 
     Args:
         states: ``[..., T, 5]`` predicted means S_1..S_T.
@@ -64,6 +69,9 @@ def propagate_variance(states: np.ndarray, noise_var: np.ndarray, dt: float, whe
         wheelbase: ``L`` [m] (the centre sits at ``L/2``).
         steer: ``[..., T]`` steering of each step [rad].
         heading: the states' :class:`~controllers.preference.Heading` (computed here if not given).
+        feedback: ``(rows, gains)`` for ``states`` ``[B, T, 5]``: the closed-loop rows and their
+            linearised feedback per step ``[rows, T, 4]``
+            (:attr:`controllers.aif.candidates.Candidates.feedback`), or ``None`` (all open loop).
     """
     T = states.shape[-2]
     lead = states.shape[:-1]
@@ -71,9 +79,91 @@ def propagate_variance(states: np.ndarray, noise_var: np.ndarray, dt: float, whe
     nv = rows(noise_var, (5,) if np.shape(noise_var) == (5,) else (*lead, 5))
     heading = Heading.of(states) if heading is None else heading
     out = np.empty((*lead, 5))
-    _propagate(nv, *(rows(q, lead) for q in (steer, heading.speed, heading.cos, heading.sin)),
-               float(dt), float(dt) ** 2, wheelbase / 2, out.reshape(-1, T, 5))
+    args = (*(rows(q, lead) for q in (steer, heading.speed, heading.cos, heading.sin)), float(dt))
+    _propagate(nv, *args, float(dt) ** 2, wheelbase / 2, out.reshape(-1, T, 5))
+    if feedback is not None and feedback[0].stop > feedback[0].start:
+        sl, gains = feedback
+        _propagate_closed(nv, sl.start, sl.stop, np.ascontiguousarray(gains, dtype=float), *args, wheelbase / 2,
+                          out.reshape(-1, T, 5))
     return out
+
+
+@njit(cache=True)
+def _propagate_closed(nv, r0, r1, gains, steer, v, cos, sin, dt, half_wb, out):  # pragma: no cover
+    """Variances of closed-loop rows ``r0:r1`` of ``out`` ``[B, T, 5]`` (the rest as they are), compiled.
+
+    The error ``z = (s, e, δv, δψ)`` — along and across the mean heading, speed, heading — of a candidate
+    whose actions respond to its state, linearised about its mean rollout per planning step with the
+    feedback ``gains[b - r0, t] = (k_e, k_ψ, k_v, m_v)``: slip ``δβ = k_e e + k_ψ δψ``, throttle
+    ``δa = k_v δv``, the step's mean speed ``δv_m = m_v δv``::
+
+        s'  = s + dt m_v δv                 e'  = e + v dt (δψ + δβ) + dt sin β m_v δv
+        δv' = (1 + dt k_v) δv               δψ' = δψ + (v dt / (L/2)) δβ + (dt sin β / (L/2)) m_v δv
+
+    ``P' = A P Aᵀ``, turned into the next step's heading frame, plus the step's noise Σ (position noise
+    turned into that frame, speed noise ½ (σ²_vx + σ²_vy), heading noise σ²_h), from ``P = 0`` at the
+    current state as :func:`_propagate`. The outputs are :func:`_propagate`'s: world ``x``, ``y``
+    variances from the position block, velocity variances from ``var_v`` and ``var_h``.
+    """
+    T = out.shape[1]
+    P = np.zeros((4, 4))
+    A = np.zeros((4, 4))
+    AP = np.zeros((4, 4))
+    for b in range(r0, r1):
+        P[:, :] = 0.0
+        for t in range(T):
+            i = row(nv, b * T + t)
+            n_x, n_y, n_vx, n_vy, n_h = nv[i, 0], nv[i, 1], nv[i, 2], nv[i, 3], nv[i, 4]
+            c, s = cos[b, t], sin[b, t]
+            vb = v[b, t]
+            if t > 0:
+                k_e, k_h, k_v, m_v = gains[b - r0, t, 0], gains[b - r0, t, 1], gains[b - r0, t, 2], gains[b - r0, t, 3]
+                w = vb * dt
+                kb = dt * math.sin(math.atan(0.5 * math.tan(steer[b, t]))) / half_wb
+                A[:, :] = 0.0
+                A[0, 0] = 1.0
+                A[0, 2] = dt * m_v
+                A[1, 1] = 1.0 + w * k_e
+                A[1, 2] = kb * half_wb * m_v
+                A[1, 3] = w * (1.0 + k_h)
+                A[2, 2] = 1.0 + dt * k_v
+                A[3, 1] = w / half_wb * k_e
+                A[3, 2] = kb * m_v
+                A[3, 3] = 1.0 + w / half_wb * k_h
+                for r in range(4):
+                    for q in range(4):
+                        acc = 0.0
+                        for m in range(4):
+                            acc += A[r, m] * P[m, q]
+                        AP[r, q] = acc
+                for r in range(4):
+                    for q in range(4):
+                        acc = 0.0
+                        for m in range(4):
+                            acc += AP[r, m] * A[q, m]
+                        P[r, q] = acc
+                # into this step's frame: (s, e) turned by the heading change since the last step
+                cp, sp = cos[b, t - 1], sin[b, t - 1]
+                cd, sd = c * cp + s * sp, s * cp - c * sp
+                for q in range(4):  # rows 0, 1 of R P
+                    p0, p1 = P[0, q], P[1, q]
+                    P[0, q], P[1, q] = cd * p0 + sd * p1, -sd * p0 + cd * p1
+                for r in range(4):  # columns 0, 1 of (R P) Rᵀ
+                    p0, p1 = P[r, 0], P[r, 1]
+                    P[r, 0], P[r, 1] = cd * p0 + sd * p1, -sd * p0 + cd * p1
+            c2, s2 = c * c, s * s
+            P[0, 0] += n_x * c2 + n_y * s2
+            P[1, 1] += n_x * s2 + n_y * c2
+            P[0, 1] += (n_y - n_x) * c * s
+            P[1, 0] = P[0, 1]
+            P[2, 2] += 0.5 * (n_vx + n_vy)
+            P[3, 3] += n_h
+            cs2 = 2.0 * c * s * P[0, 1]
+            out[b, t, 0] = c2 * P[0, 0] + s2 * P[1, 1] - cs2
+            out[b, t, 1] = s2 * P[0, 0] + c2 * P[1, 1] + cs2
+            out[b, t, 2] = P[2, 2] * c2 + vb * vb * P[3, 3] * s2 + 1e-12
+            out[b, t, 3] = P[2, 2] * s2 + vb * vb * P[3, 3] * c2 + 1e-12
+            out[b, t, 4] = P[3, 3]
 
 
 @njit(cache=True)
@@ -186,7 +276,8 @@ class EFEResult:
 def expected_free_energy(states: np.ndarray, actions: np.ndarray, prev_action: np.ndarray, scene: Scene,
                          pref: PreferenceConfig, cfg: EFEConfig, noise_var: np.ndarray,
                          prior_nll: np.ndarray | None = None, steer_gain: float = 1.0,
-                         heading: Heading | None = None) -> EFEResult:
+                         heading: Heading | None = None,
+                         feedback: tuple[slice, np.ndarray] | None = None) -> EFEResult:
     """G (eq. 34) of ``B`` candidates.
 
     Args:
@@ -200,10 +291,11 @@ def expected_free_energy(states: np.ndarray, actions: np.ndarray, prev_action: n
         prior_nll: ``[B]`` summed −log p(a | S; φ), or ``None`` (no predictor: MPC).
         steer_gain: the generative model's steering gain (VFE-refined), for the variance propagation.
         heading: the states' :class:`~controllers.preference.Heading` (computed here if not given).
+        feedback: the closed-loop rows and their linearised feedback (:func:`propagate_variance`), or ``None``.
     """
     heading = Heading.of(states) if heading is None else heading
     var = propagate_variance(states, noise_var, scene.dt, scene.params.wheelbase, actions[..., 1] * steer_gain,
-                             heading)
+                             heading, feedback)
     r_t = risk(states, actions, prev_action, scene, pref, var, heading)
     r = r_t.sum(-1) + cfg.terminal * r_t[..., -1]
     amb = ambiguity(var).sum(-1)
