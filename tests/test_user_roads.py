@@ -86,6 +86,23 @@ def test_each_user_road_runs_with_libsumo(tmp_path, name):
     assert s["segments_completed"] >= 1 and math.isfinite(s["av_speed_mps"]) and s["av_speed_mps"] > 1.0
 
 
+@pytest.mark.slow
+def test_aif_drives_the_narrow_road_at_cruise_speed(tmp_path):
+    """On user-narrow (0.3 m to spare each side) the AIF, alone ahead of the traffic, cruises: the lane's
+    edges shrink its clearance by its closed-loop spread, which does not grow with speed."""
+    out = tmp_path / "out"
+    r = subprocess.run(
+        [sys.executable, "-m", "cosim", "run", str(ROOT / "studies" / "roads" / "user-narrow.toml"), "--controller",
+         "aif", "--seed", "1", "--steps", "200", "--deadline-ms", "2000", "--no-plot", "--out", str(out)],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    s = json.loads((out / "summary.json").read_text())
+    assert s["collisions"] == 0 and s["sumo_collisions"] == 0 and s["fallback_steps"] == 0, s
+    assert s["av_speed_mps"] > 11.0, s  # the slowest cruise candidate is 3.5 m/s, SUMO's driver 13.2 m/s
+    assert s["min_lateral_clearance_m"] > 0.1, s
+
+
 def test_a_footprint_crossing_a_slanted_road_end_touches_no_boundary():
     from cosim.scenario import drivable
     from networks.geometry import vehicle_polygon
