@@ -166,6 +166,12 @@ def test_wilson_intervals():
     assert report.wilson(0, 0) == (0.0, 1.0)
     lo, hi = report.wilson(100, 100)
     assert hi == 1.0 and 0.96 < lo < 0.97
+    # every interval holds its share, exactly at the ends (n = 10 rounds the plain formula's top to 1 - 1e-16)
+    for n in range(1, 200):
+        for k in range(n + 1):
+            lo, hi = report.wilson(k, n)
+            assert 0.0 <= lo <= k / n <= hi <= 1.0, (k, n)
+        assert report.wilson(n, n)[1] == 1.0 and report.wilson(0, n)[0] == 0.0
 
 
 # ------------------------------------------------------------------------------------------ real studies

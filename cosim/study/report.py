@@ -24,7 +24,10 @@ def wilson(k: int, n: int, z: float = Z95) -> tuple[float, float]:
     d = 1 + z * z / n
     mid = (p + z * z / (2 * n)) / d
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
-    return max(0.0, mid - half), min(1.0, mid + half)
+    # exact at the ends (k = 0 or n), where rounding would put the bound a hair inside [0, 1] past p
+    lo = 0.0 if k == 0 else max(0.0, min(p, mid - half))
+    hi = 1.0 if k == n else min(1.0, max(p, mid + half))
+    return lo, hi
 
 
 def _med(xs: list) -> float | None:
