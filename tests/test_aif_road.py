@@ -91,9 +91,6 @@ def test_aif_drives_through_road_segments(tmp_path):
     assert s["av_speed_mps"] > 8.0, s
 
 
-@pytest.mark.xfail(strict=True, reason="with the cruise candidates' closed-loop spread the AV moves over and passes "
-                   "the stopping car at 13.9 m/s with a 0.07 m gap instead of slowing: the margin to vehicles does "
-                   "not grow with speed (docs/results.md, Roads, Known limits)")
 def test_aif_evades_an_oncoming_car_that_stops_in_its_path():
     """A scene of unmarked-two-way (1200 veh/h, 3 AVs) as a closed loop without SUMO: on the AV's half of
     the carriageway an oncoming car 0.6 m into its path brakes to a stop; another AV follows 20 m behind.

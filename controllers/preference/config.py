@@ -75,6 +75,11 @@ class PreferenceConfig:
     """Exits only: ``other_growth`` on a road [m/s]. Traffic there moves along the road: the lot's margin
     makes the AV brake hard whenever a human overtakes it with a normal gap."""
 
+    pass_gap_time: float = 0.0175
+    """Exits only: the gap kept to another vehicle grows by this times the relative speed [s] (clearances
+    and the expected collision cost count from it): ``sin(1°) · 1 s``, the lateral drift of a 1° heading
+    error over a 1 s reaction, at the speed the two close or pass at."""
+
     def __post_init__(self) -> None:
         for name in (
             "beta",
@@ -105,6 +110,7 @@ class PreferenceConfig:
             "overspeed",
             "exit_lateral",
             "exit_other_growth",
+            "pass_gap_time",
         ):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"PreferenceConfig.{name} must be >= 0, got {getattr(self, name)!r}")

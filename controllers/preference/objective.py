@@ -6,7 +6,8 @@
                   - λ_heading · e_h(S_τ) · exp(-d / r_heading)    heading error to the spot axis (or its direction)
                   - λ_speed   · |v_τ| · exp(-d / r_speed)         come to rest in a spot
                   - λ_lot     · max(0, |v_τ| - v_lot)²             the lot's speed limit
-                  - λ_safety  · Σ_o φ(c_o(S_τ) - κ σ_pos)         clearance to other vehicles
+                  - λ_safety  · Σ_o φ(c_o(S_τ) - κ σ_pos)         clearance to other vehicles (roads: less
+                                                                  the gap kept at the relative speed)
                   - λ_safety  · φ(c_b(S_τ) - κ σ_pos)             clearance to the boundary
                   - λ_collide · [min clearance < 0]               overlap or leaving the area (lots;
                                                                   roads: λ_collide · P(overlap) over
@@ -36,6 +37,7 @@ from numba import njit
 from controllers.kernels import numpy_sum, rollouts, row, rows
 from controllers.preference.clearance import boundary_clearance, clearances, within_reach
 from controllers.preference.config import PreferenceConfig
+from controllers.preference.geometry import road_frame
 from controllers.preference.heading import Heading
 from controllers.preference.scene import Scene
 from cosim.core.dynamics import speed
@@ -72,12 +74,19 @@ def reward(
         # only the others a rollout may come within the penalty's reach of (the rest add exactly 0)
         poses = scene.other_poses(T)
         reach = cfg.margin + growth * T * scene.dt + float(np.max(shrink))
+        if not scene.spot and scene.walls is not None:  # and the gap kept at the largest relative speed
+            reach += cfg.pass_gap_time * (float(np.max(np.abs(heading.speed), initial=0.0))
+                                          + float(np.max(np.hypot(scene.others[:, 2], scene.others[:, 3]))))
         near = within_reach(states, scene, poses, reach)
         c_raw = clearances(states, scene.others[near], scene.params, tuple(q[:, near] for q in poses), heading)
         mob = mob[near]
+        # their velocities by then (the poses' differences: constant velocity, a plan, a held follower alike)
+        ovel = other_velocities(scene.others[near, :2], poses[0][:, near], poses[1][:, near], scene.dt)
     else:
         c_raw = np.full((*states.shape[:-1], 0), np.inf)
+        ovel = np.zeros((T, 0, 2))
     grow = growth * np.arange(1, T + 1)[:, None] * scene.dt * mob  # [T, n]: the others' spread by then
+    kp = passing_gaps(scene, near if len(scene.others) else np.zeros(0, dtype=bool), cfg.pass_gap_time)
     c_b_raw = boundary_clearance(states, scene, heading)
     p = scene.params
     gx, gy, gh = (float(g) for g in scene.goal)
@@ -95,10 +104,31 @@ def reward(
         rollouts(states), rows(actions, actions.shape).reshape(-1, T, 2),
         *(rows(q, lead) for q in (heading.speed, shrink, c_b_raw)),
         prev, np.ascontiguousarray(c_raw).reshape(math.prod(lead[:-1]), T, n),
-        rows(grow, (T, n)), np.ascontiguousarray(mob, dtype=np.bool_),
+        rows(grow, (T, n)), ovel, kp, np.ascontiguousarray(mob, dtype=np.bool_),
         scene.spot, bool(cfg.infeasible), growth > 0, weights, out.reshape(-1, T),
     )
     return out
+
+
+def passing_gaps(scene: Scene, near: np.ndarray, gap_time: float) -> np.ndarray:
+    """``[n]`` per other vehicle of ``scene.others[near]``: the gap kept to it per m/s of relative speed [s].
+
+    ``gap_time`` (``PreferenceConfig.pass_gap_time``) for a vehicle whose centre is on the AV's road (a
+    road's walls: inside them), 0 elsewhere: in a lot, and for one that drives in the other half of the
+    road (the AV's segment is its own half; each keeps to its half, SUMO's humans pass at the line).
+    """
+    o = scene.others[near]
+    if scene.spot or scene.walls is None or not len(o) or gap_time <= 0:
+        return np.zeros(len(o))
+    lat, half = road_frame(o[:, 0], o[:, 1], scene)[4:]
+    return np.where(np.abs(lat) < half, float(gap_time), 0.0)
+
+
+def other_velocities(now: np.ndarray, x: np.ndarray, y: np.ndarray, dt: float) -> np.ndarray:
+    """``[T, n, 2]``: the others' velocities over each step, from their centres ``now`` ``[n, 2]`` through ``x, y``."""
+    px = np.concatenate([now[None, :, 0], x], 0)
+    py = np.concatenate([now[None, :, 1], y], 0)
+    return np.ascontiguousarray(np.stack([np.diff(px, axis=0), np.diff(py, axis=0)], -1) / dt)
 
 
 _PHI_ZERO = -10.0
@@ -117,7 +147,7 @@ def _normal_cdf_one(x):  # pragma: no cover
 
 
 @njit(cache=True)
-def _reward_rows(st, act, v, shrink, c_b_raw, prev, c_raw, grow, mob, spot, infeasible, grows, w,
+def _reward_rows(st, act, v, shrink, c_b_raw, prev, c_raw, grow, ovel, kp, mob, spot, infeasible, grows, w,
                  out):  # pragma: no cover
     """:func:`reward` of rollouts ``[B, T]`` from their clearances (``c_raw`` ``[B, T, n]``), compiled.
 
@@ -127,7 +157,7 @@ def _reward_rows(st, act, v, shrink, c_b_raw, prev, c_raw, grow, mob, spot, infe
     (goal, k_head, r_head, k_speed, r_speed, k_lot, v_lot, lateral, progress, k_exit, r_exit, k_over, v_c,
      margin, b_margin, safety, k_inf, inf_gap, collide, smooth, max_a, max_s, gx, gy, gh, cg, sg, directed) = w
     n = c_raw.shape[2]
-    hinge = np.empty(n)
+    hinge, pass_gap = np.empty(n), np.empty(n)
     for b in range(st.shape[0]):
         pb = row(prev, b)
         hit_so_far = 0.0
@@ -162,7 +192,11 @@ def _reward_rows(st, act, v, shrink, c_b_raw, prev, c_raw, grow, mob, spot, infe
                 r = r - k_inf * (1.0 if static < inf_gap else 0.0)
             worst = c_b
             for j in range(n):
-                c_v = c_raw[b, t, j] - sh
+                c_j = c_raw[b, t, j]
+                if kp[j] > 0:  # in the AV's road: the gap kept in passing grows with the relative speed
+                    c_j = c_j - kp[j] * math.hypot(st[b, t, 2] - ovel[t, j, 0], st[b, t, 3] - ovel[t, j, 1])
+                pass_gap[j] = c_j
+                c_v = c_j - sh
                 if grows:
                     c_v = c_v - grow[t, j]
                 q = max(0.0, 1.0 - c_v / margin)
@@ -185,7 +219,7 @@ def _reward_rows(st, act, v, shrink, c_b_raw, prev, c_raw, grow, mob, spot, infe
                 # in a step or two, so a collision is absorbing (it counts at every later step too).
                 p_hit = 1.0 if cb_raw < 0 else 0.0
                 for j in range(n):
-                    x = -c_raw[b, t, j] / max(grow[t, j], 1e-6)
+                    x = -pass_gap[j] / max(grow[t, j], 1e-6)
                     if not x < _PHI_ZERO:  # below it Φ(x) is 0.0 exactly: max(p_hit, 0.0) is p_hit
                         p_hit = max(p_hit, _normal_cdf_one(x))
                 hit_so_far = max(hit_so_far, p_hit)

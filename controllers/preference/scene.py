@@ -10,7 +10,7 @@ from numba import njit
 
 from controllers.base import others_array, params_of
 from controllers.kernels import interp, rows, unwrap
-from controllers.preference.geometry import cached_edges, cached_walls
+from controllers.preference.geometry import cached_edges, cached_walls, chain_table, frame_one
 from cosim.core.bus import Observation, Vehicle
 from cosim.core.dynamics import VehicleParams
 
@@ -92,13 +92,19 @@ class Scene:
     def other_poses(self, T: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The others' centres and headings at ``τ dt``, τ = 1..T: ``x, y, h``, each ``[T, n]``.
 
-        At constant velocity (heading held), or along the vehicle's plan where it sent one: from its
-        observed pose now through the plan's poses, linear in between, held after the plan's end.
+        At constant velocity (heading held); on a road (``walls``) at constant speed along the road, the
+        angle between their way and the road's decaying by :data:`LANE_FOLLOW_TIME` (:func:`_along_road`);
+        or along the vehicle's plan where it sent one: from its observed pose now through the plan's
+        poses, linear in between, held after the plan's end.
         """
         o = self.others
         x, y, h = (np.empty((T, len(o))) for _ in range(3))
         dt = float(self.dt)
-        _constant_velocity(rows(o, o.shape), dt, x, y, h)
+        if self.walls is None:
+            _constant_velocity(rows(o, o.shape), dt, x, y, h)
+        else:
+            la, lb, ra, rb = (np.ascontiguousarray(w, dtype=float) for w in self.walls)
+            _along_road(rows(o, o.shape), dt, chain_table(la, lb), chain_table(ra, rb), LANE_FOLLOW_TIME, x, y, h)
         for j, pl in enumerate(self.plans):
             if pl is not None:
                 _along_plan(dt, *pl, x, y, h, j)
@@ -114,6 +120,43 @@ def _constant_velocity(o, dt, x, y, h):  # pragma: no cover
             x[t, j] = o[j, 0] + o[j, 2] * tau
             y[t, j] = o[j, 1] + o[j, 3] * tau
             h[t, j] = o[j, 4]
+
+
+LANE_FOLLOW_TIME = 1.0
+"""A road user's heading toward or away from the road's direction decays with this time constant [s]:
+a driver's preview time (lane keeping looks about a second ahead). Held for the 4 s horizon, the few
+degrees of a lane-keeping sway put an oncoming car metres into the AV's half; decaying, at most
+``v sin(angle) · LANE_FOLLOW_TIME`` aside (docs/controllers.md)."""
+
+
+@njit(cache=True)
+def _along_road(o, dt, lt, rt, tau, x, y, h):  # pragma: no cover
+    """:meth:`Scene.other_poses` on a road, compiled: ``o`` ``[n, 7]`` at ``τ dt`` into ``[T, n]``.
+
+    Each step: the road's direction at the predicted centre (the walls' :func:`frame_one`, the way
+    nearer the vehicle's), the angle of its way to it times ``exp(-dt / tau)``, a step at constant speed
+    along the mean of the two angles; the heading turns with the way (its slip angle kept).
+    """
+    decay = math.exp(-dt / tau)
+    for j in range(o.shape[0]):
+        px, py = o[j, 0], o[j, 1]
+        v = math.hypot(o[j, 2], o[j, 3])
+        way0 = math.atan2(o[j, 3], o[j, 2]) if v > 1e-6 else o[j, 4]
+        way = way0
+        for t in range(x.shape[0]):
+            if v > 1e-6:
+                _, _, nx, ny, _, _ = frame_one(px, py, lt, rt)
+                road = math.atan2(-nx, ny)  # the left normal turned right
+                e = (way - road + math.pi) % (2 * math.pi) - math.pi
+                if abs(e) > 0.5 * math.pi:  # the other way along the road
+                    road += math.pi
+                    e = (way - road + math.pi) % (2 * math.pi) - math.pi
+                e1 = e * decay
+                mid = road + 0.5 * (e + e1)
+                px, py = px + v * math.cos(mid) * dt, py + v * math.sin(mid) * dt
+                way = road + e1
+            x[t, j], y[t, j] = px, py
+            h[t, j] = o[j, 4] + ((way - way0 + math.pi) % (2 * math.pi) - math.pi)
 
 
 @njit(cache=True)
