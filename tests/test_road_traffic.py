@@ -143,3 +143,13 @@ def test_aif_does_not_reverse_for_oncoming_traffic_drifting_to_the_centre_line()
     assert min(speeds) > -0.1, min(speeds)  # never backs toward the car behind
     assert min(gaps) > 0.05, min(gaps)
     assert ego[0] > max(o[0] for o in onc) + 5.0  # passed both
+
+
+def test_a_vehicle_crossing_the_road_keeps_its_velocity():
+    """More than 45° off the road's direction (a junction's side approach) it is not drawn along the road."""
+    ego = make_state(650.0, -1.2, 13.89, 0.0)
+    crossing = Vehicle("x", "human", 700.0, 5.0, 0.0, -8.0, -math.pi / 2, 4.5, 1.8)
+    sc = Scene.from_observation(_obs(ego, [crossing]), dt=0.2)
+    x, y, h = sc.other_poses(10)
+    assert np.allclose(x[:, 0], 700.0) and np.allclose(y[:, 0], 5.0 - 8.0 * 0.2 * np.arange(1, 11))
+    assert np.all(h[:, 0] == -math.pi / 2)

@@ -28,7 +28,7 @@ def vehicle_clearance(
     """Separation [m] of the ego's rectangle from each other vehicle: ``[..., T, n]`` (< 0: overlap).
 
     ``states`` is ``[..., T, 5]``; step τ (1-based) is compared with the others at time ``τ dt``
-    (:meth:`Scene.other_poses`: at constant velocity, or along their plans). The separation is the
+    (:meth:`Scene.other_poses`: at constant velocity, along the road, or along their plans). The separation is the
     separating-axis gap: the largest gap between the two rectangles' projections on their four edge
     normals. It is exact for overlap (negative: the smallest push that separates them) and for
     side-by-side cars, and a lower bound of the Euclidean distance when the nearest features are two

@@ -210,13 +210,14 @@ def _reward_rows(st, act, v, shrink, c_b_raw, prev, c_raw, grow, ovel, kp, mob, 
                 hit = 1.0 if worst < 0 else 0.0
             else:
                 # a road: the expected collision cost over the other road users' uncertainty, collide ·
-                # P(overlap) with P = Φ(-c / growth·t) for vehicles that move (the nominal overlap for the
-                # rest and for the edge). The AV's own predicted spread is open loop — it re-plans every
-                # control period — and stays in the soft safety margins. At road speeds the margins are as
-                # wide as the room to evade: a thresholded ``worst < 0`` counts swerving and braking as the
-                # same collision as driving on, and the AV's own spread in P makes narrow passages cost more
-                # than standing (docs/controllers.md). A 0.2 s step is ~3 m: a rollout may pass through a car
-                # in a step or two, so a collision is absorbing (it counts at every later step too).
+                # P(overlap) with P = Φ(-c / growth·t) for vehicles that move, c less the kept gap (the
+                # nominal overlap for the rest and for the edge). The AV's own predicted spread is open
+                # loop — it re-plans every control period — and stays in the soft safety margins. At road
+                # speeds the margins are as wide as the room to evade: a thresholded ``worst < 0`` counts
+                # swerving and braking as the same collision as driving on, and the AV's own spread in P
+                # makes narrow passages cost more than standing (docs/controllers.md). A 0.2 s step is ~3 m:
+                # a rollout may pass through a car in a step or two, so a collision is absorbing (it counts
+                # at every later step too).
                 p_hit = 1.0 if cb_raw < 0 else 0.0
                 for j in range(n):
                     x = -pass_gap[j] / max(grow[t, j], 1e-6)

@@ -93,7 +93,8 @@ class Scene:
         """The others' centres and headings at ``τ dt``, τ = 1..T: ``x, y, h``, each ``[T, n]``.
 
         At constant velocity (heading held); on a road (``walls``) at constant speed along the road, the
-        angle between their way and the road's decaying by :data:`LANE_FOLLOW_TIME` (:func:`_along_road`);
+        angle between their way and the road's decaying by :data:`LANE_FOLLOW_TIME` (:func:`_along_road`;
+        a vehicle crossing the road, more than :data:`ALONG_ROAD` off it, at constant velocity);
         or along the vehicle's plan where it sent one: from its observed pose now through the plan's
         poses, linear in between, held after the plan's end.
         """
@@ -129,13 +130,19 @@ degrees of a lane-keeping sway put an oncoming car metres into the AV's half; de
 ``v sin(angle) · LANE_FOLLOW_TIME`` aside (docs/controllers.md)."""
 
 
+ALONG_ROAD = math.radians(45.0)
+"""A road user whose way is within this of the road's direction (either way) follows the road; one more
+oblique crosses it (a side approach of a junction) and keeps its velocity [rad] (:func:`_along_road`)."""
+
+
 @njit(cache=True)
 def _along_road(o, dt, lt, rt, tau, x, y, h):  # pragma: no cover
     """:meth:`Scene.other_poses` on a road, compiled: ``o`` ``[n, 7]`` at ``τ dt`` into ``[T, n]``.
 
     Each step: the road's direction at the predicted centre (the walls' :func:`frame_one`, the way
     nearer the vehicle's), the angle of its way to it times ``exp(-dt / tau)``, a step at constant speed
-    along the mean of the two angles; the heading turns with the way (its slip angle kept).
+    along the mean of the two angles; the heading turns with the way (its slip angle kept). A vehicle
+    that stands, or whose way now is more than :data:`ALONG_ROAD` off the road's, at constant velocity.
     """
     decay = math.exp(-dt / tau)
     for j in range(o.shape[0]):
@@ -143,18 +150,24 @@ def _along_road(o, dt, lt, rt, tau, x, y, h):  # pragma: no cover
         v = math.hypot(o[j, 2], o[j, 3])
         way0 = math.atan2(o[j, 3], o[j, 2]) if v > 1e-6 else o[j, 4]
         way = way0
+        follows = v > 1e-6
         for t in range(x.shape[0]):
-            if v > 1e-6:
+            if follows:
                 _, _, nx, ny, _, _ = frame_one(px, py, lt, rt)
                 road = math.atan2(-nx, ny)  # the left normal turned right
                 e = (way - road + math.pi) % (2 * math.pi) - math.pi
                 if abs(e) > 0.5 * math.pi:  # the other way along the road
                     road += math.pi
                     e = (way - road + math.pi) % (2 * math.pi) - math.pi
+                if t == 0 and abs(e) > ALONG_ROAD:
+                    follows = False
+            if follows:
                 e1 = e * decay
                 mid = road + 0.5 * (e + e1)
                 px, py = px + v * math.cos(mid) * dt, py + v * math.sin(mid) * dt
                 way = road + e1
+            else:
+                px, py = px + o[j, 2] * dt, py + o[j, 3] * dt
             x[t, j], y[t, j] = px, py
             h[t, j] = o[j, 4] + ((way - way0 + math.pi) % (2 * math.pi) - math.pi)
 
