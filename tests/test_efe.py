@@ -393,3 +393,33 @@ def test_a_shared_heading_gives_the_terms_bit_for_bit():
         steer = rng.uniform(-0.7, 0.7, (17, 12))
         assert np.array_equal(propagate_variance(states, np.full(5, 0.01), 0.2, 2.7, steer),
                               propagate_variance(states, np.full(5, 0.01), 0.2, 2.7, steer, hd))
+
+
+def test_curve_speed_keeps_the_lateral_acceleration_within_the_tyres_grip():
+    # v² |κ| = a_lat: a 10 m radius at 5 m/s² allows sqrt(50) m/s; straight or gentle curves keep the cap
+    assert reward_mod.curve_speed(0.1, 1.0, 5.0, 13.89) == pytest.approx(math.sqrt(50.0))
+    assert reward_mod.curve_speed(-0.1, 1.0, 5.0, 13.89) == pytest.approx(math.sqrt(50.0))
+    assert reward_mod.curve_speed(0.0, 1.0, 5.0, 13.89) == 13.89
+    assert reward_mod.curve_speed(0.001, 1.0, 5.0, 13.89) == 13.89  # a 1 km radius
+    assert reward_mod.lateral_accel(P) == P.max_accel
+
+
+def test_exits_charge_the_speed_above_the_curves():
+    # The same speed along a straight line and round a 10 m radius: on an exit only the turn costs
+    # λ_over (v - sqrt(a_lat R))² per step; in a lot the curve's limit does not apply (its own does).
+    cfg = PreferenceConfig()
+    v, R, T, dt = 12.0, 10.0, 6, 0.2
+    th = v * dt / R * np.arange(1, T + 1)
+    turn = np.stack([make_state(R * math.sin(a), R * (1 - math.cos(a)), v, a) for a in th])[None]
+    line = np.stack([make_state(v * dt * k, 0.0, v, 0.0) for k in range(1, T + 1)])[None]
+    road = dataclasses.replace(scene(), spot=False, goal=np.array([200.0, 0.0, 0.0]), others=np.zeros((0, 7)),
+                               mobile=np.zeros(0, dtype=bool))
+    far = dataclasses.replace(cfg, progress=0.0, exit_lateral=0.0, heading=0.0, safety=0.0, collide=0.0)
+    r_turn = reward_mod.reward(turn, np.zeros((1, T, 2)), np.zeros(2), road, far)
+    r_line = reward_mod.reward(line, np.zeros((1, T, 2)), np.zeros(2), road, far)
+    v_k = math.sqrt(P.max_accel * R)
+    assert r_line == pytest.approx(np.zeros((1, T)), abs=1e-9)
+    # κ is the heading change over the step's chord, a little shorter than its arc
+    assert r_turn == pytest.approx(np.full((1, T), -cfg.overspeed * (v - v_k) ** 2), rel=1e-2)
+    slow = np.stack([make_state(R * math.sin(a), R * (1 - math.cos(a)), v_k * 0.9, a) for a in th])[None]
+    assert reward_mod.reward(slow, np.zeros((1, T, 2)), np.zeros(2), road, far) == pytest.approx(np.zeros((1, T)))

@@ -6,6 +6,8 @@
                   - λ_heading · e_h(S_τ) · exp(-d / r_heading)    heading error to the spot axis (or its direction)
                   - λ_speed   · |v_τ| · exp(-d / r_speed)         come to rest in a spot
                   - λ_lot     · max(0, |v_τ| - v_lot)²             the lot's speed limit
+                  - λ_over    · max(0, |v_τ| - min(v_c, v_κ))²      exits: cruise speed, and the curve's
+                                                                  v_κ = sqrt(a_lat / |κ_τ|)
                   - λ_safety  · Σ_o φ(c_o(S_τ) - κ σ_pos)         clearance to other vehicles
                   - λ_safety  · φ(c_b(S_τ) - κ σ_pos)             clearance to the boundary
                   - λ_collide · [min clearance < 0]               overlap or leaving the area (lots;
@@ -20,7 +22,9 @@ terms that only matter near the goal, and the hinge
 separating-axis gaps between the rectangles (exact overlap test, conservative distance), and the
 signed distance of the ego's rectangle to the boundary polygon. The paper's
 ``+λ_safety Σ‖S' - S^v‖`` rewards being far from everyone without bound; a hinge keeps the safety term
-local. docs/controllers.md gives the reasons.
+local. The curve's speed ``v_κ`` keeps the lateral acceleration ``v² |κ|`` within ``a_lat`` (:func:`curve_speed`),
+with ``κ_τ`` the rollout's heading change over its distance in step ``τ`` (the first step's that of the
+second). docs/controllers.md gives the reasons.
 
 Everything runs over ``[B, T]`` candidate rollouts at once, in a compiled loop (numba) that makes the numpy
 version's operations in its order (``tests/test_compiled.py``).
@@ -38,7 +42,7 @@ from controllers.preference.clearance import boundary_clearance, clearances, wit
 from controllers.preference.config import PreferenceConfig
 from controllers.preference.heading import Heading
 from controllers.preference.scene import Scene
-from cosim.core.dynamics import speed
+from cosim.core.dynamics import VehicleParams, speed
 from networks.geometry import PARK_HEADING_TOL, PARK_POSITION_TOL, PARK_SPEED_TOL, goal_errors
 
 
@@ -86,7 +90,7 @@ def reward(
         cfg.lateral, cfg.progress, cfg.exit_lateral, cfg.exit_lateral_radius, cfg.overspeed,
         min(p.max_speed, cfg.cruise_speed), cfg.margin, cfg.boundary_margin, cfg.safety, cfg.infeasible,
         cfg.infeasible_gap, cfg.collide, cfg.smooth, p.max_accel, p.max_steer, gx, gy, gh, np.cos(gh), np.sin(gh),
-        float(scene.directed),
+        float(scene.directed), lateral_accel(p),
     ], dtype=float)
     n = c_raw.shape[-1]
     out = np.empty(lead)
@@ -99,6 +103,28 @@ def reward(
         scene.spot, bool(cfg.infeasible), growth > 0, weights, out.reshape(-1, T),
     )
     return out
+
+
+def lateral_accel(p: VehicleParams) -> float:
+    """``a_lat``, the most sideways acceleration [m/s²] a rollout may ask of the tyres: ``p.max_accel``.
+
+    The bicycle model turns at any speed; real tyres give one grip in every direction (a friction circle),
+    and the throttle bound is that grip along the road. SUMO's netconvert limits the speed through a
+    junction's turns by a similar bound (``junctions.limit-turn-speed``, 5.5 m/s²).
+    """
+    return float(p.max_accel)
+
+
+@njit(cache=True)
+def curve_speed(dh, ds, a_lat, v_cap):  # pragma: no cover
+    """The speed [m/s] at which a path that turns by ``dh`` [rad] over ``ds`` [m] has lateral acceleration ``a_lat``.
+
+    ``v² |κ| = a_lat`` with ``κ = dh / ds``: ``sqrt(a_lat ds / |dh|)``, at most ``v_cap`` (straight: ``v_cap``).
+    """
+    dh = abs(dh)
+    if dh * v_cap * v_cap <= a_lat * ds:
+        return v_cap
+    return math.sqrt(a_lat * ds / dh)
 
 
 _PHI_ZERO = -10.0
@@ -125,7 +151,8 @@ def _reward_rows(st, act, v, shrink, c_b_raw, prev, c_raw, grow, mob, spot, infe
     bit (``tests/test_compiled.py``); ``w`` holds the weights in the order :func:`reward` lists them.
     """
     (goal, k_head, r_head, k_speed, r_speed, k_lot, v_lot, lateral, progress, k_exit, r_exit, k_over, v_c,
-     margin, b_margin, safety, k_inf, inf_gap, collide, smooth, max_a, max_s, gx, gy, gh, cg, sg, directed) = w
+     margin, b_margin, safety, k_inf, inf_gap, collide, smooth, max_a, max_s, gx, gy, gh, cg, sg, directed,
+     a_lat) = w
     n = c_raw.shape[2]
     hinge = np.empty(n)
     for b in range(st.shape[0]):
@@ -148,7 +175,13 @@ def _reward_rows(st, act, v, shrink, c_b_raw, prev, c_raw, grow, mob, spot, infe
                 e_h = 0.5 * (1.0 - math.cos(dh))
                 u, lat = cg * dx + sg * dy, cg * dy - sg * dx
                 near = math.exp(-abs(u) / r_exit)
-                over = max(0.0, vb - v_c)
+                v_lim = v_c
+                k = t if t > 0 else 1  # the step's turn (the first step's: the second's)
+                if k < st.shape[1]:
+                    turn = (st[b, k, 4] - st[b, k - 1, 4] + math.pi) % (2 * math.pi) - math.pi
+                    v_lim = curve_speed(turn, math.hypot(st[b, k, 0] - st[b, k - 1, 0],
+                                                         st[b, k, 1] - st[b, k - 1, 1]), a_lat, v_c)
+                over = max(0.0, vb - v_lim)
                 r = progress * u - k_exit * abs(lat) * near - k_head * e_h * math.exp(-abs(u) / r_head) \
                     - k_over * (over * over)
             sh = shrink[b, t]
