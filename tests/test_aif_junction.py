@@ -114,3 +114,21 @@ def test_three_avs_cross_a_crossroads_without_touching_each_other(tmp_path):
     assert contacts == [], contacts
     s = json.loads((out / "summary.json").read_text())
     assert s["fallback_steps"] == 0 and s["segments_completed"] >= 6, s
+
+
+def test_a_car_that_starts_from_rest_is_as_early_as_it_could_be():
+    """A car at walking pace 15 m from the left turn's conflict is 20 s away on its ray, seconds away speeding
+    up: the AV waits for it; it stops short of the conflict while it can."""
+    ego = _ego(3.0, -12.0, math.pi / 2, 4.0)
+    starting = Track.ray(-18.0, 3.0, 0.8, 0.0, 4.5, 1.8)  # from the west, heading east
+    w = must_yield(ego, LEFT, [starting], P)
+    assert w is not None and 1.0 < w[1] < 3.0
+    assert must_yield(ego, LEFT, [Track.ray(-80.0, 3.0, 0.8, 0.0, 4.5, 1.8)], P) is None  # too far to matter
+
+
+def test_soonest_arrival_speeds_up_from_the_speed_now():
+    from controllers.aif.junction import soonest
+
+    assert soonest(10.0, 0.0, P) == pytest.approx(math.sqrt(2 * 10.0 / P.max_accel))
+    assert soonest(-1.0, 5.0, P) == -math.inf
+    assert soonest(100.0, 20.0, P) == pytest.approx(5.0)  # faster than the cap: it keeps its speed

@@ -7,7 +7,8 @@ into). Each other vehicle moves along a :class:`Track`: at constant velocity alo
 that path too. It crosses where its track meets a piece of the AV's path at an angle between
 :data:`CROSSING`'s bounds (the angle to the path's piece, not to the AV's heading: an oncoming car crosses
 the chord of a left turn). There both occupy the conflict during an interval: the other's along its track,
-the AV's as if it sped up at full throttle from its speed now (the soonest it could be there and gone).
+the AV's as if it sped up at full throttle from its speed now (the soonest it could be there and gone);
+a ray's starts no later than if its vehicle did the same (:func:`soonest`).
 When the two intervals, each widened by :data:`SAFETY_GAP`, overlap and the AV can still stop before the
 conflict, it yields: it brakes.
 
@@ -98,6 +99,17 @@ def _time_to(s: float, v: float, a: float, v_max: float) -> float:
     return (-v + math.sqrt(v * v + 2 * a * s)) / a
 
 
+def soonest(s: float, v: float, p: VehicleParams) -> float:
+    """The soonest time [s] a vehicle at speed ``v`` [m/s] covers ``s`` [m] ahead (``-inf`` behind it).
+
+    Speeding up at the AV's own ``max_accel`` up to its ``max_speed`` (or ``v`` if faster): the observation
+    carries no other vehicle's bounds, and a car's are near the AV's.
+    """
+    if s < 0:
+        return -math.inf
+    return _time_to(s, v, p.max_accel, max(p.max_speed, v))
+
+
 def _crossing(path: list[tuple[float, float]], tr: Track, cum: np.ndarray) -> tuple[float, float, float] | None:
     """The first crossing of ``tr`` with the AV's ``path`` along the path: ``(s_av, s_other, sin)`` or None.
 
@@ -159,6 +171,8 @@ def must_yield(ego: np.ndarray, goal: np.ndarray, tracks: list[Track], p: Vehicl
         clr_av = p.length / 2 + (tr.width / 2 + MARGIN) / sin_c  # AV centre distance to clear the other's band
         clr_o = tr.length / 2 + (p.width / 2 + MARGIN) / sin_c
         o_in, o_out = tr.time_at(s_o - clr_o, cum), tr.time_at(s_o + clr_o, cum)
+        if not tr.held:  # a ray: the vehicle may speed up (one that starts is seconds early on its ray)
+            o_in = min(o_in, soonest(s_o - clr_o, float(cum[1] / tr.t[1]), p))
         if o_out < 0 or o_in > LOOK_AHEAD:
             continue
         if s_av - clr_av < brake:  # cannot stop before it any more: committed
@@ -170,7 +184,7 @@ def must_yield(ego: np.ndarray, goal: np.ndarray, tracks: list[Track], p: Vehicl
         av_in = _time_to(s_av - clr_av, v, p.max_accel, p.max_speed)
         av_out = _time_to(s_av + clr_av, v, p.max_accel, p.max_speed)
         if av_in < o_out + SAFETY_GAP and o_in < av_out + SAFETY_GAP:
-            t = max(o_in, 0.0)
+            t = float(max(o_in, 0.0))
             if best is None or t < best[1]:
                 best = (j, t)
     return best
