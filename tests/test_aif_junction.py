@@ -19,10 +19,11 @@ from cosim.core.dynamics import VehicleParams, make_state
 P = VehicleParams()
 LEFT = np.array([-10.0, 3.0, math.pi])
 STRAIGHT_SOUTH = np.array([-3.0, -10.0, -math.pi / 2])
+STRAIGHT_NORTH = np.array([3.0, 10.0, math.pi / 2])
 
 
 def _ego(x, y, h, v):
-    return make_state(x, y, h, v)
+    return make_state(x, y, v, h)
 
 
 def test_a_left_turn_waits_for_an_oncoming_car_coming_straight():
@@ -117,13 +118,13 @@ def test_three_avs_cross_a_crossroads_without_touching_each_other(tmp_path):
 
 
 def test_a_car_that_starts_from_rest_is_as_early_as_it_could_be():
-    """A car at walking pace 15 m from the left turn's conflict is 20 s away on its ray, seconds away speeding
-    up: the AV waits for it; it stops short of the conflict while it can."""
+    """A car at walking pace 20 m from the left turn's conflict is 25 s away on its ray, seconds away speeding
+    up: the AV waits for it."""
     ego = _ego(3.0, -12.0, math.pi / 2, 4.0)
-    starting = Track.ray(-18.0, 3.0, 0.8, 0.0, 4.5, 1.8)  # from the west, heading east
+    starting = Track.ray(-30.0, 3.0, 0.8, 0.0, 4.5, 1.8)  # from the west, heading east
     w = must_yield(ego, LEFT, [starting], P)
-    assert w is not None and 1.0 < w[1] < 3.0
-    assert must_yield(ego, LEFT, [Track.ray(-80.0, 3.0, 0.8, 0.0, 4.5, 1.8)], P) is None  # too far to matter
+    assert w is not None and 1.5 < w[1] < 3.5
+    assert must_yield(ego, LEFT, [Track.ray(-100.0, 3.0, 0.8, 0.0, 4.5, 1.8)], P) is None  # too far to matter
 
 
 def test_soonest_arrival_speeds_up_from_the_speed_now():
@@ -132,3 +133,28 @@ def test_soonest_arrival_speeds_up_from_the_speed_now():
     assert soonest(10.0, 0.0, P) == pytest.approx(math.sqrt(2 * 10.0 / P.max_accel))
     assert soonest(-1.0, 5.0, P) == -math.inf
     assert soonest(100.0, 20.0, P) == pytest.approx(5.0)  # faster than the cap: it keeps its speed
+
+
+@pytest.mark.parametrize("angle", [90.0, 60.0, 35.0, 120.0, 150.0])
+def test_the_stop_position_keeps_the_whole_footprint_out_of_the_band(angle):
+    """A rectangle whose centre is ``clear_of`` before a band's line along its axis touches the band's edge."""
+    from shapely.geometry import LineString, Polygon
+
+    from controllers.aif.junction import clear_of
+
+    th = math.radians(angle)
+    d = clear_of(math.sin(th), 1.4, P.length, P.width)
+    hl, hw = P.length / 2, P.width / 2
+    car = Polygon([(-d + a, b) for a, b in ((hl, -hw), (hl, hw), (-hl, hw), (-hl, -hw))])  # axis along +x
+    line = LineString([(-50 * math.cos(th), -50 * math.sin(th)), (50 * math.cos(th), 50 * math.sin(th))])
+    assert car.distance(line) == pytest.approx(1.4, abs=1e-9)
+    assert d >= P.length / 2 + 1.4  # never closer than head-on
+
+
+def test_a_wider_band_stops_the_av_earlier_or_commits_it():
+    """The band's spread with the time to the conflict moves the stop position back: an AV that can stop
+    short of the car's own band cannot stop short of the band widened by 2 s of spread, and drives on."""
+    car = Track.ray(-20.0, 3.0, 8.0, 0.0, 4.5, 1.8)  # from the west at 8 m/s, ~2.5 s to the conflict
+    ego = make_state(3.0, -5.0, 6.0, math.pi / 2)  # 3.6 m of braking, then 0.75 m to the band's edge
+    assert must_yield(ego, STRAIGHT_NORTH, [car], P) is not None
+    assert must_yield(ego, STRAIGHT_NORTH, [car], P, spread=0.6) is None

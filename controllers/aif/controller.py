@@ -160,7 +160,7 @@ class AIFController(Controller):
 
     def _give_way(self, obs: Observation, ego: np.ndarray, p: Any) -> Action | None:
         """Braking while a crossing vehicle's gap is too short (:mod:`controllers.aif.junction`), else None."""
-        w = must_yield(ego, np.asarray(obs.goal, dtype=float), tracks_of(obs), p)
+        w = must_yield(ego, np.asarray(obs.goal, dtype=float), tracks_of(obs), p, self.cfg.pref.other_growth)
         if w is None:
             self._waiting = False
             return None

@@ -8,7 +8,9 @@ that path too. It crosses where its track meets a piece of the AV's path at an a
 :data:`CROSSING`'s bounds (the angle to the path's piece, not to the AV's heading: an oncoming car crosses
 the chord of a left turn). There both occupy the conflict during an interval: the other's along its track,
 the AV's as if it sped up at full throttle from its speed now (the soonest it could be there and gone);
-a ray's starts no later than if its vehicle did the same (:func:`soonest`).
+a ray's starts no later than if its vehicle did the same (:func:`soonest`). The AV's is where its whole
+footprint leaves the other's swept band (:func:`clear_of`), the other's half width plus :data:`MARGIN`
+plus the track's spread by the time it gets there.
 When the two intervals, each widened by :data:`SAFETY_GAP`, overlap and the AV can still stop before the
 conflict, it yields: it brakes.
 
@@ -147,11 +149,24 @@ def _crossing(path: list[tuple[float, float]], tr: Track, cum: np.ndarray) -> tu
     return None
 
 
-def must_yield(ego: np.ndarray, goal: np.ndarray, tracks: list[Track], p: VehicleParams) -> tuple[int, float] | None:
+def clear_of(sin_c: float, half_band: float, length: float, width: float) -> float:
+    """How far [m] before a band's centre line a rectangle's centre keeps the whole rectangle out of the band.
+
+    The band (``half_band`` [m] either side of a line) crosses the rectangle's axis at an angle of sine
+    ``sin_c``; its nearest corner is ``(length/2) sin + (width/2) |cos|`` nearer the line than its centre.
+    """
+    cos_c = math.sqrt(max(0.0, 1.0 - sin_c * sin_c))
+    return length / 2 + (half_band + width / 2 * cos_c) / sin_c
+
+
+def must_yield(ego: np.ndarray, goal: np.ndarray, tracks: list[Track], p: VehicleParams,
+               spread: float = 0.0) -> tuple[int, float] | None:
     """The crossing vehicle the AV must wait for, as ``(index in tracks, its time to the conflict [s])``.
 
     ``ego`` ``[5]`` the AV's state, ``goal`` ``[3]`` its exit pose, ``tracks`` the other vehicles' predicted
-    tracks (:func:`tracks_of`). ``None`` when no crossing vehicle needs a wait.
+    tracks (:func:`tracks_of`), ``spread`` [m/s] how fast a track's band widens with the time until the
+    other reaches the conflict (``PreferenceConfig.other_growth``). ``None`` when no crossing vehicle needs
+    a wait.
     """
     if not tracks:
         return None
@@ -168,13 +183,15 @@ def must_yield(ego: np.ndarray, goal: np.ndarray, tracks: list[Track], p: Vehicl
         if c is None:
             continue
         s_av, s_o, sin_c = c  # a shallow crossing takes longer to clear
-        clr_av = p.length / 2 + (tr.width / 2 + MARGIN) / sin_c  # AV centre distance to clear the other's band
-        clr_o = tr.length / 2 + (p.width / 2 + MARGIN) / sin_c
+        clr_o = clear_of(sin_c, p.width / 2 + MARGIN, tr.length, tr.width)
         o_in, o_out = tr.time_at(s_o - clr_o, cum), tr.time_at(s_o + clr_o, cum)
         if not tr.held:  # a ray: the vehicle may speed up (one that starts is seconds early on its ray)
             o_in = min(o_in, soonest(s_o - clr_o, float(cum[1] / tr.t[1]), p))
         if o_out < 0 or o_in > LOOK_AHEAD:
             continue
+        # the AV's centre this far before the conflict keeps its footprint out of the other's swept band,
+        # which widens as its track's direction is uncertain over the time until it gets there
+        clr_av = clear_of(sin_c, tr.width / 2 + MARGIN + spread * max(o_in, 0.0), p.length, p.width)
         if s_av - clr_av < brake:  # cannot stop before it any more: committed
             continue
         if not tr.first:  # it waits for this AV unless it can no longer stop before the conflict
