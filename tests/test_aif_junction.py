@@ -158,3 +158,20 @@ def test_a_wider_band_stops_the_av_earlier_or_commits_it():
     ego = make_state(3.0, -5.0, 6.0, math.pi / 2)  # 3.6 m of braking, then 0.75 m to the band's edge
     assert must_yield(ego, STRAIGHT_NORTH, [car], P) is not None
     assert must_yield(ego, STRAIGHT_NORTH, [car], P, spread=0.6) is None
+
+
+def test_a_car_that_slows_down_is_not_expected_to_speed_up():
+    ego = make_state(3.0, -12.0, 4.0, math.pi / 2)
+    slowing = Track.ray(-30.0, 3.0, 0.8, 0.0, 4.5, 1.8, slowing=True)  # 25 s away on its ray
+    assert must_yield(ego, LEFT, [slowing], P) is None
+
+
+def test_tracks_of_marks_the_vehicles_slower_than_last_time():
+    spec = VehicleSpec(P.length, P.width, P.wheelbase, P.max_accel, P.max_steer, P.max_speed, P.max_reverse_speed)
+    others = (Vehicle("h1", "human", -20.0, 3.0, 3.0, 0.0, 0.0, 4.5, 1.8),
+              Vehicle("h2", "human", 20.0, -3.0, -3.0, 0.0, math.pi, 4.5, 1.8))
+    obs = Observation(SCHEMA_VERSION, "t", 0, 0.0, 0.1, "av0", tuple(map(float, _ego(3, -10, math.pi / 2, 2.0))),
+                      tuple(LEFT), "exit", ((-20.0, -20.0), (20.0, -20.0), (20.0, 20.0), (-20.0, 20.0)), others, spec)
+    tr = tracks_of(obs, {"h1": 4.0, "h2": 2.0})
+    assert [t.slowing for t in tr] == [True, False]
+    assert [t.slowing for t in tracks_of(obs)] == [False, False]

@@ -17,6 +17,7 @@ Each decision:
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -71,6 +72,8 @@ class AIFController(Controller):
         self._sent = 0
         self._waiting = False
         """Giving way to a crossing vehicle at the last decision (:mod:`controllers.aif.junction`)."""
+        self._speeds: dict[str, float] = {}
+        """The other vehicles' speeds [m/s] by id at the last gap check (who is slowing down)."""
 
     @property
     def events(self) -> list[dict]:
@@ -91,6 +94,7 @@ class AIFController(Controller):
         self.plan = np.zeros((self._steps.horizon * self._steps.plan_step, 2))
         self.prev_action = np.zeros(2)
         self.prev_ego = None
+        self._speeds = {}
         self.behaviour.reset()
 
     def act(self, obs: Observation) -> Action:
@@ -160,7 +164,9 @@ class AIFController(Controller):
 
     def _give_way(self, obs: Observation, ego: np.ndarray, p: Any) -> Action | None:
         """Braking while a crossing vehicle's gap is too short (:mod:`controllers.aif.junction`), else None."""
-        w = must_yield(ego, np.asarray(obs.goal, dtype=float), tracks_of(obs), p, self.cfg.pref.other_growth)
+        tracks = tracks_of(obs, self._speeds)
+        self._speeds = {o.id: math.hypot(o.vx, o.vy) for o in obs.others}
+        w = must_yield(ego, np.asarray(obs.goal, dtype=float), tracks, p, self.cfg.pref.other_growth)
         if w is None:
             self._waiting = False
             return None

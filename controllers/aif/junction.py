@@ -8,9 +8,9 @@ that path too. It crosses where its track meets a piece of the AV's path at an a
 :data:`CROSSING`'s bounds (the angle to the path's piece, not to the AV's heading: an oncoming car crosses
 the chord of a left turn). There both occupy the conflict during an interval: the other's along its track,
 the AV's as if it sped up at full throttle from its speed now (the soonest it could be there and gone);
-a ray's starts no later than if its vehicle did the same (:func:`soonest`). The AV's is where its whole
-footprint leaves the other's swept band (:func:`clear_of`), the other's half width plus :data:`MARGIN`
-plus the track's spread by the time it gets there.
+a ray's starts no later than if its vehicle did the same (:func:`soonest`), unless it is slowing down.
+The AV's is where its whole footprint leaves the other's swept band (:func:`clear_of`), the other's half
+width plus :data:`MARGIN` plus the track's spread by the time it gets there.
 When the two intervals, each widened by :data:`SAFETY_GAP`, overlap and the AV can still stop before the
 conflict, it yields: it brakes.
 
@@ -66,13 +66,16 @@ class Track:
     first: bool = True
     """Whether the AV waits for it as for any vehicle; ``False`` for an AV with a larger id, which waits for
     this AV, so the AV waits for it only once it can no longer stop before the conflict."""
+    slowing: bool = False
+    """A ray's vehicle is slower than at the last observation (braking to give way or to turn): it is not
+    expected to speed up (:func:`soonest`)."""
 
     @classmethod
     def ray(cls, x: float, y: float, vx: float, vy: float, length: float, width: float,
-            first: bool = True) -> Track:
+            first: bool = True, slowing: bool = False) -> Track:
         """Constant velocity from ``(x, y)`` for :data:`LOOK_AHEAD` seconds."""
         return cls(np.array([0.0, LOOK_AHEAD]), np.array([[x, y], [x + vx * LOOK_AHEAD, y + vy * LOOK_AHEAD]]),
-                   length, width, False, first)
+                   length, width, False, first, slowing)
 
     def time_at(self, s: float, cum: np.ndarray) -> float:
         """Time [s] at which the centre is ``s`` [m] along the track (``cum`` its cumulative lengths)."""
@@ -185,7 +188,7 @@ def must_yield(ego: np.ndarray, goal: np.ndarray, tracks: list[Track], p: Vehicl
         s_av, s_o, sin_c = c  # a shallow crossing takes longer to clear
         clr_o = clear_of(sin_c, p.width / 2 + MARGIN, tr.length, tr.width)
         o_in, o_out = tr.time_at(s_o - clr_o, cum), tr.time_at(s_o + clr_o, cum)
-        if not tr.held:  # a ray: the vehicle may speed up (one that starts is seconds early on its ray)
+        if not tr.held and not tr.slowing:  # a ray: the vehicle may speed up (one that starts is early on it)
             o_in = min(o_in, soonest(s_o - clr_o, float(cum[1] / tr.t[1]), p))
         if o_out < 0 or o_in > LOOK_AHEAD:
             continue
@@ -207,19 +210,22 @@ def must_yield(ego: np.ndarray, goal: np.ndarray, tracks: list[Track], p: Vehicl
     return best
 
 
-def tracks_of(obs: Observation) -> list[Track]:
+def tracks_of(obs: Observation, speeds: dict[str, float] | None = None) -> list[Track]:
     """The tracks of every vehicle in ``obs`` that may move: a ray each while it moves, an AV's plan as well.
 
     A ray from a vehicle slower than :data:`MOVING` is left out (it gives way); a plan is kept (the AV
     means to go). AVs with a larger id than ``obs.av`` wait for this one (``Track.first`` false).
+    ``speeds`` [m/s] by id at the last observation: a vehicle slower now is ``Track.slowing``.
     """
     out = []
     for o in obs.others:
         if o.kind == "parked":
             continue
         first = not (o.kind == "av" and o.id > obs.av)
-        if math.hypot(o.vx, o.vy) >= MOVING:
-            out.append(Track.ray(o.x, o.y, o.vx, o.vy, o.length, o.width, first))
+        v = math.hypot(o.vx, o.vy)
+        if v >= MOVING:
+            slowing = speeds is not None and v < speeds.get(o.id, -math.inf)
+            out.append(Track.ray(o.x, o.y, o.vx, o.vy, o.length, o.width, first, slowing))
         if o.plan and (pl := plan_track(o, obs.t)) is not None:
             out.append(Track(pl[0], np.ascontiguousarray(pl[1][:, :2]), o.length, o.width, True, first))
     return out
