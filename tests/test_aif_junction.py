@@ -19,10 +19,11 @@ from cosim.core.dynamics import VehicleParams, make_state
 P = VehicleParams()
 LEFT = np.array([-10.0, 3.0, math.pi])
 STRAIGHT_SOUTH = np.array([-3.0, -10.0, -math.pi / 2])
+STRAIGHT_NORTH = np.array([3.0, 10.0, math.pi / 2])
 
 
 def _ego(x, y, h, v):
-    return make_state(x, y, h, v)
+    return make_state(x, y, v, h)
 
 
 def test_a_left_turn_waits_for_an_oncoming_car_coming_straight():
@@ -114,3 +115,63 @@ def test_three_avs_cross_a_crossroads_without_touching_each_other(tmp_path):
     assert contacts == [], contacts
     s = json.loads((out / "summary.json").read_text())
     assert s["fallback_steps"] == 0 and s["segments_completed"] >= 6, s
+
+
+def test_a_car_that_starts_from_rest_is_as_early_as_it_could_be():
+    """A car at walking pace 20 m from the left turn's conflict is 25 s away on its ray, seconds away speeding
+    up: the AV waits for it."""
+    ego = _ego(3.0, -12.0, math.pi / 2, 4.0)
+    starting = Track.ray(-30.0, 3.0, 0.8, 0.0, 4.5, 1.8)  # from the west, heading east
+    w = must_yield(ego, LEFT, [starting], P)
+    assert w is not None and 1.5 < w[1] < 3.5
+    assert must_yield(ego, LEFT, [Track.ray(-100.0, 3.0, 0.8, 0.0, 4.5, 1.8)], P) is None  # too far to matter
+
+
+def test_soonest_arrival_speeds_up_from_the_speed_now():
+    from controllers.aif.junction import soonest
+
+    assert soonest(10.0, 0.0, P) == pytest.approx(math.sqrt(2 * 10.0 / P.max_accel))
+    assert soonest(-1.0, 5.0, P) == -math.inf
+    assert soonest(100.0, 20.0, P) == pytest.approx(5.0)  # faster than the cap: it keeps its speed
+
+
+@pytest.mark.parametrize("angle", [90.0, 60.0, 35.0, 120.0, 150.0])
+def test_the_stop_position_keeps_the_whole_footprint_out_of_the_band(angle):
+    """A rectangle whose centre is ``clear_of`` before a band's line along its axis touches the band's edge."""
+    from shapely.geometry import LineString, Polygon
+
+    from controllers.aif.junction import clear_of
+
+    th = math.radians(angle)
+    d = clear_of(math.sin(th), 1.4, P.length, P.width)
+    hl, hw = P.length / 2, P.width / 2
+    car = Polygon([(-d + a, b) for a, b in ((hl, -hw), (hl, hw), (-hl, hw), (-hl, -hw))])  # axis along +x
+    line = LineString([(-50 * math.cos(th), -50 * math.sin(th)), (50 * math.cos(th), 50 * math.sin(th))])
+    assert car.distance(line) == pytest.approx(1.4, abs=1e-9)
+    assert d >= P.length / 2 + 1.4  # never closer than head-on
+
+
+def test_a_wider_band_stops_the_av_earlier_or_commits_it():
+    """The band's spread with the time to the conflict moves the stop position back: an AV that can stop
+    short of the car's own band cannot stop short of the band widened by 2 s of spread, and drives on."""
+    car = Track.ray(-20.0, 3.0, 8.0, 0.0, 4.5, 1.8)  # from the west at 8 m/s, ~2.5 s to the conflict
+    ego = make_state(3.0, -5.0, 6.0, math.pi / 2)  # 3.6 m of braking, then 0.75 m to the band's edge
+    assert must_yield(ego, STRAIGHT_NORTH, [car], P) is not None
+    assert must_yield(ego, STRAIGHT_NORTH, [car], P, spread=0.6) is None
+
+
+def test_a_car_that_slows_down_is_not_expected_to_speed_up():
+    ego = make_state(3.0, -12.0, 4.0, math.pi / 2)
+    slowing = Track.ray(-30.0, 3.0, 0.8, 0.0, 4.5, 1.8, slowing=True)  # 25 s away on its ray
+    assert must_yield(ego, LEFT, [slowing], P) is None
+
+
+def test_tracks_of_marks_the_vehicles_slower_than_last_time():
+    spec = VehicleSpec(P.length, P.width, P.wheelbase, P.max_accel, P.max_steer, P.max_speed, P.max_reverse_speed)
+    others = (Vehicle("h1", "human", -20.0, 3.0, 3.0, 0.0, 0.0, 4.5, 1.8),
+              Vehicle("h2", "human", 20.0, -3.0, -3.0, 0.0, math.pi, 4.5, 1.8))
+    obs = Observation(SCHEMA_VERSION, "t", 0, 0.0, 0.1, "av0", tuple(map(float, _ego(3, -10, math.pi / 2, 2.0))),
+                      tuple(LEFT), "exit", ((-20.0, -20.0), (20.0, -20.0), (20.0, 20.0), (-20.0, 20.0)), others, spec)
+    tr = tracks_of(obs, {"h1": 4.0, "h2": 2.0})
+    assert [t.slowing for t in tr] == [True, False]
+    assert [t.slowing for t in tracks_of(obs)] == [False, False]

@@ -7,7 +7,10 @@ into). Each other vehicle moves along a :class:`Track`: at constant velocity alo
 that path too. It crosses where its track meets a piece of the AV's path at an angle between
 :data:`CROSSING`'s bounds (the angle to the path's piece, not to the AV's heading: an oncoming car crosses
 the chord of a left turn). There both occupy the conflict during an interval: the other's along its track,
-the AV's as if it sped up at full throttle from its speed now (the soonest it could be there and gone).
+the AV's as if it sped up at full throttle from its speed now (the soonest it could be there and gone);
+a ray's starts no later than if its vehicle did the same (:func:`soonest`), unless it is slowing down.
+The AV's is where its whole footprint leaves the other's swept band (:func:`clear_of`), the other's half
+width plus :data:`MARGIN` plus the track's spread by the time it gets there.
 When the two intervals, each widened by :data:`SAFETY_GAP`, overlap and the AV can still stop before the
 conflict, it yields: it brakes.
 
@@ -63,13 +66,16 @@ class Track:
     first: bool = True
     """Whether the AV waits for it as for any vehicle; ``False`` for an AV with a larger id, which waits for
     this AV, so the AV waits for it only once it can no longer stop before the conflict."""
+    slowing: bool = False
+    """A ray's vehicle is slower than at the last observation (braking to give way or to turn): it is not
+    expected to speed up (:func:`soonest`)."""
 
     @classmethod
     def ray(cls, x: float, y: float, vx: float, vy: float, length: float, width: float,
-            first: bool = True) -> Track:
+            first: bool = True, slowing: bool = False) -> Track:
         """Constant velocity from ``(x, y)`` for :data:`LOOK_AHEAD` seconds."""
         return cls(np.array([0.0, LOOK_AHEAD]), np.array([[x, y], [x + vx * LOOK_AHEAD, y + vy * LOOK_AHEAD]]),
-                   length, width, False, first)
+                   length, width, False, first, slowing)
 
     def time_at(self, s: float, cum: np.ndarray) -> float:
         """Time [s] at which the centre is ``s`` [m] along the track (``cum`` its cumulative lengths)."""
@@ -96,6 +102,17 @@ def _time_to(s: float, v: float, a: float, v_max: float) -> float:
     if s >= s_full:
         return t_full + (s - s_full) / v_max
     return (-v + math.sqrt(v * v + 2 * a * s)) / a
+
+
+def soonest(s: float, v: float, p: VehicleParams) -> float:
+    """The soonest time [s] a vehicle at speed ``v`` [m/s] covers ``s`` [m] ahead (``-inf`` behind it).
+
+    Speeding up at the AV's own ``max_accel`` up to its ``max_speed`` (or ``v`` if faster): the observation
+    carries no other vehicle's bounds, and a car's are near the AV's.
+    """
+    if s < 0:
+        return -math.inf
+    return _time_to(s, v, p.max_accel, max(p.max_speed, v))
 
 
 def _crossing(path: list[tuple[float, float]], tr: Track, cum: np.ndarray) -> tuple[float, float, float] | None:
@@ -135,11 +152,24 @@ def _crossing(path: list[tuple[float, float]], tr: Track, cum: np.ndarray) -> tu
     return None
 
 
-def must_yield(ego: np.ndarray, goal: np.ndarray, tracks: list[Track], p: VehicleParams) -> tuple[int, float] | None:
+def clear_of(sin_c: float, half_band: float, length: float, width: float) -> float:
+    """How far [m] before a band's centre line a rectangle's centre keeps the whole rectangle out of the band.
+
+    The band (``half_band`` [m] either side of a line) crosses the rectangle's axis at an angle of sine
+    ``sin_c``; its nearest corner is ``(length/2) sin + (width/2) |cos|`` nearer the line than its centre.
+    """
+    cos_c = math.sqrt(max(0.0, 1.0 - sin_c * sin_c))
+    return length / 2 + (half_band + width / 2 * cos_c) / sin_c
+
+
+def must_yield(ego: np.ndarray, goal: np.ndarray, tracks: list[Track], p: VehicleParams,
+               spread: float = 0.0) -> tuple[int, float] | None:
     """The crossing vehicle the AV must wait for, as ``(index in tracks, its time to the conflict [s])``.
 
     ``ego`` ``[5]`` the AV's state, ``goal`` ``[3]`` its exit pose, ``tracks`` the other vehicles' predicted
-    tracks (:func:`tracks_of`). ``None`` when no crossing vehicle needs a wait.
+    tracks (:func:`tracks_of`), ``spread`` [m/s] how fast a track's band widens with the time until the
+    other reaches the conflict (``PreferenceConfig.other_growth``). ``None`` when no crossing vehicle needs
+    a wait.
     """
     if not tracks:
         return None
@@ -156,11 +186,15 @@ def must_yield(ego: np.ndarray, goal: np.ndarray, tracks: list[Track], p: Vehicl
         if c is None:
             continue
         s_av, s_o, sin_c = c  # a shallow crossing takes longer to clear
-        clr_av = p.length / 2 + (tr.width / 2 + MARGIN) / sin_c  # AV centre distance to clear the other's band
-        clr_o = tr.length / 2 + (p.width / 2 + MARGIN) / sin_c
+        clr_o = clear_of(sin_c, p.width / 2 + MARGIN, tr.length, tr.width)
         o_in, o_out = tr.time_at(s_o - clr_o, cum), tr.time_at(s_o + clr_o, cum)
+        if not tr.held and not tr.slowing:  # a ray: the vehicle may speed up (one that starts is early on it)
+            o_in = min(o_in, soonest(s_o - clr_o, float(cum[1] / tr.t[1]), p))
         if o_out < 0 or o_in > LOOK_AHEAD:
             continue
+        # the AV's centre this far before the conflict keeps its footprint out of the other's swept band,
+        # which widens as its track's direction is uncertain over the time until it gets there
+        clr_av = clear_of(sin_c, tr.width / 2 + MARGIN + spread * max(o_in, 0.0), p.length, p.width)
         if s_av - clr_av < brake:  # cannot stop before it any more: committed
             continue
         if not tr.first:  # it waits for this AV unless it can no longer stop before the conflict
@@ -170,25 +204,28 @@ def must_yield(ego: np.ndarray, goal: np.ndarray, tracks: list[Track], p: Vehicl
         av_in = _time_to(s_av - clr_av, v, p.max_accel, p.max_speed)
         av_out = _time_to(s_av + clr_av, v, p.max_accel, p.max_speed)
         if av_in < o_out + SAFETY_GAP and o_in < av_out + SAFETY_GAP:
-            t = max(o_in, 0.0)
+            t = float(max(o_in, 0.0))
             if best is None or t < best[1]:
                 best = (j, t)
     return best
 
 
-def tracks_of(obs: Observation) -> list[Track]:
+def tracks_of(obs: Observation, speeds: dict[str, float] | None = None) -> list[Track]:
     """The tracks of every vehicle in ``obs`` that may move: a ray each while it moves, an AV's plan as well.
 
     A ray from a vehicle slower than :data:`MOVING` is left out (it gives way); a plan is kept (the AV
     means to go). AVs with a larger id than ``obs.av`` wait for this one (``Track.first`` false).
+    ``speeds`` [m/s] by id at the last observation: a vehicle slower now is ``Track.slowing``.
     """
     out = []
     for o in obs.others:
         if o.kind == "parked":
             continue
         first = not (o.kind == "av" and o.id > obs.av)
-        if math.hypot(o.vx, o.vy) >= MOVING:
-            out.append(Track.ray(o.x, o.y, o.vx, o.vy, o.length, o.width, first))
+        v = math.hypot(o.vx, o.vy)
+        if v >= MOVING:
+            slowing = speeds is not None and v < speeds.get(o.id, -math.inf)
+            out.append(Track.ray(o.x, o.y, o.vx, o.vy, o.length, o.width, first, slowing))
         if o.plan and (pl := plan_track(o, obs.t)) is not None:
             out.append(Track(pl[0], np.ascontiguousarray(pl[1][:, :2]), o.length, o.width, True, first))
     return out
