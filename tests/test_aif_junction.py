@@ -97,7 +97,8 @@ def test_tracks_of_orders_avs_by_id_and_leaves_out_what_does_not_move():
 def test_three_avs_cross_a_crossroads_without_touching_each_other(tmp_path):
     """Real libsumo, zenoh and controller processes: `unmarked-crossroads` with the AV from the south turning
     left, a second AV coming straight from the north and a third turning left from the west (the routes of
-    `bench/junctions.py --avs 3`). The left turner and the AV coming straight reach the conflict together."""
+    studies/junctions/unmarked-crossroads-left.toml). The left turner and the AV coming straight reach the
+    conflict together."""
     from cosim.scenario import resolve
 
     text = resolve("unmarked-crossroads").read_text()

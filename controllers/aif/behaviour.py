@@ -4,10 +4,12 @@
 independent states:
 
 - the target: ``SPOT`` (plan toward the goal) or ``STAGING`` (toward a staging pose on the spot's axis, out
-  in the aisle). It enters ``STAGING`` when the AV is in the spot's row off to the side or in the opposite
-  row (``approach``), or has got nowhere near the spot (``near``) or anywhere else (``far``) for a while;
-  it leaves it when the pose is reached or after a timeout. A pull-out-and-re-enter is longer than the
-  planning horizon: the planner alone does not find it.
+  in the aisle, or off a narrow aisle a turn-in pose along it). It enters ``STAGING`` when the AV is in the
+  spot's row off to the side or in the opposite row (cause ``row``), is askew to its spot in a narrow
+  aisle at its first decision (``turn_in``), or has got nowhere near the spot (``near``) or anywhere else (``far``)
+  for a while; it leaves it when the pose is reached (on the axis: lined up with the spot,
+  :meth:`SpotBehaviour.lined_up`) or after a timeout. A pull-out-and-re-enter is longer than the planning
+  horizon: the planner alone does not find it.
 - the margin: ``GROWING`` (the preference's growing margin to vehicles that may move) or ``UNSTUCK`` (without
   it, for a while, once the AV has got nowhere for long enough; staggered by id so that one AV moves first):
   two AVs that each pad the other by it can stand facing each other for good.

@@ -43,8 +43,9 @@ class AIFConfig:
     (``PreferenceConfig.cruise_speed``, capped by the vehicle's maximum) [-]."""
     cruise_offsets: tuple[float, ...] = (0.0, 1.2, -1.2, 2.5, -2.5)
     """Exits only: lateral targets of the cruise candidates [m], relative to the AV's current offset
-    from the segment's centre line (0: keep it; positive: drift left), plus one toward the centre;
-    clipped to the segment's width. Each is tracked closed-loop inside the rollout (pure pursuit)."""
+    from the segment's centre line (0: keep it; positive: drift left), plus the centre line itself;
+    clipped to the room the segment's width leaves (its half width less half the AV's and
+    ``pref.boundary_margin``). Each is tracked closed-loop inside the rollout (pure pursuit)."""
     share_plan: bool = True
     """Send the chosen rollout's poses with each command (``Command.plan``, at most ``MAX_PLAN`` of them): the
     other AVs' controllers then predict this AV along its intended path as well as at constant velocity

@@ -2,7 +2,8 @@
 
 For a candidate ``a_0..a_{T-1}`` the predicted states are Gaussian, ``Q(S_τ) = N(μ_τ, diag σ²_τ)``
 (eq. 27): means from the bicycle model, variances from the learned state noise Σ propagated along the
-trajectory. Per step (eq. 33) and summed over the horizon (eq. 34)::
+trajectory (open loop for held actions; through their closed loop for the cruise candidates). Per step
+(eq. 33) and summed over the horizon (eq. 34)::
 
     G = Σ_τ [ risk_τ + λ_amb · ambiguity_τ ] + λ_prior · Σ_q -log p(a_q | S_q; φ)
     risk_τ      = E_Q[-log C_β(S_τ)] ≈ -β R(μ_τ; clearances shrunk by κ σ_pos,τ)

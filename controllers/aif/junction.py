@@ -2,17 +2,17 @@
 
 The AV's path is the chord from its centre to the goal (a segment's exit), continued along the goal's
 heading by its stopping distance plus its length (a segment's exit lies before the conflict it leads
-into). Each other vehicle moves along a :class:`Track`: at constant velocity along its heading, as
-:class:`~controllers.preference.Scene` predicts it, and, for an AV that sends its intended path, along
-that path too. It crosses where its track meets a piece of the AV's path at an angle between
-:data:`CROSSING`'s bounds (the angle to the path's piece, not to the AV's heading: an oncoming car crosses
-the chord of a left turn). There both occupy the conflict during an interval: the other's along its track,
-the AV's as if it sped up at full throttle from its speed now (the soonest it could be there and gone);
-a ray's starts no later than if its vehicle did the same (:func:`soonest`), unless it is slowing down.
-The AV's is where its whole footprint leaves the other's swept band (:func:`clear_of`), the other's half
-width plus :data:`MARGIN` plus the track's spread by the time it gets there.
-When the two intervals, each widened by :data:`SAFETY_GAP`, overlap and the AV can still stop before the
-conflict, it yields: it brakes.
+into). Each other vehicle moves along a :class:`Track`: at constant velocity (a ray along its velocity)
+and, for an AV that sends its intended path, along that path too. It crosses where its track meets a
+piece of the AV's path at an angle between :data:`CROSSING`'s bounds (the angle to the path's piece, not
+to the AV's heading: an oncoming car crosses the chord of a left turn). There both occupy the conflict
+during an interval: the other's along its track, the AV's as if it sped up at full throttle from its
+speed now (the soonest it could be there and gone); a ray's starts no later than if its vehicle did the
+same (:func:`soonest`), unless it is slowing down. Each interval runs from where the footprint enters the
+other's swept band to where it leaves it (:func:`clear_of`): the AV's half width plus :data:`MARGIN` for
+the other, the other's half width plus :data:`MARGIN` plus the track's spread by the time it gets there
+for the AV. When the two intervals, each widened by :data:`SAFETY_GAP`, overlap, the other gets there
+within :data:`LOOK_AHEAD` and the AV can still stop before the conflict, it yields: it brakes.
 
 Between AVs the smaller id (string order) goes first: an AV waits for a smaller id's tracks as for a
 human's, and for a larger id's only once that one can no longer stop before the conflict. Both AVs know

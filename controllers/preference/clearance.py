@@ -144,8 +144,10 @@ def boundary_clearance(states: np.ndarray, scene: Scene, heading: Heading | None
 
     Convex boundary: the smallest distance of the rectangle's support to each edge line (exact).
     Otherwise the distance of the two shapes: the smallest of the corners' distances to the nearest edge,
-    signed by an inside test, and the boundary vertices' signed distances to the rectangle (negative inside
-    it), so a vertex poking into the rectangle's side counts as a contact.
+    signed by an inside test, the boundary vertices' signed distances to the rectangle (negative inside
+    it) and the separating-axis gap of an edge crossing the rectangle with both ends outside it, so a
+    vertex or an edge poking into the rectangle's side counts as a contact. A segment (``scene.walls``):
+    the same against its two side walls, the entry and the exit open.
     """
     lead = states.shape[:-1]
     if len(scene.edges_a) == 0:
@@ -156,8 +158,8 @@ def boundary_clearance(states: np.ndarray, scene: Scene, heading: Heading | None
     out = np.empty(lead)
     st, ec, es = rollouts(states), rows(heading.cos, lead), rows(heading.sin, lead)
     if scene.walls is not None:
-        # a segment: the corners' signed distances to the side walls and the walls' vertices' to the
-        # rectangle; the entry and exit are open
+        # a segment: the footprint's distance to the side walls (corners, the walls' vertices and edges);
+        # the entry and exit are open
         _wall_gaps(st, ec, es, *(np.ascontiguousarray(w, dtype=float) for w in scene.walls), hl, hw,
                    out.reshape(-1, lead[-1]))
         return out
@@ -262,8 +264,9 @@ def _wall_key(px, py, tab, guess):  # pragma: no cover
 def _wall_gaps(st, ec, es, la, lb, ra, rb, hl, hw, out):  # pragma: no cover
     """:func:`boundary_clearance` in a segment, compiled: states ``[B, T, 5]``, ``out`` ``[B, T]``.
 
-    Per state the smallest of the four corners' signed distances to the nearer wall (:func:`_wall_key`)
-    and the walls' vertices' signed distances to the rectangle (those near it); numpy's operations
+    Per state the smallest of the four corners' signed distances to the nearer wall (:func:`_wall_key`),
+    the walls' vertices' signed distances to the rectangle (those near it) and the gaps of wall edges
+    crossing it (:func:`_edge_overlap`, those whose box meets its box); numpy's operations
     (``tests/test_compiled.py``).
     """
     lt, rt = chain_table(la, lb), chain_table(ra, rb)
@@ -312,8 +315,9 @@ def _polygon_gaps(st, ec, es, ax, ay, by, ex, ey, elen, hl, hw, out):  # pragma:
     """:func:`boundary_clearance` in a non-convex polygon, compiled: states ``[B, T, 5]``, ``out`` ``[B, T]``.
 
     Per corner the distance to the nearest edge, signed by a crossing-number inside test; the smallest
-    over the corners and the vertices' signed distances to the rectangle (those near it). Each operation
-    in numpy's order, a zero-length edge's 0 / 0 its NaN (``tests/test_compiled.py``).
+    over the corners, the vertices' signed distances to the rectangle (those near it) and the gaps of
+    edges crossing it (:func:`_edge_overlap`). Each operation in numpy's order, a zero-length edge's
+    0 / 0 its NaN (``tests/test_compiled.py``).
     """
     m = ax.shape[0]
     for b in range(st.shape[0]):

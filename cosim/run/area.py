@@ -37,7 +37,8 @@ class Area:
     def boundary(self, segment: int, av_id: str = "") -> Any:
         """The lot AV ``av_id`` on ``segment`` sees: the lot itself, or its segment plus the next one.
 
-        On a road the lot is segment i plus its overlap into i+1, so the exit edge is a passage, not a wall.
+        On a road the lot is segment i joined with segment i+1 (when their union is one polygon), so the
+        exit edge is a passage, not a wall.
         """
         if self.net.kind == "lot":
             return self.net.boundary

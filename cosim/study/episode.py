@@ -38,7 +38,7 @@ class EpisodeTask:
     submitted_at: float
     """Wall clock of the driver when the task was submitted [s since the epoch]."""
     all_steps: bool = False
-    """``cosim run --all-steps``: the whole time limit, the AVs gone after their goals."""
+    """``cosim run --all-steps``: the whole time limit (AVs leave at their road's end)."""
 
 
 RUN_SUBDIR = "run"

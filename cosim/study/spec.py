@@ -66,7 +66,7 @@ class EpisodeSettings:
     steps: int | None = None
     """Time limit passed to ``cosim run --steps`` (None: the scenario's) [steps]."""
     all_steps: bool = False
-    """``cosim run --all-steps``: every episode runs its whole time limit, the AVs gone after their goals."""
+    """``cosim run --all-steps``: every episode runs its whole time limit (AVs leave at their road's end)."""
     fallback: str = "brake"
     """``cosim run --fallback``."""
     cpus: float = 1.0
