@@ -89,6 +89,17 @@ def propagate_variance(states: np.ndarray, noise_var: np.ndarray, dt: float, whe
     return out
 
 
+@njit(cache=True, inline="always")
+def _matmul4(X, Y, y_transposed, out):  # pragma: no cover
+    """``out = X Y`` (``X Yᵀ`` with ``y_transposed``) of 4 × 4 matrices, summed left to right."""
+    for r in range(4):
+        for q in range(4):
+            acc = 0.0
+            for m in range(4):
+                acc += X[r, m] * (Y[q, m] if y_transposed else Y[m, q])
+            out[r, q] = acc
+
+
 @njit(cache=True)
 def _propagate_closed(nv, r0, r1, gains, steer, v, cos, sin, dt, half_wb, out):  # pragma: no cover
     """Variances of closed-loop rows ``r0:r1`` of ``out`` ``[B, T, 5]`` (the rest as they are), compiled.
@@ -131,18 +142,8 @@ def _propagate_closed(nv, r0, r1, gains, steer, v, cos, sin, dt, half_wb, out): 
                 A[3, 1] = w / half_wb * k_e
                 A[3, 2] = kb * m_v
                 A[3, 3] = 1.0 + w / half_wb * k_h
-                for r in range(4):
-                    for q in range(4):
-                        acc = 0.0
-                        for m in range(4):
-                            acc += A[r, m] * P[m, q]
-                        AP[r, q] = acc
-                for r in range(4):
-                    for q in range(4):
-                        acc = 0.0
-                        for m in range(4):
-                            acc += AP[r, m] * A[q, m]
-                        P[r, q] = acc
+                _matmul4(A, P, False, AP)
+                _matmul4(AP, A, True, P)
                 # into this step's frame: (s, e) turned by the heading change since the last step
                 cp, sp = cos[b, t - 1], sin[b, t - 1]
                 cd, sd = c * cp + s * sp, s * cp - c * sp

@@ -144,7 +144,7 @@ def _crossing(path: list[tuple[float, float]], tr: Track, cum: np.ndarray) -> tu
             r = (wx * ey - wy * ex) / den
             q = (wx * uy - wy * ux) / den
             if 0.0 <= q <= 1.0 and (r <= piece or k == len(tr.t) - 2 and not tr.held) and (r >= 0 or k == 0):
-                best = (s0 + q * seg, float(cum[k]) + r, max(abs(den) / seg, 0.3))
+                best = (s0 + q * seg, float(cum[k]) + r, abs(den) / seg)  # sin ≥ sin 30°: CROSSING
                 break
         if best is not None:
             return best
