@@ -186,10 +186,11 @@ def must_yield(ego: np.ndarray, goal: np.ndarray, tracks: list[Track], p: Vehicl
         if c is None:
             continue
         s_av, s_o, sin_c = c  # a shallow crossing takes longer to clear
+        speed_now = float(cum[1] / tr.t[1]) if len(cum) > 1 and tr.t[1] > 0 else 0.0  # along its first piece
         clr_o = clear_of(sin_c, p.width / 2 + MARGIN, tr.length, tr.width)
         o_in, o_out = tr.time_at(s_o - clr_o, cum), tr.time_at(s_o + clr_o, cum)
         if not tr.held and not tr.slowing:  # a ray: the vehicle may speed up (one that starts is early on it)
-            o_in = min(o_in, soonest(s_o - clr_o, float(cum[1] / tr.t[1]), p))
+            o_in = min(o_in, soonest(s_o - clr_o, speed_now, p))
         if o_out < 0 or o_in > LOOK_AHEAD:
             continue
         # the AV's centre this far before the conflict keeps its footprint out of the other's swept band,
@@ -198,8 +199,7 @@ def must_yield(ego: np.ndarray, goal: np.ndarray, tracks: list[Track], p: Vehicl
         if s_av - clr_av < brake:  # cannot stop before it any more: committed
             continue
         if not tr.first:  # it waits for this AV unless it can no longer stop before the conflict
-            v_o = float(cum[1] / tr.t[1]) if len(cum) > 1 and tr.t[1] > 0 else 0.0
-            if s_o - clr_o >= v_o * v_o / (2 * p.max_accel):
+            if s_o - clr_o >= speed_now * speed_now / (2 * p.max_accel):
                 continue
         av_in = _time_to(s_av - clr_av, v, p.max_accel, p.max_speed)
         av_out = _time_to(s_av + clr_av, v, p.max_accel, p.max_speed)
