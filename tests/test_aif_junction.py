@@ -12,7 +12,7 @@ import sys
 import numpy as np
 import pytest
 
-from controllers.aif.junction import Track, must_yield, tracks_of
+from controllers.aif.junction import SLOWING_DECEL, Track, follows, must_yield, path_of, tracks_of
 from cosim.core.bus import SCHEMA_VERSION, Observation, Vehicle, VehicleSpec
 from cosim.core.dynamics import VehicleParams, make_state
 
@@ -27,7 +27,7 @@ def _ego(x, y, h, v):
 
 
 def test_a_left_turn_waits_for_an_oncoming_car_coming_straight():
-    """The oncoming car's ray is parallel to the AV's heading but crosses the left turn's chord."""
+    """The oncoming car's ray is parallel to the AV's heading but crosses the left turn's path."""
     ego = _ego(3.0, -10.0, math.pi / 2, 4.0)
     oncoming = Track.ray(-3.0, 14.0, 0.0, -8.0, 4.5, 1.8)
     assert must_yield(ego, LEFT, [oncoming], P) is not None
@@ -122,10 +122,10 @@ def test_a_car_that_starts_from_rest_is_as_early_as_it_could_be():
     """A car at walking pace 20 m from the left turn's conflict is 25 s away on its ray, seconds away speeding
     up: the AV waits for it."""
     ego = _ego(3.0, -12.0, math.pi / 2, 4.0)
-    starting = Track.ray(-30.0, 3.0, 0.8, 0.0, 4.5, 1.8)  # from the west, heading east
+    starting = Track.ray(-20.0, -3.0, 0.8, 0.0, 4.5, 1.8)  # from the west, heading east
     w = must_yield(ego, LEFT, [starting], P)
     assert w is not None and 1.5 < w[1] < 3.5
-    assert must_yield(ego, LEFT, [Track.ray(-100.0, 3.0, 0.8, 0.0, 4.5, 1.8)], P) is None  # too far to matter
+    assert must_yield(ego, LEFT, [Track.ray(-100.0, -3.0, 0.8, 0.0, 4.5, 1.8)], P) is None  # too far to matter
 
 
 def test_soonest_arrival_speeds_up_from_the_speed_now():
@@ -161,18 +161,71 @@ def test_a_wider_band_stops_the_av_earlier_or_commits_it():
     assert must_yield(ego, STRAIGHT_NORTH, [car], P, spread=0.6) is None
 
 
-def test_a_car_that_slows_down_is_not_expected_to_speed_up():
+def test_a_car_that_brakes_is_not_expected_to_speed_up():
     ego = make_state(3.0, -12.0, 4.0, math.pi / 2)
-    slowing = Track.ray(-30.0, 3.0, 0.8, 0.0, 4.5, 1.8, slowing=True)  # 25 s away on its ray
-    assert must_yield(ego, LEFT, [slowing], P) is None
+    braking = Track.ray(-20.0, -3.0, 0.8, 0.0, 4.5, 1.8, decel=1.0)  # 25 s away on its ray
+    assert must_yield(ego, LEFT, [braking], P) is None
 
 
-def test_tracks_of_marks_the_vehicles_slower_than_last_time():
+def test_a_car_that_brakes_to_stop_short_of_the_conflict_is_no_conflict():
+    """From the west at 10 m/s, 20 m before the AV's way: braking at 4 m/s² it stops 12.5 m on, short of
+    the AV's band; braking at 1.5 m/s² it would stop 33 m on, past it: the AV waits for it as for one at
+    constant speed."""
+    ego = make_state(3.0, -8.0, 0.0, math.pi / 2)
+    assert must_yield(ego, STRAIGHT_NORTH, [Track.ray(-20.0, -3.0, 10.0, 0.0, 4.5, 1.8)], P) is not None
+    assert must_yield(ego, STRAIGHT_NORTH, [Track.ray(-20.0, -3.0, 10.0, 0.0, 4.5, 1.8, decel=1.5)], P) is not None
+    assert must_yield(ego, STRAIGHT_NORTH, [Track.ray(-20.0, -3.0, 10.0, 0.0, 4.5, 1.8, decel=4.0)], P) is None
+
+
+def test_a_braking_ray_stops_where_its_speed_runs_out():
+    ray = Track.ray(0.0, 0.0, 10.0, 0.0, 4.5, 1.8, decel=4.0)
+    cum = np.array([0.0, 80.0])
+    assert ray.time_at(8.0, cum) == pytest.approx(1.0)  # 10 t - 2 t² = 8 m after 1 s
+    assert ray.time_at(12.6, cum) == math.inf  # it stops after 12.5 m
+    assert ray.time_at(-2.0, cum) == pytest.approx(-0.2)  # behind it: its tail at the speed now
+
+
+def _obs(others, av="av0"):
     spec = VehicleSpec(P.length, P.width, P.wheelbase, P.max_accel, P.max_steer, P.max_speed, P.max_reverse_speed)
+    return Observation(SCHEMA_VERSION, "t", 0, 0.0, 0.1, av, tuple(map(float, _ego(3, -10, math.pi / 2, 2.0))),
+                       tuple(LEFT), "exit", ((-20.0, -20.0), (20.0, -20.0), (20.0, 20.0), (-20.0, 20.0)), others, spec)
+
+
+def test_tracks_of_marks_the_vehicles_that_brake():
+    """Braking is a loss of speed faster than SLOWING_DECEL over the step: a car lifting off the throttle
+    (0.3 m/s²) keeps a constant-velocity ray, one braking at 10 m/s² brakes on it."""
     others = (Vehicle("h1", "human", -20.0, 3.0, 3.0, 0.0, 0.0, 4.5, 1.8),
-              Vehicle("h2", "human", 20.0, -3.0, -3.0, 0.0, math.pi, 4.5, 1.8))
-    obs = Observation(SCHEMA_VERSION, "t", 0, 0.0, 0.1, "av0", tuple(map(float, _ego(3, -10, math.pi / 2, 2.0))),
-                      tuple(LEFT), "exit", ((-20.0, -20.0), (20.0, -20.0), (20.0, 20.0), (-20.0, 20.0)), others, spec)
-    tr = tracks_of(obs, {"h1": 4.0, "h2": 2.0})
-    assert [t.slowing for t in tr] == [True, False]
-    assert [t.slowing for t in tracks_of(obs)] == [False, False]
+              Vehicle("h2", "human", 20.0, -3.0, -3.0, 0.0, math.pi, 4.5, 1.8),
+              Vehicle("h3", "human", 20.0, 3.0, -3.0, 0.0, math.pi, 4.5, 1.8))
+    obs = _obs(others)
+    coast = 3.0 + 0.6 * SLOWING_DECEL * obs.dt
+    tr = tracks_of(obs, {"h1": 4.0, "h2": 2.0, "h3": coast})
+    assert [t.decel for t in tr] == [pytest.approx(10.0), 0.0, 0.0]
+    assert [t.decel for t in tracks_of(obs)] == [0.0, 0.0, 0.0]
+
+
+def test_the_path_leaves_along_the_heading_and_arrives_along_the_goal():
+    """A left turn's path bends out of the chord: it starts north and ends west, its middle metres beyond
+    the chord's, where the AV's wheels go."""
+    pts = np.array(path_of(3.0, -12.0, math.pi / 2, LEFT, 5.0))
+    start, end = pts[1] - pts[0], pts[-2] - pts[-3]
+    assert abs(math.atan2(start[1], start[0]) - math.pi / 2) < math.radians(10)
+    assert abs(abs(math.atan2(end[1], end[0])) - math.pi) < math.radians(10)
+    assert tuple(pts[-1]) == pytest.approx((-15.0, 3.0))
+    mid = pts[len(pts) // 2 - 1]
+    chord_mid = np.array([(3.0 - 10.0) / 2, (-12.0 + 3.0) / 2])
+    assert np.linalg.norm(mid - chord_mid) > 3.0
+    # straight on, the path is the line to the goal
+    line = np.array(path_of(3.0, -12.0, math.pi / 2, STRAIGHT_NORTH, 0.0))
+    assert np.allclose(line[:, 0], 3.0)
+
+
+def test_a_follower_is_no_conflict():
+    """A car behind the AV on its approach, going straight on: its ray meets the left turn's path ahead, but
+    it follows the AV and keeps its distance."""
+    ego = _ego(3.0, -12.0, math.pi / 2, 3.0)
+    follower = Track.ray(4.0, -22.0, 0.0, 8.0, 4.5, 1.8)
+    assert follows(follower, 3.0, -12.0, 0.0, 1.0)
+    assert must_yield(ego, LEFT, [follower], P) is None
+    crossing = Track.ray(-20.0, -3.0, 8.0, 0.0, 4.5, 1.8)
+    assert not follows(crossing, 3.0, -12.0, 0.0, 1.0)

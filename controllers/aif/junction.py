@@ -1,14 +1,16 @@
 """Gap acceptance on a road: wait before the path of a crossing vehicle until its gap is long enough.
 
-The AV's path is the chord from its centre to the goal (a segment's exit), continued along the goal's
-heading by its stopping distance plus its length (a segment's exit lies before the conflict it leads
-into). Each other vehicle moves along a :class:`Track`: at constant velocity (a ray along its velocity)
-and, for an AV that sends its intended path, along that path too. It crosses where its track meets a
+The AV's path is a curve from its centre along its heading to the goal (a segment's exit) along the
+goal's heading (:func:`path_of`), continued along the goal's heading by its stopping distance plus its
+length (a segment's exit lies before the conflict it leads into). Each other vehicle moves along a
+:class:`Track`: along its velocity (a ray: at constant velocity, or holding its deceleration while it
+brakes harder than :data:`SLOWING_DECEL`) and, for an AV that sends its intended path, along that path
+too. It crosses where its track meets a
 piece of the AV's path at an angle between :data:`CROSSING`'s bounds (the angle to the path's piece, not
-to the AV's heading: an oncoming car crosses the chord of a left turn). There both occupy the conflict
+to the AV's heading: an oncoming car crosses the path of a left turn). There both occupy the conflict
 during an interval: the other's along its track, the AV's as if it sped up at full throttle from its
 speed now (the soonest it could be there and gone); a ray's starts no later than if its vehicle did the
-same (:func:`soonest`), unless it is slowing down. Each interval runs from where the footprint enters the
+same (:func:`soonest`), unless it brakes. Each interval runs from where the footprint enters the
 other's swept band to where it leaves it (:func:`clear_of`): the AV's half width plus :data:`MARGIN` for
 the other, the other's half width plus :data:`MARGIN` plus the track's spread by the time it gets there
 for the AV. When the two intervals, each widened by :data:`SAFETY_GAP`, overlap, the other gets there
@@ -42,6 +44,12 @@ MARGIN = 0.5
 """Clearance [m] added on each side of both footprints in the conflict."""
 LOOK_AHEAD = 8.0
 """Crossing vehicles reaching the conflict later than this [s] are not considered."""
+SLOWING_DECEL = 0.5
+"""Deceleration [m/s²] above which a vehicle brakes: a car that only lifts off the throttle slows by engine
+drag, rolling resistance (0.012 g ≈ 0.12 m/s²) and air drag (≈ 0.1 m/s² at 14 m/s), together about this;
+a larger drop in speed over the step is braking (to give way, to stop or to turn)."""
+PATH_PIECES = 6
+"""Pieces of the AV's curve to its goal (:func:`path_of`)."""
 
 
 @dataclass(frozen=True)
@@ -66,20 +74,29 @@ class Track:
     first: bool = True
     """Whether the AV waits for it as for any vehicle; ``False`` for an AV with a larger id, which waits for
     this AV, so the AV waits for it only once it can no longer stop before the conflict."""
-    slowing: bool = False
-    """A ray's vehicle is slower than at the last observation (braking to give way or to turn): it is not
-    expected to speed up (:func:`soonest`)."""
+    decel: float = 0.0
+    """A ray's vehicle brakes at this deceleration [m/s²] (0: it does not brake, :data:`SLOWING_DECEL`): it
+    keeps braking along its ray, stops after ``v² / (2 decel)``, and is not expected to speed up
+    (:func:`soonest`)."""
 
     @classmethod
     def ray(cls, x: float, y: float, vx: float, vy: float, length: float, width: float,
-            first: bool = True, slowing: bool = False) -> Track:
-        """Constant velocity from ``(x, y)`` for :data:`LOOK_AHEAD` seconds."""
+            first: bool = True, decel: float = 0.0) -> Track:
+        """Along the velocity from ``(x, y)``: at constant velocity for :data:`LOOK_AHEAD` seconds, or braking."""
         return cls(np.array([0.0, LOOK_AHEAD]), np.array([[x, y], [x + vx * LOOK_AHEAD, y + vy * LOOK_AHEAD]]),
-                   length, width, False, first, slowing)
+                   length, width, False, first, decel)
 
     def time_at(self, s: float, cum: np.ndarray) -> float:
-        """Time [s] at which the centre is ``s`` [m] along the track (``cum`` its cumulative lengths)."""
+        """Time [s] at which the centre is ``s`` [m] along the track (``cum`` its cumulative lengths).
+
+        A braking ray's vehicle never gets past where it stops (``inf``); behind its first point it runs
+        on backwards at its speed now (its tail).
+        """
         t = self.t
+        if self.decel > 0.0 and s > cum[0]:
+            v = (cum[1] - cum[0]) / (t[1] - t[0])
+            disc = v * v - 2.0 * self.decel * (s - cum[0])
+            return t[0] + (v - math.sqrt(disc)) / self.decel if disc >= 0.0 else math.inf
         if s <= cum[0]:
             v = (cum[1] - cum[0]) / (t[1] - t[0])
             return t[0] + (s - cum[0]) / v if v > 1e-9 else -math.inf
@@ -162,6 +179,44 @@ def clear_of(sin_c: float, half_band: float, length: float, width: float) -> flo
     return length / 2 + (half_band + width / 2 * cos_c) / sin_c
 
 
+def path_of(x: float, y: float, h: float, goal: np.ndarray, ext: float) -> list[tuple[float, float]]:
+    """The AV's path from ``(x, y)`` heading ``h`` [rad] to ``goal`` ``(x, y, h)``, then ``ext`` [m] on.
+
+    A cubic Bézier curve leaving along ``h`` and arriving along the goal's heading, in
+    :data:`PATH_PIECES` pieces: a vehicle turns through a junction and cannot cut its corner, so the chord
+    of a left turn crosses where the oncoming left turners wait while the AV's wheels pass metres beside
+    them. Its handles make a circular arc where the two headings allow one (``4/3 tan(θ/4)`` of the arc's
+    radius for a turn of ``θ``); with the goal behind the AV's heading the chord.
+    """
+    gx, gy, gh = (float(g) for g in goal[:3])
+    dx, dy = gx - x, gy - y
+    d = math.hypot(dx, dy)
+    tail = (gx + ext * math.cos(gh), gy + ext * math.sin(gh))
+    if d < 1e-6 or dx * math.cos(h) + dy * math.sin(h) <= 0.0:
+        return [(x, y), (gx, gy), tail]
+    turn = abs(math.remainder(gh - h, 2 * math.pi))
+    half = math.sin(turn / 2)
+    k = d / 3 if half < 1e-6 else 4 / 3 * math.tan(turn / 4) * d / (2 * half)
+    c = np.array([[x, y], [x + k * math.cos(h), y + k * math.sin(h)],
+                  [gx - k * math.cos(gh), gy - k * math.sin(gh)], [gx, gy]])
+    u = np.linspace(0.0, 1.0, PATH_PIECES + 1)[:, None]
+    pts = (1 - u) ** 3 * c[0] + 3 * (1 - u) ** 2 * u * c[1] + 3 * (1 - u) * u**2 * c[2] + u**3 * c[3]
+    return [*map(tuple, pts.tolist()), tail]
+
+
+def follows(tr: Track, x: float, y: float, ch: float, sh: float) -> bool:
+    """Whether ``tr``'s vehicle comes from behind the AV at ``(x, y)`` heading ``(ch, sh)`` its way.
+
+    Its centre behind the AV's and its first piece within :data:`CROSSING`'s lower bound of the AV's heading:
+    a follower keeps its distance to the vehicle ahead, so its track meeting the AV's turn ahead is no
+    conflict to wait for (the AV waiting for it stops in front of it).
+    """
+    (px, py), (qx, qy) = tr.xy[0], tr.xy[1]
+    dx, dy = qx - px, qy - py
+    n = math.hypot(dx, dy)
+    return n > 1e-9 and (px - x) * ch + (py - y) * sh < 0.0 and (dx * ch + dy * sh) / n > math.cos(CROSSING[0])
+
+
 def must_yield(ego: np.ndarray, goal: np.ndarray, tracks: list[Track], p: VehicleParams,
                spread: float = 0.0) -> tuple[int, float] | None:
     """The crossing vehicle the AV must wait for, as ``(index in tracks, its time to the conflict [s])``.
@@ -176,11 +231,12 @@ def must_yield(ego: np.ndarray, goal: np.ndarray, tracks: list[Track], p: Vehicl
     x, y = float(ego[0]), float(ego[1])
     v = math.hypot(float(ego[2]), float(ego[3]))
     brake = v * v / (2 * p.max_accel)
-    gx, gy, gh = (float(g) for g in goal[:3])
-    ext = brake + p.length
-    path = [(x, y), (gx, gy), (gx + ext * math.cos(gh), gy + ext * math.sin(gh))]
+    path = path_of(x, y, float(ego[4]), goal, brake + p.length)
     best = None
+    ch, sh = math.cos(float(ego[4])), math.sin(float(ego[4]))
     for j, tr in enumerate(tracks):
+        if follows(tr, x, y, ch, sh):
+            continue
         cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(tr.xy, axis=0).T))])
         c = _crossing(path, tr, cum)
         if c is None:
@@ -189,7 +245,7 @@ def must_yield(ego: np.ndarray, goal: np.ndarray, tracks: list[Track], p: Vehicl
         speed_now = float(cum[1] / tr.t[1]) if len(cum) > 1 and tr.t[1] > 0 else 0.0  # along its first piece
         clr_o = clear_of(sin_c, p.width / 2 + MARGIN, tr.length, tr.width)
         o_in, o_out = tr.time_at(s_o - clr_o, cum), tr.time_at(s_o + clr_o, cum)
-        if not tr.held and not tr.slowing:  # a ray: the vehicle may speed up (one that starts is early on it)
+        if not tr.held and tr.decel <= 0.0:  # a ray: the vehicle may speed up (one that starts is early on it)
             o_in = min(o_in, soonest(s_o - clr_o, speed_now, p))
         if o_out < 0 or o_in > LOOK_AHEAD:
             continue
@@ -215,7 +271,8 @@ def tracks_of(obs: Observation, speeds: dict[str, float] | None = None) -> list[
 
     A ray from a vehicle slower than :data:`MOVING` is left out (it gives way); a plan is kept (the AV
     means to go). AVs with a larger id than ``obs.av`` wait for this one (``Track.first`` false).
-    ``speeds`` [m/s] by id at the last observation: a vehicle slower now is ``Track.slowing``.
+    ``speeds`` [m/s] by id at the last observation, ``obs.dt`` before: a vehicle that lost speed faster than
+    :data:`SLOWING_DECEL` brakes (``Track.decel``).
     """
     out = []
     for o in obs.others:
@@ -224,8 +281,9 @@ def tracks_of(obs: Observation, speeds: dict[str, float] | None = None) -> list[
         first = not (o.kind == "av" and o.id > obs.av)
         v = math.hypot(o.vx, o.vy)
         if v >= MOVING:
-            slowing = speeds is not None and v < speeds.get(o.id, -math.inf)
-            out.append(Track.ray(o.x, o.y, o.vx, o.vy, o.length, o.width, first, slowing))
+            decel = (speeds.get(o.id, v) - v) / obs.dt if speeds is not None and obs.dt > 0 else 0.0
+            out.append(Track.ray(o.x, o.y, o.vx, o.vy, o.length, o.width, first,
+                                 decel if decel > SLOWING_DECEL else 0.0))
         if o.plan and (pl := plan_track(o, obs.t)) is not None:
             out.append(Track(pl[0], np.ascontiguousarray(pl[1][:, :2]), o.length, o.width, True, first))
     return out
