@@ -12,7 +12,7 @@ import sys
 import numpy as np
 import pytest
 
-from controllers.aif.junction import SLOWING_DECEL, Track, follows, must_yield, path_of, tracks_of
+from controllers.aif.junction import SLOWING_DECEL, Track, must_yield, path_of, tracks_of
 from cosim.core.bus import SCHEMA_VERSION, Observation, Vehicle, VehicleSpec
 from cosim.core.dynamics import VehicleParams, make_state
 
@@ -220,12 +220,9 @@ def test_the_path_leaves_along_the_heading_and_arrives_along_the_goal():
     assert np.allclose(line[:, 0], 3.0)
 
 
-def test_a_follower_is_no_conflict():
-    """A car behind the AV on its approach, going straight on: its ray meets the left turn's path ahead, but
-    it follows the AV and keeps its distance."""
-    ego = _ego(3.0, -12.0, math.pi / 2, 3.0)
-    follower = Track.ray(4.0, -22.0, 0.0, 8.0, 4.5, 1.8)
-    assert follows(follower, 3.0, -12.0, 0.0, 1.0)
-    assert must_yield(ego, LEFT, [follower], P) is None
-    crossing = Track.ray(-20.0, -3.0, 8.0, 0.0, 4.5, 1.8)
-    assert not follows(crossing, 3.0, -12.0, 0.0, 1.0)
+def test_a_left_turn_waits_for_a_motorcycle_passing_on_its_left_not_for_its_follower():
+    """In a wide lane a motorcycle passes the AV on the inside of its left turn: its ray crosses the turn's
+    path. A car right behind the AV going straight on does not: the path leaves along the AV's heading."""
+    ego = _ego(3.0, -12.0, math.pi / 2, 1.0)
+    assert must_yield(ego, LEFT, [Track.ray(0.5, -16.0, 0.0, 6.0, 2.2, 0.8)], P) is not None
+    assert must_yield(ego, LEFT, [Track.ray(3.0, -22.0, 0.0, 6.0, 4.5, 1.8)], P) is None

@@ -204,19 +204,6 @@ def path_of(x: float, y: float, h: float, goal: np.ndarray, ext: float) -> list[
     return [*map(tuple, pts.tolist()), tail]
 
 
-def follows(tr: Track, x: float, y: float, ch: float, sh: float) -> bool:
-    """Whether ``tr``'s vehicle comes from behind the AV at ``(x, y)`` heading ``(ch, sh)`` its way.
-
-    Its centre behind the AV's and its first piece within :data:`CROSSING`'s lower bound of the AV's heading:
-    a follower keeps its distance to the vehicle ahead, so its track meeting the AV's turn ahead is no
-    conflict to wait for (the AV waiting for it stops in front of it).
-    """
-    (px, py), (qx, qy) = tr.xy[0], tr.xy[1]
-    dx, dy = qx - px, qy - py
-    n = math.hypot(dx, dy)
-    return n > 1e-9 and (px - x) * ch + (py - y) * sh < 0.0 and (dx * ch + dy * sh) / n > math.cos(CROSSING[0])
-
-
 def must_yield(ego: np.ndarray, goal: np.ndarray, tracks: list[Track], p: VehicleParams,
                spread: float = 0.0) -> tuple[int, float] | None:
     """The crossing vehicle the AV must wait for, as ``(index in tracks, its time to the conflict [s])``.
@@ -233,10 +220,7 @@ def must_yield(ego: np.ndarray, goal: np.ndarray, tracks: list[Track], p: Vehicl
     brake = v * v / (2 * p.max_accel)
     path = path_of(x, y, float(ego[4]), goal, brake + p.length)
     best = None
-    ch, sh = math.cos(float(ego[4])), math.sin(float(ego[4]))
     for j, tr in enumerate(tracks):
-        if follows(tr, x, y, ch, sh):
-            continue
         cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(tr.xy, axis=0).T))])
         c = _crossing(path, tr, cum)
         if c is None:
