@@ -49,7 +49,8 @@ SLOWING_DECEL = 0.5
 drag, rolling resistance (0.012 g ≈ 0.12 m/s²) and air drag (≈ 0.1 m/s² at 14 m/s), together about this;
 a larger drop in speed over the step is braking (to give way, to stop or to turn)."""
 PATH_PIECES = 6
-"""Pieces of the AV's curve to its goal (:func:`path_of`)."""
+"""Pieces of the AV's curve to its goal (:func:`path_of`): a quarter circle's lie within 1 % of its radius
+of the arc."""
 
 
 @dataclass(frozen=True)
@@ -132,39 +133,46 @@ def soonest(s: float, v: float, p: VehicleParams) -> float:
     return _time_to(s, v, p.max_accel, max(p.max_speed, v))
 
 
-def _crossing(path: list[tuple[float, float]], tr: Track, cum: np.ndarray) -> tuple[float, float, float] | None:
-    """The first crossing of ``tr`` with the AV's ``path`` along the path: ``(s_av, s_other, sin)`` or None.
+_COS_CROSSING = (math.cos(CROSSING[1]), math.cos(CROSSING[0]))
+"""The cosines of :data:`CROSSING`'s bounds: a crossing's cosine lies strictly between them."""
+
+
+def _pieces(pts: list[tuple[float, float]] | np.ndarray) -> list[tuple[int, float, float, float, float, float]]:
+    """The non-empty pieces of a polyline: ``(index, x, y, dx, dy, length)`` [m]."""
+    out = []
+    for k in range(len(pts) - 1):
+        (ax, ay), (bx, by) = pts[k], pts[k + 1]
+        dx, dy = float(bx) - float(ax), float(by) - float(ay)
+        n = math.hypot(dx, dy)
+        if n >= 1e-9:
+            out.append((k, float(ax), float(ay), dx, dy, n))
+    return out
+
+
+def _crossing(path: list[tuple[int, float, float, float, float, float]], tr: Track,
+              cum: np.ndarray) -> tuple[float, float, float] | None:
+    """The first crossing of ``tr`` with the AV's ``path`` (its :func:`_pieces`): ``(s_av, s_other, sin)``.
 
     ``s_av`` [m] along the path, ``s_other`` [m] along the track (negative: behind its first point), ``sin``
-    of the crossing angle. The earliest along the track on the path's first piece it crosses.
+    of the crossing angle; None without one. The earliest along the track on the path's first piece it
+    crosses.
     """
+    last = len(tr.t) - 2
+    track = _pieces(tr.xy)
     s0 = 0.0
-    for (ax, ay), (bx, by) in zip(path[:-1], path[1:], strict=True):
-        ex, ey = bx - ax, by - ay
-        seg = math.hypot(ex, ey)
-        if seg < 1e-9:
-            continue
-        best = None
-        for k in range(len(tr.t) - 1):
-            (px, py), (qx_, qy_) = tr.xy[k], tr.xy[k + 1]
-            dx, dy = qx_ - px, qy_ - py
-            piece = math.hypot(dx, dy)
-            if piece < 1e-9:
-                continue
+    for _, ax, ay, ex, ey, seg in path:
+        for k, px, py, dx, dy, piece in track:
             ux, uy = dx / piece, dy / piece
-            dh = abs(math.remainder(math.atan2(uy, ux) - math.atan2(ey, ex), 2 * math.pi))
+            cos_c = (ux * ex + uy * ey) / seg
             den = ux * ey - uy * ex
-            if not CROSSING[0] < dh < CROSSING[1] or abs(den) < 1e-9:
+            if not _COS_CROSSING[0] < cos_c < _COS_CROSSING[1] or abs(den) < 1e-9:
                 continue
             # p + r u = a + q e  (r along the track's piece [m], q in [0, 1] along the AV's piece)
             wx, wy = ax - px, ay - py
             r = (wx * ey - wy * ex) / den
             q = (wx * uy - wy * ux) / den
-            if 0.0 <= q <= 1.0 and (r <= piece or k == len(tr.t) - 2 and not tr.held) and (r >= 0 or k == 0):
-                best = (s0 + q * seg, float(cum[k]) + r, abs(den) / seg)  # sin ≥ sin 30°: CROSSING
-                break
-        if best is not None:
-            return best
+            if 0.0 <= q <= 1.0 and (r <= piece or k == last and not tr.held) and (r >= 0 or k == 0):
+                return s0 + q * seg, float(cum[k]) + r, abs(den) / seg  # sin ≥ sin 30°: CROSSING
         s0 += seg
     return None
 
@@ -218,7 +226,7 @@ def must_yield(ego: np.ndarray, goal: np.ndarray, tracks: list[Track], p: Vehicl
     x, y = float(ego[0]), float(ego[1])
     v = math.hypot(float(ego[2]), float(ego[3]))
     brake = v * v / (2 * p.max_accel)
-    path = path_of(x, y, float(ego[4]), goal, brake + p.length)
+    path = _pieces(path_of(x, y, float(ego[4]), goal, brake + p.length))
     best = None
     for j, tr in enumerate(tracks):
         cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(tr.xy, axis=0).T))])
