@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from cosim.core.errors import FatalError
-from cosim.core.frames import centre_to_sumo, sumo_to_centre
+from cosim.core.frames import centre_to_sumo, compass_to_heading, heading_to_compass, sumo_to_centre
 
 # TraCI variable ids (traci/constants.py); libsumo uses the same numbers.
 _VAR_SPEED = 0x40
@@ -24,6 +24,10 @@ _VAR_ANGLE = 0x43
 _VAR_TYPE = 0x4F
 _VAR_ACCELERATION = 0x72
 _SUB_VARS = (_VAR_POSITION, _VAR_ANGLE, _VAR_SPEED, _VAR_TYPE, _VAR_ACCELERATION)
+
+ASKEW_TOL = 0.01
+"""[m] How far a placed vehicle's footprint may stick out of the lane-aligned box SUMO makes of its own size
+and front bumper before :meth:`Sumo.place` gives SUMO the footprint's extent in the lane frame instead."""
 
 
 @dataclass(frozen=True)
@@ -103,6 +107,10 @@ class Sumo:
         self._m = mod
         self.gui = gui
         self._type_dims: dict[str, tuple[float, float]] = {}
+        self._own: dict[str, tuple[str, float, float]] = {}
+        """Placed vehicle → its own type, length, width [m] (SUMO's may be the footprint's lane-frame extent)."""
+        self._askew: dict[str, tuple[float, float, float]] = {}
+        """Vehicle SUMO has at its lane-frame extent → the ENU centre pose it was placed at."""
         self._closed = False
 
     # --- lifecycle ---------------------------------------------------------------------------------
@@ -138,14 +146,20 @@ class Sumo:
     def world(self) -> World:
         """Every vehicle in the network after the last step, as columns."""
         ids, types, rows = [], [], []
-        dims, cos, sin = self._type_dims, math.cos, math.sin
+        dims, own, askew, cos, sin = self._type_dims, self._own, self._askew, math.cos, math.sin
         for vid, r in self._m.vehicle.getAllSubscriptionResults().items():
             if _VAR_POSITION not in r:
                 continue
-            vtype = r[_VAR_TYPE]
-            length, width = dims[vtype] if vtype in dims else self._dims(vtype)
-            (xf, yf), angle = r[_VAR_POSITION], r[_VAR_ANGLE]
-            x, y, h = sumo_to_centre(xf, yf, angle, length)
+            if vid in own:  # SUMO's type and size for it may be the lane-frame extent (see place())
+                vtype, length, width = own[vid]
+            else:
+                vtype = r[_VAR_TYPE]
+                length, width = dims[vtype] if vtype in dims else self._dims(vtype)
+            if vid in askew:
+                x, y, h = askew[vid]
+            else:
+                (xf, yf), angle = r[_VAR_POSITION], r[_VAR_ANGLE]
+                x, y, h = sumo_to_centre(xf, yf, angle, length)
             v = r[_VAR_SPEED]
             ids.append(vid)
             types.append(vtype)
@@ -157,8 +171,30 @@ class Sumo:
         return self.world().records()
 
     def collisions(self) -> list[SumoCollision]:
-        """Collisions SUMO detected during the last step."""
-        return [SumoCollision(c.collider, c.victim, c.type) for c in self._m.simulation.getCollisions()]
+        """Collisions SUMO detected during the last step.
+
+        One with a vehicle SUMO has at its lane-frame extent (see :meth:`place`) counts only if the real
+        footprints touch: that extent is a box around the footprint, larger than it.
+        """
+        found = [SumoCollision(c.collider, c.victim, c.type) for c in self._m.simulation.getCollisions()]
+        return [c for c in found if not ({c.collider, c.victim} & self._askew.keys()) or self._touch(c)]
+
+    def _footprint(self, vid: str) -> Any:
+        from networks.geometry import vehicle_polygon
+
+        if vid in self._askew:
+            _, length, width = self._own[vid]
+            return vehicle_polygon(*self._askew[vid], length, width)
+        vt, v = self._m.vehicletype, self._m.vehicle
+        vtype = v.getTypeID(vid)
+        length, width = (self._own[vid][1:]) if vid in self._own else (vt.getLength(vtype), vt.getWidth(vtype))
+        return vehicle_polygon(*sumo_to_centre(*v.getPosition(vid), v.getAngle(vid), length), length, width)
+
+    def _touch(self, c: SumoCollision) -> bool:
+        try:
+            return bool(self._footprint(c.collider).intersects(self._footprint(c.victim)))
+        except Exception:  # one of them has already left SUMO: keep SUMO's report
+            return True
 
     def _dims(self, vtype: str) -> tuple[float, float]:
         if vtype not in self._type_dims:
@@ -174,13 +210,53 @@ class Sumo:
         self._m.vehicle.setLaneChangeMode(vid, 0)
 
     def place(self, vid: str, x: float, y: float, h: float, speed: float, length: float) -> None:
-        """Put a vehicle at an ENU centre pose for the next step; humans react to ``speed``."""
-        xf, yf, angle = centre_to_sumo(x, y, h, length)
-        self._m.vehicle.moveToXY(vid, "", -1, xf, yf, angle, keepRoute=2)
-        self._m.vehicle.setPreviousSpeed(vid, max(0.0, speed))
+        """Put a vehicle at an ENU centre pose for the next step; humans react to ``speed``.
+
+        SUMO's sublane model sees every vehicle as a box aligned with its lane, its own width across it,
+        its own length behind the front bumper, laterally where the bumper is. A vehicle at an angle
+        ``d`` to its lane covers ``L |sin d| + W |cos d|`` across it and ``L |cos d| + W |sin d|`` along
+        it, around its centre: humans would pass "beside" it through its real body. So when the footprint
+        sticks out of SUMO's box by more than :data:`ASKEW_TOL`, SUMO gets that extent as the vehicle's
+        length and width, and the front of that box (the centre plus half its length along the lane) as
+        its position; its angle stays the vehicle's own. The lane is the one SUMO had it on after the
+        last step. :meth:`world` and :meth:`collisions` keep using the vehicle's own size and pose.
+        """
+        m = self._m
+        own = self._own.get(vid)
+        if own is None:
+            vtype = m.vehicle.getTypeID(vid)
+            own = self._own[vid] = (vtype, length, self._dims(vtype)[1])
+        width = own[2]
+        lane = m.vehicle.getLaneID(vid)
+        box = None
+        if lane:
+            hl = compass_to_heading(m.lane.getAngle(lane, m.vehicle.getLanePosition(vid)))
+            c, s = abs(math.cos(h - hl)), abs(math.sin(h - hl))
+            box_l, box_w = length * c + width * s, length * s + width * c
+            if max(abs(box_l - length), abs(box_w - width), 0.5 * length * s) > ASKEW_TOL:
+                box = (box_l, box_w, x + 0.5 * box_l * math.cos(hl), y + 0.5 * box_l * math.sin(hl))
+        if box is not None:
+            box_l, box_w, xf, yf = box
+            m.vehicle.setLength(vid, box_l)
+            m.vehicle.setWidth(vid, box_w)
+            m.vehicle.moveToXY(vid, "", -1, xf, yf, heading_to_compass(h), keepRoute=2)
+            self._askew[vid] = (x, y, h)
+        else:
+            self._own_size(vid)
+            xf, yf, angle = centre_to_sumo(x, y, h, length)
+            m.vehicle.moveToXY(vid, "", -1, xf, yf, angle, keepRoute=2)
+        m.vehicle.setPreviousSpeed(vid, max(0.0, speed))
+
+    def _own_size(self, vid: str) -> None:
+        """Give SUMO ``vid``'s own size again if :meth:`place` gave it its lane-frame extent."""
+        if self._askew.pop(vid, None) is not None:
+            _, length, width = self._own[vid]
+            self._m.vehicle.setLength(vid, length)
+            self._m.vehicle.setWidth(vid, width)
 
     def release(self, vid: str) -> None:
         """Let SUMO's own car-following and lane-changing models drive ``vid`` (fallback driver)."""
+        self._own_size(vid)
         self._m.vehicle.setSpeedMode(vid, 31)
         self._m.vehicle.setLaneChangeMode(vid, 1621)
         self._m.vehicle.setSpeed(vid, -1)
@@ -193,6 +269,8 @@ class Sumo:
         """
         self._m.vehicle.unsubscribe(vid)
         self._m.vehicle.remove(vid)
+        self._askew.pop(vid, None)
+        self._own.pop(vid, None)
 
     def resume(self, vid: str) -> None:
         """Take ``vid`` back from SUMO's driver: positions come from :meth:`place` again."""

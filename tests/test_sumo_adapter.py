@@ -71,3 +71,62 @@ def test_columnar_world_equals_what_sumo_reports_per_vehicle(tmp_path):
         assert [[r.x, r.y, r.h, r.speed, r.accel, r.length, r.width] for r in records] == world.data[:, :7].tolist()
         sub = world.take([2, 0])
         assert sub.ids == (world.ids[2], world.ids[0]) and sub.data.tolist() == world.data[[2, 0]].tolist()
+
+
+def _askew_av_and_a_human_from_behind(tmp_path, monkeypatch, fix: bool):
+    """An AV standing at 40° to the 6 m wide lane of unmarked-road, a car coming from behind 1.5 m right of
+    the lane's centre: clear of an aligned AV's box, into the rotated body. Returns (the car's speed at its
+    closest, the largest footprint overlap [m²], the AV as world() reports it, its lateral position and
+    width in SUMO, and SUMO's width and length of it once released to SUMO's driver)."""
+    import math
+
+    import networks
+    from cosim import sumo as adapter
+    from networks.demand import write_routes
+    from networks.geometry import vehicle_polygon
+
+    net = networks.get("unmarked-road")
+    routes = write_routes(tmp_path / "r.rou.xml", net, [], [], 1)
+    if not fix:  # SUMO always gets the AV's own box at its front bumper
+        monkeypatch.setattr(adapter, "ASKEW_TOL", math.inf)
+    with adapter.start([*net.build(tmp_path / "cache").sumo_args(), "-r", str(routes), "--step-length",
+                        "0.1", "--collision.action", "warn"]) as sim:
+        m = sim._m
+        sim.step()
+        sim.add_vehicle("av0", "av_route", "av", 50.0)
+        m.vehicle.add("h0", "av_route", typeID="car", depart="now", departPos="5", departSpeed="8")
+        sim.step()
+        m.vehicle.moveToXY("h0", "", -1, 20.0, -4.5, 90.0, keepRoute=2)  # lane centre y = -3
+        m.vehicle.setLaneChangeMode("h0", 0)
+        overlap, speeds = 0.0, []
+        for _ in range(120):
+            sim.place("av0", 60.0, -3.0, math.radians(40.0), 0.0, 4.5)
+            sim.step()
+            w = {v.id: v for v in sim.vehicles()}
+            a, h = w["av0"], w["h0"]
+            pa = vehicle_polygon(a.x, a.y, a.h, a.length, a.width)
+            ph = vehicle_polygon(h.x, h.y, h.h, h.length, h.width)
+            overlap = max(overlap, pa.intersection(ph).area)
+            speeds.append((pa.distance(ph), h.speed))
+        lat, width = m.vehicle.getLateralLanePosition("av0"), m.vehicle.getWidth("av0")
+        sim.release("av0")
+        return min(speeds)[1], overlap, a, lat, (width, m.vehicle.getWidth("av0"), m.vehicle.getLength("av0"))
+
+
+@pytest.mark.slow
+def test_humans_drive_into_an_askew_av_that_sumo_sees_as_its_own_box(tmp_path, monkeypatch):
+    """Without the lane-frame extent SUMO boxes the AV at its front bumper (1.45 m left): the car passes through."""
+    speed, overlap, _, lat, _ = _askew_av_and_a_human_from_behind(tmp_path, monkeypatch, fix=False)
+    assert lat == pytest.approx(0.5 * 4.5 * 0.6428, abs=0.01)
+    assert overlap > 1.0 and speed > 10.0
+
+
+@pytest.mark.slow
+def test_humans_stop_behind_an_askew_av_given_its_lane_frame_extent(tmp_path, monkeypatch):
+    """place() gives SUMO the rotated footprint's extent around its centre: the car brakes and stays clear."""
+    speed, overlap, av, lat, sizes = _askew_av_and_a_human_from_behind(tmp_path, monkeypatch, fix=True)
+    assert lat == pytest.approx(0.0, abs=0.01)
+    assert overlap == 0.0 and speed < 0.1
+    assert (av.x, av.y, av.h, av.length, av.width) == pytest.approx((60.0, -3.0, 0.6981317, 4.5, 1.8))
+    assert av.type == "av"  # world() reports the AV's own type and size, not SUMO's copy of the extent
+    assert sizes == pytest.approx((4.5 * 0.6428 + 1.8 * 0.7660, 1.8, 4.5), abs=0.01)  # own size once SUMO drives
