@@ -108,9 +108,13 @@ class Sumo:
         self.gui = gui
         self._type_dims: dict[str, tuple[float, float]] = {}
         self._own: dict[str, tuple[str, float, float]] = {}
-        """Placed vehicle → its own type, length, width [m] (SUMO's may be the footprint's lane-frame extent)."""
-        self._askew: dict[str, tuple[float, float, float]] = {}
-        """Vehicle SUMO has at its lane-frame extent → the ENU centre pose it was placed at."""
+        """Placed vehicle → its type and the type's length, width [m] (SUMO's may be the lane-frame extent)."""
+        self._askew: dict[str, tuple[float, float, float, float, float]] = {}
+        """Vehicle SUMO has at its lane-frame extent → the ENU centre pose, length and speed it was placed at."""
+        self._releasing: dict[str, float] = {}
+        """Vehicle :meth:`release` hands to SUMO's driver after the next step → its speed [m/s]."""
+        self._held: dict[str, float] = {}
+        """Vehicle handed over after the last step → the speed [m/s] it has (SUMO reports the jump's)."""
         self._closed = False
 
     # --- lifecycle ---------------------------------------------------------------------------------
@@ -134,6 +138,11 @@ class Sumo:
         """Advance one step; a SUMO failure becomes :class:`FatalError`."""
         try:
             self._m.simulationStep()
+            self._held, self._releasing = self._releasing, {}
+            for vid, speed in self._held.items():
+                if vid in self._m.vehicle.getIDList():
+                    self._m.vehicle.setPreviousSpeed(vid, speed)
+                    self._hand_over(vid)
             for vid in self._m.simulation.getDepartedIDList():
                 self._m.vehicle.subscribe(vid, _SUB_VARS)
         except Exception as e:
@@ -156,14 +165,14 @@ class Sumo:
                 vtype = r[_VAR_TYPE]
                 length, width = dims[vtype] if vtype in dims else self._dims(vtype)
             if vid in askew:
-                x, y, h = askew[vid]
+                x, y, h = askew[vid][:3]
             else:
                 (xf, yf), angle = r[_VAR_POSITION], r[_VAR_ANGLE]
                 x, y, h = sumo_to_centre(xf, yf, angle, length)
-            v = r[_VAR_SPEED]
+            v, accel = (r[_VAR_SPEED], r[_VAR_ACCELERATION]) if vid not in self._held else (self._held[vid], 0.0)
             ids.append(vid)
             types.append(vtype)
-            rows.append((x, y, h, v, r[_VAR_ACCELERATION], length, width, v * cos(h), v * sin(h)))
+            rows.append((x, y, h, v, accel, length, width, v * cos(h), v * sin(h)))
         return World(tuple(ids), tuple(types), np.array(rows, dtype=float).reshape(-1, len(COLUMNS)))
 
     def vehicles(self) -> list[SumoVehicle]:
@@ -184,7 +193,7 @@ class Sumo:
 
         if vid in self._askew:
             _, length, width = self._own[vid]
-            return vehicle_polygon(*self._askew[vid], length, width)
+            return vehicle_polygon(*self._askew[vid][:3], length, width)
         vt, v = self._m.vehicletype, self._m.vehicle
         vtype = v.getTypeID(vid)
         length, width = (self._own[vid][1:]) if vid in self._own else (vt.getLength(vtype), vt.getWidth(vtype))
@@ -225,7 +234,7 @@ class Sumo:
         own = self._own.get(vid)
         if own is None:
             vtype = m.vehicle.getTypeID(vid)
-            own = self._own[vid] = (vtype, length, self._dims(vtype)[1])
+            own = self._own[vid] = (vtype, *self._dims(vtype))
         width = own[2]
         lane = m.vehicle.getLaneID(vid)
         box = None
@@ -240,23 +249,38 @@ class Sumo:
             m.vehicle.setLength(vid, box_l)
             m.vehicle.setWidth(vid, box_w)
             m.vehicle.moveToXY(vid, "", -1, xf, yf, heading_to_compass(h), keepRoute=2)
-            self._askew[vid] = (x, y, h)
+            self._askew[vid] = (x, y, h, length, max(0.0, speed))
         else:
-            self._own_size(vid)
-            xf, yf, angle = centre_to_sumo(x, y, h, length)
-            m.vehicle.moveToXY(vid, "", -1, xf, yf, angle, keepRoute=2)
+            self._own_box(vid, x, y, h, length)
         m.vehicle.setPreviousSpeed(vid, max(0.0, speed))
 
-    def _own_size(self, vid: str) -> None:
-        """Give SUMO ``vid``'s own size again if :meth:`place` gave it its lane-frame extent."""
+    def _own_box(self, vid: str, x: float, y: float, h: float, length: float) -> None:
+        """Give SUMO ``vid`` at its type's size (if it had the lane-frame extent), its front at centre pose x, y, h."""
         if self._askew.pop(vid, None) is not None:
-            _, length, width = self._own[vid]
-            self._m.vehicle.setLength(vid, length)
-            self._m.vehicle.setWidth(vid, width)
+            _, type_length, type_width = self._own[vid]
+            self._m.vehicle.setLength(vid, type_length)
+            self._m.vehicle.setWidth(vid, type_width)
+        xf, yf, angle = centre_to_sumo(x, y, h, length)
+        self._m.vehicle.moveToXY(vid, "", -1, xf, yf, angle, keepRoute=2)
 
     def release(self, vid: str) -> None:
-        """Let SUMO's own car-following and lane-changing models drive ``vid`` (fallback driver)."""
-        self._own_size(vid)
+        """Let SUMO's own car-following and lane-changing models drive ``vid`` (fallback driver).
+
+        One that SUMO has at its lane-frame extent (see :meth:`place`) first stands one step at its own
+        size and front bumper, at its speed, and is handed over after it: moved by ``moveToXY`` in the step
+        SUMO's driver takes it, or even one step before, it keeps the speed SUMO makes of that jump, so
+        its speed is set again after that step.
+        """
+        pose = self._askew.get(vid)
+        if pose is None:
+            self._hand_over(vid)
+            return
+        speed = pose[4]
+        self._own_box(vid, *pose[:4])
+        self._m.vehicle.setPreviousSpeed(vid, speed)
+        self._releasing[vid] = speed
+
+    def _hand_over(self, vid: str) -> None:
         self._m.vehicle.setSpeedMode(vid, 31)
         self._m.vehicle.setLaneChangeMode(vid, 1621)
         self._m.vehicle.setSpeed(vid, -1)
@@ -274,6 +298,7 @@ class Sumo:
 
     def resume(self, vid: str) -> None:
         """Take ``vid`` back from SUMO's driver: positions come from :meth:`place` again."""
+        self._releasing.pop(vid, None)
         self._m.vehicle.setSpeedMode(vid, 0)
         self._m.vehicle.setLaneChangeMode(vid, 0)
 
