@@ -130,3 +130,36 @@ def test_humans_stop_behind_an_askew_av_given_its_lane_frame_extent(tmp_path, mo
     assert (av.x, av.y, av.h, av.length, av.width) == pytest.approx((60.0, -3.0, 0.6981317, 4.5, 1.8))
     assert av.type == "av"  # world() reports the AV's own type and size, not SUMO's copy of the extent
     assert sizes == pytest.approx((4.5 * 0.6428 + 1.8 * 0.7660, 1.8, 4.5), abs=0.01)  # own size once SUMO drives
+
+
+@pytest.mark.slow
+def test_sumo_collisions_with_an_askew_av_count_only_where_the_footprints_touch(tmp_path):
+    """SUMO's box of an askew AV is larger than its footprint: a bicycle in the box's empty corner is a
+    SUMO collision that collisions() drops; one on the AV's body stays."""
+    import math
+
+    import networks
+    from cosim.sumo import start
+    from networks.demand import write_routes
+    from networks.geometry import vehicle_polygon
+
+    net = networks.get("unmarked-road")
+    routes = write_routes(tmp_path / "r.rou.xml", net, [], [], 1)
+    found = {}
+    for y_bike in (-5.3, -4.3):  # beside the AV's rear edge, 0.17 m clear; on its rear corner
+        with start([*net.build(tmp_path / "cache").sumo_args(), "-r", str(routes), "--step-length", "0.1",
+                    "--collision.action", "warn"]) as sim:
+            sim.step()
+            sim.add_vehicle("av0", "av_route", "av", 50.0)
+            sim.add_vehicle("b0", "av_route", "bicycle", 20.0)
+            sim.step()
+            sim.step()
+            for _ in range(3):
+                sim.place("av0", 60.0, -3.0, math.radians(40.0), 0.0, 4.5)
+                sim.place("b0", 57.6, y_bike, 0.0, 0.0, 1.8)
+                sim.step()
+            w = {v.id: vehicle_polygon(v.x, v.y, v.h, v.length, v.width) for v in sim.vehicles()}
+            raw = {(c.collider, c.victim) for c in sim._m.simulation.getCollisions()}
+            found[y_bike] = (raw, {(c.collider, c.victim) for c in sim.collisions()}, w["av0"].distance(w["b0"]))
+    assert found[-5.3] == ({("b0", "av0")}, set(), pytest.approx(0.169, abs=0.01))
+    assert found[-4.3][0] == found[-4.3][1] == {("b0", "av0")} and found[-4.3][2] == 0.0
