@@ -343,6 +343,20 @@ def test_a_two_node_loopback_cluster_loses_a_node_and_the_study_completes(tmp_pa
     assert len(results.read_table(out)) == 10
 
 
+def test_complete_seeds_keeps_the_seeds_every_cell_has_finished():
+    def row(cell, seed, status="ok", av="av0"):
+        return {"cell": cell, "seed": seed, "status": status, "av": av}
+
+    rows = [row("a", 1), row("a", 1, av="av1"), row("b", 1, "failed"),  # seed 1: both cells ended
+            row("a", 2), row("b", 2, "missing"),                         # seed 2: b not run yet
+            row("a", 3), row("b", 3), row("a", 5), row("b", 5), row("a", 4)]
+    kept, seeds = report.complete_seeds(rows)
+    assert seeds == [1, 3, 5]
+    assert kept == [r for r in rows if r["seed"] in (1, 3, 5)]
+    assert report._seed_ranges([1, 2, 3, 5, 7, 8]) == "1–3, 5, 7–8"
+    assert report.complete_seeds([row("a", 1, "missing")]) == ([], [])
+
+
 def test_a_report_of_a_folder_without_a_study_is_a_user_error(tmp_path):
     with pytest.raises(UserError, match="not a study folder"):
         report.main(tmp_path)

@@ -31,6 +31,8 @@ def add_study_commands(sub: argparse._SubParsersAction,
 
     r = sub.add_parser("report", help="markdown tables and plots of a study folder (report.md)")
     r.add_argument("study_dir", type=Path, help="a folder written by cosim study")
+    r.add_argument("--complete", action="store_true",
+                   help="only the seeds every cell has finished (a study stopped early or still running)")
     r.set_defaults(func=_report)
 
 
@@ -45,4 +47,4 @@ def _study(args: argparse.Namespace, controller_names: Callable[[], list[str] | 
 def _report(args: argparse.Namespace) -> int:
     from cosim.study.report import main
 
-    return main(args.study_dir)
+    return main(args.study_dir, args.complete)

@@ -1,6 +1,8 @@
 """``cosim report DIR``: markdown tables per cell and plots of a study folder.
 
 The tables come from ``episodes.parquet``; they are printed and written to ``DIR/report.md``, the plots beside.
+``--complete`` keeps only the seeds every cell has finished (:func:`complete_seeds`): a study stopped early or
+still running then compares the same starts in every cell.
 """
 
 from __future__ import annotations
@@ -217,6 +219,16 @@ def junction_markdown(js: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _seed_ranges(seeds: list[int]) -> str:
+    """``1–12, 15`` for [1, ..., 12, 15]."""
+    out, start = [], seeds[0]
+    for a, b in zip(seeds, [*seeds[1:], None], strict=True):
+        if b != a + 1:
+            out.append(f"{start}" if start == a else f"{start}–{a}")
+            start = b
+    return ", ".join(out)
+
+
 def _f(x: float | None, fmt: str = "{:.1f}") -> str:
     return "—" if x is None else fmt.format(x)
 
@@ -303,13 +315,38 @@ def plots(cs: list[dict], folder: Path) -> list[Path]:
     return paths
 
 
-def main(folder: Path) -> int:
-    """``cosim report``: print the tables, write ``report.md`` and the plots into `folder`."""
+FINISHED = ("ok", "failed")
+"""The statuses of an episode that has ended (a row of one not yet run is ``missing``)."""
+
+
+def complete_seeds(rows: list[dict]) -> tuple[list[dict], list[int]]:
+    """The rows of the seeds whose episode has finished in every cell, and those seeds (ascending)."""
+    cells_of = {r["cell"] for r in rows}
+    done: dict[int, set[str]] = {}
+    for r in rows:
+        if r["status"] in FINISHED:
+            done.setdefault(r["seed"], set()).add(r["cell"])
+    seeds = sorted(k for k, c in done.items() if c == cells_of)
+    keep = set(seeds)
+    return [r for r in rows if r["seed"] in keep], seeds
+
+
+def main(folder: Path, complete: bool = False) -> int:
+    """``cosim report``: print the tables, write ``report.md`` and the plots into `folder`.
+
+    `complete`: only the seeds every cell has finished (:func:`complete_seeds`), named above the tables.
+    """
     if not (folder / results.TABLE).is_file():
         raise UserError(f"{folder}: not a study folder (no {results.TABLE}; made by cosim study)")
     rows = results.read_table(folder)
+    head = ""
+    if complete:
+        rows, seeds = complete_seeds(rows)
+        if not seeds:
+            raise UserError(f"{folder}: --complete: no seed has finished in every cell yet")
+        head = f"Seeds finished in every cell: {_seed_ranges(seeds)} ({len(seeds)}).\n\n"
     cs = cells(rows)
-    text = markdown(cs)
+    text = head + markdown(cs)
     junctions = junction_markdown(junction_cells(rows))
     if junctions:
         text += "\n" + junctions
