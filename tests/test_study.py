@@ -357,6 +357,28 @@ def test_complete_seeds_keeps_the_seeds_every_cell_has_finished():
     assert report.complete_seeds([row("a", 1, "missing")]) == ([], [])
 
 
+def test_the_road_table_sums_contacts_by_kind_and_takes_the_cells_extremes():
+    def row(seed, av, speed, human, ttc, lat, **contacts):
+        return {"cell": "road-aif", "scenario": "road", "controller": "aif", "seed": seed, "av": av,
+                "status": "ok", "reached": True, "time_to_goal_s": 10.0, "decision_p50_ms": 1.0,
+                "decision_p99_ms": 2.0, "episode_collisions": sum(contacts.values()), "episode_fallback_steps": 0,
+                "segments_total": 4, "segments_completed": 4, "av_speed_mps": speed, "human_speed_mps": human,
+                "min_ttc_s": ttc, "min_lateral_clearance_m": lat, "human_hard_brakes": 0,
+                **{f"contacts_{k}": contacts.get(k, 0) for k in results.CONTACT_KINDS}}
+
+    rows = [row(1, "av0", 12.0, 10.0, 3.0, 1.0, vehicle=2), row(1, "av1", 14.0, None, None, 0.5, boundary=1),
+            row(2, "av0", 13.0, 12.0, 1.0, 2.0)]
+    [c] = report.cells(rows)
+    r = c["road"]
+    assert r["contacts"] == {"vehicle": 2, "av": 0, "boundary": 1} and r["contact_episodes"] == 1
+    assert (r["min_ttc_s"], r["median_min_ttc_s"]) == (1.0, 2.0)
+    assert (r["min_lateral_clearance_m"], r["median_min_lateral_clearance_m"]) == (0.5, 1.0)
+    assert r["av_speed_mps"] == 13.0 and r["human_speed_mps"] == 11.0
+    assert math.isclose(r["speed_ratio"], 25.0 / 22.0)  # only the AV runs with a human on their stretch
+    assert "| road-aif | 3 (1) vehicle 2, boundary 1 | 100 % | 13.0 / 11.0 | 1.14 | 0.00 | 1.00 (2.00) " \
+           "| 0.50 (1.00) |" in report.markdown([c])
+
+
 def test_a_report_of_a_folder_without_a_study_is_a_user_error(tmp_path):
     with pytest.raises(UserError, match="not a study folder"):
         report.main(tmp_path)

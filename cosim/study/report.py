@@ -37,6 +37,11 @@ def _med(xs: list) -> float | None:
     return float(median(xs)) if xs else None
 
 
+def _min(xs: list) -> float | None:
+    xs = [x for x in xs if x is not None]
+    return min(xs) if xs else None
+
+
 def _mean(xs: list) -> float | None:
     xs = [x for x in xs if x is not None]
     return sum(xs) / len(xs) if xs else None
@@ -92,6 +97,13 @@ def cells(rows: list[dict]) -> list[dict]:
                                                   for e in by_ep.values()]),
                 "median_min_ttc_s": _med([r.get("min_ttc_s") for r in road]),
                 "median_min_lateral_clearance_m": _med([r.get("min_lateral_clearance_m") for r in road]),
+                "min_ttc_s": _min([r.get("min_ttc_s") for r in road]),
+                "min_lateral_clearance_m": _min([r.get("min_lateral_clearance_m") for r in road]),
+                "av_speed_mps": _mean([r.get("av_speed_mps") for r in road]),
+                "human_speed_mps": _mean([r.get("human_speed_mps") for r in road]),
+                "contacts": {k: sum(r.get(f"contacts_{k}") or 0 for r in road) for k in results.CONTACT_KINDS},
+                "contact_episodes": len({r["seed"] for r in road
+                                         if any(r.get(f"contacts_{k}") for k in results.CONTACT_KINDS)}),
             },
         })
     return out
@@ -237,6 +249,12 @@ def _pct(k: int, n: int) -> str:
     return "—" if n == 0 else f"{100 * k / n:.0f} %"
 
 
+def _contacts(road: dict) -> str:
+    """``3 (2) vehicle 2, boundary 1``: the AVs' contacts, the episodes with one, the kinds that occurred."""
+    kinds = ", ".join(f"{k} {n}" for k, n in road["contacts"].items() if n)
+    return f"{sum(road['contacts'].values())} ({road['contact_episodes']})" + (f" {kinds}" if kinds else "")
+
+
 def markdown(cs: list[dict]) -> str:
     """The report: one table of every cell, and one of the road metrics for cells on roads."""
     lines = ["| cell | episodes | failed | success per AV [95 % CI] | collision episodes | all AVs at goal "
@@ -253,13 +271,17 @@ def markdown(cs: list[dict]) -> str:
                      f"| {lat} | {c['fallback_steps']} |")
     road = [c for c in cs if c["road"]]
     if road:
-        lines += ["", "| cell | all segments | AV / human speed | human hard brakes per episode | median min TTC [s] "
-                  "| median min lateral clearance [m] |", "| --- | --- | --- | --- | --- | --- |"]
+        lines += ["", "| cell | AV contacts (episodes) | all segments | AV / human speed [m/s] | ratio "
+                  "| human hard brakes per episode | min TTC [s] (median) | min lateral clearance [m] (median) |",
+                  "| --- | --- | --- | --- | --- | --- | --- | --- |"]
         for c in road:
             r = c["road"]
-            lines.append(f"| {c['cell']} | {100 * r['all_segments_share']:.0f} % | {_f(r['speed_ratio'], '{:.2f}')} "
-                         f"| {_f(r['hard_brakes_per_episode'], '{:.2f}')} | {_f(r['median_min_ttc_s'], '{:.2f}')} "
-                         f"| {_f(r['median_min_lateral_clearance_m'], '{:.2f}')} |")
+            lines.append(f"| {c['cell']} | {_contacts(r)} | {100 * r['all_segments_share']:.0f} % "
+                         f"| {_f(r['av_speed_mps'])} / {_f(r['human_speed_mps'])} | {_f(r['speed_ratio'], '{:.2f}')} "
+                         f"| {_f(r['hard_brakes_per_episode'], '{:.2f}')} "
+                         f"| {_f(r['min_ttc_s'], '{:.2f}')} ({_f(r['median_min_ttc_s'], '{:.2f}')}) "
+                         f"| {_f(r['min_lateral_clearance_m'], '{:.2f}')} "
+                         f"({_f(r['median_min_lateral_clearance_m'], '{:.2f}')}) |")
     return "\n".join(lines) + "\n"
 
 
