@@ -131,6 +131,8 @@ class SpotBehaviour:
         self._pref_unstuck = dataclasses.replace(cfg.pref, other_growth=0.0)
         self._fresh = True
         self._turning_in = False
+        self._back = False
+        self._arc: tuple[np.ndarray, np.ndarray, float, float] | None = None
 
     @property
     def target(self) -> str:
@@ -145,6 +147,7 @@ class SpotBehaviour:
         """Back to ``SPOT`` and ``GROWING``, nothing dwelt."""
         self._near_still.reset()
         self._staging = None
+        self._arc = None
         self._still.reset()
         self._unstuck_until = -math.inf
         self._fresh = True
@@ -162,7 +165,10 @@ class SpotBehaviour:
         """
         pref = self.preference(ego, obs)
         sub = self.subgoal(ego, goal, obs, steer_gain)
-        if sub is not goal and not self._turning_in:
+        # at a turn-in pose its error along the aisle counts as much as across it: the turn carries it into
+        # the spot, across the axis
+        at_pose = self._turning_in and math.hypot(ego[0] - sub[0], ego[1] - sub[1]) <= self.cfg.reentry_reached[0]
+        if sub is not goal and (not self._turning_in or at_pose):
             pref = dataclasses.replace(pref, lateral=self.cfg.reentry_lateral)
         return sub, pref
 
@@ -193,21 +199,33 @@ class SpotBehaviour:
         if not c.reentry or obs.goal_kind != "spot":
             return goal
         t = float(obs.t)
+        v = obs.vehicle
+        place = spot_place(obs)
+        lock = min(float(steer_gain), 1.0) * v.max_steer
+        d = Distances.of(c, place, v.length, v.width, turning_radius(lock, v), slip_angle(lock))
         if self._staging is not None:
             stage, until = self._staging
             # a turn-in pose faces along the aisle the way the AV drives: reached only that way round
             way = "forward" if self._turning_in else obs.place.direction
             reached = in_spot(ego, stage, c.reentry_reached[0], c.reentry_reached[1], np.inf, way)
-            if reached and not self._turning_in:  # on the axis: lined up for the straight entry as well
-                reached = self.lined_up(ego, stage, spot_place(obs).width, obs.vehicle.length, obs.vehicle.width,
-                                        way)
+            if reached and self._turning_in:  # the full-lock turn from where the AV stops ends lined up
+                end = self.turn_end(ego, goal, d, self._back, v.max_accel)
+                # within a share of the spot's slack: the rest for the turn's own error
+                narrow = place.width - (1.0 - c.turn_in_slack) * max(place.width - v.width, 0.0)
+                reached = self.lined_up(end, goal, narrow, v.length, v.width, "reverse" if self._back else "forward")
+            elif reached:  # on the axis: lined up for the straight entry as well
+                reached = self.lined_up(ego, stage, place.width, v.length, v.width, way)
             if t < until and not reached:
-                return stage
+                return stage if self._arc is None else self._along_arc(ego, *self._arc)
             self._staging = None
+            self._arc = None
             self.events.append({"kind": "reentry_end", "step": obs.step, "reached": t < until})
-        v = obs.vehicle
-        lock = min(float(steer_gain), 1.0) * v.max_steer
-        d = Distances.of(c, spot_place(obs), v.length, v.width, turning_radius(lock, v), slip_angle(lock))
+            if self._turning_in and t < until:  # the turn next: along it to where it ends, on the axis
+                self._turning_in = False
+                end = self.turn_end_pose(goal, d, self._back)
+                self._arc = self.arc_of(stage, goal, d, self._back, max(c.primitive_speeds) * c.horizon_s / 2)
+                self._stage(end, t, obs.step, ego, goal, "turn")
+                return self._along_arc(ego, *self._arc)
         ahead, side, _ = enu_to_lot(tuple(goal), ego[0], ego[1], ego[4])  # the AV's centre in the spot's frame
         in_row = d.approach_row > 0 and (ahead > -d.approach_row and abs(side) > d.approach_lateral
                                          or ahead < -d.approach_row - d.approach_aisle)
@@ -241,14 +259,62 @@ class SpotBehaviour:
         if self._turning_in:
             back = direction == "reverse" or direction == "either" and (not front or self.backs_in(ego, goal, d,
                                                                                                    v.max_accel))
+            self._back = back
             stage = self.turn_in(ego, goal, d, back)
         else:
             stage = goal - np.array([d.reentry_distance * np.cos(goal[2]), d.reentry_distance * np.sin(goal[2]),
                                      0.0])
-        self._staging = (stage, t + c.reentry_timeout)
-        self.events.append({"kind": "reentry_start", "step": obs.step, "staging": stage.round(3).tolist(),
+        return self._stage(stage, t, obs.step, ego, goal, cause)
+
+    def _stage(self, stage: np.ndarray, t: float, step: int, ego: np.ndarray, goal: np.ndarray,
+               cause: str) -> np.ndarray:
+        """Head for ``stage`` from time ``t`` [s] until reached or ``reentry_timeout``: a ``reentry_start`` event."""
+        self._staging = (stage, t + self.cfg.reentry_timeout)
+        dist = float(np.hypot(ego[0] - goal[0], ego[1] - goal[1]))
+        self.events.append({"kind": "reentry_start", "step": step, "staging": stage.round(3).tolist(),
                             "position_error_m": round(dist, 3), "cause": cause})
         return stage
+
+    @classmethod
+    def arc_of(cls, pose: np.ndarray, goal: np.ndarray, d: Distances, back: bool,
+               ahead: float) -> tuple[np.ndarray, np.ndarray, float, float]:
+        """The full-lock quarter turn from the turn-in ``pose`` onto the axis: centre, start, angle, look-ahead.
+
+        ``(centre [2], pose [3], turn [rad], ahead / R [rad])``: the pose turned about the centre by
+        ``θ ∈ [0, turn]`` is the AV on the turn (:meth:`turn_end`); ``ahead`` [m] of arc ahead of the AV is
+        where it heads (:meth:`_along_arc`).
+        """
+        start = np.array([pose[0], pose[1], 0.0, 0.0, pose[2]])
+        end = cls.turn_end(start, goal, d, back, 1.0)
+        h, r = float(pose[2]), d.turn_radius
+        turn = math.remainder(float(end[4]) - h, math.tau)
+        left = (turn > 0) != back
+        beta = d.turn_slip if left else -d.turn_slip
+        side = 1.0 if left else -1.0
+        centre = np.array([pose[0] + r * math.cos(h + beta + side * math.pi / 2),
+                           pose[1] + r * math.sin(h + beta + side * math.pi / 2)])
+        return centre, np.asarray(pose, dtype=float), turn, ahead / r
+
+    @staticmethod
+    def _along_arc(ego: np.ndarray, centre: np.ndarray, pose: np.ndarray, turn: float, ahead: float) -> np.ndarray:
+        """The pose on the turn ``ahead`` [rad] beyond the AV's own angle about its centre (at most its end)."""
+        p0, e = pose[:2] - centre, ego[:2] - centre
+        done = math.atan2(p0[0] * e[1] - p0[1] * e[0], p0[0] * e[0] + p0[1] * e[1])
+        th = math.copysign(min(max(done * math.copysign(1.0, turn), 0.0) + ahead, abs(turn)), turn)
+        c, s = math.cos(th), math.sin(th)
+        return np.array([centre[0] + c * p0[0] - s * p0[1], centre[1] + s * p0[0] + c * p0[1],
+                         math.remainder(float(pose[2]) + th, math.tau)])
+
+    @classmethod
+    def turn_end_pose(cls, goal: np.ndarray, d: Distances, back: bool) -> np.ndarray:
+        """Where the full-lock quarter turn from the turn-in pose ends: on the spot's axis, ``goal``'s heading.
+
+        Nose-in ``d.turn_in − b`` out of the mouth, back-in ``d.back_in − a`` (:meth:`turn_in`); a staging
+        pose on the axis like the straight one, so reached only lined up with the spot (:meth:`lined_up`).
+        """
+        a, b = cls._turn(d)
+        out = d.approach_row + (d.back_in - a if back else d.turn_in - b)
+        return np.asarray(goal, dtype=float) - np.array([out * math.cos(goal[2]), out * math.sin(goal[2]), 0.0])
 
     @staticmethod
     def lined_up(ego: np.ndarray, stage: np.ndarray, spot_width: float, length: float, width: float,
@@ -272,6 +338,32 @@ class SpotBehaviour:
         if abs(off) >= math.pi / 2:
             return False
         return abs(y) + length / 2 * abs(math.sin(off)) + width / 2 * math.cos(off) <= spot_width / 2 + 1e-9
+
+    @staticmethod
+    def turn_end(ego: np.ndarray, goal: np.ndarray, d: Distances, back: bool, max_accel: float) -> np.ndarray:
+        """Where a full-lock turn onto the spot's axis, from where the AV stops, ends: a state at rest ``[5]``.
+
+        The AV brakes at ``max_accel`` [m/s²] from its speed along its heading, then turns at full lock
+        forward (``back`` False: to face the spot, ``goal[2]``) or in reverse (to face the aisle) until its
+        heading is the axis'. Its centre drives a circle of ``d.turn_radius`` about a point ``R cos β`` aside
+        and ``R sin β`` behind it (:meth:`turn_in`): an error along the aisle at the start ends as an offset
+        across the axis, one for one, and a heading error shortens or lengthens the turn.
+        """
+        v = speed_one(ego)
+        h = float(ego[4])
+        s = v * abs(v) / (2 * max(max_accel, 1e-6))
+        x, y = float(ego[0]) + s * math.cos(h), float(ego[1]) + s * math.sin(h)
+        target = float(goal[2]) + (math.pi if back else 0.0)
+        turn = math.remainder(target - h, math.tau)
+        r = d.turn_radius
+        if not math.isfinite(r):
+            return np.array([x, y, 0.0, 0.0, target])
+        left = (turn > 0) != back  # steering left turns the heading up forward, down in reverse
+        beta = d.turn_slip if left else -d.turn_slip
+        side = 1.0 if left else -1.0
+        cx, cy = x + r * math.cos(h + beta + side * math.pi / 2), y + r * math.sin(h + beta + side * math.pi / 2)
+        c, sn = math.cos(turn), math.sin(turn)
+        return np.array([cx + c * (x - cx) - sn * (y - cy), cy + sn * (x - cx) + c * (y - cy), 0.0, 0.0, target])
 
     @staticmethod
     def _aisle_way(ego: np.ndarray, goal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -4,7 +4,8 @@ One decision's candidates, in the row blocks of :class:`Blocks`: ``n_prior`` seq
 predictor's action distribution ``p(a | S; φ)``, re-queried along each rollout every ``requery`` planning
 steps (batched over the block); the previous plan; a hard stop; ``n_local`` AR(1) perturbations of the plan
 (:mod:`controllers.planning`); held full-lock/straight creeping manoeuvres, one way or two-phase, so that
-multi-point turns can start; on a road segment, closed-loop cruise candidates (pure pursuit of a lateral
+multi-point turns can start, and toward a spot turn-and-straighten and go-and-stop ones (a lock, then
+straight on; a speed, then at rest); on a road segment, closed-loop cruise candidates (pure pursuit of a lateral
 offset at a target speed). Every candidate is rolled out with the AV's parameters and the VFE monitor's
 action gains through :func:`cosim.core.dynamics.compiled`'s kernel, kept as ``(x, y, v, h)``.
 """
@@ -108,7 +109,11 @@ def generate(ego: np.ndarray, goal: np.ndarray, scene: Scene, p: VehicleParams, 
     speeds = cfg.primitive_speeds
     if cfg.invert_gains and gains[1] < 1.0:  # a wider turning circle: as far round in the horizon, faster
         speeds = tuple(min(v * turn_radius_ratio(float(gains[1]), p.max_steer), p.max_speed) for v in speeds)
-    prims = _primitives(p.max_steer, T, speeds, cfg.two_phase)  # [M, T, 2]: target speed, steer
+    switch = straighten_steps(cfg, T) if scene.spot else ()
+    locks = cfg.straighten_locks if switch else ()
+    prims = _primitives(p.max_steer, T, speeds, cfg.two_phase, locks, switch, bool(switch))  # [M, T, 2]
+    if switch:  # and a lock held until the heading is the goal's axis, then straight on
+        prims = np.concatenate([prims, aligned_turns(ego, scene, p, float(gains[1]), speeds, locks, T, dt)])
     cruise = _cruise_targets(ego, scene, p, cfg) if scene.walls is not None else np.zeros((0, 2))
     blk = Blocks.of(K, L, len(prims), len(cruise))
     B, P0, C0 = blk.total, blk.manoeuvres.start, blk.cruise.start
@@ -333,14 +338,70 @@ def _clip(a, low, high):  # pragma: no cover
     return a if a < high else high
 
 
+def straighten_steps(cfg: AIFConfig, T: int) -> tuple[int, ...]:
+    """The planning steps at which the turn-and-straighten manoeuvres straighten (``AIFConfig.straighten_at``).
+
+    Each fraction of the horizon's ``T`` steps, rounded, within ``1 .. T - 1`` (a turn, then a straight);
+    none where the horizon has fewer than 2 steps.
+    """
+    if T < 2:
+        return ()
+    return tuple(sorted({min(T - 1, max(1, round(f * T))) for f in cfg.straighten_at}))
+
+
+def aligned_turns(ego: np.ndarray, scene: Scene, p: VehicleParams, steer_gain: float, speeds: tuple[float, ...],
+                  locks: tuple[float, ...], T: int, dt: float) -> np.ndarray:
+    """Turn-and-straighten manoeuvres that straighten on the goal's axis: ``[N, T, 2]`` as :func:`_primitives`.
+
+    Per speed, direction and lock either way, the heading the held lock reaches after each planning step
+    (the centre turns ``v sin β / (L/2)`` [rad/s] at the plant's slip angle β, the speed tracking its
+    target over ``τ = max(dt, 0.5)`` from the AV's speed as :func:`_rollout` does); where it crosses the
+    goal's axis (either way round unless the goal is directed) within the horizon, straight on from the
+    step that ends nearest it. The switch follows from the AV's turning circle and the goal, not from a
+    fixed time.
+    """
+    gh = float(scene.goal[2])
+    period = 2 * math.pi if scene.directed else math.pi
+    v0, h0 = speed_one(ego), float(ego[4])
+    tau = max(dt, 0.5)
+    out = []
+    for d in (s * v for v in speeds for s in (1.0, -1.0)):
+        for k in (sign * lock for lock in locks for sign in (1.0, -1.0)):
+            sin_b = math.sin(slip_angle(min(abs(k) * steer_gain, 1.0) * p.max_steer)) * math.copysign(1.0, k)
+            v, h = v0, h0
+            e_prev = math.remainder(h - gh, period)
+            for t in range(T):
+                a = min(max((d - v) / tau, -p.max_accel), p.max_accel)
+                vm = v + 0.5 * a * dt
+                v = min(max(v + a * dt, -p.max_reverse_speed), p.max_speed)
+                h += vm * dt * sin_b / (p.wheelbase / 2)
+                e = math.remainder(h - gh, period)
+                if t > 0 and e * e_prev <= 0 and abs(e - e_prev) < period / 2:  # crossed the axis, not wrapped
+                    ts = t + 1 if abs(e) <= abs(e_prev) else t
+                    if 1 <= ts <= T - 1:
+                        seq = np.zeros((T, 2))
+                        seq[:, 0] = d
+                        seq[:ts, 1] = k * p.max_steer
+                        out.append(seq)
+                    break
+                e_prev = e
+    return np.array(out).reshape(-1, T, 2)
+
+
 @functools.lru_cache(maxsize=8)
-def _primitives(max_steer: float, T: int, speeds: tuple[float, ...], two_phase: bool) -> np.ndarray:
+def _primitives(max_steer: float, T: int, speeds: tuple[float, ...], two_phase: bool,
+                locks: tuple[float, ...] = (), switch: tuple[int, ...] = (), stops: bool = False) -> np.ndarray:
     """Manoeuvres ``[M, T, 2]`` as (target speed [m/s], steer [rad]) per planning step.
 
     Per speed ``v``: forward or backward at ``v`` with full lock either way or straight (6), and, with
     ``two_phase``, the same for the first half of the horizon followed by the other direction with any
     of the three steerings (18 more): the start of a multi-point turn or of pulling out and re-entering a spot, which
-    random samples rarely find. Their throttle tracks the target speed inside the rollout.
+    random samples rarely find. Then, per speed, direction, lock ``k`` of ``locks`` either way and step ``s``
+    of ``switch``: ``k · max_steer`` for ``s`` steps, then straight on in the same direction (turn and
+    straighten, ``2 · len(locks) · len(switch)`` per speed and direction): the end of a turn into a space,
+    which a held lock overshoots and a straight one never turns; with ``stops``, straight at the speed for
+    ``s`` steps, then at rest (go and stop, ``len(switch)`` more): the last creep onto a pose, which a held
+    speed overshoots. Their throttle tracks the target speed inside the rollout.
     """
     out = []
     for d in (s * v for v in speeds for s in (1.0, -1.0)):
@@ -352,4 +413,15 @@ def _primitives(max_steer: float, T: int, speeds: tuple[float, ...], two_phase: 
                     seq[: T // 2] = (d, k1 * max_steer)
                     seq[T // 2:] = (-d, k2 * max_steer)
                     out.append(seq)
+    for d in (s * v for v in speeds for s in (1.0, -1.0)):
+        for k in (sign * lock for lock in locks for sign in (1.0, -1.0)):
+            for ts in switch:
+                seq = np.zeros((T, 2))
+                seq[:, 0] = d
+                seq[:ts, 1] = k * max_steer
+                out.append(seq)
+        for ts in switch if stops else ():
+            seq = np.zeros((T, 2))
+            seq[:ts, 0] = d
+            out.append(seq)
     return np.array(out)

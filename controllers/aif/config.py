@@ -36,6 +36,13 @@ class AIFConfig:
     """Target speeds of the manoeuvre candidates [m/s] (slow ones to creep the last metre)."""
     two_phase: bool = True
     """Add the two-phase manoeuvres (one direction, then the other) to the candidates."""
+    straighten_locks: tuple[float, ...] = (1.0,)
+    """Spots only: the turn-and-straighten manoeuvres' steering, as fractions of full lock, either way [-]:
+    the lock held, then straight on in the same direction (:func:`~controllers.aif.candidates._primitives`),
+    the way every turn into a space ends. Empty: none."""
+    straighten_at: tuple[float, ...] = (0.125, 0.25, 0.5, 0.75)
+    """Spots only: when the turn-and-straighten manoeuvres straighten, as fractions of ``horizon_s`` [-]
+    (at 4 s: after 1, 2 and 3 s), rounded to a planning step: the turn's end anywhere in the horizon."""
     selection: Literal["argmin", "sample", "average"] = "argmin"
     """argmin G, a sample of q(π), or the q(π)-weighted mean sequence."""
     cruise_fractions: tuple[float, ...] = (1.0, 0.75, 0.5, 0.25)
@@ -106,6 +113,11 @@ class AIFConfig:
     ``reverse`` backs in from a pose past the spot's axis, ``either`` backs in unless the AV stops short of
     the front-in pose (:meth:`~controllers.aif.behaviour.SpotBehaviour.backs_in`); only where the turn ends
     out of the mouth."""
+    turn_in_slack: float = 0.5
+    """A turn-in pose counts as reached where the full-lock turn from where the AV stops
+    (:meth:`~controllers.aif.behaviour.SpotBehaviour.turn_end`) ends lined up with the spot within this share
+    of its slack (spot width less the AV's) [-]: an error along the aisle at the start ends as an offset
+    across the axis one for one; the rest of the slack is for the turn's own error."""
     reentry_lateral: float = 1.0
     """``PreferenceConfig.lateral`` while heading for a staging pose [-]: a plain distance. The spot's funnel
     (``lateral`` = 3) lines a car up with the space's sides; a staging pose is out in the aisle, and with the
