@@ -45,7 +45,10 @@ def test_predictor_is_queried_a_bounded_number_of_times():
     c.act(obs)
     assert pred.calls == 4  # ⌈T / requery⌉ batched calls, not one per candidate or per step
     n_prims = 2 * 2 * 3 * (1 + 3)  # 2 speeds × 2 directions × 3 steerings × (held + 3 two-phase)
-    assert c.last is not None and c.last.G.shape == (48 + 40 + 2 + n_prims,)
+    # toward a spot: full lock either way then straight, and a creep then at rest, at 4 switch steps (a turn
+    # that straightens on the axis does not fit the horizon from 90° off it)
+    n_spot = 2 * 2 * (2 + 1) * 4
+    assert c.last is not None and c.last.G.shape == (48 + 40 + 2 + n_prims + n_spot,)
 
 
 def test_avoids_a_car_close_ahead():

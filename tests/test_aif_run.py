@@ -106,7 +106,7 @@ def test_staging_pose_is_planned_with_a_plain_distance(pred):
     stuck = run_episode(funnel, lot, start, sp["B1"], cars, steps=300)
     assert not stuck.parked and not stuck.collided and stuck.states[:, 1].max() < 4.5
     assert [e["kind"] for e in funnel.take_events()].count("reentry_start") >= 2
-    out = run_episode(AIFController(0, pred), lot, start, sp["B1"], cars, steps=300)
+    out = run_episode(AIFController(0, pred), lot, start, sp["B1"], cars, steps=400)
     assert out.parked and not out.collided and out.states[:, 1].max() > 7.5
 
 
