@@ -8,7 +8,9 @@ independent states:
   spot's row off to the side or in the opposite row (cause ``row``), is askew to its spot in a narrow
   aisle at its first decision (``turn_in``), or has got nowhere near the spot (``near``) or anywhere else (``far``)
   for a while; it leaves it when the pose is reached (on the axis: lined up with the spot,
-  :meth:`SpotBehaviour.lined_up`) or after a timeout. A pull-out-and-re-enter is longer than the planning
+  :meth:`SpotBehaviour.lined_up`; a turn-in pose: where the full-lock turn from there ends near the axis)
+  or after a timeout. From a reached turn-in pose the AV heads along that turn to its end on the axis
+  (cause ``turn``), a staging pose as well. A pull-out-and-re-enter is longer than the planning
   horizon: the planner alone does not find it.
 - the margin: ``GROWING`` (the preference's growing margin to vehicles that may move) or ``UNSTUCK`` (without
   it, for a while, once the AV has got nowhere for long enough; staggered by id so that one AV moves first):
