@@ -69,12 +69,11 @@ def test_a_plan_that_holds_short_of_the_conflict_is_no_conflict():
 
 def test_time_along_a_track():
     tr = Track(np.array([0.0, 1.0, 3.0]), np.array([[0.0, 0.0], [2.0, 0.0], [4.0, 0.0]]), 4.5, 1.8, True)
-    cum = np.array([0.0, 2.0, 4.0])
-    assert tr.time_at(1.0, cum) == 0.5 and tr.time_at(3.0, cum) == 2.0
-    assert tr.time_at(-1.0, cum) == -0.5  # behind: the first piece runs on backwards
-    assert tr.time_at(5.0, cum) == math.inf  # a plan holds its last point
+    assert tr.time_at(1.0) == 0.5 and tr.time_at(3.0) == 2.0
+    assert tr.time_at(-1.0) == -0.5  # behind: the first piece runs on backwards
+    assert tr.time_at(5.0) == math.inf  # a plan holds its last point
     ray = Track.ray(0.0, 0.0, 2.0, 0.0, 4.5, 1.8)
-    assert math.isclose(ray.time_at(20.0, np.array([0.0, 16.0])), 10.0)
+    assert math.isclose(ray.time_at(20.0), 10.0)
 
 
 def test_tracks_of_orders_avs_by_id_and_leaves_out_what_does_not_move():
@@ -179,10 +178,9 @@ def test_a_car_that_brakes_to_stop_short_of_the_conflict_is_no_conflict():
 
 def test_a_braking_ray_stops_where_its_speed_runs_out():
     ray = Track.ray(0.0, 0.0, 10.0, 0.0, 4.5, 1.8, decel=4.0)
-    cum = np.array([0.0, 80.0])
-    assert ray.time_at(8.0, cum) == pytest.approx(1.0)  # 10 t - 2 t² = 8 m after 1 s
-    assert ray.time_at(12.6, cum) == math.inf  # it stops after 12.5 m
-    assert ray.time_at(-2.0, cum) == pytest.approx(-0.2)  # behind it: its tail at the speed now
+    assert ray.time_at(8.0) == pytest.approx(1.0)  # 10 t - 2 t² = 8 m after 1 s
+    assert ray.time_at(12.6) == math.inf  # it stops after 12.5 m
+    assert ray.time_at(-2.0) == pytest.approx(-0.2)  # behind it: its tail at the speed now
 
 
 def _obs(others, av="av0"):

@@ -25,7 +25,7 @@ other's way.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -79,6 +79,21 @@ class Track:
     """A ray's vehicle brakes at this deceleration [m/s²] (0: it does not brake, :data:`SLOWING_DECEL`): it
     keeps braking along its ray, stops after ``v² / (2 decel)``, and is not expected to speed up
     (:func:`soonest`)."""
+    cum: np.ndarray = field(init=False, repr=False, compare=False)
+    """Cumulative lengths [m] along ``xy``, the first 0."""
+    pieces: list[tuple[int, float, float, float, float, float]] = field(init=False, repr=False, compare=False)
+    """The track's non-empty pieces (:func:`_pieces`)."""
+    speed: float = field(init=False, repr=False, compare=False)
+    """Speed [m/s] along the first piece: the vehicle's speed now."""
+
+    def __post_init__(self) -> None:
+        """Measure the pieces once: their lengths, cumulative lengths and the speed along the first."""
+        d = np.diff(self.xy, axis=0)
+        n = np.hypot(d[:, 0], d[:, 1])
+        cum = np.concatenate([[0.0], np.cumsum(n)])
+        object.__setattr__(self, "cum", cum)
+        object.__setattr__(self, "pieces", _pieces(self.xy, d, n))
+        object.__setattr__(self, "speed", float(cum[1] / self.t[1]) if len(cum) > 1 and self.t[1] > 0 else 0.0)
 
     @classmethod
     def ray(cls, x: float, y: float, vx: float, vy: float, length: float, width: float,
@@ -87,20 +102,18 @@ class Track:
         return cls(np.array([0.0, LOOK_AHEAD]), np.array([[x, y], [x + vx * LOOK_AHEAD, y + vy * LOOK_AHEAD]]),
                    length, width, False, first, decel)
 
-    def time_at(self, s: float, cum: np.ndarray) -> float:
-        """Time [s] at which the centre is ``s`` [m] along the track (``cum`` its cumulative lengths).
+    def time_at(self, s: float) -> float:
+        """Time [s] at which the centre is ``s`` [m] along the track.
 
         A braking ray's vehicle never gets past where it stops (``inf``); behind its first point it runs
         on backwards at its speed now (its tail).
         """
-        t = self.t
-        if self.decel > 0.0 and s > cum[0]:
-            v = (cum[1] - cum[0]) / (t[1] - t[0])
-            disc = v * v - 2.0 * self.decel * (s - cum[0])
-            return t[0] + (v - math.sqrt(disc)) / self.decel if disc >= 0.0 else math.inf
-        if s <= cum[0]:
-            v = (cum[1] - cum[0]) / (t[1] - t[0])
-            return t[0] + (s - cum[0]) / v if v > 1e-9 else -math.inf
+        t, cum, v = self.t, self.cum, self.speed
+        if self.decel > 0.0 and s > 0.0:
+            disc = v * v - 2.0 * self.decel * s
+            return (v - math.sqrt(disc)) / self.decel if disc >= 0.0 else math.inf
+        if s <= 0.0:
+            return s / v if v > 1e-9 else -math.inf
         if s >= cum[-1]:
             if self.held:
                 return math.inf
@@ -137,20 +150,27 @@ _COS_CROSSING = (math.cos(CROSSING[1]), math.cos(CROSSING[0]))
 """The cosines of :data:`CROSSING`'s bounds: a crossing's cosine lies strictly between them."""
 
 
-def _pieces(pts: list[tuple[float, float]] | np.ndarray) -> list[tuple[int, float, float, float, float, float]]:
-    """The non-empty pieces of a polyline: ``(index, x, y, dx, dy, length)`` [m]."""
+def _pieces(pts: list[tuple[float, float]] | np.ndarray, d: np.ndarray | None = None,
+            n: np.ndarray | None = None) -> list[tuple[int, float, float, float, float, float]]:
+    """The non-empty pieces of a polyline: ``(index, x, y, dx, dy, length)`` [m].
+
+    ``d`` ``[m-1, 2]`` and ``n`` ``[m-1]`` the pieces' vectors and lengths when already measured.
+    """
     out = []
     for k in range(len(pts) - 1):
         (ax, ay), (bx, by) = pts[k], pts[k + 1]
-        dx, dy = float(bx) - float(ax), float(by) - float(ay)
-        n = math.hypot(dx, dy)
-        if n >= 1e-9:
-            out.append((k, float(ax), float(ay), dx, dy, n))
+        if d is None or n is None:
+            dx, dy = float(bx) - float(ax), float(by) - float(ay)
+            length = math.hypot(dx, dy)
+        else:
+            dx, dy, length = float(d[k, 0]), float(d[k, 1]), float(n[k])
+        if length >= 1e-9:
+            out.append((k, float(ax), float(ay), dx, dy, length))
     return out
 
 
-def _crossing(path: list[tuple[int, float, float, float, float, float]], tr: Track,
-              cum: np.ndarray) -> tuple[float, float, float] | None:
+def _crossing(path: list[tuple[int, float, float, float, float, float]],
+              tr: Track) -> tuple[float, float, float] | None:
     """The first crossing of ``tr`` with the AV's ``path`` (its :func:`_pieces`): ``(s_av, s_other, sin)``.
 
     ``s_av`` [m] along the path, ``s_other`` [m] along the track (negative: behind its first point), ``sin``
@@ -158,7 +178,7 @@ def _crossing(path: list[tuple[int, float, float, float, float, float]], tr: Tra
     crosses.
     """
     last = len(tr.t) - 2
-    track = _pieces(tr.xy)
+    track, cum = tr.pieces, tr.cum
     s0 = 0.0
     for _, ax, ay, ex, ey, seg in path:
         for k, px, py, dx, dy, piece in track:
@@ -229,16 +249,14 @@ def must_yield(ego: np.ndarray, goal: np.ndarray, tracks: list[Track], p: Vehicl
     path = _pieces(path_of(x, y, float(ego[4]), goal, brake + p.length))
     best = None
     for j, tr in enumerate(tracks):
-        cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(tr.xy, axis=0).T))])
-        c = _crossing(path, tr, cum)
+        c = _crossing(path, tr)
         if c is None:
             continue
         s_av, s_o, sin_c = c  # a shallow crossing takes longer to clear
-        speed_now = float(cum[1] / tr.t[1]) if len(cum) > 1 and tr.t[1] > 0 else 0.0  # along its first piece
         clr_o = clear_of(sin_c, p.width / 2 + MARGIN, tr.length, tr.width)
-        o_in, o_out = tr.time_at(s_o - clr_o, cum), tr.time_at(s_o + clr_o, cum)
+        o_in, o_out = tr.time_at(s_o - clr_o), tr.time_at(s_o + clr_o)
         if not tr.held and tr.decel <= 0.0:  # a ray: the vehicle may speed up (one that starts is early on it)
-            o_in = min(o_in, soonest(s_o - clr_o, speed_now, p))
+            o_in = min(o_in, soonest(s_o - clr_o, tr.speed, p))
         if o_out < 0 or o_in > LOOK_AHEAD:
             continue
         # the AV's centre this far before the conflict keeps its footprint out of the other's swept band,
@@ -247,7 +265,7 @@ def must_yield(ego: np.ndarray, goal: np.ndarray, tracks: list[Track], p: Vehicl
         if s_av - clr_av < brake:  # cannot stop before it any more: committed
             continue
         if not tr.first:  # it waits for this AV unless it can no longer stop before the conflict
-            if s_o - clr_o >= speed_now * speed_now / (2 * p.max_accel):
+            if s_o - clr_o >= tr.speed * tr.speed / (2 * p.max_accel):
                 continue
         av_in = _time_to(s_av - clr_av, v, p.max_accel, p.max_speed)
         av_out = _time_to(s_av + clr_av, v, p.max_accel, p.max_speed)
