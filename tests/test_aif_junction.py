@@ -12,7 +12,15 @@ import sys
 import numpy as np
 import pytest
 
-from controllers.aif.junction import SLOWING_DECEL, Track, must_yield, path_of, tracks_of
+from controllers.aif.junction import (
+    SLOWING_DECEL,
+    SLOWING_WINDOW,
+    Slowing,
+    Track,
+    must_yield,
+    path_of,
+    tracks_of,
+)
 from cosim.core.bus import SCHEMA_VERSION, Observation, Vehicle, VehicleSpec
 from cosim.core.dynamics import VehicleParams, make_state
 
@@ -190,16 +198,50 @@ def _obs(others, av="av0"):
 
 
 def test_tracks_of_marks_the_vehicles_that_brake():
-    """Braking is a loss of speed faster than SLOWING_DECEL over the step: a car lifting off the throttle
-    (0.3 m/s²) keeps a constant-velocity ray, one braking at 10 m/s² brakes on it."""
+    """A vehicle losing speed faster than SLOWING_DECEL brakes on its ray; one lifting off the throttle keeps
+    a constant-velocity ray."""
     others = (Vehicle("h1", "human", -20.0, 3.0, 3.0, 0.0, 0.0, 4.5, 1.8),
               Vehicle("h2", "human", 20.0, -3.0, -3.0, 0.0, math.pi, 4.5, 1.8),
               Vehicle("h3", "human", 20.0, 3.0, -3.0, 0.0, math.pi, 4.5, 1.8))
-    obs = _obs(others)
-    coast = 3.0 + 0.6 * SLOWING_DECEL * obs.dt
-    tr = tracks_of(obs, {"h1": 4.0, "h2": 2.0, "h3": coast})
-    assert [t.decel for t in tr] == [pytest.approx(10.0), 0.0, 0.0]
-    assert [t.decel for t in tracks_of(obs)] == [0.0, 0.0, 0.0]
+    tr = tracks_of(_obs(others), {"h1": 10.0, "h2": -10.0, "h3": 0.6 * SLOWING_DECEL})
+    assert [t.decel for t in tr] == [10.0, 0.0, 0.0]
+    assert [t.decel for t in tracks_of(_obs(others))] == [0.0, 0.0, 0.0]
+
+
+def _moving(t, speeds):
+    """An observation at ``t`` [s] of cars heading east at ``speeds`` [m/s] by id."""
+    others = tuple(Vehicle(k, "human", -20.0, 3.0, v, 0.0, 0.0, 4.5, 1.8) for k, v in speeds.items())
+    return msgspec_replace(_obs(others), t=t)
+
+
+def msgspec_replace(obs, **kw):
+    import msgspec
+
+    return msgspec.structs.replace(obs, **kw)
+
+
+def test_slowing_reads_a_sustained_loss_of_speed_not_its_wavering():
+    """A car whose speed wavers by 0.13 m/s from step to step (1.3 m/s² between two 0.1 s steps) does not
+    brake; one losing 2 m/s² for a window does, at that rate; a car first seen now has no rate."""
+    slow, dt = Slowing(), 0.1
+    for k in range(12):
+        rates = slow.update(_moving(k * dt, {"waver": 10.0 - 0.13 * (k % 2), "brakes": 10.0 - 2.0 * k * dt}))
+    assert abs(rates["waver"]) <= 0.13 / SLOWING_WINDOW + 1e-9 < SLOWING_DECEL
+    assert rates["brakes"] == pytest.approx(2.0)
+    assert 1.3 > SLOWING_DECEL  # one step of wavering alone would read as braking
+    rates = slow.update(_moving(12 * dt, {"new": 5.0}))
+    assert rates == {}
+
+
+def test_a_slow_av_sees_a_conflict_past_its_exit_it_could_not_stop_short_of_after_it():
+    """The AV at 4 m/s, 10 m before its segment's exit (a junction's entry): a car crossing 7 m past the
+    exit is beyond the AV's stopping distance plus its length, but the AV's stop short of the car's band
+    lies before it: it waits now."""
+    ego = _ego(3.0, -20.0, math.pi / 2, 4.0)
+    exit_ = np.array([3.0, -10.0, math.pi / 2])
+    car = Track.ray(-20.0, -3.0, 8.0, 0.0, 4.5, 1.8)
+    assert must_yield(ego, exit_, [car], P) is not None
+    assert must_yield(ego, exit_, [Track.ray(-20.0, 12.0, 8.0, 0.0, 4.5, 1.8)], P) is None  # 22 m on: later
 
 
 def test_the_path_leaves_along_the_heading_and_arrives_along_the_goal():

@@ -17,7 +17,6 @@ Each decision:
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import numpy as np
@@ -27,7 +26,7 @@ from controllers.aif.behaviour import SpotBehaviour
 from controllers.aif.candidates import Candidates, generate
 from controllers.aif.config import AIFConfig
 from controllers.aif.efe import EFEResult, action_nll, expected_free_energy, policy_posterior
-from controllers.aif.junction import must_yield, tracks_of
+from controllers.aif.junction import Slowing, must_yield, tracks_of
 from controllers.aif.vfe import VFEMonitor
 from controllers.base import Action, Controller, ego_of, params_of
 from controllers.planning import hold
@@ -72,8 +71,8 @@ class AIFController(Controller):
         self._sent = 0
         self._waiting = False
         """Giving way to a crossing vehicle at the last decision (:mod:`controllers.aif.junction`)."""
-        self._speeds: dict[str, float] = {}
-        """The other vehicles' speeds [m/s] by id at the last gap check (who is slowing down)."""
+        self._slowing = Slowing()
+        """The other vehicles' recent speeds at the gap checks (who is slowing down)."""
 
     @property
     def events(self) -> list[dict]:
@@ -94,7 +93,7 @@ class AIFController(Controller):
         self.plan = np.zeros((self._steps.horizon * self._steps.plan_step, 2))
         self.prev_action = np.zeros(2)
         self.prev_ego = None
-        self._speeds = {}
+        self._slowing = Slowing()
         self.behaviour.reset()
 
     def act(self, obs: Observation) -> Action:
@@ -165,8 +164,7 @@ class AIFController(Controller):
 
     def _give_way(self, obs: Observation, ego: np.ndarray, p: Any) -> Action | None:
         """Braking while a crossing vehicle's gap is too short (:mod:`controllers.aif.junction`), else None."""
-        tracks = tracks_of(obs, self._speeds)
-        self._speeds = {o.id: math.hypot(o.vx, o.vy) for o in obs.others}
+        tracks = tracks_of(obs, self._slowing.update(obs))
         w = must_yield(ego, np.asarray(obs.goal, dtype=float), tracks, p, self.cfg.pref.other_growth)
         if w is None:
             self._waiting = False

@@ -1,8 +1,10 @@
 """Gap acceptance on a road: wait before the path of a crossing vehicle until its gap is long enough.
 
 The AV's path is a curve from its centre along its heading to the goal (a segment's exit) along the
-goal's heading (:func:`path_of`), continued along the goal's heading by its stopping distance plus its
-length (a segment's exit lies before the conflict it leads into). Each other vehicle moves along a
+goal's heading (:func:`path_of`), continued along the goal's heading by its stopping distance plus the
+farthest its centre keeps from a band it stops short of (:func:`reach`): a segment's exit lies before the
+conflicts it leads into, and a conflict the AV could not stop short of after the exit is one to wait for
+before it. Each other vehicle moves along a
 :class:`Track`: along its velocity (a ray: at constant velocity, or holding its deceleration while it
 brakes harder than :data:`SLOWING_DECEL`) and, for an AV that sends its intended path, along that path
 too. It crosses where its track meets a
@@ -25,6 +27,7 @@ other's way.
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -47,7 +50,12 @@ LOOK_AHEAD = 8.0
 SLOWING_DECEL = 0.5
 """Deceleration [m/s²] above which a vehicle brakes: a car that only lifts off the throttle slows by engine
 drag, rolling resistance (0.012 g ≈ 0.12 m/s²) and air drag (≈ 0.1 m/s² at 14 m/s), together about this;
-a larger drop in speed over the step is braking (to give way, to stop or to turn)."""
+a larger loss of speed over :data:`SLOWING_WINDOW` is braking (to give way, to stop or to turn)."""
+SLOWING_WINDOW = 0.5
+"""Time [s] over which a vehicle's loss of speed is measured (:class:`Slowing`): a driver's speed wavers by
+about a tenth of a metre per second from one moment to the next (SUMO's dawdling: a car's acceleration
+times its imperfection, 2.6 · 0.5 m/s², over a 0.1 s step), which over this window reads as about half
+of :data:`SLOWING_DECEL` at most, while a braking car's loss of speed is sustained."""
 PATH_PIECES = 6
 """Pieces of the AV's curve to its goal (:func:`path_of`): a quarter circle's lie within 1 % of its radius
 of the arc."""
@@ -232,6 +240,16 @@ def path_of(x: float, y: float, h: float, goal: np.ndarray, ext: float) -> list[
     return [*map(tuple, pts.tolist()), tail]
 
 
+def reach(tracks: list[Track], p: VehicleParams, spread: float) -> float:
+    """The farthest [m] the AV's centre keeps before a crossing track's line to stay out of its band.
+
+    The widest track's band, spread over :data:`LOOK_AHEAD`, crossed at :data:`CROSSING`'s shallowest angle
+    (:func:`clear_of`): past its stopping distance plus this, no crossing can stop the AV.
+    """
+    band = max(tr.width for tr in tracks) / 2 + MARGIN + spread * LOOK_AHEAD
+    return clear_of(math.sin(CROSSING[0]), band, p.length, p.width)
+
+
 def must_yield(ego: np.ndarray, goal: np.ndarray, tracks: list[Track], p: VehicleParams,
                spread: float = 0.0) -> tuple[int, float] | None:
     """The crossing vehicle the AV must wait for, as ``(index in tracks, its time to the conflict [s])``.
@@ -246,7 +264,7 @@ def must_yield(ego: np.ndarray, goal: np.ndarray, tracks: list[Track], p: Vehicl
     x, y = float(ego[0]), float(ego[1])
     v = math.hypot(float(ego[2]), float(ego[3]))
     brake = v * v / (2 * p.max_accel)
-    path = _pieces(path_of(x, y, float(ego[4]), goal, brake + p.length))
+    path = _pieces(path_of(x, y, float(ego[4]), goal, brake + reach(tracks, p, spread)))
     best = None
     for j, tr in enumerate(tracks):
         c = _crossing(path, tr)
@@ -276,12 +294,35 @@ def must_yield(ego: np.ndarray, goal: np.ndarray, tracks: list[Track], p: Vehicl
     return best
 
 
-def tracks_of(obs: Observation, speeds: dict[str, float] | None = None) -> list[Track]:
+class Slowing:
+    """Each vehicle's loss of speed per second over the last :data:`SLOWING_WINDOW` of observations."""
+
+    def __init__(self) -> None:
+        """No speeds seen yet."""
+        self._past: deque[tuple[float, dict[str, float]]] = deque()
+
+    def update(self, obs: Observation) -> dict[str, float]:
+        """Note ``obs``'s speeds; the deceleration [m/s²] by id since the oldest observation in the window.
+
+        A vehicle not seen that long ago (or the first observation) has none.
+        """
+        now = {o.id: math.hypot(o.vx, o.vy) for o in obs.others}
+        self._past.append((obs.t, now))
+        while len(self._past) > 1 and obs.t - self._past[1][0] >= SLOWING_WINDOW - 1e-9:
+            self._past.popleft()
+        t0, old = self._past[0]
+        span = obs.t - t0
+        if span <= 1e-9:
+            return {}
+        return {k: (old[k] - v) / span for k, v in now.items() if k in old}
+
+
+def tracks_of(obs: Observation, decel: dict[str, float] | None = None) -> list[Track]:
     """The tracks of every vehicle in ``obs`` that may move: a ray each while it moves, an AV's plan as well.
 
     A ray from a vehicle slower than :data:`MOVING` is left out (it gives way); a plan is kept (the AV
     means to go). AVs with a larger id than ``obs.av`` wait for this one (``Track.first`` false).
-    ``speeds`` [m/s] by id at the last observation, ``obs.dt`` before: a vehicle that lost speed faster than
+    ``decel`` [m/s²] by id (:meth:`Slowing.update`): a vehicle that loses speed faster than
     :data:`SLOWING_DECEL` brakes (``Track.decel``).
     """
     out = []
@@ -291,9 +332,8 @@ def tracks_of(obs: Observation, speeds: dict[str, float] | None = None) -> list[
         first = not (o.kind == "av" and o.id > obs.av)
         v = math.hypot(o.vx, o.vy)
         if v >= MOVING:
-            decel = (speeds.get(o.id, v) - v) / obs.dt if speeds is not None and obs.dt > 0 else 0.0
-            out.append(Track.ray(o.x, o.y, o.vx, o.vy, o.length, o.width, first,
-                                 decel if decel > SLOWING_DECEL else 0.0))
+            d = decel.get(o.id, 0.0) if decel is not None else 0.0
+            out.append(Track.ray(o.x, o.y, o.vx, o.vy, o.length, o.width, first, d if d > SLOWING_DECEL else 0.0))
         if o.plan and (pl := plan_track(o, obs.t)) is not None:
             out.append(Track(pl[0], np.ascontiguousarray(pl[1][:, :2]), o.length, o.width, True, first))
     return out
