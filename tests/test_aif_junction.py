@@ -266,3 +266,36 @@ def test_a_left_turn_waits_for_a_motorcycle_passing_on_its_left_not_for_its_foll
     ego = _ego(3.0, -12.0, math.pi / 2, 1.0)
     assert must_yield(ego, LEFT, [Track.ray(0.5, -16.0, 0.0, 6.0, 2.2, 0.8)], P) is not None
     assert must_yield(ego, LEFT, [Track.ray(3.0, -22.0, 0.0, 6.0, 4.5, 1.8)], P) is None
+
+
+def test_brake_for_waits_while_a_comfortable_stop_is_still_possible():
+    from controllers.aif.junction import COMFORT_DECEL, brake_for
+
+    assert brake_for(60.0, 10.0, P, 0.1) is None  # 60 m ahead at 10 m/s: 15 m of comfortable braking
+    thr = brake_for(16.0, 10.0, P, 0.1)
+    assert thr is not None and -P.max_accel <= thr < -COMFORT_DECEL + 0.5  # the rate that stops it there
+    assert thr == pytest.approx(-10.0**2 / (2 * (16.0 - 10.0 * 0.1 / 2)))
+    assert brake_for(5.0, 10.0, P, 0.1) == -P.max_accel  # too close for anything but full braking
+    assert brake_for(0.0, 0.05, P, 0.1) == pytest.approx(-0.5)  # it stops within the step, not beyond
+
+
+@pytest.mark.parametrize("v0", [4.0, 8.0, 13.0])
+def test_an_av_that_speeds_up_until_brake_for_says_stops_short_of_the_conflict(v0):
+    """A point mass that speeds up at full throttle whenever brake_for says not yet (the planner at its
+    worst) stops before the stop position, braking no harder than its bound, and keeps its speed until
+    it is within a comfortable stopping distance."""
+    from controllers.aif.junction import COMFORT_DECEL, brake_for
+
+    dt, stop, s, v, kept = 0.1, 40.0, 0.0, v0, []
+    for _ in range(400):
+        thr = brake_for(stop - s, v, P, dt)
+        a = P.max_accel if thr is None else thr
+        assert a >= -P.max_accel - 1e-9
+        if thr is None:
+            kept.append(stop - s - v * v / (2 * COMFORT_DECEL))
+        v_next = min(max(v + a * dt, 0.0), P.max_speed)
+        s += (v + v_next) / 2 * dt
+        v = v_next
+    assert s <= stop and v == pytest.approx(0.0, abs=1e-6)
+    assert stop - s < 0.5  # it stops at the stop position, not metres before it
+    assert min(kept) > 0.0  # it drove on only while a comfortable stop was still ahead

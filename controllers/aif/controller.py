@@ -17,6 +17,7 @@ Each decision:
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -26,7 +27,7 @@ from controllers.aif.behaviour import SpotBehaviour
 from controllers.aif.candidates import Candidates, generate
 from controllers.aif.config import AIFConfig
 from controllers.aif.efe import EFEResult, action_nll, expected_free_energy, policy_posterior
-from controllers.aif.junction import Slowing, must_yield, tracks_of
+from controllers.aif.junction import Slowing, brake_for, must_yield, tracks_of
 from controllers.aif.vfe import VFEMonitor
 from controllers.base import Action, Controller, ego_of, params_of
 from controllers.planning import hold
@@ -166,13 +167,14 @@ class AIFController(Controller):
         """Braking while a crossing vehicle's gap is too short (:mod:`controllers.aif.junction`), else None."""
         tracks = tracks_of(obs, self._slowing.update(obs))
         w = must_yield(ego, np.asarray(obs.goal, dtype=float), tracks, p, self.cfg.pref.other_growth)
-        if w is None:
+        thr = None if w is None else brake_for(w[2], math.hypot(float(ego[2]), float(ego[3])), p, obs.dt)
+        if w is None or thr is None:
             self._waiting = False
             return None
         if not self._waiting:
             self.behaviour.events.append({"kind": "give_way", "step": obs.step, "conflict_in_s": round(w[1], 3)})
         self._waiting = True
-        a = self._command(braking_action(ego, p, obs.dt), p)
+        a = self._command(np.array([thr, 0.0]), p)
         self.prev_action = a
         return Action(float(a[0]), float(a[1]))
 

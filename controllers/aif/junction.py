@@ -16,7 +16,10 @@ same (:func:`soonest`), unless it brakes. Each interval runs from where the foot
 other's swept band to where it leaves it (:func:`clear_of`): the AV's half width plus :data:`MARGIN` for
 the other, the other's half width plus :data:`MARGIN` plus the track's spread by the time it gets there
 for the AV. When the two intervals, each widened by :data:`SAFETY_GAP`, overlap, the other gets there
-within :data:`LOOK_AHEAD` and the AV can still stop before the conflict, it yields: it brakes.
+within :data:`LOOK_AHEAD` and the AV can still stop before the conflict, it yields: it brakes once
+stopping short of the nearest such conflict takes :data:`COMFORT_DECEL` after one more step at full
+throttle (:func:`brake_for`), at the deceleration that stops it there; until then the plan drives on, at
+speed (the gap may open before the AV gets there).
 
 Between AVs the smaller id (string order) goes first: an AV waits for a smaller id's tracks as for a
 human's, and for a larger id's only once that one can no longer stop before the conflict. Both AVs know
@@ -56,6 +59,9 @@ SLOWING_WINDOW = 0.5
 about a tenth of a metre per second from one moment to the next (SUMO's dawdling: a car's acceleration
 times its imperfection, 2.6 · 0.5 m/s², over a 0.1 s step), which over this window reads as about half
 of :data:`SLOWING_DECEL` at most, while a braking car's loss of speed is sustained."""
+COMFORT_DECEL = 3.4
+"""Deceleration [m/s²] the AV brakes at to stop short of a conflict it yields to, when it brakes in time:
+the rate most drivers brake at for a hazard seen ahead (AASHTO's stopping sight distance, 3.4 m/s²)."""
 PATH_PIECES = 6
 """Pieces of the AV's curve to its goal (:func:`path_of`): a quarter circle's lie within 1 % of its radius
 of the arc."""
@@ -251,8 +257,11 @@ def reach(tracks: list[Track], p: VehicleParams, spread: float) -> float:
 
 
 def must_yield(ego: np.ndarray, goal: np.ndarray, tracks: list[Track], p: VehicleParams,
-               spread: float = 0.0) -> tuple[int, float] | None:
-    """The crossing vehicle the AV must wait for, as ``(index in tracks, its time to the conflict [s])``.
+               spread: float = 0.0) -> tuple[int, float, float] | None:
+    """The crossing vehicle the AV must wait for: ``(index in tracks, its time to the conflict [s], stop [m])``.
+
+    ``stop`` is how far along its path the AV may go before it stops, short of the nearest conflict it
+    waits for.
 
     ``ego`` ``[5]`` the AV's state, ``goal`` ``[3]`` its exit pose, ``tracks`` the other vehicles' predicted
     tracks (:func:`tracks_of`), ``spread`` [m/s] how fast a track's band widens with the time until the
@@ -289,9 +298,25 @@ def must_yield(ego: np.ndarray, goal: np.ndarray, tracks: list[Track], p: Vehicl
         av_out = _time_to(s_av + clr_av, v, p.max_accel, p.max_speed)
         if av_in < o_out + SAFETY_GAP and o_in < av_out + SAFETY_GAP:
             t = float(max(o_in, 0.0))
-            if best is None or t < best[1]:
-                best = (j, t)
+            stop = s_av - clr_av if best is None else min(best[2], s_av - clr_av)
+            best = (j, t, stop) if best is None or t < best[1] else (best[0], best[1], stop)
     return best
+
+
+def brake_for(stop: float, v: float, p: VehicleParams, dt: float) -> float | None:
+    """The throttle [m/s²] that stops the AV at speed ``v`` [m/s] within ``stop`` [m], or None: not yet.
+
+    None while, after one more step of ``dt`` [s] at full throttle, :data:`COMFORT_DECEL` (or the AV's
+    ``max_accel``, if lower) still stops it in time; else the deceleration that stops it at ``stop``, at most
+    ``max_accel`` and no more than it takes to stop within the step.
+    """
+    comfort = min(COMFORT_DECEL, p.max_accel)
+    v1 = min(v + p.max_accel * dt, max(p.max_speed, v))
+    if stop - (v + v1) / 2 * dt > v1 * v1 / (2 * comfort):
+        return None
+    room = stop - v * dt / 2  # braking evenly over whole steps covers half a step's travel more
+    need = v * v / (2 * room) if room > 1e-6 else math.inf
+    return -min(need, p.max_accel, v / dt if dt > 0 else math.inf)
 
 
 class Slowing:
