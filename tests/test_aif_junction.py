@@ -299,3 +299,45 @@ def test_an_av_that_speeds_up_until_brake_for_says_stops_short_of_the_conflict(v
     assert s <= stop and v == pytest.approx(0.0, abs=1e-6)
     assert stop - s < 0.5  # it stops at the stop position, not metres before it
     assert min(kept) > 0.0  # it drove on only while a comfortable stop was still ahead
+
+
+@pytest.mark.slow
+def test_slowing_tells_sumo_drivers_wavering_from_braking(tmp_path):
+    """Real libsumo: SUMO's humans at a crossroads. While a human cruises (within 0.3 m/s of its top speed
+    for the whole window) Slowing reads no braking, though one step's loss of speed does somewhere; while
+    its speed falls by more than 2 m/s over a second, Slowing reads braking."""
+    import csv
+
+    out = tmp_path / "run"
+    r = subprocess.run([sys.executable, "-m", "cosim", "run", "unmarked-crossroads", "--seed", "3", "--controller",
+                        "sumo", "--steps", "300", "--no-plot", "--out", str(out)],
+                       capture_output=True, text=True, timeout=150)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    by_step: dict[int, dict[str, float]] = {}
+    for row in csv.DictReader((out / "trajectories.csv").open()):
+        if row["kind"] == "human":
+            by_step.setdefault(int(row["step"]), {})[row["id"]] = float(row["speed"])
+    steps = sorted(by_step)
+    top: dict[str, float] = {}
+    for k in steps:
+        for i, v in by_step[k].items():
+            top[i] = max(top.get(i, 0.0), v)
+    slow, n = Slowing(), round(SLOWING_WINDOW / 0.1)
+    cruising = braking = one_step = 0
+    for j, k in enumerate(steps):
+        rates = slow.update(_moving(k * 0.1, by_step[k]))
+        if j < 10:
+            continue
+        window = [by_step[steps[j - m]] for m in range(n + 1)]
+        for i, rate in rates.items():
+            past = [w.get(i) for w in window]
+            if None in past:
+                continue
+            if min(past) >= top[i] - 0.3 and top[i] > 5.0:
+                cruising += 1
+                assert rate < SLOWING_DECEL, (k, i, past)
+                one_step += (past[1] - past[0]) / 0.1 > SLOWING_DECEL
+            if i in by_step[steps[j - 10]] and by_step[steps[j - 10]][i] - past[0] > 2.0 and past[n] - past[0] > 0.5:
+                braking += 1
+                assert rate > SLOWING_DECEL, (k, i, past)
+    assert cruising > 100 and braking > 5 and one_step > 0, (cruising, braking, one_step)
