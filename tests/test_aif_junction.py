@@ -341,14 +341,3 @@ def test_slowing_tells_sumo_drivers_wavering_from_braking(tmp_path):
                 braking += 1
                 assert rate > SLOWING_DECEL, (k, i, past)
     assert cruising > 100 and braking > 5 and one_step > 0, (cruising, braking, one_step)
-
-
-def test_once_braking_for_a_conflict_the_av_keeps_braking_to_the_stop():
-    """At 2 m/s, 20 m short of the stop, a comfortable stop is far off: the plan drives on; once braking
-    for the conflict it keeps braking (gently, to the stop) and, at rest, does not roll on."""
-    from controllers.aif.junction import brake_for
-
-    assert brake_for(20.0, 2.0, P, 0.1) is None
-    thr = brake_for(20.0, 2.0, P, 0.1, braking=True)
-    assert thr is not None and -1.0 < thr < 0.0
-    assert brake_for(20.0, 0.0, P, 0.1, braking=True) == 0.0

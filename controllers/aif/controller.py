@@ -167,8 +167,7 @@ class AIFController(Controller):
         """Braking while a crossing vehicle's gap is too short (:mod:`controllers.aif.junction`), else None."""
         tracks = tracks_of(obs, self._slowing.update(obs))
         w = must_yield(ego, np.asarray(obs.goal, dtype=float), tracks, p, self.cfg.pref.other_growth)
-        thr = None if w is None else brake_for(w[2], math.hypot(float(ego[2]), float(ego[3])), p, obs.dt,
-                                              self._waiting)
+        thr = None if w is None else brake_for(w[2], math.hypot(float(ego[2]), float(ego[3])), p, obs.dt)
         if w is None or thr is None:
             self._waiting = False
             return None

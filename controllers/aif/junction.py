@@ -18,8 +18,8 @@ the other, the other's half width plus :data:`MARGIN` plus the track's spread by
 for the AV. When the two intervals, each widened by :data:`SAFETY_GAP`, overlap, the other gets there
 within :data:`LOOK_AHEAD` and the AV can still stop before the conflict, it yields: it brakes once
 stopping short of the nearest such conflict takes :data:`COMFORT_DECEL` after one more step at full
-throttle (:func:`brake_for`), at the deceleration that stops it there, and keeps braking while it yields;
-until then the plan drives on, at speed (the gap may open before the AV gets there).
+throttle (:func:`brake_for`), at the deceleration that stops it there; until then the plan drives on, at
+speed (the gap may open before the AV gets there).
 
 Between AVs the smaller id (string order) goes first: an AV waits for a smaller id's tracks as for a
 human's, and for a larger id's only once that one can no longer stop before the conflict. Both AVs know
@@ -303,18 +303,16 @@ def must_yield(ego: np.ndarray, goal: np.ndarray, tracks: list[Track], p: Vehicl
     return best
 
 
-def brake_for(stop: float, v: float, p: VehicleParams, dt: float, braking: bool = False) -> float | None:
+def brake_for(stop: float, v: float, p: VehicleParams, dt: float) -> float | None:
     """The throttle [m/s²] that stops the AV at speed ``v`` [m/s] within ``stop`` [m], or None: not yet.
 
     None while, after one more step of ``dt`` [s] at full throttle, :data:`COMFORT_DECEL` (or the AV's
-    ``max_accel``, if lower) still stops it in time, unless it is already ``braking`` for a conflict (a
-    driver who brakes to give way keeps braking to the stop, and does not roll on towards the conflict in
-    spurts); else the deceleration that stops it at ``stop``, at most ``max_accel`` and no more than it
-    takes to stop within the step.
+    ``max_accel``, if lower) still stops it in time; else the deceleration that stops it at ``stop``, at most
+    ``max_accel`` and no more than it takes to stop within the step.
     """
     comfort = min(COMFORT_DECEL, p.max_accel)
     v1 = min(v + p.max_accel * dt, max(p.max_speed, v))
-    if not braking and stop - (v + v1) / 2 * dt > v1 * v1 / (2 * comfort):
+    if stop - (v + v1) / 2 * dt > v1 * v1 / (2 * comfort):
         return None
     room = stop - v * dt / 2  # braking evenly over whole steps covers half a step's travel more
     need = v * v / (2 * room) if room > 1e-6 else math.inf
