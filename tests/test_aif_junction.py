@@ -12,7 +12,15 @@ import sys
 import numpy as np
 import pytest
 
-from controllers.aif.junction import SLOWING_DECEL, Track, must_yield, path_of, tracks_of
+from controllers.aif.junction import (
+    SLOWING_DECEL,
+    SLOWING_WINDOW,
+    Slowing,
+    Track,
+    must_yield,
+    path_of,
+    tracks_of,
+)
 from cosim.core.bus import SCHEMA_VERSION, Observation, Vehicle, VehicleSpec
 from cosim.core.dynamics import VehicleParams, make_state
 
@@ -69,12 +77,11 @@ def test_a_plan_that_holds_short_of_the_conflict_is_no_conflict():
 
 def test_time_along_a_track():
     tr = Track(np.array([0.0, 1.0, 3.0]), np.array([[0.0, 0.0], [2.0, 0.0], [4.0, 0.0]]), 4.5, 1.8, True)
-    cum = np.array([0.0, 2.0, 4.0])
-    assert tr.time_at(1.0, cum) == 0.5 and tr.time_at(3.0, cum) == 2.0
-    assert tr.time_at(-1.0, cum) == -0.5  # behind: the first piece runs on backwards
-    assert tr.time_at(5.0, cum) == math.inf  # a plan holds its last point
+    assert tr.time_at(1.0) == 0.5 and tr.time_at(3.0) == 2.0
+    assert tr.time_at(-1.0) == -0.5  # behind: the first piece runs on backwards
+    assert tr.time_at(5.0) == math.inf  # a plan holds its last point
     ray = Track.ray(0.0, 0.0, 2.0, 0.0, 4.5, 1.8)
-    assert math.isclose(ray.time_at(20.0, np.array([0.0, 16.0])), 10.0)
+    assert math.isclose(ray.time_at(20.0), 10.0)
 
 
 def test_tracks_of_orders_avs_by_id_and_leaves_out_what_does_not_move():
@@ -179,10 +186,9 @@ def test_a_car_that_brakes_to_stop_short_of_the_conflict_is_no_conflict():
 
 def test_a_braking_ray_stops_where_its_speed_runs_out():
     ray = Track.ray(0.0, 0.0, 10.0, 0.0, 4.5, 1.8, decel=4.0)
-    cum = np.array([0.0, 80.0])
-    assert ray.time_at(8.0, cum) == pytest.approx(1.0)  # 10 t - 2 t² = 8 m after 1 s
-    assert ray.time_at(12.6, cum) == math.inf  # it stops after 12.5 m
-    assert ray.time_at(-2.0, cum) == pytest.approx(-0.2)  # behind it: its tail at the speed now
+    assert ray.time_at(8.0) == pytest.approx(1.0)  # 10 t - 2 t² = 8 m after 1 s
+    assert ray.time_at(12.6) == math.inf  # it stops after 12.5 m
+    assert ray.time_at(-2.0) == pytest.approx(-0.2)  # behind it: its tail at the speed now
 
 
 def _obs(others, av="av0"):
@@ -192,16 +198,50 @@ def _obs(others, av="av0"):
 
 
 def test_tracks_of_marks_the_vehicles_that_brake():
-    """Braking is a loss of speed faster than SLOWING_DECEL over the step: a car lifting off the throttle
-    (0.3 m/s²) keeps a constant-velocity ray, one braking at 10 m/s² brakes on it."""
+    """A vehicle losing speed faster than SLOWING_DECEL brakes on its ray; one lifting off the throttle keeps
+    a constant-velocity ray."""
     others = (Vehicle("h1", "human", -20.0, 3.0, 3.0, 0.0, 0.0, 4.5, 1.8),
               Vehicle("h2", "human", 20.0, -3.0, -3.0, 0.0, math.pi, 4.5, 1.8),
               Vehicle("h3", "human", 20.0, 3.0, -3.0, 0.0, math.pi, 4.5, 1.8))
-    obs = _obs(others)
-    coast = 3.0 + 0.6 * SLOWING_DECEL * obs.dt
-    tr = tracks_of(obs, {"h1": 4.0, "h2": 2.0, "h3": coast})
-    assert [t.decel for t in tr] == [pytest.approx(10.0), 0.0, 0.0]
-    assert [t.decel for t in tracks_of(obs)] == [0.0, 0.0, 0.0]
+    tr = tracks_of(_obs(others), {"h1": 10.0, "h2": -10.0, "h3": 0.6 * SLOWING_DECEL})
+    assert [t.decel for t in tr] == [10.0, 0.0, 0.0]
+    assert [t.decel for t in tracks_of(_obs(others))] == [0.0, 0.0, 0.0]
+
+
+def _moving(t, speeds):
+    """An observation at ``t`` [s] of cars heading east at ``speeds`` [m/s] by id."""
+    others = tuple(Vehicle(k, "human", -20.0, 3.0, v, 0.0, 0.0, 4.5, 1.8) for k, v in speeds.items())
+    return msgspec_replace(_obs(others), t=t)
+
+
+def msgspec_replace(obs, **kw):
+    import msgspec
+
+    return msgspec.structs.replace(obs, **kw)
+
+
+def test_slowing_reads_a_sustained_loss_of_speed_not_its_wavering():
+    """A car whose speed wavers by 0.13 m/s from step to step (1.3 m/s² between two 0.1 s steps) does not
+    brake; one losing 2 m/s² for a window does, at that rate; a car first seen now has no rate."""
+    slow, dt = Slowing(), 0.1
+    for k in range(12):
+        rates = slow.update(_moving(k * dt, {"waver": 10.0 - 0.13 * (k % 2), "brakes": 10.0 - 2.0 * k * dt}))
+    assert abs(rates["waver"]) <= 0.13 / SLOWING_WINDOW + 1e-9 < SLOWING_DECEL
+    assert rates["brakes"] == pytest.approx(2.0)
+    assert 1.3 > SLOWING_DECEL  # one step of wavering alone would read as braking
+    rates = slow.update(_moving(12 * dt, {"new": 5.0}))
+    assert rates == {}
+
+
+def test_a_slow_av_sees_a_conflict_past_its_exit_it_could_not_stop_short_of_after_it():
+    """The AV at 4 m/s, 10 m before its segment's exit (a junction's entry): a car crossing 7 m past the
+    exit is beyond the AV's stopping distance plus its length, but the AV's stop short of the car's band
+    lies before it: it waits now."""
+    ego = _ego(3.0, -20.0, math.pi / 2, 4.0)
+    exit_ = np.array([3.0, -10.0, math.pi / 2])
+    car = Track.ray(-20.0, -3.0, 8.0, 0.0, 4.5, 1.8)
+    assert must_yield(ego, exit_, [car], P) is not None
+    assert must_yield(ego, exit_, [Track.ray(-20.0, 12.0, 8.0, 0.0, 4.5, 1.8)], P) is None  # 22 m on: later
 
 
 def test_the_path_leaves_along_the_heading_and_arrives_along_the_goal():
@@ -226,3 +266,78 @@ def test_a_left_turn_waits_for_a_motorcycle_passing_on_its_left_not_for_its_foll
     ego = _ego(3.0, -12.0, math.pi / 2, 1.0)
     assert must_yield(ego, LEFT, [Track.ray(0.5, -16.0, 0.0, 6.0, 2.2, 0.8)], P) is not None
     assert must_yield(ego, LEFT, [Track.ray(3.0, -22.0, 0.0, 6.0, 4.5, 1.8)], P) is None
+
+
+def test_brake_for_waits_while_a_comfortable_stop_is_still_possible():
+    from controllers.aif.junction import COMFORT_DECEL, brake_for
+
+    assert brake_for(60.0, 10.0, P, 0.1) is None  # 60 m ahead at 10 m/s: 15 m of comfortable braking
+    thr = brake_for(16.0, 10.0, P, 0.1)
+    assert thr is not None and -P.max_accel <= thr < -COMFORT_DECEL + 0.5  # the rate that stops it there
+    assert thr == pytest.approx(-10.0**2 / (2 * (16.0 - 10.0 * 0.1 / 2)))
+    assert brake_for(5.0, 10.0, P, 0.1) == -P.max_accel  # too close for anything but full braking
+    assert brake_for(0.0, 0.05, P, 0.1) == pytest.approx(-0.5)  # it stops within the step, not beyond
+
+
+@pytest.mark.parametrize("v0", [4.0, 8.0, 13.0])
+def test_an_av_that_speeds_up_until_brake_for_says_stops_short_of_the_conflict(v0):
+    """A point mass that speeds up at full throttle whenever brake_for says not yet (the planner at its
+    worst) stops before the stop position, braking no harder than its bound, and keeps its speed until
+    it is within a comfortable stopping distance."""
+    from controllers.aif.junction import COMFORT_DECEL, brake_for
+
+    dt, stop, s, v, kept = 0.1, 40.0, 0.0, v0, []
+    for _ in range(400):
+        thr = brake_for(stop - s, v, P, dt)
+        a = P.max_accel if thr is None else thr
+        assert a >= -P.max_accel - 1e-9
+        if thr is None:
+            kept.append(stop - s - v * v / (2 * COMFORT_DECEL))
+        v_next = min(max(v + a * dt, 0.0), P.max_speed)
+        s += (v + v_next) / 2 * dt
+        v = v_next
+    assert s <= stop and v == pytest.approx(0.0, abs=1e-6)
+    assert stop - s < 0.5  # it stops at the stop position, not metres before it
+    assert min(kept) > 0.0  # it drove on only while a comfortable stop was still ahead
+
+
+@pytest.mark.slow
+def test_slowing_tells_sumo_drivers_wavering_from_braking(tmp_path):
+    """Real libsumo: SUMO's humans at a crossroads. While a human cruises (within 0.3 m/s of its top speed
+    for the whole window) Slowing reads no braking, though one step's loss of speed does somewhere; while
+    its speed falls by more than 2 m/s over a second, Slowing reads braking."""
+    import csv
+
+    out = tmp_path / "run"
+    r = subprocess.run([sys.executable, "-m", "cosim", "run", "unmarked-crossroads", "--seed", "3", "--controller",
+                        "sumo", "--steps", "300", "--no-plot", "--out", str(out)],
+                       capture_output=True, text=True, timeout=150)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    by_step: dict[int, dict[str, float]] = {}
+    for row in csv.DictReader((out / "trajectories.csv").open()):
+        if row["kind"] == "human":
+            by_step.setdefault(int(row["step"]), {})[row["id"]] = float(row["speed"])
+    steps = sorted(by_step)
+    top: dict[str, float] = {}
+    for k in steps:
+        for i, v in by_step[k].items():
+            top[i] = max(top.get(i, 0.0), v)
+    slow, n = Slowing(), round(SLOWING_WINDOW / 0.1)
+    cruising = braking = one_step = 0
+    for j, k in enumerate(steps):
+        rates = slow.update(_moving(k * 0.1, by_step[k]))
+        if j < 10:
+            continue
+        window = [by_step[steps[j - m]] for m in range(n + 1)]
+        for i, rate in rates.items():
+            past = [w.get(i) for w in window]
+            if None in past:
+                continue
+            if min(past) >= top[i] - 0.3 and top[i] > 5.0:
+                cruising += 1
+                assert rate < SLOWING_DECEL, (k, i, past)
+                one_step += (past[1] - past[0]) / 0.1 > SLOWING_DECEL
+            if i in by_step[steps[j - 10]] and by_step[steps[j - 10]][i] - past[0] > 2.0 and past[n] - past[0] > 0.5:
+                braking += 1
+                assert rate > SLOWING_DECEL, (k, i, past)
+    assert cruising > 100 and braking > 5 and one_step > 0, (cruising, braking, one_step)

@@ -1,8 +1,10 @@
 """Gap acceptance on a road: wait before the path of a crossing vehicle until its gap is long enough.
 
 The AV's path is a curve from its centre along its heading to the goal (a segment's exit) along the
-goal's heading (:func:`path_of`), continued along the goal's heading by its stopping distance plus its
-length (a segment's exit lies before the conflict it leads into). Each other vehicle moves along a
+goal's heading (:func:`path_of`), continued along the goal's heading by its stopping distance plus the
+farthest its centre keeps from a band it stops short of (:func:`reach`): a segment's exit lies before the
+conflicts it leads into, and a conflict the AV could not stop short of after the exit is one to wait for
+before it. Each other vehicle moves along a
 :class:`Track`: along its velocity (a ray: at constant velocity, or holding its deceleration while it
 brakes harder than :data:`SLOWING_DECEL`) and, for an AV that sends its intended path, along that path
 too. It crosses where its track meets a
@@ -14,7 +16,10 @@ same (:func:`soonest`), unless it brakes. Each interval runs from where the foot
 other's swept band to where it leaves it (:func:`clear_of`): the AV's half width plus :data:`MARGIN` for
 the other, the other's half width plus :data:`MARGIN` plus the track's spread by the time it gets there
 for the AV. When the two intervals, each widened by :data:`SAFETY_GAP`, overlap, the other gets there
-within :data:`LOOK_AHEAD` and the AV can still stop before the conflict, it yields: it brakes.
+within :data:`LOOK_AHEAD` and the AV can still stop before the conflict, it yields: it brakes once
+stopping short of the nearest such conflict takes :data:`COMFORT_DECEL` after one more step at full
+throttle (:func:`brake_for`), at the deceleration that stops it there; until then the plan drives on, at
+speed (the gap may open before the AV gets there).
 
 Between AVs the smaller id (string order) goes first: an AV waits for a smaller id's tracks as for a
 human's, and for a larger id's only once that one can no longer stop before the conflict. Both AVs know
@@ -25,7 +30,8 @@ other's way.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from collections import deque
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -47,7 +53,15 @@ LOOK_AHEAD = 8.0
 SLOWING_DECEL = 0.5
 """Deceleration [m/s²] above which a vehicle brakes: a car that only lifts off the throttle slows by engine
 drag, rolling resistance (0.012 g ≈ 0.12 m/s²) and air drag (≈ 0.1 m/s² at 14 m/s), together about this;
-a larger drop in speed over the step is braking (to give way, to stop or to turn)."""
+a larger loss of speed over :data:`SLOWING_WINDOW` is braking (to give way, to stop or to turn)."""
+SLOWING_WINDOW = 0.5
+"""Time [s] over which a vehicle's loss of speed is measured (:class:`Slowing`): a driver's speed wavers by
+about a tenth of a metre per second from one moment to the next (SUMO's dawdling: a car's acceleration
+times its imperfection, 2.6 · 0.5 m/s², over a 0.1 s step), which over this window reads as about half
+of :data:`SLOWING_DECEL` at most, while a braking car's loss of speed is sustained."""
+COMFORT_DECEL = 3.4
+"""Deceleration [m/s²] the AV brakes at to stop short of a conflict it yields to, when it brakes in time:
+the rate most drivers brake at for a hazard seen ahead (AASHTO's stopping sight distance, 3.4 m/s²)."""
 PATH_PIECES = 6
 """Pieces of the AV's curve to its goal (:func:`path_of`): a quarter circle's lie within 1 % of its radius
 of the arc."""
@@ -79,6 +93,21 @@ class Track:
     """A ray's vehicle brakes at this deceleration [m/s²] (0: it does not brake, :data:`SLOWING_DECEL`): it
     keeps braking along its ray, stops after ``v² / (2 decel)``, and is not expected to speed up
     (:func:`soonest`)."""
+    cum: np.ndarray = field(init=False, repr=False, compare=False)
+    """Cumulative lengths [m] along ``xy``, the first 0."""
+    pieces: list[tuple[int, float, float, float, float, float]] = field(init=False, repr=False, compare=False)
+    """The track's non-empty pieces (:func:`_pieces`)."""
+    speed: float = field(init=False, repr=False, compare=False)
+    """Speed [m/s] along the first piece: the vehicle's speed now."""
+
+    def __post_init__(self) -> None:
+        """Measure the pieces once: their lengths, cumulative lengths and the speed along the first."""
+        d = np.diff(self.xy, axis=0)
+        n = np.hypot(d[:, 0], d[:, 1])
+        cum = np.concatenate([[0.0], np.cumsum(n)])
+        object.__setattr__(self, "cum", cum)
+        object.__setattr__(self, "pieces", _pieces(self.xy, d, n))
+        object.__setattr__(self, "speed", float(cum[1] / self.t[1]) if len(cum) > 1 and self.t[1] > 0 else 0.0)
 
     @classmethod
     def ray(cls, x: float, y: float, vx: float, vy: float, length: float, width: float,
@@ -87,20 +116,18 @@ class Track:
         return cls(np.array([0.0, LOOK_AHEAD]), np.array([[x, y], [x + vx * LOOK_AHEAD, y + vy * LOOK_AHEAD]]),
                    length, width, False, first, decel)
 
-    def time_at(self, s: float, cum: np.ndarray) -> float:
-        """Time [s] at which the centre is ``s`` [m] along the track (``cum`` its cumulative lengths).
+    def time_at(self, s: float) -> float:
+        """Time [s] at which the centre is ``s`` [m] along the track.
 
         A braking ray's vehicle never gets past where it stops (``inf``); behind its first point it runs
         on backwards at its speed now (its tail).
         """
-        t = self.t
-        if self.decel > 0.0 and s > cum[0]:
-            v = (cum[1] - cum[0]) / (t[1] - t[0])
-            disc = v * v - 2.0 * self.decel * (s - cum[0])
-            return t[0] + (v - math.sqrt(disc)) / self.decel if disc >= 0.0 else math.inf
-        if s <= cum[0]:
-            v = (cum[1] - cum[0]) / (t[1] - t[0])
-            return t[0] + (s - cum[0]) / v if v > 1e-9 else -math.inf
+        t, cum, v = self.t, self.cum, self.speed
+        if self.decel > 0.0 and s > 0.0:
+            disc = v * v - 2.0 * self.decel * s
+            return (v - math.sqrt(disc)) / self.decel if disc >= 0.0 else math.inf
+        if s <= 0.0:
+            return s / v if v > 1e-9 else -math.inf
         if s >= cum[-1]:
             if self.held:
                 return math.inf
@@ -137,20 +164,27 @@ _COS_CROSSING = (math.cos(CROSSING[1]), math.cos(CROSSING[0]))
 """The cosines of :data:`CROSSING`'s bounds: a crossing's cosine lies strictly between them."""
 
 
-def _pieces(pts: list[tuple[float, float]] | np.ndarray) -> list[tuple[int, float, float, float, float, float]]:
-    """The non-empty pieces of a polyline: ``(index, x, y, dx, dy, length)`` [m]."""
+def _pieces(pts: list[tuple[float, float]] | np.ndarray, d: np.ndarray | None = None,
+            n: np.ndarray | None = None) -> list[tuple[int, float, float, float, float, float]]:
+    """The non-empty pieces of a polyline: ``(index, x, y, dx, dy, length)`` [m].
+
+    ``d`` ``[m-1, 2]`` and ``n`` ``[m-1]`` the pieces' vectors and lengths when already measured.
+    """
     out = []
     for k in range(len(pts) - 1):
         (ax, ay), (bx, by) = pts[k], pts[k + 1]
-        dx, dy = float(bx) - float(ax), float(by) - float(ay)
-        n = math.hypot(dx, dy)
-        if n >= 1e-9:
-            out.append((k, float(ax), float(ay), dx, dy, n))
+        if d is None or n is None:
+            dx, dy = float(bx) - float(ax), float(by) - float(ay)
+            length = math.hypot(dx, dy)
+        else:
+            dx, dy, length = float(d[k, 0]), float(d[k, 1]), float(n[k])
+        if length >= 1e-9:
+            out.append((k, float(ax), float(ay), dx, dy, length))
     return out
 
 
-def _crossing(path: list[tuple[int, float, float, float, float, float]], tr: Track,
-              cum: np.ndarray) -> tuple[float, float, float] | None:
+def _crossing(path: list[tuple[int, float, float, float, float, float]],
+              tr: Track) -> tuple[float, float, float] | None:
     """The first crossing of ``tr`` with the AV's ``path`` (its :func:`_pieces`): ``(s_av, s_other, sin)``.
 
     ``s_av`` [m] along the path, ``s_other`` [m] along the track (negative: behind its first point), ``sin``
@@ -158,7 +192,7 @@ def _crossing(path: list[tuple[int, float, float, float, float, float]], tr: Tra
     crosses.
     """
     last = len(tr.t) - 2
-    track = _pieces(tr.xy)
+    track, cum = tr.pieces, tr.cum
     s0 = 0.0
     for _, ax, ay, ex, ey, seg in path:
         for k, px, py, dx, dy, piece in track:
@@ -212,9 +246,22 @@ def path_of(x: float, y: float, h: float, goal: np.ndarray, ext: float) -> list[
     return [*map(tuple, pts.tolist()), tail]
 
 
+def reach(tracks: list[Track], p: VehicleParams, spread: float) -> float:
+    """The farthest [m] the AV's centre keeps before a crossing track's line to stay out of its band.
+
+    The widest track's band, spread over :data:`LOOK_AHEAD`, crossed at :data:`CROSSING`'s shallowest angle
+    (:func:`clear_of`): past its stopping distance plus this, no crossing can stop the AV.
+    """
+    band = max(tr.width for tr in tracks) / 2 + MARGIN + spread * LOOK_AHEAD
+    return clear_of(math.sin(CROSSING[0]), band, p.length, p.width)
+
+
 def must_yield(ego: np.ndarray, goal: np.ndarray, tracks: list[Track], p: VehicleParams,
-               spread: float = 0.0) -> tuple[int, float] | None:
-    """The crossing vehicle the AV must wait for, as ``(index in tracks, its time to the conflict [s])``.
+               spread: float = 0.0) -> tuple[int, float, float] | None:
+    """The crossing vehicle the AV must wait for: ``(index in tracks, its time to the conflict [s], stop [m])``.
+
+    ``stop`` is how far along its path the AV may go before it stops, short of the nearest conflict it
+    waits for.
 
     ``ego`` ``[5]`` the AV's state, ``goal`` ``[3]`` its exit pose, ``tracks`` the other vehicles' predicted
     tracks (:func:`tracks_of`), ``spread`` [m/s] how fast a track's band widens with the time until the
@@ -226,19 +273,17 @@ def must_yield(ego: np.ndarray, goal: np.ndarray, tracks: list[Track], p: Vehicl
     x, y = float(ego[0]), float(ego[1])
     v = math.hypot(float(ego[2]), float(ego[3]))
     brake = v * v / (2 * p.max_accel)
-    path = _pieces(path_of(x, y, float(ego[4]), goal, brake + p.length))
+    path = _pieces(path_of(x, y, float(ego[4]), goal, brake + reach(tracks, p, spread)))
     best = None
     for j, tr in enumerate(tracks):
-        cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(tr.xy, axis=0).T))])
-        c = _crossing(path, tr, cum)
+        c = _crossing(path, tr)
         if c is None:
             continue
         s_av, s_o, sin_c = c  # a shallow crossing takes longer to clear
-        speed_now = float(cum[1] / tr.t[1]) if len(cum) > 1 and tr.t[1] > 0 else 0.0  # along its first piece
         clr_o = clear_of(sin_c, p.width / 2 + MARGIN, tr.length, tr.width)
-        o_in, o_out = tr.time_at(s_o - clr_o, cum), tr.time_at(s_o + clr_o, cum)
+        o_in, o_out = tr.time_at(s_o - clr_o), tr.time_at(s_o + clr_o)
         if not tr.held and tr.decel <= 0.0:  # a ray: the vehicle may speed up (one that starts is early on it)
-            o_in = min(o_in, soonest(s_o - clr_o, speed_now, p))
+            o_in = min(o_in, soonest(s_o - clr_o, tr.speed, p))
         if o_out < 0 or o_in > LOOK_AHEAD:
             continue
         # the AV's centre this far before the conflict keeps its footprint out of the other's swept band,
@@ -247,23 +292,62 @@ def must_yield(ego: np.ndarray, goal: np.ndarray, tracks: list[Track], p: Vehicl
         if s_av - clr_av < brake:  # cannot stop before it any more: committed
             continue
         if not tr.first:  # it waits for this AV unless it can no longer stop before the conflict
-            if s_o - clr_o >= speed_now * speed_now / (2 * p.max_accel):
+            if s_o - clr_o >= tr.speed * tr.speed / (2 * p.max_accel):
                 continue
         av_in = _time_to(s_av - clr_av, v, p.max_accel, p.max_speed)
         av_out = _time_to(s_av + clr_av, v, p.max_accel, p.max_speed)
         if av_in < o_out + SAFETY_GAP and o_in < av_out + SAFETY_GAP:
             t = float(max(o_in, 0.0))
-            if best is None or t < best[1]:
-                best = (j, t)
+            stop = s_av - clr_av if best is None else min(best[2], s_av - clr_av)
+            best = (j, t, stop) if best is None or t < best[1] else (best[0], best[1], stop)
     return best
 
 
-def tracks_of(obs: Observation, speeds: dict[str, float] | None = None) -> list[Track]:
+def brake_for(stop: float, v: float, p: VehicleParams, dt: float) -> float | None:
+    """The throttle [m/s²] that stops the AV at speed ``v`` [m/s] within ``stop`` [m], or None: not yet.
+
+    None while, after one more step of ``dt`` [s] at full throttle, :data:`COMFORT_DECEL` (or the AV's
+    ``max_accel``, if lower) still stops it in time; else the deceleration that stops it at ``stop``, at most
+    ``max_accel`` and no more than it takes to stop within the step.
+    """
+    comfort = min(COMFORT_DECEL, p.max_accel)
+    v1 = min(v + p.max_accel * dt, max(p.max_speed, v))
+    if stop - (v + v1) / 2 * dt > v1 * v1 / (2 * comfort):
+        return None
+    room = stop - v * dt / 2  # braking evenly over whole steps covers half a step's travel more
+    need = v * v / (2 * room) if room > 1e-6 else math.inf
+    return -min(need, p.max_accel, v / dt if dt > 0 else math.inf)
+
+
+class Slowing:
+    """Each vehicle's loss of speed per second over the last :data:`SLOWING_WINDOW` of observations."""
+
+    def __init__(self) -> None:
+        """No speeds seen yet."""
+        self._past: deque[tuple[float, dict[str, float]]] = deque()
+
+    def update(self, obs: Observation) -> dict[str, float]:
+        """Note ``obs``'s speeds; the deceleration [m/s²] by id since the oldest observation in the window.
+
+        A vehicle not seen that long ago (or the first observation) has none.
+        """
+        now = {o.id: math.hypot(o.vx, o.vy) for o in obs.others}
+        self._past.append((obs.t, now))
+        while len(self._past) > 1 and obs.t - self._past[1][0] >= SLOWING_WINDOW - 1e-9:
+            self._past.popleft()
+        t0, old = self._past[0]
+        span = obs.t - t0
+        if span <= 1e-9:
+            return {}
+        return {k: (old[k] - v) / span for k, v in now.items() if k in old}
+
+
+def tracks_of(obs: Observation, decel: dict[str, float] | None = None) -> list[Track]:
     """The tracks of every vehicle in ``obs`` that may move: a ray each while it moves, an AV's plan as well.
 
     A ray from a vehicle slower than :data:`MOVING` is left out (it gives way); a plan is kept (the AV
     means to go). AVs with a larger id than ``obs.av`` wait for this one (``Track.first`` false).
-    ``speeds`` [m/s] by id at the last observation, ``obs.dt`` before: a vehicle that lost speed faster than
+    ``decel`` [m/s²] by id (:meth:`Slowing.update`): a vehicle that loses speed faster than
     :data:`SLOWING_DECEL` brakes (``Track.decel``).
     """
     out = []
@@ -273,9 +357,8 @@ def tracks_of(obs: Observation, speeds: dict[str, float] | None = None) -> list[
         first = not (o.kind == "av" and o.id > obs.av)
         v = math.hypot(o.vx, o.vy)
         if v >= MOVING:
-            decel = (speeds.get(o.id, v) - v) / obs.dt if speeds is not None and obs.dt > 0 else 0.0
-            out.append(Track.ray(o.x, o.y, o.vx, o.vy, o.length, o.width, first,
-                                 decel if decel > SLOWING_DECEL else 0.0))
+            d = decel.get(o.id, 0.0) if decel is not None else 0.0
+            out.append(Track.ray(o.x, o.y, o.vx, o.vy, o.length, o.width, first, d if d > SLOWING_DECEL else 0.0))
         if o.plan and (pl := plan_track(o, obs.t)) is not None:
             out.append(Track(pl[0], np.ascontiguousarray(pl[1][:, :2]), o.length, o.width, True, first))
     return out
