@@ -54,8 +54,10 @@ def test_refinement_lowers_error_with_process_noise():
 
 
 def test_refinement_lowers_error_with_another_wheelbase():
+    """The mean-z² test's path: a shape error the gains explain only in part (the score test off)."""
     declared, plant = VehicleParams(), VehicleParams(wheelbase=4.0)
-    mon = VFEMonitor(NOISE, VFEConfig(budget_ms=50.0, iters_per_step=80, iterations=80, cooldown=1000))
+    mon = VFEMonitor(NOISE, VFEConfig(budget_ms=50.0, iters_per_step=80, iterations=80, cooldown=1000,
+                                      score_threshold=math.inf))
     trans = transitions(plant, noise=NOISE, steer=0.75)
     feed(mon, trans, declared)
     done = [e for e in mon.events if e["kind"] == "vfe_refined"]

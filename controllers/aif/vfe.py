@@ -52,8 +52,10 @@ class VFEConfig:
     sets it from held-out transitions instead)."""
     buffer: int = 200
     """Bounded buffer of recent transitions used for the fine-tune."""
-    iters_per_step: int = 2
-    """Adam steps per decision while a refinement runs (fixed, so runs are deterministic)."""
+    iters_per_step: int = 6
+    """Gauss–Newton steps per decision while a refinement runs (fixed, so runs are deterministic); the default
+    is ``iterations``: a refinement finishes in the decision that triggers it (≈ 2 ms for a full buffer), and
+    the next decision plans with the refined gains."""
     budget_ms: float | None = None
     """Optional cap on the fine-tune's wall time per step [ms] (one step always runs, so that a refinement
     finishes on a loaded machine too); when it bites, fewer steps run that decision
@@ -64,17 +66,22 @@ class VFEConfig:
     linear in log g)."""
     score_window: int = 200
     """Transitions over which the gain score test accumulates evidence (cleared by each refinement)."""
-    score_threshold: float = 13.8
-    """Refine when the score statistic of ``g = current`` passes this [-]: the 99.9 % point of its null
-    distribution, χ² with 2 degrees of freedom, for a model whose noise σ is calibrated (an overestimated
-    σ only makes the test more conservative)."""
+    score_threshold: float = 2 * math.log(20.0)
+    """Refine when the score statistic of ``g = current`` passes this [-]. ``T / 2`` is the log posterior ratio
+    of the gains one Gauss–Newton step finds over the current ones, so ``2 ln 20`` refines when the buffer
+    favours the refined gains 20 : 1 (the 95 % point of T's null distribution, χ² with 2 degrees of freedom,
+    for a calibrated σ). A refinement is the MAP under the prior, so one on noise moves the gains by about
+    their posterior spread; a missed mismatch leaves the planner on the nominal turning circle while it
+    manoeuvres out of its start pose beside parked cars."""
     gain_bounds: tuple[float, float] = (0.2, 3.0)
     """The range the action gains' estimates stay in [-]: positive (an actuator does not reverse the
     command) and bounded (a few poorly excited transitions cannot send the planner's model off)."""
     prior_precision: float = 10.0
     """ρ: precision of the Gaussian prior on θ around the trained values (the KL term of eq. 28)."""
     cooldown: int = 20
-    """Steps after a refinement before the monitor may trigger again."""
+    """Steps after a refinement before the mean-z² test may trigger again (its window then holds new
+    transitions). The score test needs none: after a refinement it is evaluated at the refined gains, at
+    which the buffer's posterior score is ≈ 0."""
     noise_floor: bool = True
     """The planner's σ (:attr:`VFEMonitor.planning_noise_std`) is at least the trained σ_0: the buffer covers
     the last 20 s of one manoeuvre, so residuals that fitted gains make ≈ 0 there are no evidence of a
@@ -110,7 +117,8 @@ class VFEMonitor:
         self.z2: deque[float] = deque(maxlen=self.cfg.window)
         self.score: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=self.cfg.score_window)
         """Per transition ``(J̃ᵀ r̃ [2], J̃ᵀ J̃ [2, 2])``: the whitened residual's projection on the gains'
-        sensitivity at the current gains, and its information (:meth:`score_statistic`)."""
+        sensitivity at the current θ, and its information (:meth:`score_statistic`); re-evaluated over the
+        buffer at the refined θ after each refinement."""
         self.events: list[dict] = []
         """Refinement events: ``vfe_trigger`` and ``vfe_refined`` dicts."""
         self.predictor = predictor
@@ -216,15 +224,17 @@ class VFEMonitor:
     def score_statistic(self) -> float:
         """The score test of "the gains are the current ones" over the last ``score_window`` transitions.
 
-        ``T = Sᵀ (F + ρ I)⁻¹ S`` with ``S = Σ J̃ᵀ r̃`` and ``F = Σ J̃ᵀ J̃``: twice the log-likelihood gain of
-        one Gauss–Newton step on log g (with the prior ρ), χ²₂ when the model is right. Unlike the mean z²
-        it ignores the error the gains cannot explain and grows with every informative transition, so a
-        gain mismatch that changes one step by less than σ still builds up to a detection.
+        ``T = Sᵀ (F + ρ I)⁻¹ S`` with the posterior score ``S = Σ J̃ᵀ r̃ − ρ (log g − log g_0)`` and
+        ``F = Σ J̃ᵀ J̃``: twice the log posterior gain of one Gauss–Newton step on log g, χ²₂ when the model is
+        right; ≈ 0 at the MAP, so after a refinement it measures only the evidence the fit has not used.
+        Unlike the mean z² it ignores the error the gains cannot explain and grows with every informative
+        transition, so a gain mismatch that changes one step by less than σ still builds up to a detection.
         """
         if not self.score:
             return 0.0
-        sc = np.sum([t[0] for t in self.score], axis=0)
-        info = np.sum([t[1] for t in self.score], axis=0) + self.cfg.prior_precision * np.eye(2)
+        rho = self.cfg.prior_precision
+        sc = np.sum([t[0] for t in self.score], axis=0) - rho * (self.theta[:2] - self.theta0[:2])
+        info = np.sum([t[1] for t in self.score], axis=0) + rho * np.eye(2)
         return float(sc @ np.linalg.solve(info, sc))
 
     def windowed_error(self) -> float:
@@ -243,10 +253,10 @@ class VFEMonitor:
         self.score.append(self.score_terms(state, action, nxt, p, dt))
         if self._cool > 0:
             self._cool -= 1
-        if not self.refining and self._cool == 0:
-            if len(self.z2) == self.cfg.window and self.windowed_error() > self.cfg.threshold:
+        if not self.refining:
+            if self._cool == 0 and len(self.z2) == self.cfg.window and self.windowed_error() > self.cfg.threshold:
                 self._start(step_index, "z2")
-            elif len(self.score) >= self.cfg.window and self.score_statistic() > self.cfg.score_threshold:
+            elif self.score_statistic() > self.cfg.score_threshold:
                 self._start(step_index, "score")
         if self.refining:
             self._work(step_index)
@@ -315,6 +325,21 @@ class VFEMonitor:
         var = (len(s) * (r**2).mean(0) + rho * var0) / (len(s) + rho)
         self.theta[2:] = 0.5 * np.log(var)
 
+    def _rescore(self) -> None:
+        """Re-evaluate the score terms of the last ``score_window`` transitions at the current θ."""
+        s, a, n, _ = (np.stack(c) for c in zip(*list(self.buf)[-self.cfg.score_window:], strict=True))
+        sig, th = self.noise_std, self.theta[:2]
+
+        def resid(t: np.ndarray) -> np.ndarray:
+            r = n - step(s, a * np.exp(t), self._params, self._dt)
+            r[:, 4] = wrap_angle(r[:, 4])
+            return r / sig
+
+        r = resid(th)
+        jac = np.stack([(r - resid(th + _EPS * np.eye(2)[j])) / _EPS for j in range(2)], -1)  # [N, 5, 2]
+        self.score.clear()
+        self.score.extend(zip(np.einsum("ndi,nd->ni", jac, r), np.einsum("ndi,ndj->nij", jac, jac), strict=True))
+
     def _work(self, step_index: int) -> None:
         t0 = time.perf_counter()
         s, a, n, _ = (np.stack(c) for c in zip(*self.buf, strict=True))
@@ -337,7 +362,7 @@ class VFEMonitor:
             after = float(np.mean([self.standardized_error(s_, a_, n_, self._params, self._dt)
                                    for s_, a_, n_, _ in list(self.buf)[-self.cfg.window:]]))
             self.z2 = deque([after] * len(self.z2), maxlen=self.cfg.window)
-            self.score.clear()  # evidence about the gains before this refinement, not about the new ones
+            self._rescore()
             self.events.append({"kind": "vfe_refined", "step": step_index, "z2_before": self._before,
                                 "z2_after": after, "vfe_before": self._vfe_before, "vfe_after": self.buffer_vfe(),
                                 "gains": self.gains.tolist(), "noise_std": self.noise_std.tolist(),
