@@ -217,3 +217,87 @@ def test_the_turn_radius_ratio_is_the_plants_at_full_lock():
 
     assert turn_radius_ratio(1.0, p.max_steer) == 1.0 and turn_radius_ratio(1.5, p.max_steer) == 1.0
     assert math.isclose(turn_radius_ratio(0.6, p.max_steer), turn_per_metre(1.0) / turn_per_metre(0.6), rel_tol=1e-6)
+
+
+def _neg_log_posterior(mon, theta):
+    """½ Σ r̃² + ½ ρ ‖log g − log g_0‖² of the buffer at gains ``exp(theta[:2])`` (σ the monitor's)."""
+    s, a, n, _ = (np.stack(c) for c in zip(*mon.buf, strict=True))
+    r = n - step(s, a * np.exp(theta[:2]), mon._params, mon._dt)
+    r[:, 4] = (r[:, 4] + np.pi) % (2 * np.pi) - np.pi
+    prior = theta[:2] - mon.theta0[:2]
+    return 0.5 * ((r / mon.noise_std) ** 2).sum() + 0.5 * mon.cfg.prior_precision * prior @ prior
+
+
+def test_the_score_statistic_is_twice_the_log_posterior_gain_of_a_gauss_newton_step():
+    p = VehicleParams()
+    mon = VFEMonitor(NOISE, VFEConfig(score_threshold=math.inf))  # observes, never refines
+    for k, (s, a, n) in enumerate(slow_transitions([0.97, 0.95], n=100)):
+        mon.observe(s, a, n, np.zeros(3), p, 0.1, k)
+    T = mon.score_statistic()
+    before = mon.theta.copy()
+    buf = [np.stack(c) for c in zip(*mon.buf, strict=True)][:3]
+    mon._gauss_newton(*buf)
+    gain = _neg_log_posterior(mon, before) - _neg_log_posterior(mon, mon.theta)
+    assert T > 1.0 and math.isclose(gain, T / 2, rel_tol=0.05), (gain, T)
+
+
+def test_the_score_is_taken_at_the_refined_gains_after_a_refinement():
+    p = VehicleParams()
+    mon = VFEMonitor(NOISE * 2, VFEConfig())
+    for k, (s, a, n) in enumerate(slow_transitions([0.7, 0.6])):
+        mon.observe(s, a, n, np.zeros(3), p, 0.1, k)
+        if mon.events:
+            break
+    trig, done = mon.events
+    assert trig["kind"] == "vfe_trigger" and done["kind"] == "vfe_refined" and done["step"] == trig["step"]
+    assert len(mon.score) == len(mon.buf)  # the whole buffer's evidence, re-evaluated at the new gains
+    for (s, a, n, _), (sc, info) in zip(mon.buf, mon.score, strict=True):
+        want_sc, want_info = mon.score_terms(s, a, n, p, 0.1)
+        np.testing.assert_allclose(sc, want_sc, rtol=1e-6, atol=1e-9)
+        np.testing.assert_allclose(info, want_info, rtol=1e-6, atol=1e-9)
+    assert mon.score_statistic() < 0.1 * VFEConfig().score_threshold  # the fit used the evidence
+
+
+def lock_transitions(gains, n=100):
+    """Full-lock turns, 2 s each way, speeding up to 1.5 m/s and slowing to 0.5 m/s each second."""
+    p = VehicleParams()
+    s, out = make_state(5.0, 9.5, 0.5, 0.0), []
+    for k in range(n):
+        target = 0.5 if (k // 10) % 2 == 0 else 1.5
+        a = np.array([3.0 * (target - s[2]), p.max_steer * (1 if (k // 20) % 2 == 0 else -1)])
+        nxt = step(s, a * np.asarray(gains), p, 0.1)
+        out.append((s, a, nxt))
+        s = nxt
+    return out
+
+
+def test_a_full_lock_command_shows_a_smaller_steering_gain():
+    """At the steering stop a larger gain changes nothing (the kernel clips) and a smaller one turns less:
+    the sensitivity is the one from below, and full-lock turns at parking speed trigger within 1.5 s."""
+    p = VehicleParams()
+    mon = VFEMonitor(NOISE, VFEConfig())
+    s = make_state(5.0, 9.5, 1.0, 0.0)
+    a = np.array([0.0, p.max_steer])
+    sc, info = mon.score_terms(s, a, step(s, a * [1.0, 0.6], p, 0.1), p, 0.1)
+    assert info[1, 1] > 1.0 and sc[1] < 0  # the heading fell short of the model's: evidence for g_steer < 1
+    truth = np.array([0.7, 0.6])
+    for k, (s, a, n) in enumerate(lock_transitions(truth)):
+        mon.observe(s, a, n, np.zeros(3), p, 0.1, k)
+    refined = [e for e in mon.events if e["kind"] == "vfe_refined"]
+    assert refined and refined[0]["step"] <= 15
+    near = [e["step"] for e in refined if np.all(np.abs(np.array(e["gains"]) - truth) <= 0.1 * truth)]
+    assert near and near[0] - refined[0]["step"] <= 50  # later refinements take the estimate to the truth
+    assert np.all(np.abs(mon.gains - truth) <= 0.05 * truth)
+
+
+def test_the_score_test_false_alarm_rate_is_at_most_its_level():
+    """A calibrated plant with the model's gains: T passes 2 ln 20 in at most ≈ 5 % of independent buffers."""
+    p = VehicleParams()
+    cfg = VFEConfig(score_threshold=math.inf)
+    passed = 0
+    for seed in range(200):
+        mon = VFEMonitor(NOISE, cfg)
+        for k, (s, a, n) in enumerate(transitions(p, n=30, noise=NOISE, seed=seed)):
+            mon.observe(s, a, n, np.zeros(3), p, 0.1, k)
+        passed += mon.score_statistic() > VFEConfig().score_threshold
+    assert passed / 200 <= 0.08, passed

@@ -35,7 +35,9 @@ import numpy as np
 from cosim.core.dynamics import VehicleParams, step, step_one, wrap_angle
 
 _EPS = 1e-5
-"""Forward-difference step in log g [-]."""
+"""Backward-difference step in log g [-]. The kernel clips the scaled action to the actuator's bound, so at a
+full-lock or full-throttle command a larger gain changes nothing and a smaller one does: the derivative from
+below is the one a plant that gives less than commanded shows (within the bounds both are the same)."""
 
 
 @dataclass(frozen=True)
@@ -201,8 +203,9 @@ class VFEMonitor:
                     dt: float) -> tuple[np.ndarray, np.ndarray]:
         """One transition's ``(J̃ᵀ r̃, J̃ᵀ J̃)`` at the current gains.
 
-        ``r̃`` is the whitened residual ``(S'_obs − f_θ(S, a)) / σ_θ`` and ``J̃ = ∂f_θ/∂log g / σ_θ`` (forward
-        differences of :func:`~cosim.core.dynamics.step_one`): the part of the error an action gain explains.
+        ``r̃`` is the whitened residual ``(S'_obs − f_θ(S, a)) / σ_θ`` and ``J̃ = ∂f_θ/∂log g / σ_θ`` (backward
+        differences of :func:`~cosim.core.dynamics.step_one`, :data:`_EPS`): the part of the error an action
+        gain explains.
         """
         g = self.gains.tolist()
         a = np.asarray(action, dtype=float).tolist()
@@ -213,8 +216,8 @@ class VFEMonitor:
         cols = []
         for j in range(2):
             gj = list(g)
-            gj[j] *= math.exp(_EPS)
-            d = np.array(step_one(state, (a[0] * gj[0], a[1] * gj[1]), p, dt)) - base
+            gj[j] *= math.exp(-_EPS)
+            d = base - np.array(step_one(state, (a[0] * gj[0], a[1] * gj[1]), p, dt))
             d[4] = wrap_angle(d[4])
             cols.append(d / _EPS)
         jac = np.stack(cols, 1) / sig[:, None]
@@ -309,7 +312,7 @@ class VFEMonitor:
             return r / sig
 
         r = resid(th)
-        jac = np.stack([(r - resid(th + _EPS * np.eye(2)[j])) / _EPS for j in range(2)], -1)  # ∂f/∂log g / σ
+        jac = np.stack([(resid(th - _EPS * np.eye(2)[j]) - r) / _EPS for j in range(2)], -1)  # ∂f/∂log g / σ
         rho = self.cfg.prior_precision
         info = np.einsum("ndi,ndj->ij", jac, jac) + rho * np.eye(2)
         grad = np.einsum("ndi,nd->i", jac, r) - rho * (th - self.theta0[:2])
@@ -336,7 +339,7 @@ class VFEMonitor:
             return r / sig
 
         r = resid(th)
-        jac = np.stack([(r - resid(th + _EPS * np.eye(2)[j])) / _EPS for j in range(2)], -1)  # [N, 5, 2]
+        jac = np.stack([(resid(th - _EPS * np.eye(2)[j]) - r) / _EPS for j in range(2)], -1)  # [N, 5, 2]
         self.score.clear()
         self.score.extend(zip(np.einsum("ndi,nd->ni", jac, r), np.einsum("ndi,ndj->nij", jac, jac), strict=True))
 
