@@ -56,8 +56,8 @@ class VFEConfig:
     """Bounded buffer of recent transitions used for the fine-tune."""
     iters_per_step: int = 6
     """Gauss–Newton steps per decision while a refinement runs (fixed, so runs are deterministic); the default
-    is ``iterations``: a refinement finishes in the decision that triggers it (≈ 2 ms for a full buffer), and
-    the next decision plans with the refined gains."""
+    is ``iterations``: a refinement finishes in the decision that triggers it (≈ 8 ms of CPU for a full
+    buffer), and the next decision plans with the refined gains."""
     budget_ms: float | None = None
     """Optional cap on the fine-tune's wall time per step [ms] (one step always runs, so that a refinement
     finishes on a loaded machine too); when it bites, fewer steps run that decision
@@ -75,6 +75,13 @@ class VFEConfig:
     for a calibrated σ). A refinement is the MAP under the prior, so one on noise moves the gains by about
     their posterior spread; a missed mismatch leaves the planner on the nominal turning circle while it
     manoeuvres out of its start pose beside parked cars."""
+    settle_std: float = math.log(1.1)
+    """Once refined, the gains are refined again whenever the transitions since the last refinement carry as
+    much information about log g as the prior (trace of their J̃ᵀJ̃ ≥ ρ), for as long as the posterior std of
+    either log gain (:attr:`VFEMonitor.gain_std`) is above this [-]: 10 %. The first refinement comes from
+    about a second of manoeuvring, where the prior still shrinks the estimate toward 1, and the planner
+    needs the gains during the manoeuvre, not once new evidence alone passes the 20 : 1 test. An AV at rest
+    adds no information and is not refined."""
     gain_bounds: tuple[float, float] = (0.2, 3.0)
     """The range the action gains' estimates stay in [-]: positive (an actuator does not reverse the
     command) and bounded (a few poorly excited transitions cannot send the planner's model off)."""
@@ -128,6 +135,8 @@ class VFEMonitor:
         self._dt = 0.1
         self._iters_left = 0
         self._cool = 0
+        self._info = 0.0
+        """Trace of the gains' information J̃ᵀJ̃ of the transitions since the last refinement (``settle_std``)."""
         self._before = 0.0
 
     def warm_up(self, p: VehicleParams, dt: float) -> None:
@@ -154,6 +163,7 @@ class VFEMonitor:
         self.score.clear()
         self.events.clear()
         self._iters_left, self._cool = 0, 0
+        self._info = 0.0
 
     @property
     def gains(self) -> np.ndarray:
@@ -240,6 +250,14 @@ class VFEMonitor:
         info = np.sum([t[1] for t in self.score], axis=0) + rho * np.eye(2)
         return float(sc @ np.linalg.solve(info, sc))
 
+    @property
+    def gain_std(self) -> np.ndarray:
+        """Posterior std of ``log g`` ``[2]``: ``diag (F + ρ I)^-½`` of the score window (``ρ^-½`` before any)."""
+        info = self.cfg.prior_precision * np.eye(2)
+        if self.score:
+            info = info + np.sum([t[1] for t in self.score], axis=0)
+        return np.sqrt(np.diag(np.linalg.inv(info)))
+
     def windowed_error(self) -> float:
         """Mean z² over the last ``window`` transitions (0 before any)."""
         return float(np.fromiter(self.z2, float, len(self.z2)).mean()) if self.z2 else 0.0
@@ -254,6 +272,7 @@ class VFEMonitor:
                          np.asarray(goal, float)))
         self.z2.append(self.standardized_error(state, action, nxt, p, dt))
         self.score.append(self.score_terms(state, action, nxt, p, dt))
+        self._info += float(np.trace(self.score[-1][1]))
         if self._cool > 0:
             self._cool -= 1
         if not self.refining:
@@ -261,6 +280,9 @@ class VFEMonitor:
                 self._start(step_index, "z2")
             elif self.score_statistic() > self.cfg.score_threshold:
                 self._start(step_index, "score")
+            elif self._info >= self.cfg.prior_precision and (self.theta[:2] != self.theta0[:2]).any() \
+                    and self.gain_std.max() > self.cfg.settle_std:
+                self._start(step_index, "settle")
         if self.refining:
             self._work(step_index)
 
@@ -293,6 +315,7 @@ class VFEMonitor:
 
     def _start(self, step_index: int, test: str = "z2") -> None:
         self._iters_left = self.cfg.iterations
+        self._info = 0.0
         self._before = self.windowed_error()
         self._vfe_before = self.buffer_vfe()
         self._t_spent = 0.0
