@@ -245,10 +245,15 @@ def test_aif_triggers_at_steer_06_throttle_07(tmp_path):
     ev = vfe_events(out)
     assert any(e["kind"] == "vfe_trigger" and e["test"] == "score" for e in ev)
     truth = np.array([0.7, 0.6])
+    assert {e["av"] for e in ev} == {"av0", "av1"}
     for av in {e["av"] for e in ev}:
         mine = [dict(e, t=e["step"] * DT) for e in ev if e["av"] == av]
         t = vfe_study.time_to_estimate(mine, truth)
         assert t is not None and t <= vfe_study.TARGET_S
+        # the first refinement within 2 s of the start, in the decision that triggers it: the AVs start
+        # 1-2 m from parked cars, and the plant's wider turning circle closes such a gap in 2-3 s
+        first = next(e for e in mine if e["kind"] == "vfe_refined")
+        assert first["t"] <= 2.0 and any(e["kind"] == "vfe_trigger" and e["step"] == first["step"] for e in mine)
 
 
 @pytest.mark.slow

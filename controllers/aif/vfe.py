@@ -14,12 +14,13 @@ the transition that just happened with the observed state::
 refinement: the mean z² over the last ``window`` transitions passing ``threshold`` (the noise or the
 model's shape is wrong), or the score statistic of the gains over the last ``score_window`` transitions
 passing ``score_threshold`` (:meth:`VFEMonitor.score_statistic`: the error's projection on the gains'
-sensitivity, which finds a gain mismatch too small to show in one step's z²). A refinement fine-tunes θ on
-the bounded buffer of recent transitions: ``iters_per_step`` steps per decision (optionally capped at
-``budget_ms``), ``iterations`` in all; each step is one Gauss–Newton step on log g (the MAP of a model
-nearly linear in log g, kept within ``gain_bounds``) and the closed-form MAP update of σ given g (exact
-for a Gaussian likelihood, the prior acting as ρ pseudo-observations of σ_0²). Each trigger and each
-finished refinement is an event. Optionally the predictor's own ``refine`` runs on the same buffer.
+sensitivity, which finds a gain mismatch too small to show in one step's z²); once refined, gains whose
+posterior is still wider than ``settle_std`` are refined again as informative transitions arrive. A
+refinement fine-tunes θ on the bounded buffer of recent transitions: ``iters_per_step`` steps per decision
+(optionally capped at ``budget_ms``), ``iterations`` in all; each step is one Gauss–Newton step on log g
+(the MAP of a model nearly linear in log g, kept within ``gain_bounds``) and the closed-form MAP update of
+σ given g (exact for a Gaussian likelihood, the prior acting as ρ pseudo-observations of σ_0²). Each
+trigger and each finished refinement is an event. Optionally the predictor's own ``refine`` runs on the same buffer.
 """
 
 from __future__ import annotations
@@ -67,7 +68,8 @@ class VFEConfig:
     """Gauss–Newton steps of one refinement (the MAP of log g converges in a few: the model is nearly
     linear in log g)."""
     score_window: int = 200
-    """Transitions over which the gain score test accumulates evidence (cleared by each refinement)."""
+    """Transitions over which the gain score test accumulates evidence (re-evaluated at the refined θ by each
+    refinement)."""
     score_threshold: float = 2 * math.log(20.0)
     """Refine when the score statistic of ``g = current`` passes this [-]. ``T / 2`` is the log posterior ratio
     of the gains one Gauss–Newton step finds over the current ones, so ``2 ln 20`` refines when the buffer
@@ -252,7 +254,7 @@ class VFEMonitor:
 
     @property
     def gain_std(self) -> np.ndarray:
-        """Posterior std of ``log g`` ``[2]``: ``diag (F + ρ I)^-½`` of the score window (``ρ^-½`` before any)."""
+        """Posterior std of ``log g`` ``[2]``: ``√diag (F + ρ I)⁻¹`` over the score window (``ρ^-½`` before any)."""
         info = self.cfg.prior_precision * np.eye(2)
         if self.score:
             info = info + np.sum([t[1] for t in self.score], axis=0)
