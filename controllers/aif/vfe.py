@@ -83,7 +83,7 @@ class VFEConfig:
     either log gain (:attr:`VFEMonitor.gain_std`) is above this [-]: 10 %. The first refinement comes from
     about a second of manoeuvring, where the prior still shrinks the estimate toward 1, and the planner
     needs the gains during the manoeuvre, not once new evidence alone passes the 20 : 1 test. An AV at rest
-    adds no information and is not refined."""
+    adds no information and is not refined. A value ≥ ρ^-½ (e.g. ``aif:vfe.settle_std=1``) switches it off."""
     gain_bounds: tuple[float, float] = (0.2, 3.0)
     """The range the action gains' estimates stay in [-]: positive (an actuator does not reverse the
     command) and bounded (a few poorly excited transitions cannot send the planner's model off)."""
