@@ -226,7 +226,11 @@ def test_aif_triggers_and_refines_toward_the_true_gains(tmp_path):
     ev = vfe_events(out)
     assert any(e["kind"] == "vfe_trigger" for e in ev)
     refined = [e for e in ev if e["kind"] == "vfe_refined"]
-    assert refined and all(e["z2_after"] < e["z2_before"] for e in refined)
+    # each refinement is the buffer's MAP: it lowers its VFE; the first, from the nominal model, its z² too
+    # (later ones shrink σ with the fit, which can raise the z² of a residual that is already ≈ 0)
+    assert refined and refined[0]["z2_after"] < refined[0]["z2_before"]
+    assert all(e["vfe_after"] <= e["vfe_before"] + 1e-9 for e in refined), [(e["vfe_before"], e["vfe_after"])
+                                                                           for e in refined]
     truth = np.array([0.4, 0.4])
     assert np.array_equal(vfe_study.true_gains(json.loads((out / "config.json").read_text()), "av0"), truth)
     assert (vfe_study.plot(out)).stat().st_size > 10_000  # RUN/vfe.png
