@@ -226,7 +226,11 @@ def test_aif_triggers_and_refines_toward_the_true_gains(tmp_path):
     ev = vfe_events(out)
     assert any(e["kind"] == "vfe_trigger" for e in ev)
     refined = [e for e in ev if e["kind"] == "vfe_refined"]
-    assert refined and all(e["z2_after"] < e["z2_before"] for e in refined)
+    # each refinement is the buffer's MAP: it lowers its VFE; the first, from the nominal model, its z² too
+    # (later ones shrink σ with the fit, which can raise the z² of a residual that is already ≈ 0)
+    assert refined and refined[0]["z2_after"] < refined[0]["z2_before"]
+    assert all(e["vfe_after"] <= e["vfe_before"] + 1e-9 for e in refined), [(e["vfe_before"], e["vfe_after"])
+                                                                           for e in refined]
     truth = np.array([0.4, 0.4])
     assert np.array_equal(vfe_study.true_gains(json.loads((out / "config.json").read_text()), "av0"), truth)
     assert (vfe_study.plot(out)).stat().st_size > 10_000  # RUN/vfe.png
@@ -245,10 +249,15 @@ def test_aif_triggers_at_steer_06_throttle_07(tmp_path):
     ev = vfe_events(out)
     assert any(e["kind"] == "vfe_trigger" and e["test"] == "score" for e in ev)
     truth = np.array([0.7, 0.6])
+    assert {e["av"] for e in ev} == {"av0", "av1"}
     for av in {e["av"] for e in ev}:
         mine = [dict(e, t=e["step"] * DT) for e in ev if e["av"] == av]
         t = vfe_study.time_to_estimate(mine, truth)
         assert t is not None and t <= vfe_study.TARGET_S
+        # the first refinement within 2 s of the start, in the decision that triggers it: the AVs start
+        # 1-2 m from parked cars, and the plant's wider turning circle closes such a gap in 2-3 s
+        first = next(e for e in mine if e["kind"] == "vfe_refined")
+        assert first["t"] <= 2.0 and any(e["kind"] == "vfe_trigger" and e["step"] == first["step"] for e in mine)
 
 
 @pytest.mark.slow

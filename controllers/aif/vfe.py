@@ -14,12 +14,13 @@ the transition that just happened with the observed state::
 refinement: the mean z² over the last ``window`` transitions passing ``threshold`` (the noise or the
 model's shape is wrong), or the score statistic of the gains over the last ``score_window`` transitions
 passing ``score_threshold`` (:meth:`VFEMonitor.score_statistic`: the error's projection on the gains'
-sensitivity, which finds a gain mismatch too small to show in one step's z²). A refinement fine-tunes θ on
-the bounded buffer of recent transitions: ``iters_per_step`` steps per decision (optionally capped at
-``budget_ms``), ``iterations`` in all; each step is one Gauss–Newton step on log g (the MAP of a model
-nearly linear in log g, kept within ``gain_bounds``) and the closed-form MAP update of σ given g (exact
-for a Gaussian likelihood, the prior acting as ρ pseudo-observations of σ_0²). Each trigger and each
-finished refinement is an event. Optionally the predictor's own ``refine`` runs on the same buffer.
+sensitivity, which finds a gain mismatch too small to show in one step's z²); once refined, gains whose
+posterior is still wider than ``settle_std`` are refined again as informative transitions arrive. A
+refinement fine-tunes θ on the bounded buffer of recent transitions: ``iters_per_step`` steps per decision
+(optionally capped at ``budget_ms``), ``iterations`` in all; each step is one Gauss–Newton step on log g
+(the MAP of a model nearly linear in log g, kept within ``gain_bounds``) and the closed-form MAP update of
+σ given g (exact for a Gaussian likelihood, the prior acting as ρ pseudo-observations of σ_0²). Each
+trigger and each finished refinement is an event. Optionally the predictor's own ``refine`` runs on the same buffer.
 """
 
 from __future__ import annotations
@@ -35,7 +36,9 @@ import numpy as np
 from cosim.core.dynamics import VehicleParams, step, step_one, wrap_angle
 
 _EPS = 1e-5
-"""Forward-difference step in log g [-]."""
+"""Backward-difference step in log g [-]. The kernel clips the scaled action to the actuator's bound, so at a
+full-lock or full-throttle command a larger gain changes nothing and a smaller one does: the derivative from
+below is the one a plant that gives less than commanded shows (within the bounds both are the same)."""
 
 
 @dataclass(frozen=True)
@@ -52,8 +55,10 @@ class VFEConfig:
     sets it from held-out transitions instead)."""
     buffer: int = 200
     """Bounded buffer of recent transitions used for the fine-tune."""
-    iters_per_step: int = 2
-    """Adam steps per decision while a refinement runs (fixed, so runs are deterministic)."""
+    iters_per_step: int = 6
+    """Gauss–Newton steps per decision while a refinement runs (fixed, so runs are deterministic); the default
+    is ``iterations``: a refinement finishes in the decision that triggers it (≈ 8 ms of CPU for a full
+    buffer), and the next decision plans with the refined gains."""
     budget_ms: float | None = None
     """Optional cap on the fine-tune's wall time per step [ms] (one step always runs, so that a refinement
     finishes on a loaded machine too); when it bites, fewer steps run that decision
@@ -63,18 +68,31 @@ class VFEConfig:
     """Gauss–Newton steps of one refinement (the MAP of log g converges in a few: the model is nearly
     linear in log g)."""
     score_window: int = 200
-    """Transitions over which the gain score test accumulates evidence (cleared by each refinement)."""
-    score_threshold: float = 13.8
-    """Refine when the score statistic of ``g = current`` passes this [-]: the 99.9 % point of its null
-    distribution, χ² with 2 degrees of freedom, for a model whose noise σ is calibrated (an overestimated
-    σ only makes the test more conservative)."""
+    """Transitions over which the gain score test accumulates evidence (re-evaluated at the refined θ by each
+    refinement)."""
+    score_threshold: float = 2 * math.log(20.0)
+    """Refine when the score statistic of ``g = current`` passes this [-]. ``T / 2`` is the log posterior ratio
+    of the gains one Gauss–Newton step finds over the current ones, so ``2 ln 20`` refines when the buffer
+    favours the refined gains 20 : 1 (the 95 % point of T's null distribution, χ² with 2 degrees of freedom,
+    for a calibrated σ). A refinement is the MAP under the prior, so one on noise moves the gains by about
+    their posterior spread; a missed mismatch leaves the planner on the nominal turning circle while it
+    manoeuvres out of its start pose beside parked cars."""
+    settle_std: float = math.log(1.1)
+    """Once refined, the gains are refined again whenever the transitions since the last refinement carry as
+    much information about log g as the prior (trace of their J̃ᵀJ̃ ≥ ρ), for as long as the posterior std of
+    either log gain (:attr:`VFEMonitor.gain_std`) is above this [-]: 10 %. The first refinement comes from
+    about a second of manoeuvring, where the prior still shrinks the estimate toward 1, and the planner
+    needs the gains during the manoeuvre, not once new evidence alone passes the 20 : 1 test. An AV at rest
+    adds no information and is not refined. A value ≥ ρ^-½ (e.g. ``aif:vfe.settle_std=1``) switches it off."""
     gain_bounds: tuple[float, float] = (0.2, 3.0)
     """The range the action gains' estimates stay in [-]: positive (an actuator does not reverse the
     command) and bounded (a few poorly excited transitions cannot send the planner's model off)."""
     prior_precision: float = 10.0
     """ρ: precision of the Gaussian prior on θ around the trained values (the KL term of eq. 28)."""
     cooldown: int = 20
-    """Steps after a refinement before the monitor may trigger again."""
+    """Steps after a refinement before the mean-z² test may trigger again (its window then holds new
+    transitions). The score test needs none: after a refinement it is evaluated at the refined gains, at
+    which the buffer's posterior score is ≈ 0."""
     noise_floor: bool = True
     """The planner's σ (:attr:`VFEMonitor.planning_noise_std`) is at least the trained σ_0: the buffer covers
     the last 20 s of one manoeuvre, so residuals that fitted gains make ≈ 0 there are no evidence of a
@@ -110,7 +128,8 @@ class VFEMonitor:
         self.z2: deque[float] = deque(maxlen=self.cfg.window)
         self.score: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=self.cfg.score_window)
         """Per transition ``(J̃ᵀ r̃ [2], J̃ᵀ J̃ [2, 2])``: the whitened residual's projection on the gains'
-        sensitivity at the current gains, and its information (:meth:`score_statistic`)."""
+        sensitivity at the current θ, and its information (:meth:`score_statistic`); re-evaluated over the
+        buffer at the refined θ after each refinement."""
         self.events: list[dict] = []
         """Refinement events: ``vfe_trigger`` and ``vfe_refined`` dicts."""
         self.predictor = predictor
@@ -118,6 +137,8 @@ class VFEMonitor:
         self._dt = 0.1
         self._iters_left = 0
         self._cool = 0
+        self._info = 0.0
+        """Trace of the gains' information J̃ᵀJ̃ of the transitions since the last refinement (``settle_std``)."""
         self._before = 0.0
 
     def warm_up(self, p: VehicleParams, dt: float) -> None:
@@ -144,6 +165,7 @@ class VFEMonitor:
         self.score.clear()
         self.events.clear()
         self._iters_left, self._cool = 0, 0
+        self._info = 0.0
 
     @property
     def gains(self) -> np.ndarray:
@@ -193,8 +215,9 @@ class VFEMonitor:
                     dt: float) -> tuple[np.ndarray, np.ndarray]:
         """One transition's ``(J̃ᵀ r̃, J̃ᵀ J̃)`` at the current gains.
 
-        ``r̃`` is the whitened residual ``(S'_obs − f_θ(S, a)) / σ_θ`` and ``J̃ = ∂f_θ/∂log g / σ_θ`` (forward
-        differences of :func:`~cosim.core.dynamics.step_one`): the part of the error an action gain explains.
+        ``r̃`` is the whitened residual ``(S'_obs − f_θ(S, a)) / σ_θ`` and ``J̃ = ∂f_θ/∂log g / σ_θ`` (backward
+        differences of :func:`~cosim.core.dynamics.step_one`, :data:`_EPS`): the part of the error an action
+        gain explains.
         """
         g = self.gains.tolist()
         a = np.asarray(action, dtype=float).tolist()
@@ -205,8 +228,8 @@ class VFEMonitor:
         cols = []
         for j in range(2):
             gj = list(g)
-            gj[j] *= math.exp(_EPS)
-            d = np.array(step_one(state, (a[0] * gj[0], a[1] * gj[1]), p, dt)) - base
+            gj[j] *= math.exp(-_EPS)
+            d = base - np.array(step_one(state, (a[0] * gj[0], a[1] * gj[1]), p, dt))
             d[4] = wrap_angle(d[4])
             cols.append(d / _EPS)
         jac = np.stack(cols, 1) / sig[:, None]
@@ -216,16 +239,26 @@ class VFEMonitor:
     def score_statistic(self) -> float:
         """The score test of "the gains are the current ones" over the last ``score_window`` transitions.
 
-        ``T = Sᵀ (F + ρ I)⁻¹ S`` with ``S = Σ J̃ᵀ r̃`` and ``F = Σ J̃ᵀ J̃``: twice the log-likelihood gain of
-        one Gauss–Newton step on log g (with the prior ρ), χ²₂ when the model is right. Unlike the mean z²
-        it ignores the error the gains cannot explain and grows with every informative transition, so a
-        gain mismatch that changes one step by less than σ still builds up to a detection.
+        ``T = Sᵀ (F + ρ I)⁻¹ S`` with the posterior score ``S = Σ J̃ᵀ r̃ − ρ (log g − log g_0)`` and
+        ``F = Σ J̃ᵀ J̃``: twice the log posterior gain of one Gauss–Newton step on log g, χ²₂ when the model is
+        right; ≈ 0 at the MAP, so after a refinement it measures only the evidence the fit has not used.
+        Unlike the mean z² it ignores the error the gains cannot explain and grows with every informative
+        transition, so a gain mismatch that changes one step by less than σ still builds up to a detection.
         """
         if not self.score:
             return 0.0
-        sc = np.sum([t[0] for t in self.score], axis=0)
-        info = np.sum([t[1] for t in self.score], axis=0) + self.cfg.prior_precision * np.eye(2)
+        rho = self.cfg.prior_precision
+        sc = np.sum([t[0] for t in self.score], axis=0) - rho * (self.theta[:2] - self.theta0[:2])
+        info = np.sum([t[1] for t in self.score], axis=0) + rho * np.eye(2)
         return float(sc @ np.linalg.solve(info, sc))
+
+    @property
+    def gain_std(self) -> np.ndarray:
+        """Posterior std of ``log g`` ``[2]``: ``√diag (F + ρ I)⁻¹`` over the score window (``ρ^-½`` before any)."""
+        info = self.cfg.prior_precision * np.eye(2)
+        if self.score:
+            info = info + np.sum([t[1] for t in self.score], axis=0)
+        return np.sqrt(np.diag(np.linalg.inv(info)))
 
     def windowed_error(self) -> float:
         """Mean z² over the last ``window`` transitions (0 before any)."""
@@ -241,13 +274,17 @@ class VFEMonitor:
                          np.asarray(goal, float)))
         self.z2.append(self.standardized_error(state, action, nxt, p, dt))
         self.score.append(self.score_terms(state, action, nxt, p, dt))
+        self._info += float(np.trace(self.score[-1][1]))
         if self._cool > 0:
             self._cool -= 1
-        if not self.refining and self._cool == 0:
-            if len(self.z2) == self.cfg.window and self.windowed_error() > self.cfg.threshold:
+        if not self.refining:
+            if self._cool == 0 and len(self.z2) == self.cfg.window and self.windowed_error() > self.cfg.threshold:
                 self._start(step_index, "z2")
-            elif len(self.score) >= self.cfg.window and self.score_statistic() > self.cfg.score_threshold:
+            elif self.score_statistic() > self.cfg.score_threshold:
                 self._start(step_index, "score")
+            elif self._info >= self.cfg.prior_precision and (self.theta[:2] != self.theta0[:2]).any() \
+                    and self.gain_std.max() > self.cfg.settle_std:
+                self._start(step_index, "settle")
         if self.refining:
             self._work(step_index)
 
@@ -280,6 +317,7 @@ class VFEMonitor:
 
     def _start(self, step_index: int, test: str = "z2") -> None:
         self._iters_left = self.cfg.iterations
+        self._info = 0.0
         self._before = self.windowed_error()
         self._vfe_before = self.buffer_vfe()
         self._t_spent = 0.0
@@ -299,7 +337,7 @@ class VFEMonitor:
             return r / sig
 
         r = resid(th)
-        jac = np.stack([(r - resid(th + _EPS * np.eye(2)[j])) / _EPS for j in range(2)], -1)  # ∂f/∂log g / σ
+        jac = np.stack([(resid(th - _EPS * np.eye(2)[j]) - r) / _EPS for j in range(2)], -1)  # ∂f/∂log g / σ
         rho = self.cfg.prior_precision
         info = np.einsum("ndi,ndj->ij", jac, jac) + rho * np.eye(2)
         grad = np.einsum("ndi,nd->i", jac, r) - rho * (th - self.theta0[:2])
@@ -314,6 +352,21 @@ class VFEMonitor:
         var0 = np.exp(2 * self.theta0[2:])
         var = (len(s) * (r**2).mean(0) + rho * var0) / (len(s) + rho)
         self.theta[2:] = 0.5 * np.log(var)
+
+    def _rescore(self) -> None:
+        """Re-evaluate the score terms of the last ``score_window`` transitions at the current θ."""
+        s, a, n, _ = (np.stack(c) for c in zip(*list(self.buf)[-self.cfg.score_window:], strict=True))
+        sig, th = self.noise_std, self.theta[:2]
+
+        def resid(t: np.ndarray) -> np.ndarray:
+            r = n - step(s, a * np.exp(t), self._params, self._dt)
+            r[:, 4] = wrap_angle(r[:, 4])
+            return r / sig
+
+        r = resid(th)
+        jac = np.stack([(resid(th - _EPS * np.eye(2)[j]) - r) / _EPS for j in range(2)], -1)  # [N, 5, 2]
+        self.score.clear()
+        self.score.extend(zip(np.einsum("ndi,nd->ni", jac, r), np.einsum("ndi,ndj->nij", jac, jac), strict=True))
 
     def _work(self, step_index: int) -> None:
         t0 = time.perf_counter()
@@ -337,7 +390,7 @@ class VFEMonitor:
             after = float(np.mean([self.standardized_error(s_, a_, n_, self._params, self._dt)
                                    for s_, a_, n_, _ in list(self.buf)[-self.cfg.window:]]))
             self.z2 = deque([after] * len(self.z2), maxlen=self.cfg.window)
-            self.score.clear()  # evidence about the gains before this refinement, not about the new ones
+            self._rescore()
             self.events.append({"kind": "vfe_refined", "step": step_index, "z2_before": self._before,
                                 "z2_after": after, "vfe_before": self._vfe_before, "vfe_after": self.buffer_vfe(),
                                 "gains": self.gains.tolist(), "noise_std": self.noise_std.tolist(),
