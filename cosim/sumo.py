@@ -139,8 +139,9 @@ class Sumo:
         try:
             self._m.simulationStep()
             self._held, self._releasing = self._releasing, {}
+            present = set(self._m.vehicle.getIDList()) if self._held else set()
             for vid, speed in self._held.items():
-                if vid in self._m.vehicle.getIDList():
+                if vid in present:
                     self._m.vehicle.setPreviousSpeed(vid, speed)
                     self._hand_over(vid)
             for vid in self._m.simulation.getDepartedIDList():
@@ -194,9 +195,8 @@ class Sumo:
         if vid in self._askew:
             _, length, width = self._own[vid]
             return vehicle_polygon(*self._askew[vid][:3], length, width)
-        vt, v = self._m.vehicletype, self._m.vehicle
-        vtype = v.getTypeID(vid)
-        length, width = (self._own[vid][1:]) if vid in self._own else (vt.getLength(vtype), vt.getWidth(vtype))
+        v = self._m.vehicle
+        length, width = self._own[vid][1:] if vid in self._own else self._dims(v.getTypeID(vid))
         return vehicle_polygon(*sumo_to_centre(*v.getPosition(vid), v.getAngle(vid), length), length, width)
 
     def _touch(self, c: SumoCollision) -> bool:

@@ -290,11 +290,7 @@ class SpotBehaviour:
         end = cls.turn_end(start, goal, d, back, 1.0)
         h, r = float(pose[2]), d.turn_radius
         turn = math.remainder(float(end[4]) - h, math.tau)
-        left = (turn > 0) != back
-        beta = d.turn_slip if left else -d.turn_slip
-        side = 1.0 if left else -1.0
-        centre = np.array([pose[0] + r * math.cos(h + beta + side * math.pi / 2),
-                           pose[1] + r * math.sin(h + beta + side * math.pi / 2)])
+        centre = np.array(cls._turn_centre(pose[0], pose[1], h, turn, back, d))
         return centre, np.asarray(pose, dtype=float), turn, ahead / r
 
     @staticmethod
@@ -342,6 +338,19 @@ class SpotBehaviour:
         return abs(y) + length / 2 * abs(math.sin(off)) + width / 2 * math.cos(off) <= spot_width / 2 + 1e-9
 
     @staticmethod
+    def _turn_centre(x: float, y: float, h: float, turn: float, back: bool, d: Distances) -> tuple[float, float]:
+        """The centre of the full-lock circle that turns heading ``h`` by ``turn`` [rad] from centre ``x, y``.
+
+        ``back``: in reverse. The circle has radius ``d.turn_radius`` about a point aside and, at the slip
+        angle ``d.turn_slip``, behind the centre.
+        """
+        r = d.turn_radius
+        left = (turn > 0) != back  # steering left turns the heading up forward, down in reverse
+        beta = d.turn_slip if left else -d.turn_slip
+        side = 1.0 if left else -1.0
+        return x + r * math.cos(h + beta + side * math.pi / 2), y + r * math.sin(h + beta + side * math.pi / 2)
+
+    @staticmethod
     def turn_end(ego: np.ndarray, goal: np.ndarray, d: Distances, back: bool, max_accel: float) -> np.ndarray:
         """Where a full-lock turn onto the spot's axis, from where the AV stops, ends: a state at rest ``[5]``.
 
@@ -360,10 +369,7 @@ class SpotBehaviour:
         r = d.turn_radius
         if not math.isfinite(r):
             return np.array([x, y, 0.0, 0.0, target])
-        left = (turn > 0) != back  # steering left turns the heading up forward, down in reverse
-        beta = d.turn_slip if left else -d.turn_slip
-        side = 1.0 if left else -1.0
-        cx, cy = x + r * math.cos(h + beta + side * math.pi / 2), y + r * math.sin(h + beta + side * math.pi / 2)
+        cx, cy = SpotBehaviour._turn_centre(x, y, h, turn, back, d)
         c, sn = math.cos(turn), math.sin(turn)
         return np.array([cx + c * (x - cx) - sn * (y - cy), cy + sn * (x - cx) + c * (y - cy), 0.0, 0.0, target])
 

@@ -328,8 +328,20 @@ class VFEMonitor:
     def _gauss_newton(self, s: np.ndarray, a: np.ndarray, n: np.ndarray) -> None:
         """One Gauss–Newton step on log g of the buffer's VFE (its MAP under the prior), kept in the bounds."""
         assert self._params is not None
-        sig = self.noise_std
         th = self.theta[:2]
+        r, jac = self._whitened(s, a, n)
+        rho = self.cfg.prior_precision
+        info = np.einsum("ndi,ndj->ij", jac, jac) + rho * np.eye(2)
+        grad = np.einsum("ndi,nd->i", jac, r) - rho * (th - self.theta0[:2])
+        lo, hi = np.log(self.cfg.gain_bounds)
+        self.theta[:2] = np.clip(th + np.linalg.solve(info, grad), lo, hi)
+
+    def _whitened(self, s: np.ndarray, a: np.ndarray, n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Transitions' whitened residuals ``r̃`` ``[N, 5]`` at the current θ and ``J̃ = ∂f/∂log g / σ`` ``[N, 5, 2]``.
+
+        The sensitivity by backward differences (:data:`_EPS`), as :meth:`score_terms` takes it per transition.
+        """
+        sig, th = self.noise_std, self.theta[:2]
 
         def resid(t: np.ndarray) -> np.ndarray:
             r = n - step(s, a * np.exp(t), self._params, self._dt)
@@ -337,12 +349,7 @@ class VFEMonitor:
             return r / sig
 
         r = resid(th)
-        jac = np.stack([(resid(th - _EPS * np.eye(2)[j]) - r) / _EPS for j in range(2)], -1)  # ∂f/∂log g / σ
-        rho = self.cfg.prior_precision
-        info = np.einsum("ndi,ndj->ij", jac, jac) + rho * np.eye(2)
-        grad = np.einsum("ndi,nd->i", jac, r) - rho * (th - self.theta0[:2])
-        lo, hi = np.log(self.cfg.gain_bounds)
-        self.theta[:2] = np.clip(th + np.linalg.solve(info, grad), lo, hi)
+        return r, np.stack([(resid(th - _EPS * np.eye(2)[j]) - r) / _EPS for j in range(2)], -1)
 
     def _noise_update(self, s: np.ndarray, a: np.ndarray, n: np.ndarray) -> None:
         """The noise part of θ in closed form: the MAP σ² of a Gaussian, shrunk toward the trained σ_0²."""
@@ -356,15 +363,7 @@ class VFEMonitor:
     def _rescore(self) -> None:
         """Re-evaluate the score terms of the last ``score_window`` transitions at the current θ."""
         s, a, n, _ = (np.stack(c) for c in zip(*list(self.buf)[-self.cfg.score_window:], strict=True))
-        sig, th = self.noise_std, self.theta[:2]
-
-        def resid(t: np.ndarray) -> np.ndarray:
-            r = n - step(s, a * np.exp(t), self._params, self._dt)
-            r[:, 4] = wrap_angle(r[:, 4])
-            return r / sig
-
-        r = resid(th)
-        jac = np.stack([(resid(th - _EPS * np.eye(2)[j]) - r) / _EPS for j in range(2)], -1)  # [N, 5, 2]
+        r, jac = self._whitened(s, a, n)
         self.score.clear()
         self.score.extend(zip(np.einsum("ndi,nd->ni", jac, r), np.einsum("ndi,ndj->nij", jac, jac), strict=True))
 
