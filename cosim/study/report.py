@@ -47,6 +47,11 @@ def _mean(xs: list) -> float | None:
     return sum(xs) / len(xs) if xs else None
 
 
+def contact_sums(rows: list[dict]) -> dict[str, int]:
+    """The AVs' contacts of ``rows`` summed by kind (:data:`~cosim.study.results.CONTACT_KINDS`)."""
+    return {k: sum(r.get(f"contacts_{k}") or 0 for r in rows) for k in results.CONTACT_KINDS}
+
+
 def cells(rows: list[dict]) -> list[dict]:
     """Aggregate the table's rows per cell (in table order): episodes, failures, per-AV success, latency."""
     order: dict[str, list[dict]] = {}
@@ -101,7 +106,7 @@ def cells(rows: list[dict]) -> list[dict]:
                 "min_lateral_clearance_m": _min([r.get("min_lateral_clearance_m") for r in road]),
                 "av_speed_mps": _mean([r.get("av_speed_mps") for r in road]),
                 "human_speed_mps": _mean([r.get("human_speed_mps") for r in road]),
-                "contacts": {k: sum(r.get(f"contacts_{k}") or 0 for r in road) for k in results.CONTACT_KINDS},
+                "contacts": contact_sums(road),
                 "contact_episodes": len({r["seed"] for r in road
                                          if any(r.get(f"contacts_{k}") for k in results.CONTACT_KINDS)}),
             },
@@ -196,7 +201,7 @@ def junction_cells(rows: list[dict], baseline: str = BASELINE) -> list[dict]:
             "cell": cell, "controller": rs[0]["controller"], "variant": rs[0]["variant"],
             "episodes": len({r["seed"] for r in rs}), "av_episodes": len(rs),
             "reached": sum(1 for r in rs if r["reached"]),
-            "contacts": {k: sum(r.get(f"contacts_{k}") or 0 for r in rs) for k in results.CONTACT_KINDS},
+            "contacts": contact_sums(rs),
             "wait_max_s": max(waits, default=None),
             "min_pet_s": min(pets, default=None),
             "median_min_pet_s": _med(pets),
