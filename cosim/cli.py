@@ -2,7 +2,8 @@
 
 User mistakes (:class:`~cosim.core.errors.UserError`) print one line naming what is wrong and exit with 2,
 without a traceback; internal failures print ``internal error`` with the exception and exit with 1
-(``COSIM_TRACEBACK=1`` prints the traceback too).
+(``COSIM_TRACEBACK=1`` prints the traceback too). A reader of stdout that goes away (``| head``) ends
+the command quietly with 141, as a Unix tool killed by SIGPIPE.
 """
 
 from __future__ import annotations
@@ -252,7 +253,13 @@ def main(argv: list[str] | None = None) -> int:
     try:
         _check_numbers(args)
         _check_predictor(args)
-        return int(args.func(args))
+        code = int(args.func(args))
+        sys.stdout.flush()  # a closed pipe shows here, inside the handlers below
+        return code
+    except BrokenPipeError:
+        # the reader of stdout has gone (`cosim report DIR | head`): stop quietly, as Unix tools do
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
     except UserError as e:
         print(f"cosim: error: {e}", file=sys.stderr)
         return 2

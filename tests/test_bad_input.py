@@ -222,3 +222,13 @@ def test_force_replaces_an_earlier_run(world, capsys):
 
     assert verify_run(again) == []
     capsys.readouterr()
+
+
+def test_a_closed_stdout_pipe_ends_quietly():
+    """``cosim scenarios | head -0``: the reader has gone before the output; no traceback, no internal error."""
+    p = subprocess.Popen([sys.executable, "-m", "cosim", "scenarios"], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE)
+    p.stdout.close()  # before the child has started to write
+    err = p.stderr.read().decode()
+    assert p.wait(timeout=120) == 141
+    assert err == ""
