@@ -423,3 +423,33 @@ def test_exits_charge_the_speed_above_the_curves():
     assert r_turn == pytest.approx(np.full((1, T), -cfg.overspeed * (v - v_k) ** 2), rel=1e-2)
     slow = np.stack([make_state(R * math.sin(a), R * (1 - math.cos(a)), v_k * 0.9, a) for a in th])[None]
     assert reward_mod.reward(slow, np.zeros((1, T, 2)), np.zeros(2), road, far) == pytest.approx(np.zeros((1, T)))
+
+
+def _way_on_scene(way_on):
+    """An exit at the origin heading north in a wide square lot; ``way_on``: the lot's far end, or None."""
+    sq = np.array([(-100.0, -100.0), (100.0, -100.0), (100.0, 100.0), (-100.0, 100.0)])
+    sc = Scene(np.array([0.0, 0.0, math.pi / 2]), False, P, 0.2, np.zeros((0, 7)), sq, np.roll(sq, -1, 0), True)
+    return dataclasses.replace(sc, way_on=None if way_on is None else np.asarray(way_on, dtype=float))
+
+
+def test_past_an_exit_whose_way_on_turns_progress_counts_toward_its_far_end():
+    """A right turn past the exit (heading north, the lot's far end 40 m east): a state 5 m into the turn,
+    heading east, beats one 7 m straight on to the north; measured in the exit's frame alone (the way on
+    along its heading) the straight one wins. Before the exit line both frames agree."""
+    turned = make_state(5.0, 2.0, 0.0, 0.0)
+    straight = make_state(0.0, 7.0, math.pi / 2, 0.0)
+    before = make_state(1.0, -6.0, math.pi / 2, 0.0)
+    s = np.array([turned, straight, before])[:, None]
+    a, prev, cfg = np.zeros((3, 1, 2)), np.zeros(2), PreferenceConfig()
+    turning = reward_mod.reward(s, a, prev, _way_on_scene((40.0, 3.0, 0.0)), cfg)[:, 0]
+    along = reward_mod.reward(s, a, prev, _way_on_scene(None), cfg)[:, 0]
+    assert turning[0] > turning[1]
+    assert along[1] > along[0]
+    assert turning[2] == along[2]
+
+
+def test_the_way_on_turns_off_beyond_a_crossing_angle():
+    assert scene_mod.turns_off((0.0, 0.0, math.pi / 2), (40.0, 3.0, 0.0))
+    assert scene_mod.turns_off((0.0, 0.0, 0.0), (40.0, 3.0, -0.6))
+    assert not scene_mod.turns_off((0.0, 0.0, 0.0), (100.0, 10.0, 0.2))
+    assert not scene_mod.turns_off((0.0, 0.0, math.pi), (-100.0, 0.0, -math.pi))

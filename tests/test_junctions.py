@@ -162,6 +162,28 @@ def test_walls_of_junction_scenes_end_at_the_entry_and_exit(table):
                 assert chain_nearest(np.array([x]), np.array([y]), wa, wb)[2][0] > half - 0.1, (i, seg.kind)
 
 
+@pytest.mark.parametrize("table", [{"kind": "crossroads", "turn": "right"}, {"kind": "roundabout"}],
+                         ids=lambda t: "-".join(map(str, t.values())))
+def test_a_junction_is_never_the_far_end_of_a_lot(table):
+    """The lot of a segment whose next is a junction runs on through it to the edge after it: its far end
+    is that edge's exit, and the lot holds that edge's polygon; other segments see themselves and the next."""
+    from shapely.geometry import Polygon
+
+    import networks
+    from cosim.run.area import Area
+
+    net = networks.resolve(table, "x.toml")
+    area = Area(net)
+    segs = net.segments
+    before = [i for i in range(len(segs) - 2) if segs[i + 1].kind == "junction"]
+    assert before
+    for i in range(len(segs) - 1):
+        far = segs[i + 2] if i in before else segs[i + 1]
+        assert np.allclose(area.ends(i)[1], [far.exit_pose.x, far.exit_pose.y, far.exit_pose.h]), i
+        lot = Polygon(area.boundary_tuple(i))
+        assert lot.buffer(1e-6).contains(far.polygon.buffer(-0.05)), i
+
+
 def _run(tmp_path, scenario, controller, *extra):
     out = tmp_path / f"run-{controller}"
     r = subprocess.run([sys.executable, "-m", "cosim", "run", str(scenario), "--controller", controller,

@@ -99,7 +99,7 @@ def reward(
         cfg.lateral, cfg.progress, cfg.exit_lateral, cfg.exit_lateral_radius, cfg.overspeed,
         min(p.max_speed, cfg.cruise_speed), cfg.margin, cfg.boundary_margin, cfg.safety, cfg.infeasible,
         cfg.infeasible_gap, cfg.collide, cfg.smooth, p.max_accel, p.max_steer, gx, gy, gh, np.cos(gh), np.sin(gh),
-        float(scene.directed), lateral_accel(p),
+        float(scene.directed), lateral_accel(p), *way_on_weights(scene),
     ], dtype=float)
     n = c_raw.shape[-1]
     out = np.empty(lead)
@@ -126,6 +126,17 @@ def passing_gaps(scene: Scene, near: np.ndarray, gap_time: float) -> np.ndarray:
         return np.zeros(len(o))
     lat, half = road_frame(o[:, 0], o[:, 1], scene)[4:]
     return np.where(np.abs(lat) < half, float(gap_time), 0.0)
+
+
+def way_on_weights(scene: Scene) -> tuple[float, float, float, float]:
+    """``(flag, x, y, distance)`` of the scene's way on past the exit (:attr:`Scene.way_on`).
+
+    Its far end [m] and that end's distance from the goal [m]; ``(0, 0, 0, 0)`` without one.
+    """
+    if scene.way_on is None:
+        return 0.0, 0.0, 0.0, 0.0
+    fx, fy = float(scene.way_on[0]), float(scene.way_on[1])
+    return 1.0, fx, fy, math.hypot(fx - float(scene.goal[0]), fy - float(scene.goal[1]))
 
 
 def other_velocities(now: np.ndarray, x: np.ndarray, y: np.ndarray, dt: float) -> np.ndarray:
@@ -182,7 +193,7 @@ def _reward_rows(st, act, v, shrink, c_b_raw, prev, c_raw, grow, ovel, kp, mob, 
     """
     (goal, k_head, r_head, k_speed, r_speed, k_lot, v_lot, lateral, progress, k_exit, r_exit, k_over, v_c,
      margin, b_margin, safety, k_inf, inf_gap, collide, smooth, max_a, max_s, gx, gy, gh, cg, sg, directed,
-     a_lat) = w
+     a_lat, way, fx, fy, f_dist) = w
     n = c_raw.shape[2]
     hinge, pass_gap = np.empty(n), np.empty(n)
     for b in range(st.shape[0]):
@@ -212,8 +223,11 @@ def _reward_rows(st, act, v, shrink, c_b_raw, prev, c_raw, grow, ovel, kp, mob, 
                     v_lim = curve_speed(turn, math.hypot(st[b, k, 0] - st[b, k - 1, 0],
                                                          st[b, k, 1] - st[b, k - 1, 1]), a_lat, v_c)
                 over = max(0.0, vb - v_lim)
-                r = progress * u - k_exit * abs(lat) * near - k_head * e_h * math.exp(-abs(u) / r_head) \
-                    - k_over * (over * over)
+                if way > 0 and u > 0:  # past the exit where the way on turns off: progress toward its far end
+                    r = progress * (f_dist - math.hypot(st[b, t, 0] - fx, st[b, t, 1] - fy)) - k_over * (over * over)
+                else:
+                    r = progress * u - k_exit * abs(lat) * near - k_head * e_h * math.exp(-abs(u) / r_head) \
+                        - k_over * (over * over)
             sh = shrink[b, t]
             cb_raw = c_b_raw[b, t]
             c_b = cb_raw - sh

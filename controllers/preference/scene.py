@@ -14,6 +14,16 @@ from controllers.preference.geometry import cached_edges, cached_walls, chain_ta
 from cosim.core.bus import Observation, Vehicle
 from cosim.core.dynamics import VehicleParams
 
+TURN_OFF = math.radians(30.0)
+"""The way on past an exit turns off the exit's heading when its far end's heading differs by more than
+this [rad]: the shallowest angle at which a path crosses another (``aif.junction.CROSSING``); a road's
+curve over a segment stays below it."""
+
+
+def turns_off(goal: tuple | np.ndarray, far: tuple | np.ndarray) -> bool:
+    """Whether the lot's far end ``(x, y, h)`` turns off the exit ``goal``'s heading by more than :data:`TURN_OFF`."""
+    return abs(math.remainder(float(far[2]) - float(goal[2]), math.tau)) > TURN_OFF
+
 
 @dataclass(frozen=True)
 class Scene:
@@ -50,6 +60,10 @@ class Scene:
     """A spot goal with a direction (``Place.direction`` not ``either``): ``goal[2]`` is the heading to end
     with (the spot's axis, reversed for ``reverse``; a staging pose's likewise) and the wrong way round costs
     more than sideways."""
+    way_on: np.ndarray | None = None
+    """Exits only: the lot's far end ``[x, y, h]`` (``Place.ends``) where the way on past the goal turns off
+    the goal's heading (:func:`turns_off`); ``None`` where it runs on along it. Past the goal's line the
+    reward measures progress toward it (:mod:`controllers.preference.objective`)."""
 
     @classmethod
     def from_observation(cls, obs: Observation, max_others: int = 8, dt: float | None = None,
@@ -87,7 +101,11 @@ class Scene:
         if directed and obs.place.direction == "reverse":
             goal = np.array([goal[0], goal[1], goal[2] + np.pi])
         dt = float(obs.dt if dt is None else dt)
-        return cls(goal, obs.goal_kind == "spot", p, dt, others, a, b, convex, mobile, plans, walls, directed)
+        way_on = None
+        if obs.goal_kind == "exit" and len(obs.place.ends) == 2 and turns_off(obs.goal, obs.place.ends[1]):
+            way_on = np.asarray(obs.place.ends[1], dtype=float)
+        return cls(goal, obs.goal_kind == "spot", p, dt, others, a, b, convex, mobile, plans, walls, directed,
+                   way_on)
 
     def other_poses(self, T: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The others' centres and headings at ``τ dt``, τ = 1..T: ``x, y, h``, each ``[T, n]``.

@@ -92,8 +92,8 @@ class Place(msgspec.Struct, array_like=True, frozen=True):
     """One of :data:`DIRECTIONS`: which way round the AV ends in its spot (``either`` on roads)."""
     ends: tuple[tuple[float, float, float], ...] = ()
     """A road: the observed boundary's two open ends as poses ``(x, y, h)`` [m, rad], each the middle of its
-    edge with the road's heading there: the segment's entry, then the far end (the next segment's exit when
-    the boundary joins it, else the segment's own). Empty in a lot."""
+    edge with the road's heading there: the segment's entry, then the far end (the exit of the last segment the
+    boundary joins: the next one's, the edge's after a junction, else the segment's own). Empty in a lot."""
 
 
 class Observation(msgspec.Struct, frozen=True, tag="obs"):

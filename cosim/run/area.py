@@ -35,10 +35,13 @@ class Area:
         return self._inside[radius]
 
     def boundary(self, segment: int, av_id: str = "") -> Any:
-        """The lot AV ``av_id`` on ``segment`` sees: the lot itself, or its segment plus the next one.
+        """The lot AV ``av_id`` on ``segment`` sees: the lot itself, or its segment plus the way on.
 
         On a road the lot is segment i joined with segment i+1 (when their union is one polygon), so the
-        exit edge is a passage, not a wall.
+        exit edge is a passage, not a wall; a junction segment is never its far end: the edge after the
+        junction joins too. A junction is as short as its area, and the lot would end a few metres past
+        it: the planner's rollouts at road speed then run off the lot's open end, and only a slow approach
+        stays on it.
         """
         if self.net.kind == "lot":
             return self.net.boundary
@@ -53,13 +56,22 @@ class Area:
         return tuple((float(p.x), float(p.y), float(p.h)) for p in (first, last))
 
     def _joined(self, segment: int, av_id: str) -> tuple[Any, Any]:
-        """The road lot of :meth:`boundary` and the segment whose exit is its far end."""
+        """The road lot of :meth:`boundary` and the segment whose exit is its far end.
+
+        Segment i, then the segments after it up to the first that is not a junction, while the union
+        stays one polygon.
+        """
         segs = self.net.segments_of(av_id)
         i = min(segment, len(segs) - 1)
-        if i + 1 >= len(segs):
-            return segs[i].polygon, segs[i]
-        merged = segs[i].polygon.union(segs[i + 1].polygon)
-        return (merged, segs[i + 1]) if merged.geom_type == "Polygon" else (segs[i].polygon, segs[i])
+        lot, far = segs[i].polygon, segs[i]
+        for nxt in segs[i + 1:]:
+            merged = lot.union(nxt.polygon)
+            if merged.geom_type != "Polygon":
+                break
+            lot, far = merged, nxt
+            if nxt.kind != "junction":
+                break
+        return lot, far
 
     def boundary_tuple(self, segment: int, av_id: str = "") -> tuple:
         """:meth:`boundary`'s exterior vertices, as an observation carries them (cached)."""
