@@ -425,27 +425,32 @@ def test_exits_charge_the_speed_above_the_curves():
     assert reward_mod.reward(slow, np.zeros((1, T, 2)), np.zeros(2), road, far) == pytest.approx(np.zeros((1, T)))
 
 
-def _way_on_scene(way_on):
-    """An exit at the origin heading north in a wide square lot; ``way_on``: the lot's far end, or None."""
-    sq = np.array([(-100.0, -100.0), (100.0, -100.0), (100.0, 100.0), (-100.0, 100.0)])
-    sc = Scene(np.array([0.0, 0.0, math.pi / 2]), False, P, 0.2, np.zeros((0, 7)), sq, np.roll(sq, -1, 0), True)
-    return dataclasses.replace(sc, way_on=None if way_on is None else np.asarray(way_on, dtype=float))
+def _corner(turns):
+    """A right turn: the exit at (3, 0) heading north, out of an approach x in [0, 6] into an arm y in [0, 6]
+    to the east; ``turns``: the scene knows the way on turns (``Scene.way_turns``)."""
+    right = np.array([(6.0, -30.0), (6.0, 0.0), (40.0, 0.0)])
+    left = np.array([(40.0, 6.0), (0.0, 6.0), (0.0, -30.0)])
+    ring = np.concatenate([right, left])
+    sc = Scene(np.array([3.0, 0.0, math.pi / 2]), False, P, 0.2, np.zeros((0, 7)), ring, np.roll(ring, -1, 0),
+               False)
+    return dataclasses.replace(sc, walls=(left[:-1], left[1:], right[:-1], right[1:]), way_turns=turns)
 
 
-def test_past_an_exit_whose_way_on_turns_progress_counts_toward_its_far_end():
-    """A right turn past the exit (heading north, the lot's far end 40 m east): a state 5 m into the turn,
-    heading east, beats one 7 m straight on to the north; measured in the exit's frame alone (the way on
-    along its heading) the straight one wins. Before the exit line both frames agree."""
-    turned = make_state(5.0, 2.0, 0.0, 0.0)
-    straight = make_state(0.0, 7.0, math.pi / 2, 0.0)
-    before = make_state(1.0, -6.0, math.pi / 2, 0.0)
-    s = np.array([turned, straight, before])[:, None]
-    a, prev, cfg = np.zeros((3, 1, 2)), np.zeros(2), PreferenceConfig()
-    turning = reward_mod.reward(s, a, prev, _way_on_scene((40.0, 3.0, 0.0)), cfg)[:, 0]
-    along = reward_mod.reward(s, a, prev, _way_on_scene(None), cfg)[:, 0]
-    assert turning[0] > turning[1]
-    assert along[1] > along[0]
-    assert turning[2] == along[2]
+def test_past_an_exit_whose_way_on_turns_progress_counts_along_the_walls():
+    """Past the exit line of a right turn a rollout into the turn beats one straight on toward the outer wall
+    (their progress along the road, without the exit's lateral and heading terms); in the exit's frame alone
+    (the way on along its heading) the straight one wins. Before the line both agree."""
+    turned = [make_state(3.0, -1.0, math.pi / 2, 0.0), make_state(4.5, 1.5, 0.8, 0.0), make_state(8.0, 3.0, 0.0, 0.0)]
+    straight = [make_state(3.0, y, math.pi / 2, 0.0) for y in (-1.0, 1.5, 3.5)]
+    s = np.array([turned, straight])
+    a, prev = np.zeros((2, 3, 2)), np.zeros(2)
+    cfg = dataclasses.replace(PreferenceConfig(), safety=0.0, collide=0.0, smooth=0.0)
+    turning = reward_mod.reward(s, a, prev, _corner(True), cfg)
+    along = reward_mod.reward(s, a, prev, _corner(False), cfg)
+    assert turning[0, 2] > turning[1, 2]
+    assert along[1, 2] > along[0, 2]
+    np.testing.assert_array_equal(turning[:, 0], along[:, 0])
+    assert turning[0, 2] == pytest.approx(cfg.progress * (1.5 + 3.5))
 
 
 def test_the_way_on_turns_off_beyond_a_crossing_angle():

@@ -80,11 +80,12 @@ def road_walls(
     """Split a road's lot (CCW edges ``a → b``) into its left and right walls, both ends left open.
 
     The lot is a band along the road: the current segment, or the segment joined with the next one
-    (through a junction, with the edge after it; then the goal's exit line crosses it inside). With the lot's ``ends`` ``[2, 3]`` (``Place.ends``: the
-    entry's and the far end's poses) each end is the run of edges on the line across that pose
-    (:func:`end_edges`): exact however unequal the walls are (a junction's walls run past other approaches'
-    mouths and round corners of different lengths). Counter-clockwise, the edges after the far end are the
-    left wall (traversed backwards), those after the entry the right wall.
+    (through a junction, with the edge after it; then the goal's exit line crosses it inside). With the
+    lot's ``ends`` ``[2, 3]`` (``Place.ends``: the entry's and the far end's poses) each end is the run of
+    edges on the line across that pose (:func:`end_edges`): exact however unequal the walls are (a
+    junction's walls run past other approaches' mouths and round corners of different lengths).
+    Counter-clockwise, the edges after the far end are the left wall (traversed backwards), those after the
+    entry the right wall.
 
     Without ends (a hand-made observation) they are guessed from the goal: the line through the goal
     across its heading meets the right wall and the left wall (the nearest crossings on either side; when

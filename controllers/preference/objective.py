@@ -25,7 +25,8 @@ signed distance of the ego's rectangle to the boundary polygon. The paper's
 ``+λ_safety Σ‖S' - S^v‖`` rewards being far from everyone without bound; a hinge keeps the safety term
 local. The curve's speed ``v_κ`` keeps the lateral acceleration ``v² |κ|`` within ``a_lat`` (:func:`curve_speed`),
 with ``κ_τ`` the rollout's heading change over its distance in step ``τ`` (the first step's that of the
-second). docs/controllers.md gives the reasons.
+second). Past an exit whose way on turns (``Scene.way_turns``) progress counts along the walls and the
+exit's lateral and heading terms stop. docs/controllers.md gives the reasons.
 
 Everything runs over ``[B, T]`` candidate rollouts at once, in a compiled loop (numba) that makes the numpy
 version's operations in its order (``tests/test_compiled.py``).
@@ -41,7 +42,7 @@ from numba import njit
 from controllers.kernels import numpy_sum, rollouts, row, rows
 from controllers.preference.clearance import boundary_clearance, clearances, within_reach
 from controllers.preference.config import PreferenceConfig
-from controllers.preference.geometry import road_frame
+from controllers.preference.geometry import chain_table, frame_one, road_frame
 from controllers.preference.heading import Heading
 from controllers.preference.scene import Scene
 from cosim.core.dynamics import VehicleParams, speed
@@ -99,8 +100,10 @@ def reward(
         cfg.lateral, cfg.progress, cfg.exit_lateral, cfg.exit_lateral_radius, cfg.overspeed,
         min(p.max_speed, cfg.cruise_speed), cfg.margin, cfg.boundary_margin, cfg.safety, cfg.infeasible,
         cfg.infeasible_gap, cfg.collide, cfg.smooth, p.max_accel, p.max_steer, gx, gy, gh, np.cos(gh), np.sin(gh),
-        float(scene.directed), lateral_accel(p), *way_on_weights(scene),
+        float(scene.directed), lateral_accel(p), float(scene.way_turns and scene.walls is not None),
     ], dtype=float)
+    walls = scene.walls if scene.way_turns and scene.walls is not None else (np.zeros((0, 2)),) * 4
+    lt, rt = (chain_table(*(np.ascontiguousarray(w, dtype=float) for w in pair)) for pair in (walls[:2], walls[2:]))
     n = c_raw.shape[-1]
     out = np.empty(lead)
     prev = rows(prev_action, np.shape(prev_action))  # one [1, 2] for all rollouts, or one per rollout
@@ -109,7 +112,7 @@ def reward(
         *(rows(q, lead) for q in (heading.speed, shrink, c_b_raw)),
         prev, np.ascontiguousarray(c_raw).reshape(math.prod(lead[:-1]), T, n),
         rows(grow, (T, n)), ovel, kp, np.ascontiguousarray(mob, dtype=np.bool_),
-        scene.spot, bool(cfg.infeasible), growth > 0, weights, out.reshape(-1, T),
+        scene.spot, bool(cfg.infeasible), growth > 0, weights, lt, rt, out.reshape(-1, T),
     )
     return out
 
@@ -126,17 +129,6 @@ def passing_gaps(scene: Scene, near: np.ndarray, gap_time: float) -> np.ndarray:
         return np.zeros(len(o))
     lat, half = road_frame(o[:, 0], o[:, 1], scene)[4:]
     return np.where(np.abs(lat) < half, float(gap_time), 0.0)
-
-
-def way_on_weights(scene: Scene) -> tuple[float, float, float, float]:
-    """``(flag, x, y, distance)`` of the scene's way on past the exit (:attr:`Scene.way_on`).
-
-    Its far end [m] and that end's distance from the goal [m]; ``(0, 0, 0, 0)`` without one.
-    """
-    if scene.way_on is None:
-        return 0.0, 0.0, 0.0, 0.0
-    fx, fy = float(scene.way_on[0]), float(scene.way_on[1])
-    return 1.0, fx, fy, math.hypot(fx - float(scene.goal[0]), fy - float(scene.goal[1]))
 
 
 def other_velocities(now: np.ndarray, x: np.ndarray, y: np.ndarray, dt: float) -> np.ndarray:
@@ -185,7 +177,7 @@ def _normal_cdf_one(x):  # pragma: no cover
 
 @njit(cache=True)
 def _reward_rows(st, act, v, shrink, c_b_raw, prev, c_raw, grow, ovel, kp, mob, spot, infeasible, grows, w,
-                 out):  # pragma: no cover
+                 lt, rt, out):  # pragma: no cover
     """:func:`reward` of rollouts ``[B, T]`` from their clearances (``c_raw`` ``[B, T, n]``), compiled.
 
     The terms of the module docstring in the numpy version's operations and order, so ``R`` is its to the
@@ -193,12 +185,13 @@ def _reward_rows(st, act, v, shrink, c_b_raw, prev, c_raw, grow, ovel, kp, mob, 
     """
     (goal, k_head, r_head, k_speed, r_speed, k_lot, v_lot, lateral, progress, k_exit, r_exit, k_over, v_c,
      margin, b_margin, safety, k_inf, inf_gap, collide, smooth, max_a, max_s, gx, gy, gh, cg, sg, directed,
-     a_lat, way, fx, fy, f_dist) = w
+     a_lat, way) = w
     n = c_raw.shape[2]
     hinge, pass_gap = np.empty(n), np.empty(n)
     for b in range(st.shape[0]):
         pb = row(prev, b)
         hit_so_far = 0.0
+        along = np.nan  # past the exit on a turning way: the progress along it [m]
         for t in range(st.shape[1]):
             dx, dy = st[b, t, 0] - gx, st[b, t, 1] - gy
             dh = (st[b, t, 4] - gh + math.pi) % (2 * math.pi) - math.pi
@@ -223,8 +216,13 @@ def _reward_rows(st, act, v, shrink, c_b_raw, prev, c_raw, grow, ovel, kp, mob, 
                     v_lim = curve_speed(turn, math.hypot(st[b, k, 0] - st[b, k - 1, 0],
                                                          st[b, k, 1] - st[b, k - 1, 1]), a_lat, v_c)
                 over = max(0.0, vb - v_lim)
-                if way > 0 and u > 0:  # past the exit where the way on turns off: progress toward its far end
-                    r = progress * (f_dist - math.hypot(st[b, t, 0] - fx, st[b, t, 1] - fy)) - k_over * (over * over)
+                if way > 0 and u > 0:  # past the exit where the way on turns: progress along the walls
+                    if along != along:  # the first state past the line: its distance past it
+                        along = u
+                    else:  # then the step's move along the road's direction there
+                        cx, cy, nx, ny, _, _ = frame_one(st[b, t, 0], st[b, t, 1], lt, rt)
+                        along += (st[b, t, 0] - st[b, t - 1, 0]) * ny - (st[b, t, 1] - st[b, t - 1, 1]) * nx
+                    r = progress * along - k_over * (over * over)
                 else:
                     r = progress * u - k_exit * abs(lat) * near - k_head * e_h * math.exp(-abs(u) / r_head) \
                         - k_over * (over * over)

@@ -60,10 +60,10 @@ class Scene:
     """A spot goal with a direction (``Place.direction`` not ``either``): ``goal[2]`` is the heading to end
     with (the spot's axis, reversed for ``reverse``; a staging pose's likewise) and the wrong way round costs
     more than sideways."""
-    way_on: np.ndarray | None = None
-    """Exits only: the lot's far end ``[x, y, h]`` (``Place.ends``) where the way on past the goal turns off
-    the goal's heading (:func:`turns_off`); ``None`` where it runs on along it. Past the goal's line the
-    reward measures progress toward it (:mod:`controllers.preference.objective`)."""
+    way_turns: bool = False
+    """Exits only: the way on past the goal turns off the goal's heading (the lot's far end, ``Place.ends``,
+    :func:`turns_off`); past the goal's line the reward then measures progress along the walls
+    (:mod:`controllers.preference.objective`), not along the goal's heading."""
 
     @classmethod
     def from_observation(cls, obs: Observation, max_others: int = 8, dt: float | None = None,
@@ -101,11 +101,9 @@ class Scene:
         if directed and obs.place.direction == "reverse":
             goal = np.array([goal[0], goal[1], goal[2] + np.pi])
         dt = float(obs.dt if dt is None else dt)
-        way_on = None
-        if obs.goal_kind == "exit" and len(obs.place.ends) == 2 and turns_off(obs.goal, obs.place.ends[1]):
-            way_on = np.asarray(obs.place.ends[1], dtype=float)
+        turns = walls is not None and len(obs.place.ends) == 2 and turns_off(obs.goal, obs.place.ends[1])
         return cls(goal, obs.goal_kind == "spot", p, dt, others, a, b, convex, mobile, plans, walls, directed,
-                   way_on)
+                   turns)
 
     def other_poses(self, T: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The others' centres and headings at ``τ dt``, τ = 1..T: ``x, y, h``, each ``[T, n]``.
