@@ -271,3 +271,48 @@ def test_all_steps_runs_the_full_length_with_the_av_gone(tmp_path):
     assert json.loads((out / "config.json").read_text())["all_steps"] is True
     short, _, _ = _run(tmp_path / "short", "unmarked-crossroads", "sumo", "--steps", "600")
     assert short["steps"] == reached["step"] or abs(short["steps"] - reached["step"]) <= 1
+
+
+EMPTY_RIGHT_TURN = """
+name = "empty-right-turn"
+description = "crossroads without traffic; the AV from the south turns right"
+seed = 1
+step_length = 0.1
+steps = 300
+
+[network]
+kind = "crossroads"
+turn = "right"
+junction = "priority"
+
+[[av]]
+id = "av0"
+goal = "exit"
+"""
+
+
+@pytest.mark.slow
+def test_an_av_that_gives_way_to_nobody_keeps_the_speed_of_its_turn(tmp_path):
+    """Nothing to give way to: from cruise speed the AV slows no further than half the speed at which its
+    turn (a quarter circle through the junction's entry and exit poses) takes the lateral acceleration the
+    curve's limit allows (``lateral_accel``), and it reaches its exit. The lot ending at the junction's
+    exit, or progress measured along the entry's heading past it, has it roll in at 1-3 m/s."""
+    import csv
+
+    import networks
+    from controllers.preference.objective import lateral_accel
+    from cosim.scenario import load
+
+    scen = tmp_path / "right.toml"
+    scen.write_text(EMPTY_RIGHT_TURN)
+    s, events, out = _run(tmp_path, scen, "aif", "--deadline-ms", "3000", "--no-plot")
+    assert s["avs"][0]["reached"] and s["collisions"] == 0
+    net = networks.resolve(load(str(scen)).network, str(scen))
+    (junction,) = [g for g in net.segments if g.kind == "junction"]
+    radius = math.hypot(junction.exit_pose.x - junction.entry.x, junction.exit_pose.y - junction.entry.y) / 2**0.5
+    v_turn = math.sqrt(lateral_accel(AV_PARAMS) * radius)
+    done = {e["segment"]: e["step"] for e in events if e["event"] == "segment_completed"}
+    rows = [r for r in csv.DictReader((out / "trajectories.csv").open()) if r["id"] == "av0"]
+    speeds = [float(r["speed"]) for r in rows if int(r["step"]) <= done[junction.index]]
+    cruising = next(i for i, v in enumerate(speeds) if v > 13.0)
+    assert min(speeds[cruising:]) >= v_turn / 2, (min(speeds[cruising:]), v_turn)
