@@ -341,3 +341,33 @@ def test_slowing_tells_sumo_drivers_wavering_from_braking(tmp_path):
                 braking += 1
                 assert rate > SLOWING_DECEL, (k, i, past)
     assert cruising > 100 and braking > 5 and one_step > 0, (cruising, braking, one_step)
+
+
+def test_once_it_has_braked_the_av_creeps_up_to_a_stop_that_moves_on():
+    """A stop position that moves on in steps as the other's band narrows (its spread shrinks as it comes nearer):
+    a point mass that speeds up at full throttle whenever brake_for says not yet rolls toward each new stop
+    in spurts, faster than a creep; capped by creep_for once the gate has braked, it rolls on at no more
+    than CREEP_SPEED and still never passes the stop."""
+    from controllers.aif.junction import CREEP_SPEED, brake_for, creep_for
+
+    def drive(creep):
+        dt, s, v, braked, slow, top = 0.1, 0.0, 0.0, False, False, 0.0
+        for k in range(300):
+            stop = min(34.0, 10.0 + 8.0 * (k // 40))  # every 4 s it moves 8 m on, from 10 m ahead to 34 m
+            thr = brake_for(stop - s, v, P, dt)
+            if thr is None:
+                a = min(P.max_accel, creep_for(v, P, dt)) if creep and braked else P.max_accel
+            else:
+                a, braked = thr, True
+            v_next = min(max(v + a * dt, 0.0), P.max_speed)
+            s += (v + v_next) / 2 * dt
+            v = v_next
+            assert s <= stop + 1e-9
+            slow = slow or braked and v <= CREEP_SPEED  # slowed to a creep once it braked
+            top = max(top, v) if slow else top
+        return top
+
+    assert drive(creep=False) > 2 * CREEP_SPEED
+    assert drive(creep=True) <= CREEP_SPEED + 1e-9
+    assert creep_for(5.0, P, 0.1) == pytest.approx(-3.4)  # above the creep it slows comfortably
+    assert creep_for(0.0, P, 0.1) == P.max_accel

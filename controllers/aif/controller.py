@@ -27,7 +27,7 @@ from controllers.aif.behaviour import SpotBehaviour
 from controllers.aif.candidates import Candidates, generate
 from controllers.aif.config import AIFConfig
 from controllers.aif.efe import EFEResult, action_nll, expected_free_energy, policy_posterior
-from controllers.aif.junction import Slowing, brake_for, must_yield, tracks_of
+from controllers.aif.junction import Slowing, brake_for, creep_for, must_yield, tracks_of
 from controllers.aif.vfe import VFEMonitor
 from controllers.base import Action, Controller, ego_of, params_of
 from controllers.planning import hold
@@ -72,6 +72,8 @@ class AIFController(Controller):
         self._sent = 0
         self._waiting = False
         """Giving way to a crossing vehicle at the last decision (:mod:`controllers.aif.junction`)."""
+        self._creeping = False
+        """Giving way since the gate last braked: the plan rolls on at a creep (:meth:`_give_way`)."""
         self._slowing = Slowing()
         """The other vehicles' recent speeds at the gap checks (who is slowing down)."""
 
@@ -95,6 +97,7 @@ class AIFController(Controller):
         self.prev_action = np.zeros(2)
         self.prev_ego = None
         self._slowing = Slowing()
+        self._waiting = self._creeping = False
         self.behaviour.reset()
 
     def act(self, obs: Observation) -> Action:
@@ -119,8 +122,11 @@ class AIFController(Controller):
         dt = k * obs.dt
         goal, pref = self.behaviour.plan_for(ego, goal, obs, float(self.vfe.gains[1]))
         scene = Scene.from_observation(obs, pref.max_others, dt, goal)
-        if obs.goal_kind == "exit" and (a := self._give_way(obs, ego, p)) is not None:
-            return a
+        cap = None
+        if obs.goal_kind == "exit":
+            a, cap = self._give_way(obs, ego, p)
+            if a is not None:
+                return a
         # Σ(S) from the predictor, scaled by what the VFE monitor learned; per planning step the variance
         # of k control periods
         noise_scale2 = (self.vfe.planning_noise_std / np.maximum(self.vfe.noise_std0, 1e-9)) ** 2 * k
@@ -140,6 +146,8 @@ class AIFController(Controller):
             a = self._command(braking_action(ego, p, obs.dt), p)  # the stop candidate, at the control period
         else:
             a = np.clip(seq[0], p.action_low, p.action_high)
+        if cap is not None and a[0] > cap:  # giving way: rolling on at a creep
+            a = np.array([cap, a[1]])
         fine = np.repeat(seq, k, axis=0)
         self.plan = np.concatenate([fine[1:], fine[-1:]], 0)
         self.prev_action = a
@@ -163,20 +171,30 @@ class AIFController(Controller):
         self.vfe = VFEMonitor(self.pred.state_noise_std, self.cfg.vfe, self.pred if self.cfg.vfe.refine_predictor
                               else None)
 
-    def _give_way(self, obs: Observation, ego: np.ndarray, p: Any) -> Action | None:
-        """Braking while a crossing vehicle's gap is too short (:mod:`controllers.aif.junction`), else None."""
+    def _give_way(self, obs: Observation, ego: np.ndarray, p: Any) -> tuple[Action | None, float | None]:
+        """Braking while a crossing vehicle's gap is too short (:mod:`controllers.aif.junction`), else None.
+
+        And the most throttle command the plan may take (None: any): while the AV gives way to a conflict it
+        has braked for and need not brake yet, it rolls on at no more than :data:`junction.CREEP_SPEED`.
+        """
         tracks = tracks_of(obs, self._slowing.update(obs))
         w = must_yield(ego, np.asarray(obs.goal, dtype=float), tracks, p, self.cfg.pref.other_growth)
-        thr = None if w is None else brake_for(w[2], math.hypot(float(ego[2]), float(ego[3])), p, obs.dt)
-        if w is None or thr is None:
+        v = math.hypot(float(ego[2]), float(ego[3]))
+        thr = None if w is None else brake_for(w[2], v, p, obs.dt)
+        if w is None:
+            self._waiting = self._creeping = False
+            return None, None
+        if thr is None:
             self._waiting = False
-            return None
+            return None, (float(self._command(np.array([creep_for(v, p, obs.dt), 0.0]), p)[0]) if self._creeping
+                          else None)
+        self._creeping = True
         if not self._waiting:
             self.behaviour.events.append({"kind": "give_way", "step": obs.step, "conflict_in_s": round(w[1], 3)})
         self._waiting = True
         a = self._command(np.array([thr, 0.0]), p)
         self.prev_action = a
-        return Action(float(a[0]), float(a[1]))
+        return Action(float(a[0]), float(a[1])), None
 
     def _command(self, intended: np.ndarray, p: Any) -> np.ndarray:
         """The command that gives the plant ``intended`` under the VFE monitor's gains (``invert_gains``).

@@ -19,7 +19,9 @@ for the AV. When the two intervals, each widened by :data:`SAFETY_GAP`, overlap,
 within :data:`LOOK_AHEAD` and the AV can still stop before the conflict, it yields: it brakes once
 stopping short of the nearest such conflict takes :data:`COMFORT_DECEL` after one more step at full
 throttle (:func:`brake_for`), at the deceleration that stops it there; until then the plan drives on, at
-speed (the gap may open before the AV gets there).
+speed (the gap may open before the AV gets there). Once it has braked for a conflict and still gives way,
+the plan rolls on at no more than :data:`CREEP_SPEED` (:func:`creep_for`): the stop moves on as the other's
+band narrows, and at full throttle each step the AV would spurt toward it and brake again.
 
 Between AVs the smaller id (string order) goes first: an AV waits for a smaller id's tracks as for a
 human's, and for a larger id's only once that one can no longer stop before the conflict. Both AVs know
@@ -62,6 +64,9 @@ of :data:`SLOWING_DECEL` at most, while a braking car's loss of speed is sustain
 COMFORT_DECEL = 3.4
 """Deceleration [m/s²] the AV brakes at to stop short of a conflict it yields to, when it brakes in time:
 the rate most drivers brake at for a hazard seen ahead (AASHTO's stopping sight distance, 3.4 m/s²)."""
+CREEP_SPEED = math.sqrt(2.0 * COMFORT_DECEL * MARGIN)
+"""Speed [m/s] the AV rolls on at most while it gives way and need not brake yet (:func:`creep_for`): from it
+:data:`COMFORT_DECEL` stops it within :data:`MARGIN`, the clearance it keeps to the other's band (1.8 m/s)."""
 PATH_PIECES = 6
 """Pieces of the AV's curve to its goal (:func:`path_of`): a quarter circle's lie within 1 % of its radius
 of the arc."""
@@ -317,6 +322,16 @@ def brake_for(stop: float, v: float, p: VehicleParams, dt: float) -> float | Non
     room = stop - v * dt / 2  # braking evenly over whole steps covers half a step's travel more
     need = v * v / (2 * room) if room > 1e-6 else math.inf
     return -min(need, p.max_accel, v / dt if dt > 0 else math.inf)
+
+
+def creep_for(v: float, p: VehicleParams, dt: float) -> float:
+    """The most throttle [m/s²] while giving way at speed ``v`` [m/s].
+
+    Toward :data:`CREEP_SPEED` within one step of ``dt`` [s], at most ``max_accel``, slowing at no more than
+    :data:`COMFORT_DECEL`.
+    """
+    comfort = min(COMFORT_DECEL, p.max_accel)
+    return max(min((CREEP_SPEED - v) / dt, p.max_accel), -comfort)
 
 
 class Slowing:
