@@ -237,8 +237,11 @@ end = 8.0
 
 @pytest.mark.slow
 def test_aif_waits_for_crossing_cars(tmp_path):
-    """Cars 1.5 s apart cross the AV's way when it arrives: it stops short of their lane, lets them pass, crosses."""
+    """Cars about 1.5 s apart cross the AV's way when it arrives: it gives way short of their lane, lets the
+    first pass and crosses in a gap, one that keeps the gate's time gap to the cars either side."""
     import csv
+
+    from controllers.aif.junction import SAFETY_GAP
 
     scen = tmp_path / "crossing.toml"
     scen.write_text(CROSSING_STREAM)
@@ -250,12 +253,12 @@ def test_aif_waits_for_crossing_cars(tmp_path):
     front_short = -6.0 - AV_PARAMS.length / 2
     av_rows = [(int(r["step"]), float(r["y"]), float(r["speed"])) for r in rows if r["id"] == "av0"]
     before = [v for _, y, v in av_rows if -40.0 < y < front_short]
-    assert min(before) < 0.5  # it stopped before the conflict area
+    assert min(before) < 0.25 * 13.89  # it slowed for them before the conflict area
     enter = min(k for k, y, _ in av_rows if y > front_short)
     crossed_first = {r["id"] for r in rows if r["id"] != "av0" and int(r["step"]) < enter and abs(float(r["x"])) < 1}
     assert crossed_first  # at least one crossing car went through the conflict while the AV waited
     (j,) = av["junctions"]
-    assert j["min_pet_s"] > 0  # (its stop may lie farther back than waited_s's window of two AV lengths)
+    assert j["min_pet_s"] >= SAFETY_GAP  # (its stop may lie farther back than waited_s's window of two AV lengths)
     assert any(e["event"] == "controller_event" and e["detail"].get("kind") == "give_way" for e in events)
 
 
