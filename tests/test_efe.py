@@ -423,3 +423,38 @@ def test_exits_charge_the_speed_above_the_curves():
     assert r_turn == pytest.approx(np.full((1, T), -cfg.overspeed * (v - v_k) ** 2), rel=1e-2)
     slow = np.stack([make_state(R * math.sin(a), R * (1 - math.cos(a)), v_k * 0.9, a) for a in th])[None]
     assert reward_mod.reward(slow, np.zeros((1, T, 2)), np.zeros(2), road, far) == pytest.approx(np.zeros((1, T)))
+
+
+def _corner(turns):
+    """A right turn: the exit at (3, 0) heading north, out of an approach x in [0, 6] into an arm y in [0, 6]
+    to the east; ``turns``: the scene knows the way on turns (``Scene.way_turns``)."""
+    right = np.array([(6.0, -30.0), (6.0, 0.0), (40.0, 0.0)])
+    left = np.array([(40.0, 6.0), (0.0, 6.0), (0.0, -30.0)])
+    ring = np.concatenate([right, left])
+    sc = Scene(np.array([3.0, 0.0, math.pi / 2]), False, P, 0.2, np.zeros((0, 7)), ring, np.roll(ring, -1, 0),
+               False)
+    return dataclasses.replace(sc, walls=(left[:-1], left[1:], right[:-1], right[1:]), way_turns=turns)
+
+
+def test_past_an_exit_whose_way_on_turns_progress_counts_along_the_walls():
+    """Past the exit line of a right turn a rollout into the turn beats one straight on toward the outer wall
+    (their progress along the road, without the exit's lateral and heading terms); in the exit's frame alone
+    (the way on along its heading) the straight one wins. Before the line both agree."""
+    turned = [make_state(3.0, -1.0, math.pi / 2, 0.0), make_state(4.5, 1.5, 0.8, 0.0), make_state(8.0, 3.0, 0.0, 0.0)]
+    straight = [make_state(3.0, y, math.pi / 2, 0.0) for y in (-1.0, 1.5, 3.5)]
+    s = np.array([turned, straight])
+    a, prev = np.zeros((2, 3, 2)), np.zeros(2)
+    cfg = dataclasses.replace(PreferenceConfig(), safety=0.0, collide=0.0, smooth=0.0)
+    turning = reward_mod.reward(s, a, prev, _corner(True), cfg)
+    along = reward_mod.reward(s, a, prev, _corner(False), cfg)
+    assert turning[0, 2] > turning[1, 2]
+    assert along[1, 2] > along[0, 2]
+    np.testing.assert_array_equal(turning[:, 0], along[:, 0])
+    assert turning[0, 2] == pytest.approx(cfg.progress * (1.5 + 3.5))
+
+
+def test_the_way_on_turns_off_beyond_a_crossing_angle():
+    assert scene_mod.turns_off((0.0, 0.0, math.pi / 2), (40.0, 3.0, 0.0))
+    assert scene_mod.turns_off((0.0, 0.0, 0.0), (40.0, 3.0, -0.6))
+    assert not scene_mod.turns_off((0.0, 0.0, 0.0), (100.0, 10.0, 0.2))
+    assert not scene_mod.turns_off((0.0, 0.0, math.pi), (-100.0, 0.0, -math.pi))

@@ -162,6 +162,28 @@ def test_walls_of_junction_scenes_end_at_the_entry_and_exit(table):
                 assert chain_nearest(np.array([x]), np.array([y]), wa, wb)[2][0] > half - 0.1, (i, seg.kind)
 
 
+@pytest.mark.parametrize("table", [{"kind": "crossroads", "turn": "right"}, {"kind": "roundabout"}],
+                         ids=lambda t: "-".join(map(str, t.values())))
+def test_a_junction_is_never_the_far_end_of_a_lot(table):
+    """The lot of a segment whose next is a junction runs on through it to the edge after it: its far end
+    is that edge's exit, and the lot holds that edge's polygon; other segments see themselves and the next."""
+    from shapely.geometry import Polygon
+
+    import networks
+    from cosim.run.area import Area
+
+    net = networks.resolve(table, "x.toml")
+    area = Area(net)
+    segs = net.segments
+    before = [i for i in range(len(segs) - 2) if segs[i + 1].kind == "junction"]
+    assert before
+    for i in range(len(segs) - 1):
+        far = segs[i + 2] if i in before else segs[i + 1]
+        assert np.allclose(area.ends(i)[1], [far.exit_pose.x, far.exit_pose.y, far.exit_pose.h]), i
+        lot = Polygon(area.boundary_tuple(i))
+        assert lot.buffer(1e-6).contains(far.polygon.buffer(-0.05)), i
+
+
 def _run(tmp_path, scenario, controller, *extra):
     out = tmp_path / f"run-{controller}"
     r = subprocess.run([sys.executable, "-m", "cosim", "run", str(scenario), "--controller", controller,
@@ -215,8 +237,11 @@ end = 8.0
 
 @pytest.mark.slow
 def test_aif_waits_for_crossing_cars(tmp_path):
-    """Cars 1.5 s apart cross the AV's way when it arrives: it stops short of their lane, lets them pass, crosses."""
+    """Cars about 1.5 s apart cross the AV's way when it arrives: it gives way short of their lane, lets the
+    first pass and crosses in a gap, one that keeps the gate's time gap to the cars either side."""
     import csv
+
+    from controllers.aif.junction import SAFETY_GAP
 
     scen = tmp_path / "crossing.toml"
     scen.write_text(CROSSING_STREAM)
@@ -228,12 +253,12 @@ def test_aif_waits_for_crossing_cars(tmp_path):
     front_short = -6.0 - AV_PARAMS.length / 2
     av_rows = [(int(r["step"]), float(r["y"]), float(r["speed"])) for r in rows if r["id"] == "av0"]
     before = [v for _, y, v in av_rows if -40.0 < y < front_short]
-    assert min(before) < 0.5  # it stopped before the conflict area
+    assert min(before) < 0.25 * 13.89  # it slowed for them before the conflict area
     enter = min(k for k, y, _ in av_rows if y > front_short)
     crossed_first = {r["id"] for r in rows if r["id"] != "av0" and int(r["step"]) < enter and abs(float(r["x"])) < 1}
     assert crossed_first  # at least one crossing car went through the conflict while the AV waited
     (j,) = av["junctions"]
-    assert j["min_pet_s"] > 0  # (its stop may lie farther back than waited_s's window of two AV lengths)
+    assert j["min_pet_s"] >= SAFETY_GAP  # (its stop may lie farther back than waited_s's window of two AV lengths)
     assert any(e["event"] == "controller_event" and e["detail"].get("kind") == "give_way" for e in events)
 
 
@@ -249,3 +274,48 @@ def test_all_steps_runs_the_full_length_with_the_av_gone(tmp_path):
     assert json.loads((out / "config.json").read_text())["all_steps"] is True
     short, _, _ = _run(tmp_path / "short", "unmarked-crossroads", "sumo", "--steps", "600")
     assert short["steps"] == reached["step"] or abs(short["steps"] - reached["step"]) <= 1
+
+
+EMPTY_RIGHT_TURN = """
+name = "empty-right-turn"
+description = "crossroads without traffic; the AV from the south turns right"
+seed = 1
+step_length = 0.1
+steps = 300
+
+[network]
+kind = "crossroads"
+turn = "right"
+junction = "priority"
+
+[[av]]
+id = "av0"
+goal = "exit"
+"""
+
+
+@pytest.mark.slow
+def test_an_av_that_gives_way_to_nobody_keeps_the_speed_of_its_turn(tmp_path):
+    """Nothing to give way to: from cruise speed the AV slows no further than half the speed at which its
+    turn (a quarter circle through the junction's entry and exit poses) takes the lateral acceleration the
+    curve's limit allows (``lateral_accel``), and it reaches its exit. The lot ending at the junction's
+    exit, or progress measured along the entry's heading past it, has it roll in at 1-3 m/s."""
+    import csv
+
+    import networks
+    from controllers.preference.objective import lateral_accel
+    from cosim.scenario import load
+
+    scen = tmp_path / "right.toml"
+    scen.write_text(EMPTY_RIGHT_TURN)
+    s, events, out = _run(tmp_path, scen, "aif", "--deadline-ms", "3000", "--no-plot")
+    assert s["avs"][0]["reached"] and s["collisions"] == 0
+    net = networks.resolve(load(str(scen)).network, str(scen))
+    (junction,) = [g for g in net.segments if g.kind == "junction"]
+    radius = math.hypot(junction.exit_pose.x - junction.entry.x, junction.exit_pose.y - junction.entry.y) / 2**0.5
+    v_turn = math.sqrt(lateral_accel(AV_PARAMS) * radius)
+    done = {e["segment"]: e["step"] for e in events if e["event"] == "segment_completed"}
+    rows = [r for r in csv.DictReader((out / "trajectories.csv").open()) if r["id"] == "av0"]
+    speeds = [float(r["speed"]) for r in rows if int(r["step"]) <= done[junction.index]]
+    cruising = next(i for i, v in enumerate(speeds) if v > 13.0)
+    assert min(speeds[cruising:]) >= v_turn / 2, (min(speeds[cruising:]), v_turn)
