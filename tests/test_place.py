@@ -215,17 +215,19 @@ def test_no_turn_in_where_the_quarter_turn_ends_in_the_mouth(direction):
 def test_the_turn_in_pose_is_laid_out_for_the_estimated_steering_gain(gain, turns_in):
     # the built-in 8 m aisle: room to turn onto the axis at full lock; at 0.8 of it the turn needs the
     # aisle's far side (a turn-in pose, the quarter turn at 0.8 x max_steer ends on the axis out of the
-    # mouth); at 0.6 a quarter turn from anywhere in the aisle ends inside the mouth, and the reverse one
-    # with the tail in it: none
+    # mouth; 6 m before the axis the front-in pose is out of reach, the back-in one past it); at 0.6 a
+    # quarter turn from anywhere in the aisle ends inside the mouth, and the reverse one with the tail in
+    # it: none
     s = BUILT_IN.spot("B1")
     obs = _obs(BUILT_IN, make_state(s.x - 6.0, BUILT_IN.aisle_y, 0.0, 0.0), direction="either")
     b = SpotBehaviour(AIFConfig())
     stage = b.subgoal(np.asarray(obs.ego), np.asarray(obs.goal), obs, steer_gain=gain)
     assert (b.target == STAGING) == turns_in
     if turns_in:
-        end, _ = _quarter_turn(stage, False, -gain * P.max_steer)
-        assert end[0] == pytest.approx(s.x, abs=0.02) and end[1] > s.y + s.depth / 2
-        assert math.cos(end[4] - s.h) == pytest.approx(1.0, abs=1e-5)
+        assert b._back and stage[0] > s.x
+        end, _ = _quarter_turn(stage, True, -gain * P.max_steer)
+        assert end[0] == pytest.approx(s.x, abs=0.02) and end[1] - P.length / 2 > s.y + s.depth / 2
+        assert math.cos(end[4] - s.h) == pytest.approx(-1.0, abs=1e-5)
 
 
 @pytest.mark.parametrize("lot", [NARROW, BUILT_IN], ids=lambda lot: lot.name)

@@ -135,6 +135,7 @@ class SpotBehaviour:
         self._turning_in = False
         self._back = False
         self._arc: tuple[np.ndarray, np.ndarray, float, float] | None = None
+        self._d: Distances | None = None
 
     @property
     def target(self) -> str:
@@ -167,12 +168,45 @@ class SpotBehaviour:
         """
         pref = self.preference(ego, obs)
         sub = self.subgoal(ego, goal, obs, steer_gain)
-        # at a turn-in pose its error along the aisle counts as much as across it: the turn carries it into
-        # the spot, across the axis
         at_pose = self._turning_in and math.hypot(ego[0] - sub[0], ego[1] - sub[1]) <= self.cfg.reentry_reached[0]
-        if sub is not goal and (not self._turning_in or at_pose):
+        if at_pose:  # the start the turn from the AV's own heading needs, with the aisle's funnel turned across
+            return self.turn_start(ego, sub, goal, self._d, self._back, obs.vehicle.max_accel), \
+                self.across_aisle(pref)
+        if sub is not goal and not self._turning_in:
             pref = dataclasses.replace(pref, lateral=self.cfg.reentry_lateral)
         return sub, pref
+
+    @staticmethod
+    def across_aisle(pref: PreferenceConfig) -> PreferenceConfig:
+        """At a turn-in pose: the error along the aisle weighs ``pref.lateral`` times the one across it.
+
+        The turn carries the error along the aisle into the spot one for one, as an offset across its axis,
+        which the spot's funnel weighs ``pref.lateral`` times its error along it; ``λ_goal · k`` with
+        ``lateral = 1 / k`` is the same funnel turned a quarter turn.
+        """
+        k = max(pref.lateral, 1.0)
+        return dataclasses.replace(pref, goal=pref.goal * k, lateral=1.0 / k)
+
+    @classmethod
+    def turn_start(cls, ego: np.ndarray, stage: np.ndarray, goal: np.ndarray, d: Distances, back: bool,
+                   max_accel: float) -> np.ndarray:
+        """The turn-in pose ``stage`` moved along the aisle to where the AV's own turn ends on the spot's axis.
+
+        The full-lock turn from where the AV stops (braking at ``max_accel`` [m/s²], :meth:`turn_end`) ends
+        off the axis by the AV's error along the aisle and, through its heading error, by the turn's shorter
+        or longer sweep. The turn moves with its start, so the start the AV's heading needs lies that offset
+        back along the aisle from where it stops; across the aisle ``stage``'s (an error there ends along
+        the axis, which the straight entry takes up), and ``stage``'s heading.
+        """
+        end = cls.turn_end(ego, goal, d, back, max_accel)
+        _, e = cls._aisle_way(ego, goal)
+        v = speed_one(ego)
+        s = v * abs(v) / (2 * max(max_accel, 1e-6))
+        h = float(ego[4])
+        stop = (float(ego[0]) + s * math.cos(h), float(ego[1]) + s * math.sin(h))
+        off = float((end[0] - goal[0]) * e[0] + (end[1] - goal[1]) * e[1])
+        along = (stop[0] - stage[0]) * e[0] + (stop[1] - stage[1]) * e[1] - off
+        return np.array([stage[0] + along * e[0], stage[1] + along * e[1], stage[2]])
 
     def preference(self, ego: np.ndarray, obs: Observation) -> PreferenceConfig:
         """``cfg.pref``, or without the growing margin while ``UNSTUCK``."""
@@ -204,7 +238,7 @@ class SpotBehaviour:
         v = obs.vehicle
         place = spot_place(obs)
         lock = min(float(steer_gain), 1.0) * v.max_steer
-        d = Distances.of(c, place, v.length, v.width, turning_radius(lock, v), slip_angle(lock))
+        d = self._d = Distances.of(c, place, v.length, v.width, turning_radius(lock, v), slip_angle(lock))
         if self._staging is not None:
             stage, until = self._staging
             # a turn-in pose faces along the aisle the way the AV drives: reached only that way round
@@ -259,8 +293,8 @@ class SpotBehaviour:
         # facing the spot already (askew in its mouth after a turn): straight back onto the axis and in again
         self._turning_in = nose_in and cause != "near" and askew
         if self._turning_in:
-            back = direction == "reverse" or direction == "either" and (not front or self.backs_in(ego, goal, d,
-                                                                                                   v.max_accel))
+            back = direction == "reverse" or direction == "either" and (
+                not front or self.backs_in(ego, goal, d, v.max_accel, c.reentry_reached[0]))
             self._back = back
             stage = self.turn_in(ego, goal, d, back)
         else:
@@ -384,20 +418,40 @@ class SpotBehaviour:
         return u, e
 
     @classmethod
-    def backs_in(cls, ego: np.ndarray, goal: np.ndarray, d: Distances, max_accel: float) -> bool:
-        """Either way round: back in unless the AV stops at or short of the front-in turn-in pose.
+    def backs_in(cls, ego: np.ndarray, goal: np.ndarray, d: Distances, max_accel: float, reach: float) -> bool:
+        """Either way round: back in unless the front-in turn-in pose is the nearer one the AV reaches.
 
         Where it stops (braking at ``max_accel`` [m/s²] from its speed), measured along the aisle the way it
-        faces: the front-in pose lies before the spot's axis, the back-in one past it; the AV takes the
-        nearer one it reaches driving on, or the nearer one behind it. Never where ``d.back_in`` is 0.
+        faces: the front-in pose lies before the spot's axis, the back-in one past it. A pose is reached
+        along the aisle only with the run, less ``reach`` (the distance [m] within which it counts as
+        reached), that an S-bend of two full-lock arcs takes to cross the aisle to it (:meth:`s_bend`): with
+        less the AV arrives beside it or askew. The AV takes the nearer pose it reaches driving on, else the
+        nearer one it reaches behind it; where it reaches neither, the nearer one ahead, else behind. Never
+        where ``d.back_in`` is 0.
         """
         if d.back_in <= 0:
             return False
-        _, e = cls._aisle_way(ego, goal)
+        u, e = cls._aisle_way(ego, goal)
         v = speed_one(ego)
         s = float((ego[0] - goal[0]) * e[0] + (ego[1] - goal[1]) * e[1]) + v * abs(v) / (2 * max(max_accel, 1e-6))
-        along = cls._turn(d)[0]
-        return s > -along + 1e-9
+        a, b = cls._turn(d)
+        poses = []  # (not reached, behind, run, back)
+        for back, at in ((False, -a), (True, b)):
+            pose = cls.turn_in(ego, goal, d, back)
+            across = float((pose[0] - ego[0]) * u[0] + (pose[1] - ego[1]) * u[1])
+            run = at - s
+            poses.append((abs(run) + reach < cls.s_bend(across, d.turn_radius) - 1e-9, run < -1e-9, abs(run), back))
+        return min(poses)[3]
+
+    @staticmethod
+    def s_bend(across: float, radius: float) -> float:
+        """The run along [m] of an S-bend of two opposite arcs of ``radius`` [m] that moves ``across`` [m] aside.
+
+        Each arc turns by θ with ``R (1 − cos θ) = |across| / 2``: ``2 sqrt(R |across| − across² / 4)``, and
+        ``2 R`` beyond ``2 R`` aside (two quarter turns and a straight across).
+        """
+        w = min(abs(across), 2 * radius)
+        return 2 * math.sqrt(max(radius * w - w * w / 4, 0.0))
 
     @classmethod
     def turn_in(cls, ego: np.ndarray, goal: np.ndarray, d: Distances, back: bool = False) -> np.ndarray:
