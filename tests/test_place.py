@@ -230,6 +230,87 @@ def test_the_turn_in_pose_is_laid_out_for_the_estimated_steering_gain(gain, turn
         assert math.cos(end[4] - s.h) == pytest.approx(-1.0, abs=1e-5)
 
 
+def _turn_onto_axis(state, target, steer, back):
+    """The bicycle model at rest from ``state`` at ``steer``, in reverse if ``back``, until heading ``target``."""
+    state = make_state(state[0], state[1], -1.0 if back else 1.0, state[4])
+    for _ in range(20000):
+        e = math.remainder(state[4] - target, math.tau)
+        nxt = step_one(state, (0.0, steer), P, 0.002)
+        if abs(math.remainder(nxt[4] - target, math.tau)) > abs(e):
+            return state
+        state = nxt
+    raise AssertionError("the turn does not reach the heading")
+
+
+@pytest.mark.parametrize("short, psi", [(0.3, 0.0), (-0.2, 0.0), (0.0, 5.0), (0.1, -4.0)])
+def test_at_a_turn_in_pose_the_av_heads_for_the_start_its_heading_needs(short, psi):
+    # at rest within reach of the back-in pose, ``short`` metres toward the axis and ``psi`` degrees off
+    # along the aisle: the full-lock turn from there ends off the axis by more than the spot's slack allows;
+    # the pose planned toward lies along the aisle where the same turn from the AV's heading ends on it,
+    # and an error along the aisle there weighs pref.lateral times one across it
+    s = NARROW.spot("B1")
+    b, stage = _turn_in(NARROW, s.x - 1.0, 0.0, "either")
+    assert b._back and stage[0] > s.x
+    ego = make_state(stage[0] - short, stage[1], 0.0, math.radians(psi))
+    obs = make_observation(NARROW, ego, s, [], 5, 0.1, P, direction="either")
+    goal = np.asarray(obs.goal)
+    sub, pref = b.plan_for(np.asarray(ego), goal, obs)
+    assert b.target == STAGING and b._turning_in
+    target = s.h + math.pi  # the back-in turn ends facing the aisle
+    end_here = _turn_onto_axis(ego, target, -P.max_steer, True)
+    slack = (s.width - P.width) / 2
+    assert abs(end_here[0] - s.x) > slack / 2 or (short, psi) == (0.0, 0.0)
+    assert sub[1] == pytest.approx(stage[1]) and sub[2] == pytest.approx(stage[2])
+    end = _turn_onto_axis(make_state(sub[0], sub[1], 0.0, ego[4]), target, -P.max_steer, True)
+    assert end[0] == pytest.approx(s.x, abs=0.03)
+    scene = Scene.from_observation(obs, pref.max_others, 0.2, sub)
+    off = np.array([[make_state(sub[0] + 0.3, sub[1], 0.0, sub[2])], [make_state(sub[0], sub[1] + 0.3, 0.0, sub[2])]])
+    r_along, r_across = reward(off, np.zeros((2, 1, 2)), np.zeros(2), scene, pref)[:, 0]
+    assert r_along < r_across - 0.3 * (AIFConfig().pref.lateral - 1.0) * 0.9
+
+
+@pytest.mark.parametrize("h, past, out, back", [(math.pi, 0.46, 0.5, False), (math.pi, 3.0, 0.0, True),
+                                               (0.0, -2.2, -1.96, True), (0.0, -6.0, -0.5, False)])
+def test_either_way_round_the_av_takes_a_turn_in_pose_it_reaches(h, past, out, back):
+    # ``past`` metres along its heading beyond the pose it would take by the stopping point alone and
+    # ``out`` metres farther from the mouth than it: a pose needs the run of an S-bend at full lock to
+    # cross the aisle to it. Just past the back-in pose and beside it, the front-in one behind it; 2.2 m
+    # short of the front-in pose and 2 m across, the back-in one ahead
+    s = NARROW.spot("B1")
+    b0, pose = _turn_in(NARROW, s.x + (1.0 if h else -1.0), h, "either")  # the back-in pose (h = 0: front-in)
+    if not h:
+        d = Distances.of(AIFConfig(), spot_place(_obs(NARROW, make_state(4.0, NARROW.aisle_y, 0.0, 0.0))),
+                         P.length, P.width, turning_radius(P.max_steer, P), slip_angle(P.max_steer))
+        pose = SpotBehaviour.turn_in(np.asarray(make_state(s.x - 6.0, NARROW.aisle_y, 0.0, 0.0)),
+                                     np.array([s.x, s.y, s.h]), d, False)
+    e = math.cos(h)
+    ego = make_state(pose[0] + e * past, pose[1] + out, 0.0, h)
+    b = SpotBehaviour(AIFConfig())
+    obs = make_observation(NARROW, ego, s, [], 0, 0.1, P, direction="either")
+    stage = b.subgoal(np.asarray(ego), np.asarray(obs.goal), obs)
+    assert b.target == STAGING and b._back == back
+    assert (stage[0] - s.x) * e > 0 if back else (stage[0] - s.x) * e < 0
+
+
+TWO_ROWS = parking_lot("two-row", 5, 2.5, 5.0, 7.0)
+"""A 2-row lot of 2.5 x 5 m spots off a 7 m aisle."""
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("spot, taken, start", [
+    ("B2", ("B1", "B3", "B0", "B4", "T3"), (11.062, 9.647, 0.0)),  # the back-in pose ahead, the turn from its start
+    ("B3", ("B2", "B4", "B0", "T0", "T4"), (11.213, 8.427, 0.0)),  # the front-in pose out of reach ahead
+])
+def test_the_aif_turns_in_off_a_narrow_aisle(spot, taken, start):
+    from controllers.testing import run_episode
+    ctrl = AIFController(1, load_predictor())
+    s = TWO_ROWS.spot(spot)
+    r = run_episode(ctrl, TWO_ROWS, make_state(start[0], start[1], 0.0, start[2]), s,
+                    [TWO_ROWS.spot(t) for t in taken], steps=600, dt=0.1, seed=1)
+    assert r.parked and not r.collided
+    assert parked(*r.states[-1][[0, 1, 4]], 0.0, (s.x, s.y, s.h), "either")
+
+
 @pytest.mark.parametrize("lot", [NARROW, BUILT_IN], ids=lambda lot: lot.name)
 def test_the_staging_pose_is_reached_only_lined_up_with_the_spot(lot):
     # the footprint, moved along the spot's axis, within its sides: |y| + L/2 |sin ψ| + W/2 cos ψ <= w/2

@@ -164,11 +164,14 @@ class SpotBehaviour:
 
         ``goal`` itself (the same object) while the target is ``SPOT``; a staging pose is planned toward with
         ``reentry_lateral`` for the funnel (it lies out in the aisle, not in a space), a turn-in pose with the
-        funnel along the aisle (the AV lines up with the aisle's far side before it reaches the pose).
+        funnel along the aisle (the AV lines up with the aisle's far side before it reaches the pose), and
+        within ``reentry_reached`` of it the start the AV's heading needs (:meth:`turn_start`) with the funnel
+        across the aisle (:meth:`across_aisle`).
         """
         pref = self.preference(ego, obs)
         sub = self.subgoal(ego, goal, obs, steer_gain)
-        at_pose = self._turning_in and math.hypot(ego[0] - sub[0], ego[1] - sub[1]) <= self.cfg.reentry_reached[0]
+        at_pose = self._turning_in and sub is not goal and \
+            math.hypot(ego[0] - sub[0], ego[1] - sub[1]) <= self.cfg.reentry_reached[0]
         if at_pose:  # the start the turn from the AV's own heading needs, with the aisle's funnel turned across
             return self.turn_start(ego, sub, goal, self._d, self._back, obs.vehicle.max_accel), \
                 self.across_aisle(pref)
