@@ -110,9 +110,8 @@ class AIFConfig:
     heads for a staging pose from a row or from far, heads for a turn-in pose first
     (:meth:`~controllers.aif.behaviour.SpotBehaviour.turn_in`): the turn into a space takes a turning radius
     of run-up along the aisle, which an AV already in front of the spot lacks. ``forward`` turns in forward,
-    ``reverse`` backs in from a pose past the spot's axis, ``either`` backs in unless the AV stops short of
-    the front-in pose (:meth:`~controllers.aif.behaviour.SpotBehaviour.backs_in`); only where the turn ends
-    out of the mouth."""
+    ``reverse`` backs in from a pose past the spot's axis, ``either`` takes the nearer of the two it reaches
+    (:meth:`~controllers.aif.behaviour.SpotBehaviour.backs_in`); only where the turn ends out of the mouth."""
     turn_in_slack: float = 0.5
     """A turn-in pose counts as reached where the full-lock turn from where the AV stops
     (:meth:`~controllers.aif.behaviour.SpotBehaviour.turn_end`) ends lined up with the spot within this share
