@@ -1,6 +1,6 @@
 """Users' lots: the AIF in lots of other sizes than the built-ins, in process (no scenario table needed).
 
-``python bench/place_check.py [--seeds 20] [--direction either forward] [--dt 0.1 0.2] [--lots ...]
+``python bench/place_check.py [--seeds 20] [--first-seed 0] [--direction either forward] [--dt 0.1 0.2] [--lots ...]
 [--fitted] [--no-turn-in]``
 builds each lot with ``networks.geometry.parking_lot``, parks cars (the goal's two neighbours, and in the
 2.5 m lots more, to 5), starts the AV at a random pose in the aisle facing along it (seeded) and drives it
@@ -58,7 +58,8 @@ def setup(lot: Lot, p: VehicleParams, n_parked: int, seed: int) -> tuple[Spot, l
 def main() -> None:
     """Run every lot, direction and step seed by seed; print each episode and the table after each seed."""
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--seeds", type=int, default=20)
+    ap.add_argument("--seeds", type=int, default=20, help="run seeds first-seed .. seeds - 1")
+    ap.add_argument("--first-seed", type=int, default=0, help="the first seed to run")
     ap.add_argument("--direction", nargs="+", default=["either", "forward"], choices=["either", "forward", "reverse"])
     ap.add_argument("--dt", nargs="+", type=float, default=[0.1, 0.2], help="step lengths [s]")
     ap.add_argument("--lots", nargs="+", type=int, default=list(range(len(LOTS))), help="indices into LOTS")
@@ -71,7 +72,8 @@ def main() -> None:
     configs = [(li, dt, direction) for li in args.lots for dt in args.dt for direction in args.direction]
     tally = {c: [0, 0, 0] for c in configs}  # parked, contacts, episodes
     names = list(LOTS)
-    for seed in range(args.seeds):  # every configuration per seed: a cut-short run still covers them all
+    # every configuration per seed: a cut-short run still covers them all
+    for seed in range(args.first_seed, args.seeds):
         for c in configs:
             li, dt, direction = c
             lot, p, n_parked = LOTS[names[li]]
