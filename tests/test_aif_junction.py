@@ -43,6 +43,16 @@ def test_a_left_turn_waits_for_an_oncoming_car_coming_straight():
     assert must_yield(ego, LEFT, [Track.ray(-3.0, 120.0, 0.0, -8.0, 4.5, 1.8)], P) is None
 
 
+def test_the_gate_looks_for_crossings_only_where_its_tail_reaches_a_junction():
+    """The same conflict: none where no junction follows (-1) or the next lies beyond the path's tail."""
+    ego = _ego(3.0, -10.0, math.pi / 2, 4.0)
+    oncoming = Track.ray(-3.0, 14.0, 0.0, -8.0, 4.5, 1.8)
+    assert must_yield(ego, LEFT, [oncoming], P, junction_ahead=0.0) is not None
+    assert must_yield(ego, LEFT, [oncoming], P, junction_ahead=2.0) is not None
+    assert must_yield(ego, LEFT, [oncoming], P, junction_ahead=-1.0) is None
+    assert must_yield(ego, LEFT, [oncoming], P, junction_ahead=200.0) is None
+
+
 def test_going_straight_does_not_wait_for_an_oncoming_left_turner_before_it_turns():
     ego = _ego(-3.0, 10.0, -math.pi / 2, 4.0)
     turner = Track.ray(3.0, -10.0, 0.0, 4.0, 4.5, 1.8)

@@ -60,7 +60,7 @@ def test_observation_rejects_non_finite(kw):
 PLACE = bus.Place(spot=((8.5, 0.0), (11.5, 0.0), (11.5, 5.5), (8.5, 5.5)), mouth=((11.5, 5.5), (8.5, 5.5)),
                   aisle_width=8.0, aisle=((0.0, 5.5), (20.0, 5.5), (20.0, 13.5), (0.0, 13.5)),
                   obstacles=(((3.0, 3.0), (4.0, 3.0), (4.0, 4.0)),), direction="reverse",
-                  ends=((0.0, 9.5, 0.0), (20.0, 9.5, 0.0)))
+                  ends=((0.0, 9.5, 0.0), (20.0, 9.5, 0.0)), junction_ahead=-1.0)
 
 
 def test_place_round_trips_and_defaults_to_either():
@@ -76,6 +76,7 @@ def test_place_round_trips_and_defaults_to_either():
     (bus.Place(obstacles=(((0.0, math.inf), (1.0, 0.0), (1.0, 1.0)),)), "non_finite"),
     (bus.Place(ends=((0.0, 0.0, 0.0),)), "malformed"),
     (bus.Place(ends=((0.0, 0.0, 0.0), (1.0, math.nan, 0.0))), "non_finite"),
+    (bus.Place(junction_ahead=math.inf), "non_finite"),
 ])
 def test_bad_places_are_rejected(place, reason):
     with pytest.raises(BadMessage) as e:

@@ -184,6 +184,23 @@ def test_a_junction_is_never_the_far_end_of_a_lot(table):
         assert lot.buffer(1e-6).contains(far.polygon.buffer(-0.05)), i
 
 
+def test_junction_ahead_is_the_way_from_the_exit_to_the_next_junction():
+    """``Area.junction_ahead``: 0 on a junction and just before it, the chords of the segments in between
+    before that, -1 past the last junction and on a corridor."""
+    import networks
+    from cosim.run.area import Area
+
+    net = networks.resolve({"kind": "crossroads", "turn": "left"}, "x.toml")
+    area, segs = Area(net), net.segments
+    j = next(i for i, s in enumerate(segs) if s.kind == "junction")
+    assert j >= 2 and area.junction_ahead(j) == 0.0 and area.junction_ahead(j - 1) == 0.0
+    chord = math.hypot(segs[j - 1].exit_pose.x - segs[j - 1].entry.x, segs[j - 1].exit_pose.y - segs[j - 1].entry.y)
+    assert area.junction_ahead(j - 2) == pytest.approx(chord)
+    assert all(area.junction_ahead(i) == -1.0 for i in range(j + 1, len(segs)))
+    road = Area(networks.get("unmarked-road"))
+    assert {road.junction_ahead(i) for i in range(len(networks.get("unmarked-road").segments))} == {-1.0}
+
+
 def _run(tmp_path, scenario, controller, *extra):
     out = tmp_path / f"run-{controller}"
     r = subprocess.run([sys.executable, "-m", "cosim", "run", str(scenario), "--controller", controller,

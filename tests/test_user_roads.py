@@ -119,3 +119,21 @@ def test_a_footprint_crossing_a_slanted_road_end_touches_no_boundary():
         assert area.contains(fp), ahead
     off = vehicle_polygon(end.x - 10 * c + 8 * s, end.y - 10 * s - 8 * c, end.h, car.length, car.width)
     assert not area.contains(off)  # beside the lane before the end: outside
+
+
+@pytest.mark.slow
+def test_on_a_road_without_junctions_the_aif_never_gives_way(tmp_path):
+    """user-s-curve (40 m bends), seed 10: an oncoming truck rides the centre line through the second bend.
+    Held straight, its ray crosses the AV's side of the road; no junction follows, so the gate never
+    stops the AV for it (``Place.junction_ahead``), and the AV passes it with room to spare."""
+    out = tmp_path / "out"
+    r = subprocess.run(
+        [sys.executable, "-m", "cosim", "run", str(ROOT / "studies" / "roads" / "user-s-curve.toml"), "--controller",
+         "aif", "--seed", "10", "--steps", "200", "--deadline-ms", "2000", "--no-plot", "--out", str(out)],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    s = json.loads((out / "summary.json").read_text())
+    events = [json.loads(x) for x in (out / "events.jsonl").read_text().splitlines() if x.strip()]
+    assert not [e for e in events if e.get("detail", {}).get("kind") == "give_way"]
+    assert s["collisions"] == 0 and s["min_lateral_clearance_m"] > 0.5, s

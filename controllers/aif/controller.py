@@ -178,7 +178,8 @@ class AIFController(Controller):
         has braked for and need not brake yet, it rolls on at no more than :data:`junction.CREEP_SPEED`.
         """
         tracks = tracks_of(obs, self._slowing.update(obs))
-        w = must_yield(ego, np.asarray(obs.goal, dtype=float), tracks, p, self.cfg.pref.other_growth)
+        w = must_yield(ego, np.asarray(obs.goal, dtype=float), tracks, p, self.cfg.pref.other_growth,
+                       obs.place.junction_ahead)
         v = math.hypot(float(ego[2]), float(ego[3]))
         thr = None if w is None else brake_for(w[2], v, p, obs.dt)
         if w is None:

@@ -262,7 +262,7 @@ def reach(tracks: list[Track], p: VehicleParams, spread: float) -> float:
 
 
 def must_yield(ego: np.ndarray, goal: np.ndarray, tracks: list[Track], p: VehicleParams,
-               spread: float = 0.0) -> tuple[int, float, float] | None:
+               spread: float = 0.0, junction_ahead: float = 0.0) -> tuple[int, float, float] | None:
     """The crossing vehicle the AV must wait for: ``(index in tracks, its time to the conflict [s], stop [m])``.
 
     ``stop`` is how far along its path the AV may go before it stops, short of the nearest conflict it
@@ -270,15 +270,21 @@ def must_yield(ego: np.ndarray, goal: np.ndarray, tracks: list[Track], p: Vehicl
 
     ``ego`` ``[5]`` the AV's state, ``goal`` ``[3]`` its exit pose, ``tracks`` the other vehicles' predicted
     tracks (:func:`tracks_of`), ``spread`` [m/s] how fast a track's band widens with the time until the
-    other reaches the conflict (``PreferenceConfig.other_growth``). ``None`` when no crossing vehicle needs
-    a wait.
+    other reaches the conflict (``PreferenceConfig.other_growth``), ``junction_ahead`` [m] from the goal to
+    the next junction (``Place.junction_ahead``; -1: none). ``None`` when no crossing vehicle needs a wait,
+    and wherever the path's tail ends before the next junction: on an edge everyone drives along the road
+    (the planner predicts them so), and a ray of a vehicle in a curve, held straight, crosses the AV's way
+    where that vehicle never goes.
     """
     if not tracks:
         return None
     x, y = float(ego[0]), float(ego[1])
     v = math.hypot(float(ego[2]), float(ego[3]))
     brake = v * v / (2 * p.max_accel)
-    path = _pieces(path_of(x, y, float(ego[4]), goal, brake + reach(tracks, p, spread)))
+    ext = brake + reach(tracks, p, spread)
+    if junction_ahead < 0.0 or junction_ahead > ext:
+        return None
+    path = _pieces(path_of(x, y, float(ego[4]), goal, ext))
     best = None
     for j, tr in enumerate(tracks):
         c = _crossing(path, tr)

@@ -94,6 +94,10 @@ class Place(msgspec.Struct, array_like=True, frozen=True):
     """A road: the observed boundary's two open ends as poses ``(x, y, h)`` [m, rad], each the middle of its
     edge with the road's heading there: the segment's entry, then the far end (the exit of the last segment the
     boundary joins: the next one's, the edge's after a junction, else the segment's own). Empty in a lot."""
+    junction_ahead: float = 0.0
+    """A road: the distance [m] along the AV's route from the goal (the segment's exit) to the next junction
+    segment's entry: 0 in a junction or just before one, -1 where no junction follows. Where the AV's way
+    meets no junction, no one crosses it (everyone on an edge drives along it)."""
 
 
 class Observation(msgspec.Struct, frozen=True, tag="obs"):
@@ -186,7 +190,7 @@ def _place_ok(p: Place) -> bool:
     if len(p.ends) not in (0, 2):
         raise BadMessage("malformed", f"place with {len(p.ends)} ends (expected 2 or none)")
     pts = (*p.spot, *p.mouth, *p.aisle, *(q for o in p.obstacles for q in o))
-    return (math.isfinite(p.aisle_width) and _finite(c for q in pts for c in q)
+    return (math.isfinite(p.aisle_width) and math.isfinite(p.junction_ahead) and _finite(c for q in pts for c in q)
             and _finite(c for e in p.ends for c in e))
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import shapely
@@ -54,6 +55,25 @@ class Area:
         segs = self.net.segments_of(av_id)
         first, last = segs[min(segment, len(segs) - 1)].entry, self._joined(segment, av_id)[1].exit_pose
         return tuple((float(p.x), float(p.y), float(p.h)) for p in (first, last))
+
+    def junction_ahead(self, segment: int, av_id: str = "") -> float:
+        """``Place.junction_ahead``: from ``segment``'s exit to the next junction's entry along the route [m].
+
+        0 on a junction or the segment just before one; the segments in between measured entry to exit
+        (their chords); -1 when no junction follows (a lot, a corridor, the route's last junction passed).
+        """
+        if self.net.kind == "lot":
+            return -1.0
+        segs = self.net.segments_of(av_id)
+        i = min(segment, len(segs) - 1)
+        if segs[i].kind == "junction":
+            return 0.0
+        d = 0.0
+        for s in segs[i + 1:]:
+            if s.kind == "junction":
+                return d
+            d += math.hypot(s.exit_pose.x - s.entry.x, s.exit_pose.y - s.entry.y)
+        return -1.0
 
     def _joined(self, segment: int, av_id: str) -> tuple[Any, Any]:
         """The road lot of :meth:`boundary` and the segment whose exit is its far end.

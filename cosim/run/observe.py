@@ -92,6 +92,7 @@ class Observer:
         if key not in self._places:
             place = place_of(self.net, av)
             if self.net.kind != "lot":
-                place = msgspec.structs.replace(place, ends=self.area.ends(av.segment, av.id))
+                place = msgspec.structs.replace(place, ends=self.area.ends(av.segment, av.id),
+                                                junction_ahead=self.area.junction_ahead(av.segment, av.id))
             self._places[key] = place
         return self._places[key]
