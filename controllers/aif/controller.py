@@ -89,7 +89,11 @@ class AIFController(Controller):
         return list(new)
 
     def reset(self, obs: Observation) -> None:
-        """Forget the plan and the last transition (the refined model is kept)."""
+        """Forget the plan, the last transition and the behaviour's untaken events (the refined model is kept).
+
+        The events go: those of decisions before a reset (the process's warm-up) are not the next run's.
+        """
+        self.behaviour.events = []
         self._steps = self.cfg.steps(obs.dt)
         self.plan = np.zeros((self._steps.horizon * self._steps.plan_step, 2))
         self.prev_action = np.zeros(2)
