@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from controllers.aif import AIFConfig, AIFController
+from controllers.aif import AIFConfig, AIFController, NumpyPredictor
 from controllers.aif.vfe import VFEConfig, VFEMonitor, threshold_from_validation
 from controllers.testing import GoalSeekingPredictor, run_episode
 from cosim.core.dynamics import VehicleParams, make_state, step
@@ -217,6 +217,49 @@ def test_the_turn_radius_ratio_is_the_plants_at_full_lock():
 
     assert turn_radius_ratio(1.0, p.max_steer) == 1.0 and turn_radius_ratio(1.5, p.max_steer) == 1.0
     assert math.isclose(turn_radius_ratio(0.6, p.max_steer), turn_per_metre(1.0) / turn_per_metre(0.6), rel_tol=1e-6)
+
+
+def test_a_wider_turning_circle_adds_the_scaled_manoeuvre_speeds_to_the_nominal_ones():
+    """Gain 1: the config's speeds, as they are; gain 0.6: those and each times the radius ratio, capped."""
+    from controllers.aif.candidates import manoeuvre_speeds, turn_radius_ratio
+
+    p = VehicleParams()
+    cfg = AIFConfig()
+    assert manoeuvre_speeds(cfg, 1.0, p) == cfg.primitive_speeds
+    r = turn_radius_ratio(0.6, p.max_steer)
+    got = manoeuvre_speeds(cfg, 0.6, p)
+    assert got == tuple(sorted(cfg.primitive_speeds + tuple(v * r for v in cfg.primitive_speeds)))
+    assert manoeuvre_speeds(AIFConfig(invert_gains=False), 0.6, p) == cfg.primitive_speeds
+    fast = AIFConfig(primitive_speeds=(1.2, 10.0))
+    assert manoeuvre_speeds(fast, 0.6, p) == (1.2, 1.2 * r, 10.0, p.max_speed)
+
+
+def test_a_wider_turning_circle_keeps_the_short_legs_among_the_candidates():
+    """At steer gain 0.6 the held manoeuvres include those at the nominal speeds: a leg of 2 s at 0.4 m/s."""
+    from controllers.aif.candidates import generate
+    from controllers.preference import Scene
+    from controllers.testing import GoalSeekingPredictor, make_observation
+    from networks.geometry import parking_lot
+
+    lot = parking_lot("t", 3)
+    spot = lot.spots[1]
+    p = VehicleParams()
+    ego = make_state(spot.x + 3.0, spot.y + 6.0, 0.0, spot.h)
+    obs = make_observation(lot, ego, spot, [], 0, 0.1, p)
+    goal = np.array([spot.x, spot.y, spot.h])
+    cfg = AIFConfig()
+    scene = Scene.from_observation(obs, cfg.pref.max_others, 0.2, goal)
+    pred = NumpyPredictor(GoalSeekingPredictor())
+
+    def targets(gain):
+        c = generate(ego, goal, scene, p, 0.1, np.zeros((20, 2)), np.random.default_rng(0), pred,
+                     np.array([1.0, gain]), np.ones(5), cfg, 4)
+        states = c.states[c.blocks.manoeuvres]
+        return {round(float(np.hypot(*s[-1, 2:4])), 1) for s in states if not (s[:, 2:4] == 0).all()}
+
+    nominal = targets(1.0)
+    assert 0.4 in nominal and 0.7 not in nominal
+    assert {0.4, 0.7, 1.2, 2.2} <= targets(0.6)
 
 
 def _neg_log_posterior(mon, theta):

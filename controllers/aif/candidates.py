@@ -106,9 +106,7 @@ def generate(ego: np.ndarray, goal: np.ndarray, scene: Scene, p: VehicleParams, 
     dt = scene.dt
     low, high = p.action_low, p.action_high
     K, L = cfg.n_prior, cfg.n_local
-    speeds = cfg.primitive_speeds
-    if cfg.invert_gains and gains[1] < 1.0:  # a wider turning circle: as far round in the horizon, faster
-        speeds = tuple(min(v * turn_radius_ratio(float(gains[1]), p.max_steer), p.max_speed) for v in speeds)
+    speeds = manoeuvre_speeds(cfg, float(gains[1]), p)
     switch = straighten_steps(cfg, T) if scene.spot else ()
     locks = cfg.straighten_locks if switch else ()
     prims = _primitives(p.max_steer, T, speeds, cfg.two_phase, locks, switch, bool(switch))  # [M, T, 2]
@@ -195,6 +193,21 @@ def cruise_feedback(v: np.ndarray, acts: np.ndarray, p: VehicleParams, loop_gain
     out[..., 2] = np.where(free_a, -loop_gain[0] / max(dt, 0.5), 0.0)
     out[..., 3] = 1.0 + out[..., 2] * 0.5 * (dt - control_dt)
     return out
+
+
+def manoeuvre_speeds(cfg: AIFConfig, steer_gain: float, p: VehicleParams) -> tuple[float, ...]:
+    """The held manoeuvres' target speeds [m/s] under the VFE monitor's steering gain, ascending.
+
+    ``cfg.primitive_speeds``; with ``invert_gains`` and a gain below 1 (a wider turning circle) also each
+    times :func:`turn_radius_ratio` (at most ``max_speed``): those turn as far within the horizon as the
+    nominal vehicle does, over a path longer by the ratio; the nominal speeds keep the short legs of a
+    multi-point turn between two rows, which the longer paths overrun.
+    """
+    speeds = tuple(cfg.primitive_speeds)
+    if not (cfg.invert_gains and steer_gain < 1.0):
+        return speeds
+    ratio = turn_radius_ratio(steer_gain, p.max_steer)
+    return tuple(sorted(set(speeds) | {min(v * ratio, p.max_speed) for v in speeds}))
 
 
 def turn_radius_ratio(steer_gain: float, max_steer: float) -> float:
