@@ -141,9 +141,9 @@ class AIFConfig:
     bounds): the predictor's proposals, the stop, the manoeuvres' speed tracking and the braking then act on
     the plant as they would on the nominal model, instead of only being rolled out weaker (docs/mismatch.md).
     A steering gain below 1 widens the turning circle, which no command within the bounds undoes: the
-    manoeuvres' target speeds then scale by the ratio of the minimum turning radii (at most ``max_speed``),
-    so that a held full-lock manoeuvre turns as far in the horizon as on the nominal vehicle. The identity
-    while the gains are 1."""
+    manoeuvres then also run at their target speeds times the ratio of the minimum turning radii (at most
+    ``max_speed``, :func:`~controllers.aif.candidates.manoeuvre_speeds`), so that a held full-lock
+    manoeuvre turns as far in the horizon as on the nominal vehicle. The identity while the gains are 1."""
     pref: PreferenceConfig = field(default_factory=PreferenceConfig)
     """Preference C_β (eq. 29–31)."""
     efe: EFEConfig = field(default_factory=lambda: EFEConfig(gamma=0.5, terminal=10.0))
