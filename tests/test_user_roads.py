@@ -86,18 +86,24 @@ def test_each_user_road_runs_with_libsumo(tmp_path, name):
     assert s["segments_completed"] >= 1 and math.isfinite(s["av_speed_mps"]) and s["av_speed_mps"] > 1.0
 
 
+def _aif_run(tmp_path: Path, road: str, seed: int) -> tuple[dict, list[dict]]:
+    """200 steps of ``studies/roads/ROAD.toml`` with the AIF: its summary and events."""
+    out = tmp_path / "out"
+    r = subprocess.run(
+        [sys.executable, "-m", "cosim", "run", str(ROOT / "studies" / "roads" / f"{road}.toml"), "--controller",
+         "aif", "--seed", str(seed), "--steps", "200", "--deadline-ms", "2000", "--no-plot", "--out", str(out)],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    events = [json.loads(x) for x in (out / "events.jsonl").read_text().splitlines() if x.strip()]
+    return json.loads((out / "summary.json").read_text()), events
+
+
 @pytest.mark.slow
 def test_aif_drives_the_narrow_road_at_cruise_speed(tmp_path):
     """On user-narrow (0.3 m to spare each side) the AIF, alone ahead of the traffic, cruises: the lane's
     edges shrink its clearance by its closed-loop spread, which does not grow with speed."""
-    out = tmp_path / "out"
-    r = subprocess.run(
-        [sys.executable, "-m", "cosim", "run", str(ROOT / "studies" / "roads" / "user-narrow.toml"), "--controller",
-         "aif", "--seed", "1", "--steps", "200", "--deadline-ms", "2000", "--no-plot", "--out", str(out)],
-        capture_output=True, text=True, timeout=300,
-    )  # fmt: skip
-    assert r.returncode == 0, r.stderr
-    s = json.loads((out / "summary.json").read_text())
+    s, _ = _aif_run(tmp_path, "user-narrow", 1)
     assert s["collisions"] == 0 and s["sumo_collisions"] == 0 and s["fallback_steps"] == 0, s
     assert s["av_speed_mps"] > 11.0, s  # the slowest cruise candidate is 3.5 m/s, SUMO's driver 13.2 m/s
     assert s["min_lateral_clearance_m"] > 0.1, s
@@ -126,14 +132,6 @@ def test_on_a_road_without_junctions_the_aif_never_gives_way(tmp_path):
     """user-s-curve (40 m bends), seed 10: an oncoming truck rides the centre line through the second bend.
     Held straight, its ray crosses the AV's side of the road; no junction follows, so the gate never
     stops the AV for it (``Place.junction_ahead``), and the AV passes it with room to spare."""
-    out = tmp_path / "out"
-    r = subprocess.run(
-        [sys.executable, "-m", "cosim", "run", str(ROOT / "studies" / "roads" / "user-s-curve.toml"), "--controller",
-         "aif", "--seed", "10", "--steps", "200", "--deadline-ms", "2000", "--no-plot", "--out", str(out)],
-        capture_output=True, text=True, timeout=300,
-    )  # fmt: skip
-    assert r.returncode == 0, r.stderr
-    s = json.loads((out / "summary.json").read_text())
-    events = [json.loads(x) for x in (out / "events.jsonl").read_text().splitlines() if x.strip()]
+    s, events = _aif_run(tmp_path, "user-s-curve", 10)
     assert not [e for e in events if e.get("detail", {}).get("kind") == "give_way"]
     assert s["collisions"] == 0 and s["min_lateral_clearance_m"] > 0.5, s
