@@ -780,3 +780,104 @@ def test_the_warm_up_reaches_the_road_and_polygon_loops():
     warm_up(AIFController(0))
     for loop in (_wall_gaps, _polygon_gaps, _cruise_block, _road_frame):
         assert loop.signatures, loop
+
+
+def np_aligned_turns(ego, scene, p, steer_gain, speeds, locks, T, dt):
+    from cosim.core.dynamics import slip_angle, speed_one
+
+    gh = float(scene.goal[2])
+    period = 2 * math.pi if scene.directed else math.pi
+    v0, h0 = speed_one(ego), float(ego[4])
+    tau = max(dt, 0.5)
+    out = []
+    for d in (s * v for v in speeds for s in (1.0, -1.0)):
+        for k in (sign * lock for lock in locks for sign in (1.0, -1.0)):
+            sin_b = math.sin(slip_angle(min(abs(k) * steer_gain, 1.0) * p.max_steer)) * math.copysign(1.0, k)
+            v, h = v0, h0
+            e_prev = math.remainder(h - gh, period)
+            for t in range(T):
+                a = min(max((d - v) / tau, -p.max_accel), p.max_accel)
+                vm = v + 0.5 * a * dt
+                v = min(max(v + a * dt, -p.max_reverse_speed), p.max_speed)
+                h += vm * dt * sin_b / (p.wheelbase / 2)
+                e = math.remainder(h - gh, period)
+                if t > 0 and e * e_prev <= 0 and abs(e - e_prev) < period / 2:
+                    ts = t + 1 if abs(e) <= abs(e_prev) else t
+                    if 1 <= ts <= T - 1:
+                        seq = np.zeros((T, 2))
+                        seq[:, 0] = d
+                        seq[:ts, 1] = k * p.max_steer
+                        out.append(seq)
+                    break
+                e_prev = e
+    return np.array(out).reshape(-1, T, 2)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_aligned_turns_are_the_python_loops_bit_for_bit(seed):
+    from types import SimpleNamespace
+
+    from controllers.aif.candidates import aligned_turns
+
+    rng = np.random.default_rng(seed)
+    n_found = 0
+    for i in range(60):
+        h = rng.uniform(-4, 4)
+        v = rng.uniform(-1.5, 2.0) if i % 3 else 0.0
+        ego = np.array([rng.uniform(-5, 5), rng.uniform(-5, 5), v * math.cos(h), v * math.sin(h), h])
+        sc = SimpleNamespace(goal=np.array([0.0, 0.0, rng.uniform(-4, 4)]), directed=bool(i % 2))
+        speeds = tuple(sorted(rng.uniform(0.3, 2.5, 1 + i % 3)))
+        locks = (1.0, 0.6)[: 1 + i % 2]
+        gain, T, dt = rng.uniform(0.5, 1.3), int(rng.integers(2, 30)), (0.2, 0.4, 0.6)[i % 3]
+        got = aligned_turns(ego, sc, P, gain, speeds, locks, T, dt)
+        same(got, np_aligned_turns(ego, sc, P, gain, speeds, locks, T, dt), trig=True)
+        n_found += len(got)
+    assert n_found > 100  # the crossings are found, not only the empty case
+
+
+def test_remainder_is_pythons():
+    from controllers.aif.candidates import _remainder
+
+    rng = np.random.default_rng(0)
+    xs = [*rng.uniform(-20, 20, 2000), 3.0, -3.0, 1.0, 0.0, -0.0, math.pi, -math.pi, 5 * math.pi / 2,
+          math.nan]
+    for y in (math.pi, 2 * math.pi, 2.0, 0.5, math.inf):
+        for x in xs:
+            r, want = _remainder(float(x), y), math.remainder(float(x), y)
+            assert (math.isnan(r) and math.isnan(want)) or (r == want and math.copysign(1, r) == math.copysign(1, want))
+
+
+def np_primitives(max_steer, T, speeds, two_phase, locks=(), switch=(), stops=False):
+    out = []
+    for d in (s * v for v in speeds for s in (1.0, -1.0)):
+        for k1 in (-1.0, 0.0, 1.0):
+            out.append(np.broadcast_to((d, k1 * max_steer), (T, 2)))
+            if two_phase and T >= 2:
+                for k2 in (-1.0, 0.0, 1.0):
+                    seq = np.empty((T, 2))
+                    seq[: T // 2] = (d, k1 * max_steer)
+                    seq[T // 2:] = (-d, k2 * max_steer)
+                    out.append(seq)
+    for d in (s * v for v in speeds for s in (1.0, -1.0)):
+        for k in (sign * lock for lock in locks for sign in (1.0, -1.0)):
+            for ts in switch:
+                seq = np.zeros((T, 2))
+                seq[:, 0] = d
+                seq[:ts, 1] = k * max_steer
+                out.append(seq)
+        for ts in switch if stops else ():
+            seq = np.zeros((T, 2))
+            seq[:ts, 0] = d
+            out.append(seq)
+    return np.array(out)
+
+
+@pytest.mark.parametrize("args", [(0.6, 20, (0.5, 1.0), True), (0.6, 20, (0.5, 1.0), False, (1.0, 0.5), (5, 10), True),
+                                  (0.5, 1, (0.7,), True, (1.0,), (), True), (0.6, 12, (0.0, 0.4), True, (1.0,), (6,)),
+                                  (0.6, 10, (), True)])
+def test_primitives_from_cached_blocks_are_the_loops(args):
+    from controllers.aif.candidates import _primitives
+
+    got, want = _primitives(*args), np_primitives(*args)
+    assert got.shape == want.shape and np.array_equal(got, want)
+    assert np.array_equal(np.signbit(got), np.signbit(want))

@@ -371,34 +371,80 @@ def aligned_turns(ego: np.ndarray, scene: Scene, p: VehicleParams, steer_gain: f
     target over ``τ = max(dt, 0.5)`` from the AV's speed as :func:`_rollout` does); where it crosses the
     goal's axis (either way round unless the goal is directed) within the horizon, straight on from the
     step that ends nearest it. The switch follows from the AV's turning circle and the goal, not from a
-    fixed time.
+    fixed time. The loop is compiled (:func:`_aligned_turns`).
     """
-    gh = float(scene.goal[2])
     period = 2 * math.pi if scene.directed else math.pi
-    v0, h0 = speed_one(ego), float(ego[4])
-    tau = max(dt, 0.5)
-    out = []
-    for d in (s * v for v in speeds for s in (1.0, -1.0)):
-        for k in (sign * lock for lock in locks for sign in (1.0, -1.0)):
-            sin_b = math.sin(slip_angle(min(abs(k) * steer_gain, 1.0) * p.max_steer)) * math.copysign(1.0, k)
-            v, h = v0, h0
-            e_prev = math.remainder(h - gh, period)
-            for t in range(T):
-                a = min(max((d - v) / tau, -p.max_accel), p.max_accel)
-                vm = v + 0.5 * a * dt
-                v = min(max(v + a * dt, -p.max_reverse_speed), p.max_speed)
-                h += vm * dt * sin_b / (p.wheelbase / 2)
-                e = math.remainder(h - gh, period)
-                if t > 0 and e * e_prev <= 0 and abs(e - e_prev) < period / 2:  # crossed the axis, not wrapped
-                    ts = t + 1 if abs(e) <= abs(e_prev) else t
-                    if 1 <= ts <= T - 1:
-                        seq = np.zeros((T, 2))
-                        seq[:, 0] = d
-                        seq[:ts, 1] = k * p.max_steer
-                        out.append(seq)
-                    break
-                e_prev = e
-    return np.array(out).reshape(-1, T, 2)
+    return _aligned_turns(speed_one(ego), float(ego[4]), float(scene.goal[2]), period,
+                          np.array(speeds, dtype=float), np.array(locks, dtype=float), float(steer_gain),
+                          float(p.max_steer), float(p.max_accel), float(p.max_reverse_speed), float(p.max_speed),
+                          float(p.wheelbase), T, float(dt))
+
+
+@njit(cache=True)
+def _aligned_turns(v0, h0, gh, period, speeds, locks, steer_gain, max_steer, max_accel, v_rev, v_max, wheelbase, T,
+                   dt):  # pragma: no cover
+    """:func:`aligned_turns`' loop, compiled: Python's float operations in its order (``tests/test_compiled.py``)."""
+    tau = dt if dt > 0.5 else 0.5
+    n = 0
+    found = np.empty((4 * len(speeds) * len(locks), 3))  # (target speed, lock, switch step)
+    for v_t in speeds:
+        for s in (1.0, -1.0):
+            d = s * v_t
+            for lock in locks:
+                for sign in (1.0, -1.0):
+                    k = sign * lock
+                    m = abs(k) * steer_gain
+                    m = 1.0 if 1.0 < m else m
+                    sin_b = math.sin(math.atan(0.5 * math.tan(m * max_steer))) * math.copysign(1.0, k)
+                    v, h = v0, h0
+                    e_prev = _remainder(h - gh, period)
+                    for t in range(T):
+                        a = (d - v) / tau
+                        a = -max_accel if -max_accel > a else a
+                        a = max_accel if max_accel < a else a
+                        vm = v + 0.5 * a * dt
+                        v = v + a * dt
+                        v = -v_rev if -v_rev > v else v
+                        v = v_max if v_max < v else v
+                        h += vm * dt * sin_b / (wheelbase / 2)
+                        e = _remainder(h - gh, period)
+                        if t > 0 and e * e_prev <= 0 and abs(e - e_prev) < period / 2:
+                            ts = t + 1 if abs(e) <= abs(e_prev) else t
+                            if 1 <= ts <= T - 1:
+                                found[n, 0], found[n, 1], found[n, 2] = d, k, ts
+                                n += 1
+                            break
+                        e_prev = e
+    out = np.zeros((n, T, 2))
+    for i in range(n):
+        out[i, :, 0] = found[i, 0]
+        out[i, :int(found[i, 2]), 1] = found[i, 1] * max_steer
+    return out
+
+
+@njit(cache=True)
+def _remainder(x, y):  # pragma: no cover
+    """``math.remainder(x, y)`` compiled: CPython's operations (``fmod`` is exact)."""
+    if math.isfinite(x) and math.isfinite(y):
+        if y == 0.0:
+            return np.nan
+        absx, absy = abs(x), abs(y)
+        m = np.fmod(absx, absy)
+        c = absy - m
+        if m < c:
+            r = m
+        elif m > c:
+            r = -c
+        else:
+            r = m - 2.0 * np.fmod(0.5 * (absx - m), absy)
+        return math.copysign(1.0, x) * r
+    if math.isnan(x):
+        return x
+    if math.isnan(y):
+        return y
+    if math.isinf(x):
+        return np.nan
+    return x
 
 
 @functools.lru_cache(maxsize=8)
@@ -414,27 +460,46 @@ def _primitives(max_steer: float, T: int, speeds: tuple[float, ...], two_phase: 
     straighten, ``2 · len(locks) · len(switch)`` per speed and direction): the end of a turn into a space,
     which a held lock overshoots and a straight one never turns; with ``stops``, straight at the speed for
     ``s`` steps, then at rest (go and stop, ``len(switch)`` more): the last creep onto a pose, which a held
-    speed overshoots. Their throttle tracks the target speed inside the rollout.
+    speed overshoots. Their throttle tracks the target speed inside the rollout. Each direction's rows are
+    built once (:func:`_held`, :func:`_straightened`): the VFE monitor's gains add speeds that come and go.
     """
+    ds = [(v, s) for v in speeds for s in (1.0, -1.0)]  # d = s · v (keyed apart: 0.0 == -0.0)
+    blocks = [_held(v, s, max_steer, T, two_phase) for v, s in ds]
+    blocks += [_straightened(v, s, max_steer, T, locks, switch, stops) for v, s in ds]
+    blocks = [b for b in blocks if len(b)]
+    return np.concatenate(blocks) if blocks else np.array([])
+
+
+@functools.lru_cache(maxsize=64)
+def _held(v: float, s: float, max_steer: float, T: int, two_phase: bool) -> np.ndarray:
+    """:func:`_primitives`' held and two-phase rows at target speed ``d = s · v`` [m/s]: ``[3 or 12, T, 2]``."""
+    d = s * v
     out = []
-    for d in (s * v for v in speeds for s in (1.0, -1.0)):
-        for k1 in (-1.0, 0.0, 1.0):
-            out.append(np.broadcast_to((d, k1 * max_steer), (T, 2)))
-            if two_phase and T >= 2:
-                for k2 in (-1.0, 0.0, 1.0):
-                    seq = np.empty((T, 2))
-                    seq[: T // 2] = (d, k1 * max_steer)
-                    seq[T // 2:] = (-d, k2 * max_steer)
-                    out.append(seq)
-    for d in (s * v for v in speeds for s in (1.0, -1.0)):
-        for k in (sign * lock for lock in locks for sign in (1.0, -1.0)):
-            for ts in switch:
-                seq = np.zeros((T, 2))
-                seq[:, 0] = d
-                seq[:ts, 1] = k * max_steer
+    for k1 in (-1.0, 0.0, 1.0):
+        out.append(np.broadcast_to((d, k1 * max_steer), (T, 2)))
+        if two_phase and T >= 2:
+            for k2 in (-1.0, 0.0, 1.0):
+                seq = np.empty((T, 2))
+                seq[: T // 2] = (d, k1 * max_steer)
+                seq[T // 2:] = (-d, k2 * max_steer)
                 out.append(seq)
-        for ts in switch if stops else ():
-            seq = np.zeros((T, 2))
-            seq[:ts, 0] = d
-            out.append(seq)
     return np.array(out)
+
+
+@functools.lru_cache(maxsize=64)
+def _straightened(v: float, s: float, max_steer: float, T: int, locks: tuple[float, ...], switch: tuple[int, ...],
+                  stops: bool) -> np.ndarray:
+    """:func:`_primitives`' turn-and-straighten and go-and-stop rows at target speed ``d = s · v`` [m/s]."""
+    d = s * v
+    out = []
+    for k in (sign * lock for lock in locks for sign in (1.0, -1.0)):
+        for ts in switch:
+            seq = np.zeros((T, 2))
+            seq[:, 0] = d
+            seq[:ts, 1] = k * max_steer
+            out.append(seq)
+    for ts in switch if stops else ():
+        seq = np.zeros((T, 2))
+        seq[:ts, 0] = d
+        out.append(seq)
+    return np.array(out).reshape(-1, T, 2)
