@@ -17,7 +17,7 @@ from cosim.core.dynamics import VehicleParams
 TURN_OFF = math.radians(30.0)
 """The way on past an exit turns off the exit's heading when its far end's heading differs by more than
 this [rad]: the shallowest angle at which a path crosses another (``aif.junction.CROSSING``); a road's
-curve over a segment stays below it."""
+tight bend passes it too, where progress along the walls is progress along the road."""
 
 
 def turns_off(goal: tuple | np.ndarray, far: tuple | np.ndarray) -> bool:
