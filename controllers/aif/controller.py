@@ -181,7 +181,9 @@ class AIFController(Controller):
         And the most throttle command the plan may take (None: any): while the AV gives way to a conflict it
         has braked for and need not brake yet, it rolls on at no more than :data:`junction.CREEP_SPEED`.
         """
-        tracks = tracks_of(obs, self._slowing.update(obs))
+        decel = self._slowing.update(obs)  # every step: the window of speeds stays whole
+        # no junction ahead (a plain road): no one crosses, and the tracks are not needed
+        tracks = tracks_of(obs, decel) if obs.place.junction_ahead >= 0.0 else []
         w = must_yield(ego, np.asarray(obs.goal, dtype=float), tracks, p, self.cfg.pref.other_growth,
                        obs.place.junction_ahead)
         v = math.hypot(float(ego[2]), float(ego[3]))
